@@ -1,0 +1,34 @@
+# Set-up is idempotent: .venv is created if missing, and the project is (re)installed only when
+# pyproject.toml changed since the last install.
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.deconf-installed
+
+.PHONY: demo test bench experiment smoke clean install
+
+install: $(STAMP)
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet "torch==2.13.0"
+	$(BIN)/python -m pip install --quiet -e ".[il,dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/deconf demo
+
+test: $(STAMP)
+	$(BIN)/pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/run.py
+
+experiment: $(STAMP)
+	$(BIN)/deconf experiment --tables 1,2,3 --seeds 5 --profile paper --out results
+
+clean:
+	rm -rf $(VENV) build *.egg-info

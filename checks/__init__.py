@@ -1,0 +1,1 @@
+"""Posterior predictive checks for factor models (Wang & Blei 2019)."""

@@ -1,0 +1,159 @@
+"""``deconf.substitute``: fit a factor model to the observed causes and return the substitute confounder.
+
+The deconfounder (Wang & Blei 2019) fits a factor model to the multiple causes x and uses the posterior
+mean z = E[Z | x] as a substitute for unobserved confounders; downstream models take [x, z].
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from deconf import io
+from deconf.models import MODELS, FactorModel
+from deconf.models.validation import as_data, to_numpy
+
+
+def _like(values: np.ndarray, template: Any, dim_name: str) -> Any:
+    """Return ``values`` as the same kind of array as ``template`` (numpy, torch or xarray)."""
+    if isinstance(template, torch.Tensor):
+        return torch.as_tensor(values, dtype=template.dtype if template.is_floating_point() else torch.float64)
+    try:
+        import xarray as xr
+    except ImportError:  # pragma: no cover - xarray is a core dependency
+        xr = None
+    if xr is not None and isinstance(template, xr.DataArray):
+        row_dim = template.dims[0]
+        coords = {row_dim: template.coords[row_dim]} if row_dim in template.coords else {}
+        return xr.DataArray(values, dims=(row_dim, dim_name), coords=coords)
+    return values
+
+
+@dataclass
+class Substitution:
+    """A fitted substitute confounder.
+
+    Attributes
+    ----------
+    model : FactorModel
+        The fitted factor model.
+    obs : ndarray (n, p)
+        The observations it was fitted on (float64).
+    z_values : ndarray (n, k)
+        Posterior means E[z | x] of the training rows.
+    check : object or None
+        The predictive-check result (:class:`deconf.checks.CheckResult`), None when not run.
+    """
+
+    model: FactorModel
+    obs: np.ndarray
+    z_values: np.ndarray
+    check: Any = None
+    _template: Any = field(default=None, repr=False, compare=False)
+
+    @property
+    def latent_dim(self) -> int:
+        return self.model.latent_dim
+
+    @property
+    def z(self) -> Any:
+        """Posterior means (n, k), as the kind of array given to :func:`substitute`."""
+        return _like(self.z_values, self._template, "latent")
+
+    @property
+    def augmented(self) -> Any:
+        """[obs, z], shape (n, p + k)."""
+        return _like(np.concatenate([self.obs, self.z_values], 1), self._template, "feature")
+
+    def transform(self, new_obs: Any) -> Any:
+        """Posterior means for new rows without refitting: (m, p) -> (m, k), same array kind as ``new_obs``."""
+        return _like(self.model.posterior_mean(new_obs), new_obs, "latent")
+
+    def save(self, path: str | Path) -> Path:
+        """Save to a safetensors file (no pickle); :func:`deconf.load` restores it exactly."""
+        tensors, meta = io.model_to_state(self.model)
+        tensors["obs"] = torch.from_numpy(np.ascontiguousarray(self.obs))
+        tensors["z"] = torch.from_numpy(np.ascontiguousarray(self.z_values))
+        check = self.check.summary() if self.check is not None and hasattr(self.check, "summary") else None
+        meta["check"] = json.dumps(check)
+        return io.write(path, tensors, {"type": "substitution", **meta})
+
+    @classmethod
+    def _from_state(cls, tensors: dict[str, torch.Tensor], meta: dict[str, str]) -> "Substitution":
+        model = io.model_from_state(tensors, meta)
+        if "obs" not in tensors or "z" not in tensors:
+            raise ValueError("saved substitution lacks its obs or z tensors")
+        obs, z = tensors["obs"].numpy(), tensors["z"].numpy()
+        if obs.ndim != 2 or z.shape != (obs.shape[0], model.latent_dim) or obs.shape[1] != model.n_features_in_:
+            raise ValueError(f"saved substitution has inconsistent shapes obs {obs.shape}, z {z.shape}")
+        try:
+            check = json.loads(meta.get("check", "null"))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"saved substitution has a corrupt check summary: {e}") from None
+        return cls(model=model, obs=obs, z_values=z, check=check)
+
+
+def make_model(model: str | FactorModel, latent_dim: int, **model_kwargs: Any) -> FactorModel:
+    """A factor model from a registry name ("ppca", "vae", "pf", "def") or an instance (used as is)."""
+    if isinstance(model, FactorModel):
+        if model_kwargs:
+            raise TypeError("model_kwargs are only used with a model name; configure the instance instead")
+        return model
+    if not isinstance(model, str) or model.lower() not in MODELS:
+        raise ValueError(f"model must be one of {sorted(MODELS)} or a FactorModel instance; got {model!r}")
+    return MODELS[model.lower()](latent_dim, **model_kwargs)
+
+
+def substitute(
+    obs: Any,
+    model: str | FactorModel = "ppca",
+    latent_dim: int = 1,
+    *,
+    check: bool = True,
+    seed: int = 0,
+    check_kwargs: dict[str, Any] | None = None,
+    **model_kwargs: Any,
+) -> Substitution:
+    """Fit a factor model to ``obs`` and return the substitute confounder z = E[Z | obs].
+
+    Parameters
+    ----------
+    obs : array-like of shape (n, p)
+        numpy array, torch tensor or xarray DataArray (rows = samples).
+    model : str or FactorModel
+        "ppca" (exact), "vae", "pf" (Poisson factorization), "def" (deep exponential family), or an instance.
+    latent_dim : int
+        k, the number of substitute confounders (1 <= k < p).
+    check : bool
+        Run the held-out predictive check (:func:`deconf.checks.predictive_check`) and attach it.
+    seed : int
+        Seed for fitting and for the check.
+    check_kwargs : dict, optional
+        Extra arguments for the predictive check (``heldout_frac``, ``num_samples``).
+    **model_kwargs
+        Hyperparameters for the named model.
+
+    Returns
+    -------
+    Substitution
+        ``z`` (n, k), ``augmented`` (n, p + k), ``transform(new_obs)``, ``model``, ``check``.
+
+    References
+    ----------
+    Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528).
+    """
+    x = as_data(obs, "obs")  # validates before anything is fitted
+    fm = make_model(model, latent_dim, **model_kwargs)
+    fm.fit(x, seed=seed)
+    z = fm.posterior_mean(x)
+    result = None
+    if check:
+        from deconf.checks import predictive_check
+
+        result = predictive_check(fm, x, seed=seed, **(check_kwargs or {}))
+    return Substitution(model=fm, obs=to_numpy(x).astype(np.float64), z_values=z, check=result, _template=obs)

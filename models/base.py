@@ -1,0 +1,249 @@
+"""The contract every factor model follows (scikit-learn's API shape, Pyro's model/guide pair).
+
+A factor model explains data x (n, p) through local latents z (n, k) and global parameters:
+``z_i ~ p(z)``, ``x_i | z_i ~ p(x | z_i)``. All models expose the same methods, so the predictive
+checks (:mod:`deconf.checks`) and :func:`deconf.substitute` work with any of them.
+"""
+
+from __future__ import annotations
+
+import json
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from .validation import as_data, as_mask, check_latent_dim
+
+
+class NotFittedError(RuntimeError):
+    """Raised when a model is used before :meth:`FactorModel.fit`."""
+
+
+class FactorModel(ABC):
+    """Base class of the factor models.
+
+    Subclasses implement ``_fit``, ``_sample_latent``, ``_log_prob_obs``, ``_sample_obs``,
+    ``_posterior_mean``, ``_score_samples``, ``model``, ``guide`` and the state hooks.
+    Public methods accept array-likes and return float64 numpy arrays.
+
+    Shapes: n samples, p features, k latent dimensions, s posterior draws.
+    """
+
+    #: registry name used by :func:`deconf.substitute` and the saved-file format
+    kind: ClassVar[str] = ""
+    #: torch dtype the model computes in
+    dtype: ClassVar[torch.dtype] = torch.float32
+
+    def __init__(self, latent_dim: int = 1) -> None:
+        self.latent_dim = check_latent_dim(latent_dim)
+
+    # ------------------------------------------------------------------ hyperparameters
+    def get_params(self) -> dict[str, Any]:
+        """Hyperparameters given to ``__init__`` (JSON-serialisable)."""
+        import inspect
+
+        names = [p for p in inspect.signature(type(self).__init__).parameters if p != "self"]
+        return {n: getattr(self, n) for n in names}
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+    # ------------------------------------------------------------------ fitting
+    @property
+    def is_fitted(self) -> bool:
+        return hasattr(self, "n_features_in_")
+
+    def _check_fitted(self) -> None:
+        if not self.is_fitted:
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call .fit(x) first.")
+
+    def _prepare(self, x: Any, mask: Any = None, *, fitting: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Validate (x, mask) and return tensors in the model's dtype."""
+        if not fitting:
+            self._check_fitted()
+        arr = np.asarray(x) if not isinstance(x, torch.Tensor) else x
+        shape = tuple(arr.shape)
+        m = None
+        if mask is not None:
+            if len(shape) != 2:
+                raise ValueError(f"x must be 2-D of shape (n_samples, n_features); got shape {shape}")
+            m = as_mask(mask, shape)
+            if bool(m.all()):
+                m = None
+        t = as_data(
+            x,
+            dtype=self.dtype,
+            mask=m,
+            min_rows=2 if fitting else 1,
+            n_features=None if fitting else self.n_features_in_,
+        )
+        if fitting:
+            check_latent_dim(self.latent_dim, t.shape[1])
+        return t, m
+
+    def fit(self, x: Any, *, mask: Any = None, seed: int = 0) -> "FactorModel":
+        """Fit the model to ``x``.
+
+        Parameters
+        ----------
+        x : array-like of shape (n, p)
+        mask : bool array-like of shape (n, p), optional
+            True where an entry is observed; unobserved entries are ignored (they may be NaN).
+        seed : int
+            Seed for every random choice made while fitting.
+
+        Returns
+        -------
+        self
+        """
+        t, m = self._prepare(x, mask, fitting=True)
+        self._fit(t, m, seed=seed)
+        self.n_features_in_ = int(t.shape[1])
+        self._x_train = (t, m)
+        return self
+
+    @abstractmethod
+    def _fit(self, x: torch.Tensor, mask: torch.Tensor | None, *, seed: int) -> None: ...
+
+    # ------------------------------------------------------------------ posterior
+    def posterior_mean(self, x: Any, *, mask: Any = None) -> np.ndarray:
+        """E[z | x_obs] for each row: array-like (n, p) -> (n, k)."""
+        t, m = self._prepare(x, mask)
+        with torch.no_grad():
+            return self._posterior_mean(t, m).double().numpy()
+
+    def transform(self, x: Any) -> np.ndarray:
+        """Alias of :meth:`posterior_mean` (scikit-learn naming): (n, p) -> (n, k)."""
+        return self.posterior_mean(x)
+
+    def sample_latent(self, x: Any, num_samples: int, *, mask: Any = None, seed: int = 0) -> np.ndarray:
+        """Draws from (an approximation of) p(z | x_obs): (n, p) -> (s, n, k)."""
+        t, m = self._prepare(x, mask)
+        gen = torch.Generator().manual_seed(int(seed))
+        with torch.no_grad():
+            return self._sample_latent(t, m, int(num_samples), gen).double().numpy()
+
+    def log_prob_obs(self, x: Any, z: Any) -> np.ndarray:
+        """Entry-wise log p(x_ij | z_i): x (n, p), z (s, n, k) -> (s, n, p)."""
+        t, _ = self._prepare(x, torch.ones(np.shape(x), dtype=torch.bool) if np.ndim(x) == 2 else None)
+        zt = torch.as_tensor(np.asarray(z), dtype=self.dtype)
+        if zt.ndim == 2:
+            zt = zt[None]
+        with torch.no_grad():
+            return self._log_prob_obs(t, zt).double().numpy()
+
+    def sample_obs(self, z: Any, *, seed: int = 0) -> np.ndarray:
+        """Draw x ~ p(x | z): z (s, n, k) -> (s, n, p)."""
+        self._check_fitted()
+        zt = torch.as_tensor(np.asarray(z), dtype=self.dtype)
+        gen = torch.Generator().manual_seed(int(seed))
+        with torch.no_grad():
+            return self._sample_obs(zt, gen).double().numpy()
+
+    def sample_posterior_predictive(
+        self, num_samples: int, *, x: Any = None, mask: Any = None, seed: int = 0
+    ) -> np.ndarray:
+        """Replicated data x_rep ~ p(x_rep | x): draw z ~ p(z | x_obs), then x_rep ~ p(x | z).
+
+        Parameters
+        ----------
+        num_samples : int
+            Number of replicates s.
+        x : array-like of shape (n, p), optional
+            Rows to condition on; the training data when omitted.
+        mask : bool array-like of shape (n, p), optional
+            Observed entries of ``x`` (defaults to the training mask when ``x`` is omitted).
+
+        Returns
+        -------
+        ndarray of shape (s, n, p)
+        """
+        self._check_fitted()
+        if x is None:
+            if getattr(self, "_x_train", None) is None:
+                raise ValueError("this model was loaded from a file and holds no training data; pass x=.")
+            x, mask = self._x_train
+        z = self.sample_latent(x, num_samples, mask=mask, seed=seed)
+        return self.sample_obs(z, seed=seed + 1)
+
+    def score_samples(self, x: Any, *, mask: Any = None) -> np.ndarray:
+        """Per-row log p(x_i,obs): (n, p) -> (n,). Exact for PPCA; an estimate for the SVI models."""
+        t, m = self._prepare(x, mask)
+        with torch.no_grad():
+            return self._score_samples(t, m).double().numpy()
+
+    def score(self, x: Any, *, mask: Any = None) -> float:
+        """Mean per-row log-likelihood."""
+        return float(np.mean(self.score_samples(x, mask=mask)))
+
+    @abstractmethod
+    def _posterior_mean(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor: ...
+
+    @abstractmethod
+    def _sample_latent(self, x: torch.Tensor, mask: torch.Tensor | None, s: int, gen: torch.Generator) -> torch.Tensor: ...
+
+    @abstractmethod
+    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor: ...
+
+    @abstractmethod
+    def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor: ...
+
+    @abstractmethod
+    def _score_samples(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor: ...
+
+    # ------------------------------------------------------------------ Pyro
+    @abstractmethod
+    def model(self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None) -> torch.Tensor:
+        """The generative model as a Pyro callable; sites ``"z"`` (local) and ``"obs"``."""
+
+    @abstractmethod
+    def guide(self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None) -> torch.Tensor:
+        """The (approximate) posterior over ``"z"`` as a Pyro callable with the model's signature."""
+
+    # ------------------------------------------------------------------ state (safe save/load)
+    @abstractmethod
+    def _get_state(self) -> dict[str, torch.Tensor]:
+        """Fitted tensors to save (learned values, all ending in ``_`` or module parameters)."""
+
+    @abstractmethod
+    def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
+        """Restore fitted tensors produced by :meth:`_get_state` (validate shapes; raise ValueError)."""
+
+    def state(self) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+        """(tensors, metadata) describing this fitted model completely."""
+        self._check_fitted()
+        meta = {
+            "kind": self.kind,
+            "params": json.dumps(self.get_params()),
+            "n_features": str(self.n_features_in_),
+        }
+        return {k: v.detach().contiguous().clone() for k, v in self._get_state().items()}, meta
+
+    @classmethod
+    def from_state(cls, tensors: dict[str, torch.Tensor], meta: dict[str, str]) -> "FactorModel":
+        """Rebuild a fitted model from :meth:`state`; raises ValueError for inconsistent data."""
+        try:
+            params = json.loads(meta["params"])
+            n_features = int(meta["n_features"])
+            obj = cls(**params)
+        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
+            raise ValueError(f"saved {cls.__name__} has invalid metadata: {e}") from None
+        obj._set_state(tensors, n_features)
+        obj.n_features_in_ = n_features
+        obj._x_train = None
+        return obj
+
+
+def expect_shape(tensors: dict[str, torch.Tensor], name: str, shape: tuple[int, ...]) -> torch.Tensor:
+    """Fetch ``tensors[name]`` and check its shape (for loading saved files)."""
+    if name not in tensors:
+        raise ValueError(f"saved model lacks tensor {name!r}")
+    t = tensors[name]
+    if tuple(t.shape) != tuple(shape):
+        raise ValueError(f"saved tensor {name!r} has shape {tuple(t.shape)}, expected {tuple(shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"saved tensor {name!r} contains NaN or inf")
+    return t

@@ -1,0 +1,273 @@
+"""Probabilistic PCA: closed-form maximum likelihood and the exact Gaussian posterior.
+
+Generative model (Tipping & Bishop 1999; Bishop, PRML 12.2)::
+
+    z_i ~ N(0, I_k),    x_i | z_i ~ N(W z_i + mu, sigma^2 I_p)
+
+so that x_i ~ N(mu, C) with C = W W^T + sigma^2 I_p, and the posterior is exact:
+p(z_i | x_i) = N(M^{-1} W^T (x_i - mu), sigma^2 M^{-1}) with M = W^T W + sigma^2 I_k (PRML 12.42).
+With missing entries the same formulas hold with W and x restricted to each row's observed entries.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pyro
+import pyro.distributions as dist
+import torch
+
+from .base import FactorModel, expect_shape
+
+_LOG_2PI = math.log(2 * math.pi)
+
+
+class PPCA(FactorModel):
+    """Probabilistic PCA fitted by maximum likelihood.
+
+    Parameters
+    ----------
+    latent_dim : int
+        Number of latent factors k (1 <= k < p).
+    ddof : int
+        Degrees of freedom removed from n in the sample covariance: 0 gives the maximum-likelihood
+        estimate of Tipping & Bishop (1999); 1 gives scikit-learn's ``PCA`` convention (n - 1).
+    solver : {"auto", "em"}
+        "auto" uses the closed form when nothing is missing and EM otherwise; "em" always runs EM.
+    max_iter, tol : int, float
+        EM settings used only when ``fit`` gets a ``mask`` with missing entries (stops when the relative
+        change of the observed-data log-likelihood falls below ``tol``).
+
+    Attributes
+    ----------
+    mean_ : ndarray (p,)
+    components_ : ndarray (k, p)
+        The loadings W^T, columns of W orthogonal and ordered by decreasing norm.
+    noise_variance_ : float
+        sigma^2.
+    explained_variance_ : ndarray (k,)
+        Top-k eigenvalues of the sample covariance (closed-form fit only).
+    n_iter_ : int
+        EM iterations used (0 for the closed-form fit).
+
+    References
+    ----------
+    Tipping, M. E. & Bishop, C. M. (1999). Probabilistic principal component analysis. JRSS B 61(3).
+    Bishop, C. M. (2006). Pattern Recognition and Machine Learning, section 12.2.
+    Ilin, A. & Raiko, T. (2010). Practical approaches to principal component analysis in the presence of
+    missing values. JMLR 11.
+    """
+
+    kind = "ppca"
+    dtype = torch.float64
+
+    def __init__(
+        self, latent_dim: int = 1, *, ddof: int = 0, solver: str = "auto", max_iter: int = 2000, tol: float = 1e-10
+    ) -> None:
+        super().__init__(latent_dim)
+        if solver not in ("auto", "em"):
+            raise ValueError(f"solver must be 'auto' or 'em'; got {solver!r}")
+        self.solver = solver
+        if ddof not in (0, 1):
+            raise ValueError(f"ddof must be 0 (maximum likelihood) or 1 (scikit-learn's convention); got {ddof!r}")
+        self.ddof = int(ddof)
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+
+    # ------------------------------------------------------------------ fitting
+    def _fit(self, x: torch.Tensor, mask: torch.Tensor | None, *, seed: int) -> None:
+        # Exact and deterministic: ``seed`` is accepted for the common contract and not needed.
+        if mask is None and self.solver == "auto":
+            self._fit_closed_form(x)
+            self.n_iter_ = 0
+        else:
+            if self.ddof != 0:
+                raise ValueError("EM gives the maximum-likelihood fit; use ddof=0 with missing entries or solver='em'")
+            self._fit_em(x, torch.ones(x.shape, dtype=torch.bool) if mask is None else mask)
+
+    def _fit_closed_form(self, x: torch.Tensor) -> None:
+        n, p = x.shape
+        k = self.latent_dim
+        mu = x.mean(0)
+        xc = x - mu
+        cov = (xc.T @ xc) / (n - self.ddof)
+        evals, evecs = torch.linalg.eigh(cov)
+        evals, evecs = evals.flip(0).clamp_min(0.0), evecs.flip(1)
+        sigma2 = evals[k:].mean()
+        u = _flip_signs(evecs[:, :k])
+        self.mean_ = mu
+        self.W_ = u * (evals[:k] - sigma2).clamp_min(0.0).sqrt()
+        self.noise_variance_t_ = sigma2
+        self.explained_variance_ = evals[:k].clone()
+
+    def _fit_em(self, x: torch.Tensor, mask: torch.Tensor) -> None:
+        """EM with missing entries; the E-step is exact per row (Ilin & Raiko 2010, section 3.2)."""
+        m = mask.to(x.dtype)
+        n, p = x.shape
+        k = self.latent_dim
+        counts = m.sum(0).clamp_min(1.0)
+        mu0 = (x * m).sum(0) / counts
+        self._fit_closed_form(torch.where(mask, x, mu0))  # initialise from the mean-imputed closed form
+        n_obs = m.sum()
+        prev = -math.inf
+        eye = torch.eye(k + 1, dtype=x.dtype)
+        for it in range(1, self.max_iter + 1):
+            ez, cov_z = self._posterior(x, mask)  # (n, k), (n, k, k)
+            eu = torch.cat([ez, torch.ones(n, 1, dtype=x.dtype)], 1)  # u = [z; 1]
+            euu = eu[:, :, None] * eu[:, None, :]
+            euu[:, :k, :k] += cov_z
+            a = torch.einsum("np,nab->pab", m, euu)  # per-feature normal equations
+            b = torch.einsum("np,na->pa", m * x, eu)
+            theta = torch.linalg.solve(a + 1e-12 * eye, b)  # (p, k+1) = [w_j, mu_j]
+            resid = (m * x * x).sum() - 2 * (theta * b).sum() + torch.einsum("pa,pab,pb->", theta, a, theta)
+            self.W_, self.mean_ = theta[:, :k], theta[:, k].clone()
+            self.noise_variance_t_ = (resid / n_obs).clamp_min(1e-12)
+            ll = float(self._score_samples(x, mask).sum())
+            if abs(ll - prev) <= self.tol * abs(ll):
+                break
+            prev = ll
+        self.n_iter_ = it
+        # canonical basis: orthogonal columns ordered by norm, signs fixed (WW^T is unchanged)
+        u, s, _ = torch.linalg.svd(self.W_, full_matrices=False)
+        self.W_ = _flip_signs(u) * s
+        self.explained_variance_ = s**2 + self.noise_variance_t_
+
+    # ------------------------------------------------------------------ public fitted values
+    @property
+    def components_(self) -> np.ndarray:
+        self._check_fitted()
+        return self.W_.T.numpy().copy()
+
+    @property
+    def noise_variance_(self) -> float:
+        self._check_fitted()
+        return float(self.noise_variance_t_)
+
+    def get_covariance(self) -> np.ndarray:
+        """Model covariance C = W W^T + sigma^2 I, (p, p)."""
+        self._check_fitted()
+        w = self.W_
+        return (w @ w.T + self.noise_variance_t_ * torch.eye(w.shape[0], dtype=w.dtype)).numpy()
+
+    # ------------------------------------------------------------------ exact posterior
+    def _posterior(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posterior mean (n, k) and covariance, (k, k) shared or (n, k, k) per row with a mask (PRML 12.42)."""
+        w, mu, s2 = self.W_, self.mean_, self.noise_variance_t_
+        k = w.shape[1]
+        eye = torch.eye(k, dtype=w.dtype)
+        if mask is None:
+            minv = torch.linalg.inv(w.T @ w + s2 * eye)
+            a = w @ minv  # (p, k)
+            return x @ a - mu @ a, s2 * minv
+        m = mask.to(w.dtype)
+        mi = torch.einsum("np,pk,pl->nkl", m, w, w) + s2 * eye
+        rhs = ((x - mu) * m) @ w  # (n, k)
+        chol = torch.linalg.cholesky(mi)
+        mean = torch.cholesky_solve(rhs[:, :, None], chol)[:, :, 0]
+        return mean, s2 * torch.cholesky_inverse(chol)
+
+    def posterior_cov(self, x: Any = None, *, mask: Any = None) -> np.ndarray:
+        """Exact posterior covariance sigma^2 M^{-1}: (k, k) without a mask, (n, k, k) with one."""
+        self._check_fitted()
+        if x is None:
+            if mask is not None:
+                raise ValueError("posterior_cov with a mask needs the data x it refers to")
+            return self._posterior(torch.zeros(1, self.n_features_in_, dtype=self.dtype), None)[1].numpy()
+        t, m = self._prepare(x, mask)
+        return self._posterior(t, m)[1].numpy()
+
+    def _posterior_mean(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        return self._posterior(x, mask)[0]
+
+    def _sample_latent(self, x: torch.Tensor, mask: torch.Tensor | None, s: int, gen: torch.Generator) -> torch.Tensor:
+        mean, cov = self._posterior(x, mask)
+        chol = torch.linalg.cholesky(cov)
+        eps = torch.randn((s, *mean.shape), generator=gen, dtype=mean.dtype)
+        return mean + torch.einsum("...kl,snl->snk", chol, eps)
+
+    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        loc = z @ self.W_.T + self.mean_
+        return dist.Normal(loc, self.noise_variance_t_.sqrt()).log_prob(x)
+
+    def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        loc = z @ self.W_.T + self.mean_
+        return loc + self.noise_variance_t_.sqrt() * torch.randn(loc.shape, generator=gen, dtype=loc.dtype)
+
+    def _score_samples(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """Exact log N(x_obs | mu_obs, C_obs) via the Woodbury identity: det C = sigma^{2(p-k)} det M."""
+        w, mu, s2 = self.W_, self.mean_, self.noise_variance_t_
+        k = w.shape[1]
+        d = x - mu
+        if mask is None:
+            p = torch.tensor(float(x.shape[1]), dtype=x.dtype)
+            mmat = w.T @ w + s2 * torch.eye(k, dtype=w.dtype)
+            chol = torch.linalg.cholesky(mmat)
+            logdet_m = 2 * chol.diagonal().log().sum()
+            proj = torch.linalg.solve_triangular(chol, (d @ w).T, upper=False).T  # L^{-1} W^T d
+            quad = ((d * d).sum(1) - (proj * proj).sum(1)) / s2
+        else:
+            m = mask.to(x.dtype)
+            d = d * m
+            p = m.sum(1)
+            mmat = torch.einsum("np,pk,pl->nkl", m, w, w) + s2 * torch.eye(k, dtype=w.dtype)
+            chol = torch.linalg.cholesky(mmat)
+            logdet_m = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+            proj = torch.linalg.solve_triangular(chol, (d @ w)[:, :, None], upper=False)[:, :, 0]
+            quad = ((d * d).sum(1) - (proj * proj).sum(1)) / s2
+        return -0.5 * (p * _LOG_2PI + (p - k) * s2.log() + logdet_m + quad)
+
+    # ------------------------------------------------------------------ Pyro
+    def model(self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None) -> torch.Tensor:
+        """``z ~ N(0, I)``, ``obs ~ N(W z + mu, sigma^2 I)`` at the fitted (point) parameters."""
+        self._check_fitted()
+        w, mu, sigma = self.W_, self.mean_, self.noise_variance_t_.sqrt()
+        n = obs.shape[0] if obs is not None else (num_rows or 1)
+        with pyro.plate("data", n):
+            z = pyro.sample("z", dist.Normal(torch.zeros(w.shape[1], dtype=w.dtype), 1.0).to_event(1))
+            fx = dist.Normal(z @ w.T + mu, sigma)
+            if mask is not None:
+                fx = fx.mask(mask)
+            return pyro.sample("obs", fx.to_event(1), obs=obs)
+
+    def guide(self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None) -> torch.Tensor:
+        """The exact posterior ``z ~ N(M^{-1} W^T (x - mu), sigma^2 M^{-1})`` (the prior when ``obs`` is None)."""
+        self._check_fitted()
+        k = self.latent_dim
+        if obs is None:
+            with pyro.plate("data", num_rows or 1):
+                return pyro.sample("z", dist.Normal(torch.zeros(k, dtype=self.dtype), 1.0).to_event(1))
+        x = torch.where(mask, obs, torch.zeros((), dtype=obs.dtype)) if mask is not None else obs
+        mean, cov = self._posterior(x.to(self.dtype), mask)
+        with pyro.plate("data", obs.shape[0]):
+            return pyro.sample("z", dist.MultivariateNormal(mean, covariance_matrix=cov))
+
+    # ------------------------------------------------------------------ state
+    def _get_state(self) -> dict[str, torch.Tensor]:
+        return {
+            "mean_": self.mean_,
+            "W_": self.W_,
+            "noise_variance_": self.noise_variance_t_.reshape(1),
+            "explained_variance_": self.explained_variance_,
+            "n_iter_": torch.tensor([self.n_iter_], dtype=torch.int64),
+        }
+
+    def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
+        p, k = n_features, self.latent_dim
+        self.mean_ = expect_shape(tensors, "mean_", (p,)).to(self.dtype)
+        self.W_ = expect_shape(tensors, "W_", (p, k)).to(self.dtype)
+        s2 = expect_shape(tensors, "noise_variance_", (1,)).to(self.dtype)[0]
+        if not bool(s2 > 0):
+            raise ValueError("saved noise_variance_ must be positive")
+        self.noise_variance_t_ = s2
+        self.explained_variance_ = expect_shape(tensors, "explained_variance_", (k,)).to(self.dtype)
+        self.n_iter_ = int(expect_shape(tensors, "n_iter_", (1,))[0])
+
+
+def _flip_signs(u: torch.Tensor) -> torch.Tensor:
+    """Make each column's largest-magnitude entry positive (a deterministic sign convention)."""
+    idx = u.abs().argmax(0)
+    signs = torch.sign(u[idx, torch.arange(u.shape[1])])
+    signs[signs == 0] = 1
+    return u * signs

@@ -1,0 +1,113 @@
+"""Input checks shared by every factor model: one place that turns array-likes into tensors or fails clearly."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def to_numpy(x: Any, name: str = "x") -> np.ndarray:
+    """Return ``x`` (numpy, torch, xarray, nested lists) as a numpy array without copying when possible."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    values = getattr(x, "values", None)  # xarray.DataArray, pandas
+    if values is not None and not callable(values):
+        x = values
+    try:
+        return np.asarray(x)
+    except Exception as e:  # ragged lists and the like
+        raise TypeError(f"{name} must be array-like of shape (n_samples, n_features); got {type(x).__name__}: {e}") from None
+
+
+def as_data(
+    x: Any,
+    name: str = "x",
+    *,
+    dtype: torch.dtype = torch.float64,
+    mask: torch.Tensor | None = None,
+    min_rows: int = 2,
+    n_features: int | None = None,
+) -> torch.Tensor:
+    """Validate a data matrix and return it as a 2-D floating tensor.
+
+    Parameters
+    ----------
+    x : array-like of shape (n, p)
+        numpy array, torch tensor, xarray DataArray or nested list of numbers.
+    name : str
+        Argument name used in error messages.
+    mask : bool tensor of shape (n, p), optional
+        Observed entries; unobserved entries may hold NaN (they are replaced by 0).
+    min_rows : int
+        Fewest rows accepted (2 for fitting, 1 for transforming new rows).
+    n_features : int, optional
+        Required number of columns (the width the model was fitted on).
+
+    Raises
+    ------
+    TypeError
+        For non-numeric data (strings, objects, booleans).
+    ValueError
+        For wrong ndim, too few rows or columns, a width mismatch, NaN or inf.
+    """
+    arr = to_numpy(x, name)
+    if arr.dtype.kind not in "fiu":
+        raise TypeError(
+            f"{name} must hold real numbers; got dtype {arr.dtype}. Convert it first, e.g. np.asarray({name}, dtype=float)."
+        )
+    if arr.ndim != 2:
+        hint = " Use x.reshape(-1, 1) for a single feature or x[None, :] for a single row." if arr.ndim == 1 else ""
+        raise ValueError(f"{name} must be 2-D of shape (n_samples, n_features); got shape {arr.shape}.{hint}")
+    n, p = arr.shape
+    if n == 0 or p == 0:
+        raise ValueError(f"{name} is empty (shape {arr.shape}); pass at least {min_rows} rows and 2 features.")
+    if n < min_rows:
+        raise ValueError(f"{name} has {n} row(s); at least {min_rows} are needed.")
+    if n_features is None and p < 2:
+        raise ValueError(f"{name} has {p} feature(s); a factor model needs at least 2 columns.")
+    if n_features is not None and p != n_features:
+        raise ValueError(f"{name} has {p} features but the model was fitted on {n_features}; pass the same columns.")
+    t = torch.as_tensor(arr, dtype=dtype)
+    finite = torch.isfinite(t)
+    if mask is not None:
+        if not bool(finite[mask].all()):
+            raise ValueError(f"{name} has NaN or inf in observed entries; drop those rows or mark the entries as missing in mask.")
+        t = torch.where(mask, t, torch.zeros((), dtype=dtype))
+    elif not bool(finite.all()):
+        bad = int((~finite).any(1).sum())
+        raise ValueError(
+            f"{name} contains NaN or inf in {bad} row(s); drop or impute them, or pass mask= to mark entries as missing."
+        )
+    return t
+
+
+def as_mask(mask: Any, shape: tuple[int, int], name: str = "mask") -> torch.Tensor:
+    """Validate an observed-entries mask (True = observed) of the data's shape; every row keeps one entry."""
+    m = to_numpy(mask, name)
+    if m.shape != tuple(shape):
+        raise ValueError(f"{name} must have the data's shape {tuple(shape)}; got {m.shape}.")
+    if m.dtype != bool:
+        if m.dtype.kind not in "iuf" or not np.isin(m, (0, 1)).all():
+            raise TypeError(f"{name} must be boolean (True = observed) or 0/1; got dtype {m.dtype}.")
+        m = m.astype(bool)
+    t = torch.as_tensor(m)
+    empty = ~t.any(1)
+    if bool(empty.any()):
+        raise ValueError(f"{name} leaves {int(empty.sum())} row(s) with no observed entry; every row needs one.")
+    return t
+
+
+def check_latent_dim(latent_dim: Any, n_features: int | None = None, name: str = "latent_dim") -> int:
+    """A latent dimension is an integer with 1 <= k < p."""
+    if isinstance(latent_dim, bool) or not isinstance(latent_dim, (int, np.integer)):
+        raise TypeError(f"{name} must be a positive integer; got {latent_dim!r}.")
+    k = int(latent_dim)
+    if k < 1:
+        raise ValueError(f"{name} must be at least 1; got {k}.")
+    if n_features is not None and k >= n_features:
+        raise ValueError(
+            f"{name}={k} must be smaller than the number of features ({n_features}); choose k < {n_features}."
+        )
+    return k
