@@ -36,6 +36,8 @@ class PPCA(FactorModel):
         estimate of Tipping & Bishop (1999); 1 gives scikit-learn's ``PCA`` convention (n - 1).
     solver : {"auto", "em"}
         "auto" uses the closed form when nothing is missing and EM otherwise; "em" always runs EM.
+    init : {"pca", "random"}
+        EM start: the closed form on mean-imputed data, or random loadings drawn with ``fit``'s seed.
     max_iter, tol : int, float
         EM settings used only when ``fit`` gets a ``mask`` with missing entries (stops when the relative
         change of the observed-data log-likelihood falls below ``tol``).
@@ -64,12 +66,15 @@ class PPCA(FactorModel):
     dtype = torch.float64
 
     def __init__(
-        self, latent_dim: int = 1, *, ddof: int = 0, solver: str = "auto", max_iter: int = 2000, tol: float = 1e-10
+        self, latent_dim: int = 1, *, ddof: int = 0, solver: str = "auto", init: str = "pca", max_iter: int = 2000, tol: float = 1e-10
     ) -> None:
         super().__init__(latent_dim)
         if solver not in ("auto", "em"):
             raise ValueError(f"solver must be 'auto' or 'em'; got {solver!r}")
         self.solver = solver
+        if init not in ("pca", "random"):
+            raise ValueError(f"init must be 'pca' or 'random'; got {init!r}")
+        self.init = init
         if ddof not in (0, 1):
             raise ValueError(f"ddof must be 0 (maximum likelihood) or 1 (scikit-learn's convention); got {ddof!r}")
         self.ddof = int(ddof)
@@ -78,14 +83,14 @@ class PPCA(FactorModel):
 
     # ------------------------------------------------------------------ fitting
     def _fit(self, x: torch.Tensor, mask: torch.Tensor | None, *, seed: int) -> None:
-        # Exact and deterministic: ``seed`` is accepted for the common contract and not needed.
+        # The closed form is deterministic; ``seed`` only matters for EM with init="random".
         if mask is None and self.solver == "auto":
             self._fit_closed_form(x)
             self.n_iter_ = 0
         else:
             if self.ddof != 0:
                 raise ValueError("EM gives the maximum-likelihood fit; use ddof=0 with missing entries or solver='em'")
-            self._fit_em(x, torch.ones(x.shape, dtype=torch.bool) if mask is None else mask)
+            self._fit_em(x, torch.ones(x.shape, dtype=torch.bool) if mask is None else mask, seed=seed)
 
     def _fit_closed_form(self, x: torch.Tensor) -> None:
         n, p = x.shape
@@ -97,12 +102,12 @@ class PPCA(FactorModel):
         evals, evecs = evals.flip(0).clamp_min(0.0), evecs.flip(1)
         sigma2 = evals[k:].mean()
         u = _flip_signs(evecs[:, :k])
-        self.mean_ = mu
-        self.W_ = u * (evals[:k] - sigma2).clamp_min(0.0).sqrt()
-        self.noise_variance_t_ = sigma2
-        self.explained_variance_ = evals[:k].clone()
+        self._mu = mu
+        self._W = (u * (evals[:k] - sigma2).clamp_min(0.0).sqrt()).contiguous()
+        self._s2 = sigma2
+        self._explained = evals[:k].clone()
 
-    def _fit_em(self, x: torch.Tensor, mask: torch.Tensor) -> None:
+    def _fit_em(self, x: torch.Tensor, mask: torch.Tensor, *, seed: int) -> None:
         """EM with missing entries; the E-step is exact per row (Ilin & Raiko 2010, section 3.2)."""
         m = mask.to(x.dtype)
         n, p = x.shape
@@ -110,6 +115,10 @@ class PPCA(FactorModel):
         counts = m.sum(0).clamp_min(1.0)
         mu0 = (x * m).sum(0) / counts
         self._fit_closed_form(torch.where(mask, x, mu0))  # initialise from the mean-imputed closed form
+        if self.init == "random":
+            gen = torch.Generator().manual_seed(int(seed))
+            self._W = torch.randn((p, k), generator=gen, dtype=x.dtype) * self._W.norm() / math.sqrt(p * k)
+            self._s2 = x[mask].var()
         n_obs = m.sum()
         prev = -math.inf
         eye = torch.eye(k + 1, dtype=x.dtype)
@@ -122,39 +131,49 @@ class PPCA(FactorModel):
             b = torch.einsum("np,na->pa", m * x, eu)
             theta = torch.linalg.solve(a + 1e-12 * eye, b)  # (p, k+1) = [w_j, mu_j]
             resid = (m * x * x).sum() - 2 * (theta * b).sum() + torch.einsum("pa,pab,pb->", theta, a, theta)
-            self.W_, self.mean_ = theta[:, :k], theta[:, k].clone()
-            self.noise_variance_t_ = (resid / n_obs).clamp_min(1e-12)
+            self._W, self._mu = theta[:, :k], theta[:, k].clone()
+            self._s2 = (resid / n_obs).clamp_min(1e-12)
             ll = float(self._score_samples(x, mask).sum())
             if abs(ll - prev) <= self.tol * abs(ll):
                 break
             prev = ll
         self.n_iter_ = it
         # canonical basis: orthogonal columns ordered by norm, signs fixed (WW^T is unchanged)
-        u, s, _ = torch.linalg.svd(self.W_, full_matrices=False)
-        self.W_ = _flip_signs(u) * s
-        self.explained_variance_ = s**2 + self.noise_variance_t_
+        u, s, _ = torch.linalg.svd(self._W, full_matrices=False)
+        self._W = (_flip_signs(u) * s).contiguous()
+        self._explained = s**2 + self._s2
 
     # ------------------------------------------------------------------ public fitted values
     @property
+    def mean_(self) -> np.ndarray:
+        self._check_fitted()
+        return self._mu.numpy().copy()
+
+    @property
+    def explained_variance_(self) -> np.ndarray:
+        self._check_fitted()
+        return self._explained.numpy().copy()
+
+    @property
     def components_(self) -> np.ndarray:
         self._check_fitted()
-        return self.W_.T.numpy().copy()
+        return self._W.T.numpy().copy()
 
     @property
     def noise_variance_(self) -> float:
         self._check_fitted()
-        return float(self.noise_variance_t_)
+        return float(self._s2)
 
     def get_covariance(self) -> np.ndarray:
         """Model covariance C = W W^T + sigma^2 I, (p, p)."""
         self._check_fitted()
-        w = self.W_
-        return (w @ w.T + self.noise_variance_t_ * torch.eye(w.shape[0], dtype=w.dtype)).numpy()
+        w = self._W
+        return (w @ w.T + self._s2 * torch.eye(w.shape[0], dtype=w.dtype)).numpy()
 
     # ------------------------------------------------------------------ exact posterior
     def _posterior(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior mean (n, k) and covariance, (k, k) shared or (n, k, k) per row with a mask (PRML 12.42)."""
-        w, mu, s2 = self.W_, self.mean_, self.noise_variance_t_
+        w, mu, s2 = self._W, self._mu, self._s2
         k = w.shape[1]
         eye = torch.eye(k, dtype=w.dtype)
         if mask is None:
@@ -188,16 +207,16 @@ class PPCA(FactorModel):
         return mean + torch.einsum("...kl,snl->snk", chol, eps)
 
     def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        loc = z @ self.W_.T + self.mean_
-        return dist.Normal(loc, self.noise_variance_t_.sqrt()).log_prob(x)
+        loc = z @ self._W.T + self._mu
+        return dist.Normal(loc, self._s2.sqrt()).log_prob(x)
 
     def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-        loc = z @ self.W_.T + self.mean_
-        return loc + self.noise_variance_t_.sqrt() * torch.randn(loc.shape, generator=gen, dtype=loc.dtype)
+        loc = z @ self._W.T + self._mu
+        return loc + self._s2.sqrt() * torch.randn(loc.shape, generator=gen, dtype=loc.dtype)
 
     def _score_samples(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """Exact log N(x_obs | mu_obs, C_obs) via the Woodbury identity: det C = sigma^{2(p-k)} det M."""
-        w, mu, s2 = self.W_, self.mean_, self.noise_variance_t_
+        w, mu, s2 = self._W, self._mu, self._s2
         k = w.shape[1]
         d = x - mu
         if mask is None:
@@ -222,7 +241,7 @@ class PPCA(FactorModel):
     def model(self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None) -> torch.Tensor:
         """``z ~ N(0, I)``, ``obs ~ N(W z + mu, sigma^2 I)`` at the fitted (point) parameters."""
         self._check_fitted()
-        w, mu, sigma = self.W_, self.mean_, self.noise_variance_t_.sqrt()
+        w, mu, sigma = self._W, self._mu, self._s2.sqrt()
         n = obs.shape[0] if obs is not None else (num_rows or 1)
         with pyro.plate("data", n):
             z = pyro.sample("z", dist.Normal(torch.zeros(w.shape[1], dtype=w.dtype), 1.0).to_event(1))
@@ -246,22 +265,22 @@ class PPCA(FactorModel):
     # ------------------------------------------------------------------ state
     def _get_state(self) -> dict[str, torch.Tensor]:
         return {
-            "mean_": self.mean_,
-            "W_": self.W_,
-            "noise_variance_": self.noise_variance_t_.reshape(1),
-            "explained_variance_": self.explained_variance_,
+            "mean_": self._mu,
+            "W_": self._W,
+            "noise_variance_": self._s2.reshape(1),
+            "explained_variance_": self._explained,
             "n_iter_": torch.tensor([self.n_iter_], dtype=torch.int64),
         }
 
     def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
         p, k = n_features, self.latent_dim
-        self.mean_ = expect_shape(tensors, "mean_", (p,)).to(self.dtype)
-        self.W_ = expect_shape(tensors, "W_", (p, k)).to(self.dtype)
-        s2 = expect_shape(tensors, "noise_variance_", (1,)).to(self.dtype)[0]
+        self._mu = expect_shape(tensors, "mean_", (p,)).to(self.dtype).clone()
+        self._W = expect_shape(tensors, "W_", (p, k)).to(self.dtype).clone()
+        s2 = expect_shape(tensors, "noise_variance_", (1,)).to(self.dtype).clone()[0]
         if not bool(s2 > 0):
             raise ValueError("saved noise_variance_ must be positive")
-        self.noise_variance_t_ = s2
-        self.explained_variance_ = expect_shape(tensors, "explained_variance_", (k,)).to(self.dtype)
+        self._s2 = s2
+        self._explained = expect_shape(tensors, "explained_variance_", (k,)).to(self.dtype).clone()
         self.n_iter_ = int(expect_shape(tensors, "n_iter_", (1,))[0])
 
 
