@@ -1,0 +1,118 @@
+"""A tiny synthetic environment where the previous action leaks the expert's action (causal confusion).
+
+Dynamics (scalar, unstable plant, persistent disturbance):
+
+.. math::
+
+    d_t = \\rho d_{t-1} + \\sigma_d \\xi_t, \\qquad s_{t+1} = \\lambda s_t + a_t + d_t, \\qquad
+    o_t = s_t + \\sigma_o \\eta_t
+
+The observation is ``[s_t, o_t]``: index 0 is the true state (seen by the expert, dropped for the
+learner with :class:`~deconf.il.envs.DropObservationDims` ``(0,)``), index 1 a noisy sensor.
+The expert is dead-beat, ``a_t = -lambda s_t``, so along expert trajectories ``a_t = -lambda d_{t-1}``
+and ``a_{t-1}`` predicts ``a_t`` with correlation ``rho``: far better than the noisy sensor does.
+BC on ``[o_t, a_{t-1}]`` therefore leans on ``a_{t-1}``; run in closed loop, that copycat policy
+reacts too slowly for the unstable plant (``lambda > 1``), ``|s|`` blows up and the episode ends early.
+BC on ``[o_t]`` alone is noisier on the demonstrations but stabilizes the plant.
+
+Reward ``r_t = 1 - min(s_{t+1}^2, 1)``; the episode terminates when ``|s| > s_max`` and is truncated
+after ``max_steps``. No MuJoCo: one step is a few microseconds. With the defaults (20 expert episodes,
+2 x 256 MLP, 30 epochs) the expert returns about 190, BC on ``[o_t]`` about 120 and BC on
+``[o_t, a_{t-1}]`` about 10.
+
+References
+----------
+de Haan, Jayaraman & Levine 2019, "Causal Confusion in Imitation Learning".
+Wen et al. 2020, "Fighting Copycat Agents in Behavioral Cloning from Observation Histories".
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+ENV_ID = "deconf/Copycat-v0"
+#: The learner's view of :data:`ENV_ID`: drop the true state (index 0), keep the noisy sensor.
+LEAK_DROP_DIMS = (0,)
+
+
+class CopycatEnv(gym.Env):
+    """Unstable scalar plant with a persistent disturbance; observation ``[s_t, o_t]``, action (1,).
+
+    Parameters
+    ----------
+    plant_gain : float
+        ``lambda`` (> 1: unstable without feedback).
+    rho : float
+        Disturbance autocorrelation.
+    disturbance_std : float
+        Stationary std of ``d``.
+    sensor_std : float
+        ``sigma_o``, noise of the sensor ``o_t``.
+    max_steps : int
+        Episode length (truncation).
+    s_max : float
+        Termination threshold on ``|s|``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, plant_gain: float = 2.0, rho: float = 0.995, disturbance_std: float = 0.2,
+                 sensor_std: float = 0.1, max_steps: int = 200, s_max: float = 1.0) -> None:
+        self.plant_gain, self.rho = float(plant_gain), float(rho)
+        self.disturbance_std, self.sensor_std = float(disturbance_std), float(sensor_std)
+        self.max_steps, self.s_max = int(max_steps), float(s_max)
+        self._innov_std = self.disturbance_std * np.sqrt(1.0 - self.rho**2)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
+        bound = self.plant_gain * self.s_max
+        self.action_space = spaces.Box(-bound, bound, shape=(1,), dtype=np.float32)
+        self._s = self._d = 0.0
+        self._t = 0
+
+    def _obs(self) -> np.ndarray:
+        o = self._s + self.sensor_std * self.np_random.standard_normal()
+        return np.array([self._s, o], dtype=np.float64)
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._s = self.disturbance_std * self.np_random.standard_normal()
+        self._d = self.disturbance_std * self.np_random.standard_normal()
+        self._t = 0
+        return self._obs(), {}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0],
+                          self.action_space.low[0], self.action_space.high[0]))
+        self._d = self.rho * self._d + self._innov_std * self.np_random.standard_normal()
+        self._s = self.plant_gain * self._s + a + self._d
+        self._t += 1
+        reward = 1.0 - min(self._s**2, 1.0)
+        terminated = bool(abs(self._s) > self.s_max)
+        truncated = self._t >= self.max_steps
+        return self._obs(), reward, terminated, truncated, {}
+
+
+class CopycatExpert:
+    """The dead-beat expert ``a = -lambda * s`` (reads the true state, observation column 0).
+
+    Parameters
+    ----------
+    plant_gain : float
+        Must match the environment's ``plant_gain``.
+    """
+
+    def __init__(self, plant_gain: float = 2.0) -> None:
+        self.plant_gain = float(plant_gain)
+
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        """Actions for full observations, (n, 2) -> (n, 1) or (2,) -> (1,)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        return (-self.plant_gain * obs[..., :1]).astype(np.float32)
+
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="deconf.il.copycat:CopycatEnv")

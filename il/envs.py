@@ -1,0 +1,235 @@
+"""Observation wrappers that build the imitation learner's input ``[x, prev_action, z]``.
+
+* :class:`DropObservationDims` removes state dims (they become unobserved confounders).
+* :class:`PreviousActionObservation` appends the previous action (an observed confounder).
+* :class:`SubstituteObservation` appends a substitute confounder ``z = substitution.transform(x)``.
+
+:func:`make_env` composes them in the order the policy input is laid out everywhere in deconf
+(:meth:`deconf.il.demonstrations.Demonstrations.inputs` builds the same columns from demonstrations).
+
+References
+----------
+de Haan, Jayaraman & Levine 2019, "Causal Confusion in Imitation Learning".
+Wang & Blei 2019, "The Blessings of Multiple Causes".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+
+class Substitution(Protocol):
+    """Anything that maps observed rows to substitute confounders (e.g. :class:`deconf.Substitution`)."""
+
+    latent_dim: int
+
+    def transform(self, x: np.ndarray) -> np.ndarray:  # (m, p) -> (m, k)
+        ...
+
+
+def validate_dims(dims: Sequence[int], n: int) -> tuple[int, ...]:
+    """Check a collection of 0-based dim indices against a width ``n``; return them sorted.
+
+    Raises
+    ------
+    ValueError
+        If an index is not an integer, is out of ``range(n)``, is repeated, or all ``n`` dims are given.
+    """
+    out: list[int] = []
+    for d in dims:
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)):
+            raise ValueError(f"dims must be integers, got {d!r}")
+        if not 0 <= int(d) < n:
+            raise ValueError(f"dim {d} out of range for an observation of width {n} (0-based indices)")
+        out.append(int(d))
+    if len(set(out)) != len(out):
+        raise ValueError(f"duplicate dims in {tuple(dims)}")
+    if n > 0 and len(out) == n:
+        raise ValueError(f"cannot drop all {n} observation dims")
+    return tuple(sorted(out))
+
+
+def _box(low: np.ndarray, high: np.ndarray, dtype: Any) -> spaces.Box:
+    return spaces.Box(low=np.asarray(low, dtype=dtype), high=np.asarray(high, dtype=dtype), dtype=dtype)
+
+
+def _flat_box(space: spaces.Space, what: str) -> spaces.Box:
+    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+        raise TypeError(f"{what} must be a 1-d gymnasium.spaces.Box, got {space}")
+    return space
+
+
+class DropObservationDims(gym.ObservationWrapper):
+    """Remove state dims from a flat Box observation.
+
+    Indices are 0-based. The paper (and DESIGN.md) name Hopper dims 1-based: the "2nd" dim is index 1
+    (torso angle), the "3rd" is index 2 (thigh angle), "3rd and 4th" are indices ``(2, 3)``.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        Environment with a ``Box`` observation of shape (p,).
+    dims : sequence of int
+        0-based indices to remove; the observation becomes shape (p - len(dims),).
+
+    Attributes
+    ----------
+    dims : tuple of int
+        Sorted dropped indices.
+    kept_dims : tuple of int
+        Sorted kept indices, so ``new_obs = obs[kept_dims]``.
+
+    Raises
+    ------
+    ValueError
+        If a dim is out of range, duplicated, or all dims would be dropped.
+    """
+
+    def __init__(self, env: gym.Env, dims: Sequence[int]) -> None:
+        super().__init__(env)
+        box = _flat_box(env.observation_space, "observation_space")
+        p = box.shape[0]
+        self.dims = validate_dims(dims, p)
+        self.kept_dims = tuple(i for i in range(p) if i not in self.dims)
+        self._keep = np.asarray(self.kept_dims, dtype=np.intp)
+        self.observation_space = _box(box.low[self._keep], box.high[self._keep], box.dtype)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return np.asarray(observation)[self._keep]
+
+
+class PreviousActionObservation(gym.ObservationWrapper):
+    """Append the previous action to a flat Box observation; zeros right after ``reset``.
+
+    The recorded action is clipped to the action space's bounds (what a MuJoCo actuator applies), so the
+    observation always lies in ``observation_space``. The observation returned by ``step(a_t)`` is
+    ``[obs_{t+1}, clip(a_t)]``, so the policy at time t+1 sees the action it took at time t.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        Environment with a Box observation (p,) and a Box action (a,).
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        obs = _flat_box(env.observation_space, "observation_space")
+        act = _flat_box(env.action_space, "action_space")
+        self._act_low, self._act_high = act.low, act.high
+        dtype = np.result_type(obs.dtype, np.float32)
+        self._prev = np.zeros(act.shape, dtype=dtype)
+        self.observation_space = _box(
+            np.concatenate([obs.low, act.low]), np.concatenate([obs.high, act.high]), dtype
+        )
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        self._prev = np.zeros_like(self._prev)
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self.observation(obs), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        a = np.clip(np.asarray(action, dtype=self._prev.dtype).reshape(self._prev.shape),
+                    self._act_low, self._act_high)
+        self._prev = a
+        return self.observation(obs), reward, terminated, truncated, info
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.asarray(observation, dtype=self._prev.dtype), self._prev])
+
+
+class SubstituteObservation(gym.ObservationWrapper):
+    """Append substitute confounders ``z = substitution.transform(obs[base_dims][None])[0]`` at every step.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        Environment with a Box observation (q,).
+    substitution : Substitution
+        Object with ``transform(x) -> z`` mapping (m, p) -> (m, k), and ``latent_dim`` (k).
+    base_dims : sequence of int, optional
+        Which observation columns the factor model sees (p of them); all q by default. With
+        :class:`PreviousActionObservation` inside, pass the state columns only: the factor model is fit
+        on the kept state dims, not on the previous action.
+
+    Notes
+    -----
+    The new observation is (q + k,) with unbounded ``z`` bounds.
+    """
+
+    def __init__(self, env: gym.Env, substitution: Substitution,
+                 base_dims: Sequence[int] | None = None) -> None:
+        super().__init__(env)
+        box = _flat_box(env.observation_space, "observation_space")
+        q = box.shape[0]
+        if base_dims is None:
+            base = tuple(range(q))
+        else:
+            base = tuple(int(d) for d in base_dims)
+            for d in base:
+                if not 0 <= d < q:
+                    raise ValueError(f"base dim {d} out of range for an observation of width {q}")
+            if len(set(base)) != len(base) or not base:
+                raise ValueError(f"base_dims must be non-empty and without duplicates, got {tuple(base_dims)}")
+        self.substitution = substitution
+        self.base_dims = base
+        self._base = np.asarray(base, dtype=np.intp)
+        k = getattr(substitution, "latent_dim", None)
+        if k is None:
+            k = np.asarray(substitution.transform(np.zeros((1, len(base))))).shape[-1]
+        self.latent_dim = int(k)
+        dtype = np.result_type(box.dtype, np.float32)
+        inf = np.full(self.latent_dim, np.inf)
+        self.observation_space = _box(np.concatenate([box.low, -inf]), np.concatenate([box.high, inf]), dtype)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observation, dtype=self.observation_space.dtype)
+        z = np.asarray(self.substitution.transform(obs[self._base][None]), dtype=obs.dtype)
+        if z.shape != (1, self.latent_dim):
+            raise ValueError(f"substitution.transform returned shape {z.shape}, expected (1, {self.latent_dim})")
+        return np.concatenate([obs, z[0]])
+
+
+def make_env(
+    env_id: str = "Hopper-v5",
+    drop_dims: Sequence[int] = (),
+    prev_action: bool = False,
+    substitution: Substitution | None = None,
+    **make_kwargs: Any,
+) -> gym.Env:
+    """Make an environment whose observation is the policy input ``[x, prev_action, z]``.
+
+    Parameters
+    ----------
+    env_id : str
+        Gymnasium id (``"Hopper-v5"``, or ``"deconf/Copycat-v0"`` once :mod:`deconf.il.copycat` is imported).
+    drop_dims : sequence of int
+        0-based state dims to remove (paper's "3rd" dim = index 2); ``x`` is the kept state, (p,).
+    prev_action : bool
+        Append the previous action (a,), zeros after reset.
+    substitution : Substitution, optional
+        Append ``z = substitution.transform(x)`` (k,), computed from the kept state ``x`` only.
+    **make_kwargs
+        Passed to :func:`gymnasium.make` (e.g. ``max_episode_steps``).
+
+    Returns
+    -------
+    gymnasium.Env
+        Observation of shape (p + a * prev_action + k,).
+    """
+    env = gym.make(env_id, **make_kwargs)
+    if drop_dims:
+        env = DropObservationDims(env, drop_dims)
+    p = env.observation_space.shape[0]
+    if prev_action:
+        env = PreviousActionObservation(env)
+    if substitution is not None:
+        env = SubstituteObservation(env, substitution, base_dims=range(p))
+    return env

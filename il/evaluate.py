@@ -1,0 +1,130 @@
+"""Evaluate a policy: n seeded episodes on a synchronous vector env, mean return and a 95% interval.
+
+Episode ``j`` (0-based) always starts from ``reset(seed=seed + j)``, whichever sub-environment runs
+it, so a deterministic policy gets the same per-episode returns for any ``num_envs``. (The vector
+env runs with autoreset disabled and resets finished sub-envs explicitly with ``reset_mask``; the
+gymnasium 1.x default next-step autoreset would reseed nothing and insert a dummy step.)
+:func:`deconf.il.demonstrations.generate_demonstrations` uses the same convention, so evaluate
+with a ``seed`` outside the demonstration seeds to avoid re-using their initial states.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from scipy import stats
+
+PolicyFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Per-episode returns and their summary.
+
+    Attributes
+    ----------
+    returns : numpy.ndarray of shape (n,)
+        Undiscounted return of episode j.
+    lengths : numpy.ndarray of shape (n,)
+        Steps in episode j.
+    seeds : numpy.ndarray of shape (n,)
+        Reset seed of episode j (``seed + j``).
+    mean : float
+        Mean return.
+    ci_low, ci_high : float
+        95% Student-t interval for the mean, ``mean -+ t_{0.975, n-1} * sd / sqrt(n)``
+        (both equal ``mean`` when n == 1).
+    """
+
+    returns: np.ndarray
+    lengths: np.ndarray
+    seeds: np.ndarray
+    mean: float
+    ci_low: float
+    ci_high: float
+
+    @classmethod
+    def from_returns(cls, returns: np.ndarray, lengths: np.ndarray, seeds: np.ndarray) -> EvalResult:
+        """Summarize per-episode returns (n,) with a 95% t interval."""
+        r = np.asarray(returns, dtype=np.float64)
+        mean = float(r.mean())
+        half = 0.0
+        if len(r) > 1:
+            half = float(stats.t.ppf(0.975, len(r) - 1) * r.std(ddof=1) / np.sqrt(len(r)))
+        return cls(r, np.asarray(lengths, dtype=np.int64), np.asarray(seeds, dtype=np.int64),
+                   mean, mean - half, mean + half)
+
+    def __str__(self) -> str:
+        return f"{self.mean:.1f} [{self.ci_low:.1f}, {self.ci_high:.1f}] (n={len(self.returns)})"
+
+
+def _as_policy_fn(policy: PolicyFn | object) -> PolicyFn:
+    predict = getattr(policy, "predict", None)
+    return predict if callable(predict) else policy  # type: ignore[return-value]
+
+
+def evaluate(
+    policy_fn: PolicyFn | object,
+    make_env_fn: Callable[[], gym.Env],
+    n_episodes: int = 20,
+    *,
+    seed: int = 0,
+    num_envs: int | None = None,
+) -> EvalResult:
+    """Roll out a policy for ``n_episodes`` episodes and summarize the returns.
+
+    Parameters
+    ----------
+    policy_fn : callable or object with ``predict``
+        Maps a batch of observations (num_envs, d) to actions (num_envs, a); called under
+        ``torch.inference_mode()``.
+    make_env_fn : callable
+        Builds one environment (e.g. ``lambda: make_env(drop_dims=(2,), prev_action=True)``).
+    n_episodes : int
+        Number of episodes n.
+    seed : int
+        Episode j starts from ``reset(seed=seed + j)``.
+    num_envs : int, optional
+        Sub-environments stepped in lock-step; default ``min(n_episodes, 8)``.
+
+    Returns
+    -------
+    EvalResult
+    """
+    if n_episodes < 1:
+        raise ValueError("n_episodes must be >= 1")
+    act = _as_policy_fn(policy_fn)
+    num_envs = min(n_episodes, 8) if num_envs is None else max(1, min(int(num_envs), n_episodes))
+    envs = SyncVectorEnv([make_env_fn for _ in range(num_envs)], autoreset_mode=AutoresetMode.DISABLED)
+    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
+    episode = np.arange(num_envs)  # which episode each sub-env runs (>= n_episodes: idle)
+    next_episode = num_envs
+    ep_return, ep_len = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
+    try:
+        obs, _ = envs.reset(seed=[seed + int(j) for j in episode])
+        with torch.inference_mode():
+            while np.any(episode < n_episodes):
+                actions = np.asarray(act(obs))
+                obs, rew, term, trunc, _ = envs.step(actions.reshape((num_envs, *envs.single_action_space.shape)))
+                ep_return += rew
+                ep_len += 1
+                done = np.logical_or(term, trunc)
+                if not np.any(done):
+                    continue
+                reset_seeds: list[int | None] = [None] * num_envs
+                for i in np.flatnonzero(done):
+                    if episode[i] < n_episodes:
+                        returns[episode[i]], lengths[episode[i]] = ep_return[i], ep_len[i]
+                    episode[i] = next_episode
+                    next_episode += 1
+                    reset_seeds[i] = seed + int(episode[i]) if episode[i] < n_episodes else None
+                    ep_return[i], ep_len[i] = 0.0, 0
+                obs, _ = envs.reset(seed=reset_seeds, options={"reset_mask": done})
+    finally:
+        envs.close()
+    return EvalResult.from_returns(returns, lengths, seed + np.arange(n_episodes))
