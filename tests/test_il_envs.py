@@ -1,0 +1,113 @@
+"""Observation wrappers: spaces, values across reset/step/reset, composition, bad dims."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from deconf.il.envs import (
+    DropObservationDims,
+    PreviousActionObservation,
+    SubstituteObservation,
+    make_env,
+    validate_dims,
+)
+
+
+class LinearSub:
+    """Stand-in for deconf.Substitution: a fixed linear map (m, p) -> (m, k)."""
+
+    def __init__(self, p: int, k: int = 2) -> None:
+        self.latent_dim = k
+        self.w = np.arange(p * k, dtype=np.float64).reshape(p, k) / (p * k)
+        self.calls: list[np.ndarray] = []
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x)
+        self.calls.append(x.copy())
+        return x @ self.w + 1.0
+
+
+@pytest.fixture
+def hopper():
+    env = gym.make("Hopper-v5")
+    yield env
+    env.close()
+
+
+def test_drop_dims_space_and_values(hopper):
+    env = DropObservationDims(hopper, (2, 3))
+    assert env.observation_space.shape == (9,)
+    assert env.kept_dims == (0, 1, 4, 5, 6, 7, 8, 9, 10)
+    full, _ = hopper.unwrapped.reset(seed=3), None
+    obs, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(obs, np.delete(full[0], [2, 3]))
+    assert env.observation_space.contains(obs)
+    obs2, *_ = env.step(env.action_space.sample())
+    assert obs2.shape == (9,)
+
+
+@pytest.mark.parametrize("dims", [(11,), (-1,), (2, 2), tuple(range(11)), (1.5,)])
+def test_drop_dims_rejects_bad_dims(hopper, dims):
+    with pytest.raises(ValueError):
+        DropObservationDims(hopper, dims)
+
+
+def test_validate_dims_sorts():
+    assert validate_dims([3, 2], 11) == (2, 3)
+    assert validate_dims((), 11) == ()
+
+
+def test_previous_action_zero_after_reset_and_updates(hopper):
+    env = PreviousActionObservation(hopper)
+    assert env.observation_space.shape == (14,)
+    np.testing.assert_array_equal(env.observation_space.low[11:], hopper.action_space.low)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs[11:], 0.0)
+    a1 = np.array([0.5, -0.25, 0.1], dtype=np.float32)
+    obs, *_ = env.step(a1)
+    np.testing.assert_allclose(obs[11:], a1)
+    a2 = np.array([3.0, -3.0, 0.0], dtype=np.float32)  # out of bounds: clipped like the actuator
+    obs, *_ = env.step(a2)
+    np.testing.assert_allclose(obs[11:], [1.0, -1.0, 0.0])
+    assert env.observation_space.contains(obs)
+    obs, _ = env.reset(seed=1)
+    np.testing.assert_array_equal(obs[11:], 0.0)
+
+
+def test_substitute_appends_exactly_transform(hopper):
+    sub = LinearSub(10, k=2)
+    env = SubstituteObservation(DropObservationDims(hopper, (2,)), sub)
+    assert env.observation_space.shape == (12,)
+    assert np.all(np.isinf(env.observation_space.high[10:]))
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        x = obs[:10]
+        np.testing.assert_allclose(obs[10:], sub.transform(x[None])[0])
+        obs, *_ = env.step(env.action_space.sample())
+    assert all(c.shape == (1, 10) for c in sub.calls)
+
+
+def test_make_env_composition_order():
+    sub = LinearSub(10, k=2)
+    env = make_env("Hopper-v5", drop_dims=(2,), prev_action=True, substitution=sub)
+    assert env.observation_space.shape == (10 + 3 + 2,)
+    obs, _ = env.reset(seed=5)
+    raw, _ = gym.make("Hopper-v5").reset(seed=5)
+    np.testing.assert_allclose(obs[:10], np.delete(raw, 2))
+    np.testing.assert_array_equal(obs[10:13], 0.0)
+    a = np.array([0.2, 0.3, -0.4], dtype=np.float32)
+    obs, *_ = env.step(a)
+    np.testing.assert_allclose(obs[10:13], a)
+    # z is computed from the kept state only, never from the previous action
+    np.testing.assert_allclose(obs[13:], sub.transform(obs[None, :10])[0])
+    assert sub.calls[-1].shape == (1, 10)
+    obs, _ = env.reset(seed=5)
+    np.testing.assert_array_equal(obs[10:13], 0.0)
+    assert env.observation_space.contains(obs.astype(env.observation_space.dtype))
+
+
+def test_make_env_plain_is_unwrapped_hopper():
+    env = make_env()
+    assert env.observation_space.shape == (11,)
