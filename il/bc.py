@@ -76,8 +76,9 @@ class BCPolicy(nn.Module):
         Parameters
         ----------
         inputs : array-like of shape (n, d) or (d,)
-        mask : array-like of shape (d,), optional
-            Binary mask for a graph-conditioned policy; all ones by default.
+        mask : array-like of shape (d,) or (n, d), optional
+            Binary mask for a graph-conditioned policy (one for all rows, or one per row); all ones
+            by default.
 
         Returns
         -------
@@ -92,8 +93,9 @@ class BCPolicy(nn.Module):
         m = None
         if mask is not None:
             m = torch.as_tensor(np.asarray(mask), dtype=torch.float32)
-            if m.shape != (self.input_dim,):
-                raise ValueError(f"mask must have shape ({self.input_dim},), got {tuple(m.shape)}")
+            if m.shape not in ((self.input_dim,), (len(x), self.input_dim)):
+                raise ValueError(f"mask must have shape ({self.input_dim},) or ({len(x)}, {self.input_dim}), "
+                                 f"got {tuple(m.shape)}")
         out = self(x, m).numpy()
         return out[0] if single else out
 

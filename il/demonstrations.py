@@ -144,14 +144,16 @@ def _minari_root(root: Path) -> Iterator[None]:
 
 
 def _fingerprint(policy: Any) -> str:
-    """Short hash of a torch policy's weights ("nohash" for other policies)."""
-    state_dict = getattr(policy, "state_dict", None)
-    if not callable(state_dict):
-        return "nohash"
+    """Short hash of a torch policy's weights, else of its class and attributes' repr."""
     h = hashlib.sha256()
-    for k, v in sorted(state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    state_dict = getattr(policy, "state_dict", None)
+    if callable(state_dict):
+        for k, v in sorted(state_dict().items()):
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    else:
+        h.update(type(policy).__qualname__.encode())
+        h.update(repr(sorted(getattr(policy, "__dict__", {}).items())).encode())
     return h.hexdigest()[:10]
 
 

@@ -4,7 +4,8 @@ de Haan et al. 2019, Algorithm 2 ("policy execution intervention") with a linear
 
 1. ``w = 0`` (one weight per policy input, d).
 2. Each iteration, per episode, sample a mask ``G ~ prod_i Bernoulli(sigmoid(w_i / tau))``, roll out
-   ``policy.predict(obs, mask=G)`` for one episode and record its return ``R``.
+   ``policy.predict(obs, mask=G)`` for one episode and record its return ``R`` (the episodes of an
+   iteration run side by side in one vector env, each with its own mask).
 3. Refit ``w`` by ridge regression of the returns on ``G`` over all (G, R) pairs collected so far
    (both centered, i.e. an unpenalized intercept; returns optionally standardized so ``tau`` is in
    units of the return's standard deviation).
@@ -159,7 +160,7 @@ def mask_intervention(
     Parameters
     ----------
     policy : graph-conditioned policy
-        With ``predict(obs (n, d), mask=(d,)) -> (n, a)`` (a graph-conditioned :class:`BCPolicy`).
+        With ``predict(obs (n, d), mask=(n, d)) -> (n, a)`` (a graph-conditioned :class:`BCPolicy`).
     make_env_fn : callable
         Builds one environment whose observations are the policy inputs (d,).
     config : MaskInterventionConfig
@@ -187,11 +188,11 @@ def mask_intervention(
     bar = tqdm(range(T), desc="mask intervention", disable=not progress, leave=False)
     for t in bar:
         p = 1.0 / (1.0 + np.exp(-w / config.tau))
-        for e in range(E):
-            g = (rng.random(d) < p).astype(np.int64)
-            s = int(rng.integers(2**31 - 1))
-            res = evaluate(_masked(policy, g.astype(np.float32)), make_env_fn, 1, seed=s)
-            sampled[t, e], returns[t, e], seeds[t, e] = g, res.mean, s
+        g = (rng.random((E, d)) < p).astype(np.int64)
+        s = int(rng.integers(2**31 - E))
+        # one sub-env per episode, so env e always runs episode e with mask g[e] and seed s + e
+        res = evaluate(_masked(policy, g.astype(np.float32)), make_env_fn, E, seed=s, num_envs=E)
+        sampled[t], returns[t], seeds[t] = g, res.returns, res.seeds
         w = fit_energy(sampled[: t + 1].reshape(-1, d), returns[: t + 1].reshape(-1),
                        ridge_alpha=config.ridge_alpha, standardize=config.standardize_returns)
         w_hist[t], modes[t] = w, (w > 0).astype(np.int64)

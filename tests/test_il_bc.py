@@ -9,6 +9,14 @@ import torch
 from deconf.il.bc import BCPolicy, load_policy, train_bc
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def data():
     rng = np.random.default_rng(0)
@@ -36,6 +44,9 @@ def test_graph_conditioned_mask_hides_columns(data):
     np.testing.assert_allclose(pol.predict(x[:50], mask=mask), pol.predict(x2, mask=mask), atol=1e-6)
     assert not np.allclose(pol.predict(x[:50]), pol.predict(x2))  # default mask: all ones
     np.testing.assert_allclose(pol.predict(x[:50]), pol.predict(x[:50], mask=np.ones(3)))
+    rows = np.array([[1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])  # one mask per row
+    np.testing.assert_allclose(pol.predict(x[:2], mask=rows)[0], pol.predict(x[:1], mask=mask)[0], atol=1e-6)
+    np.testing.assert_allclose(pol.predict(x[:2], mask=rows)[1], pol.predict(x[1:2])[0], atol=1e-6)
     with pytest.raises(ValueError):
         pol.predict(x[:5], mask=np.ones(2))
 
