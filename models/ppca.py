@@ -20,6 +20,7 @@ import pyro.distributions as dist
 import torch
 
 from .base import FactorModel, expect_shape
+from .validation import as_data
 
 _LOG_2PI = math.log(2 * math.pi)
 
@@ -95,9 +96,12 @@ class PPCA(FactorModel):
     def _fit_closed_form(self, x: torch.Tensor) -> None:
         n, p = x.shape
         k = self.latent_dim
-        mu = x.mean(0)
-        xc = x - mu
-        cov = (xc.T @ xc) / (n - self.ddof)
+        mu = torch.ones(n, dtype=x.dtype) @ x / n  # a BLAS gemv: far faster than a column reduction
+        cov = torch.zeros((p, p), dtype=x.dtype)
+        for rows in _chunks(n):  # centre block by block: stable, and no second copy of x
+            xc = x[rows] - mu
+            cov.addmm_(xc.T, xc)
+        cov /= n - self.ddof
         evals, evecs = torch.linalg.eigh(cov)
         evals, evecs = evals.flip(0).clamp_min(0.0), evecs.flip(1)
         sigma2 = evals[k:].mean()
@@ -179,7 +183,7 @@ class PPCA(FactorModel):
         if mask is None:
             minv = torch.linalg.inv(w.T @ w + s2 * eye)
             a = w @ minv  # (p, k)
-            return x @ a - mu @ a, s2 * minv
+            return torch.addmm(-(mu @ a), x, a), s2 * minv  # one BLAS call, bias folded in
         m = mask.to(w.dtype)
         mi = torch.einsum("np,pk,pl->nkl", m, w, w) + s2 * eye
         rhs = ((x - mu) * m) @ w  # (n, k)
@@ -196,6 +200,18 @@ class PPCA(FactorModel):
             return self._posterior(torch.zeros(1, self.n_features_in_, dtype=self.dtype), None)[1].numpy()
         t, m = self._prepare(x, mask)
         return self._posterior(t, m)[1].numpy()
+
+    def posterior_mean(self, x: Any, *, mask: Any = None) -> np.ndarray:
+        """Exact posterior mean M^{-1} W^T (x - mu): (n, p) -> (n, k)."""
+        if mask is not None or not self.is_fitted:
+            return super().posterior_mean(x, mask=mask)
+        # Fast path: a NaN/inf entry of x makes its row of x @ A non-finite (inf * 0 = NaN), so checking
+        # the small output replaces a pass over x. Exact zeros in W could hide one, so then check x too.
+        t = as_data(x, dtype=self.dtype, min_rows=1, n_features=self.n_features_in_, check_finite=False)
+        z = self._posterior(t, None)[0]
+        if not bool(torch.isfinite(z.sum())) or bool((self._W == 0).any()):
+            as_data(t, min_rows=1, n_features=self.n_features_in_)
+        return z.numpy()
 
     def _posterior_mean(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         return self._posterior(x, mask)[0]
@@ -218,17 +234,24 @@ class PPCA(FactorModel):
         """Exact log N(x_obs | mu_obs, C_obs) via the Woodbury identity: det C = sigma^{2(p-k)} det M."""
         w, mu, s2 = self._W, self._mu, self._s2
         k = w.shape[1]
-        d = x - mu
         if mask is None:
-            p = torch.tensor(float(x.shape[1]), dtype=x.dtype)
+            p = float(x.shape[1])
             mmat = w.T @ w + s2 * torch.eye(k, dtype=w.dtype)
             chol = torch.linalg.cholesky(mmat)
             logdet_m = 2 * chol.diagonal().log().sum()
-            proj = torch.linalg.solve_triangular(chol, (d @ w).T, upper=False).T  # L^{-1} W^T d
-            quad = ((d * d).sum(1) - (proj * proj).sum(1)) / s2
+            b = torch.linalg.solve_triangular(chol, w.T, upper=False).T  # (p, k): W L^{-T}
+            quad = torch.empty(x.shape[0], dtype=x.dtype)
+            ones_p, ones_k = torch.ones(x.shape[1], dtype=x.dtype), torch.ones(k, dtype=x.dtype)
+            for rows in _chunks(x.shape[0]):
+                d = x[rows] - mu
+                proj = d @ b  # L^{-1} W^T d
+                d.mul_(d)
+                proj.mul_(proj)
+                quad[rows] = d @ ones_p - proj @ ones_k  # row sums as gemv (short rows reduce slowly otherwise)
+            quad /= s2
         else:
             m = mask.to(x.dtype)
-            d = d * m
+            d = (x - mu) * m
             p = m.sum(1)
             mmat = torch.einsum("np,pk,pl->nkl", m, w, w) + s2 * torch.eye(k, dtype=w.dtype)
             chol = torch.linalg.cholesky(mmat)
@@ -282,6 +305,11 @@ class PPCA(FactorModel):
         self._s2 = s2
         self._explained = expect_shape(tensors, "explained_variance_", (k,)).to(self.dtype).clone()
         self.n_iter_ = int(expect_shape(tensors, "n_iter_", (1,))[0])
+
+
+def _chunks(n: int, size: int = 1 << 15) -> list[slice]:
+    """Row blocks small enough to stay in cache."""
+    return [slice(i, min(i + size, n)) for i in range(0, n, size)]
 
 
 def _flip_signs(u: torch.Tensor) -> torch.Tensor:

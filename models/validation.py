@@ -29,6 +29,7 @@ def as_data(
     mask: torch.Tensor | None = None,
     min_rows: int = 2,
     n_features: int | None = None,
+    check_finite: bool = True,
 ) -> torch.Tensor:
     """Validate a data matrix and return it as a 2-D floating tensor.
 
@@ -44,6 +45,8 @@ def as_data(
         Fewest rows accepted (2 for fitting, 1 for transforming new rows).
     n_features : int, optional
         Required number of columns (the width the model was fitted on).
+    check_finite : bool
+        Set False only when the caller proves finiteness another way (see ``PPCA.posterior_mean``).
 
     Raises
     ------
@@ -70,16 +73,21 @@ def as_data(
     if n_features is not None and p != n_features:
         raise ValueError(f"{name} has {p} features but the model was fitted on {n_features}; pass the same columns.")
     t = torch.as_tensor(arr, dtype=dtype)
-    finite = torch.isfinite(t)
     if mask is not None:
-        if not bool(finite[mask].all()):
+        if not bool(torch.isfinite(t[mask]).all()):
             raise ValueError(f"{name} has NaN or inf in observed entries; drop those rows or mark the entries as missing in mask.")
-        t = torch.where(mask, t, torch.zeros((), dtype=dtype))
-    elif not bool(finite.all()):
-        bad = int((~finite).any(1).sum())
-        raise ValueError(
-            f"{name} contains NaN or inf in {bad} row(s); drop or impute them, or pass mask= to mark entries as missing."
-        )
+        return torch.where(mask, t, torch.zeros((), dtype=dtype))
+    if not check_finite:
+        return t
+    # A finite sum proves every entry finite (one cheap pass); only otherwise look entry by entry,
+    # which also clears a sum that merely overflowed.
+    if not bool(torch.isfinite(t.sum())):
+        finite = torch.isfinite(t)
+        if not bool(finite.all()):
+            bad = int((~finite).any(1).sum())
+            raise ValueError(
+                f"{name} contains NaN or inf in {bad} row(s); drop or impute them, or pass mask= to mark entries as missing."
+            )
     return t
 
 

@@ -1,0 +1,265 @@
+"""One stochastic-variational-inference engine for every SVI factor model (VAE, PF, DEF).
+
+:func:`run_svi` fits a Pyro ``model``/``guide`` pair by maximising an ELBO with Adam. Parameters never touch
+Pyro's global parameter store: every learnable tensor lives in the fitted model's own ``torch.nn.Module``
+(``net_``), and the model/guide read those tensors directly. Two fitted models therefore never share
+parameters, and fitting one model cannot change another (tested in ``tests/test_models_contract.py``).
+
+:class:`SVIFactorModel` is the shared base of the three SVI models: it builds the module, runs the engine,
+saves/loads the module's ``state_dict`` as plain tensors, and estimates ``score_samples`` by importance
+sampling with the amortized encoder as proposal.
+
+Convergence rule
+----------------
+The per-step loss (negative ELBO, full-data scale) is averaged over consecutive windows of ``window`` steps.
+After each window the relative improvement ``(prev - cur) / |cur|`` of the window means is compared with
+``tol``; fitting stops after ``patience`` consecutive windows that improve by less than ``tol`` (or after
+``max_steps``). All per-step losses are kept in ``losses_``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from abc import abstractmethod
+from typing import Any, Callable, Iterable
+
+import pyro
+import torch
+from pyro.infer import ELBO
+from tqdm.auto import tqdm
+
+from .base import FactorModel, expect_shape
+
+
+def run_svi(
+    model: Callable[..., Any],
+    guide: Callable[..., Any],
+    params: Iterable[torch.Tensor],
+    *,
+    elbo: ELBO,
+    lr: float = 1e-2,
+    max_steps: int = 2000,
+    tol: float = 1e-4,
+    window: int = 100,
+    patience: int = 2,
+    seed: int = 0,
+    progress: bool = False,
+    desc: str = "SVI",
+    num_rows: int | None = None,
+    batch_size: int | None = None,
+    **model_kwargs: Any,
+) -> list[float]:
+    """Maximise ``elbo`` of ``model``/``guide`` over ``params`` with Adam; return the per-step losses.
+
+    Parameters
+    ----------
+    model, guide : callable
+        A Pyro model and guide with the same signature; both get ``**model_kwargs``, and with minibatches
+        also ``subsample=idx``, which they pass on as ``pyro.plate("data", n, subsample=idx)``.
+    params : iterable of tensors
+        The learnable tensors (e.g. ``module.parameters()``); no ``pyro.param`` is used.
+    elbo : pyro.infer.ELBO
+        ``Trace_ELBO``, ``TraceMeanField_ELBO``, ...; its ``differentiable_loss`` is backpropagated into
+        ``params`` (``loss_and_grads`` would only reach tensors registered with ``pyro.param``).
+    lr : float
+        Adam learning rate.
+    max_steps, tol, window, patience : int, float, int, int
+        The convergence rule of this module's docstring.
+    seed : int
+        Seeds Pyro, torch, numpy and ``random`` (``pyro.set_rng_seed``) before the first step.
+    progress : bool
+        Show a tqdm bar with the current (window-mean) ELBO.
+    num_rows, batch_size : int, optional
+        Minibatch SVI when ``batch_size < num_rows``: the rows are shuffled once per epoch and each step gets
+        the next ``batch_size`` indices (sampling without replacement within an epoch). This is
+        ``pyro.plate(subsample_size=b)`` with the indices drawn here once per epoch rather than by the plate
+        in the guide *and* the model at every step (two ``randperm(n)`` per step, measurable overhead); the
+        plate scales the likelihood by n / b either way.
+
+    Returns
+    -------
+    list of float
+        Loss (negative ELBO estimate) at every step taken.
+
+    References
+    ----------
+    Hoffman, M. D., Blei, D. M., Wang, C. & Paisley, J. (2013). Stochastic variational inference. JMLR 14.
+    Kingma, D. P. & Ba, J. (2015). Adam: a method for stochastic optimization. ICLR.
+    """
+    if max_steps < 1 or window < 1 or patience < 1:
+        raise ValueError("max_steps, window and patience must be positive")
+    pyro.set_rng_seed(seed)
+    params = list(params)
+    optim = torch.optim.Adam(params, lr=lr)
+    losses: list[float] = []
+    prev = math.inf
+    stale = 0
+    minibatch = batch_size is not None and num_rows is not None and batch_size < num_rows
+    batches: list[torch.Tensor] = []
+    with tqdm(total=max_steps, desc=desc, disable=not progress, leave=False) as bar:
+        for step in range(1, max_steps + 1):
+            if minibatch:
+                if not batches:
+                    batches = list(torch.randperm(num_rows).split(batch_size))[::-1]
+                    if len(batches) > 1 and len(batches[0]) < batch_size:
+                        batches = batches[1:]  # drop the short last batch (constant batch size)
+                model_kwargs["subsample"] = batches.pop()
+            loss_t = elbo.differentiable_loss(model, guide, **model_kwargs)
+            loss_t.backward()
+            optim.step()
+            optim.zero_grad(set_to_none=True)
+            loss = loss_t.item()
+            if not math.isfinite(loss):
+                raise FloatingPointError(
+                    f"{desc}: the ELBO became {loss} at step {step}; lower lr or standardise the data"
+                )
+            losses.append(float(loss))
+            if step % window == 0:
+                cur = sum(losses[-window:]) / window
+                bar.set_postfix(elbo=f"{-cur:.4g}", refresh=False)
+                bar.update(window)
+                stale = stale + 1 if (prev - cur) < tol * abs(cur) else 0
+                prev = cur
+                if stale >= patience:
+                    break
+        bar.update(len(losses) - bar.n)
+    return losses
+
+
+def default_progress() -> bool:
+    """Progress bars are on by default only when stderr is a terminal."""
+    return bool(getattr(sys.stderr, "isatty", lambda: False)())
+
+
+class SVIFactorModel(FactorModel):
+    """Shared machinery of the SVI factor models (fit, state, importance-weighted score).
+
+    A subclass provides ``_build(p)`` (the ``torch.nn.Module`` holding every learnable tensor, including
+    amortized encoders), ``_elbo()``, ``model``/``guide`` and ``_log_weights`` (importance weights of
+    ``s`` draws from the encoder). Shared hyperparameters: ``lr``, ``batch_size``, ``max_steps``, ``tol``,
+    ``progress``.
+    """
+
+    #: steps per convergence window (see the module docstring)
+    window: int = 100
+    #: windows without relative improvement > tol before stopping
+    patience: int = 2
+    #: importance samples used by :meth:`score_samples`
+    num_score_samples: int = 64
+
+    def _init_svi(self, *, lr: float, batch_size: int | None, max_steps: int, tol: float, progress: bool | None) -> None:
+        if not (isinstance(lr, (int, float)) and lr > 0):
+            raise ValueError(f"lr must be a positive number; got {lr!r}")
+        if batch_size is not None and (isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1):
+            raise ValueError(f"batch_size must be a positive integer or None (full batch); got {batch_size!r}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer; got {max_steps!r}")
+        if not (isinstance(tol, (int, float)) and tol >= 0):
+            raise ValueError(f"tol must be a non-negative number; got {tol!r}")
+        self.lr = float(lr)
+        self.batch_size = batch_size
+        self.max_steps = int(max_steps)
+        self.tol = float(tol)
+        self.progress = progress
+
+    # ------------------------------------------------------------------ subclass hooks
+    @abstractmethod
+    def _build(self, n_features: int) -> torch.nn.Module:
+        """A freshly initialised module with every learnable tensor, for data with ``n_features`` columns."""
+
+    @abstractmethod
+    def _elbo(self) -> ELBO: ...
+
+    def _init_from_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> None:
+        """Data-dependent initialisation of ``self.net_`` (standardisation constants, biases); optional."""
+
+    @abstractmethod
+    def _log_weights(self, x: torch.Tensor, mask: torch.Tensor | None, s: int, gen: torch.Generator) -> torch.Tensor:
+        """log p(x_obs, z) - log q(z | x_obs) for ``s`` encoder draws per row, globals at their posterior mean: (s, n)."""
+
+    # ------------------------------------------------------------------ fitting
+    def _fit(self, x: torch.Tensor, mask: torch.Tensor | None, *, seed: int) -> None:
+        pyro.set_rng_seed(seed)
+        self.net_ = self._build(int(x.shape[1]))
+        self._init_from_data(x, mask)
+        n = int(x.shape[0])
+        b = None if self.batch_size is None or self.batch_size >= n else self.batch_size
+        progress = default_progress() if self.progress is None else bool(self.progress)
+        self.net_.train()
+        self.losses_ = run_svi(
+            self.model, self.guide, self.net_.parameters(),
+            elbo=self._elbo(), lr=self.lr, max_steps=self.max_steps, tol=self.tol,
+            window=self.window, patience=self.patience, seed=seed, progress=progress,
+            desc=type(self).__name__, num_rows=n, batch_size=b, obs=x, mask=mask,
+        )  # fmt: skip
+        self.n_iter_ = len(self.losses_)
+        for prm in self.net_.parameters():
+            prm.requires_grad_(False)
+        self.net_.eval()
+
+    # ------------------------------------------------------------------ score
+    def _score_samples(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """Importance-weighted estimate of log p(x_i,obs) with the encoder q(z | x_i,obs) as proposal.
+
+        ``log (1/S) sum_s p(x_i,obs, z_s) / q(z_s | x_i,obs)``, z_s ~ q, S = ``num_score_samples`` (64), global
+        latents fixed at their variational posterior mean; a fixed internal seed makes it deterministic. It is a
+        stochastic lower bound on log p(x_i,obs) in expectation (Burda et al. 2016), tighter than the ELBO.
+
+        References
+        ----------
+        Burda, Y., Grosse, R. & Salakhutdinov, R. (2016). Importance weighted autoencoders. ICLR.
+        """
+        gen = torch.Generator().manual_seed(0)
+        s = self.num_score_samples
+        logw = self._log_weights(x, mask, s, gen)
+        return torch.logsumexp(logw, 0) - math.log(s)
+
+    # ------------------------------------------------------------------ state
+    def _extra_state(self) -> dict[str, torch.Tensor]:
+        """Fitted tensors outside ``net_`` (optional)."""
+        return {}
+
+    def _set_extra_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
+        """Restore :meth:`_extra_state` (optional)."""
+
+    def _get_state(self) -> dict[str, torch.Tensor]:
+        state = {f"net.{k}": v for k, v in self.net_.state_dict().items()}
+        state["losses_"] = torch.tensor(self.losses_, dtype=torch.float64)
+        return {**state, **self._extra_state()}
+
+    def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
+        net = self._build(n_features)
+        sd = net.state_dict()
+        unknown = sorted(k for k in tensors if k.startswith("net.") and k[4:] not in sd)
+        if unknown:
+            raise ValueError(f"saved {type(self).__name__} has unexpected tensors {unknown}")
+        loaded = {k: expect_shape(tensors, f"net.{k}", tuple(v.shape)).to(v.dtype) for k, v in sd.items()}
+        net.load_state_dict(loaded)
+        for prm in net.parameters():
+            prm.requires_grad_(False)
+        net.eval()
+        self.net_ = net
+        losses = tensors.get("losses_")
+        if losses is None or losses.ndim != 1:
+            raise ValueError("saved model lacks a 1-D losses_ tensor")
+        self.losses_ = [float(v) for v in losses]
+        self.n_iter_ = len(self.losses_)
+        self._set_extra_state(tensors, n_features)
+
+
+def lognormal_draws(
+    loc: torch.Tensor, scale: torch.Tensor, s: int, gen: torch.Generator, *, positive: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``s`` reparameterised draws from Normal(loc, scale) (exp'd when ``positive``) and their log q: (s, n, k), (s, n)."""
+    eps = torch.randn((s, *loc.shape), generator=gen, dtype=loc.dtype)
+    u = loc + scale * eps
+    logq = (-0.5 * eps**2 - scale.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+    if positive:  # LogNormal: density picks up the Jacobian 1 / z
+        return u.exp(), logq - u.sum(-1)
+    return u, logq
+
+
+def take(t: torch.Tensor | None, subsample: torch.Tensor | None) -> torch.Tensor | None:
+    """Rows ``subsample`` of ``t`` (``t`` itself for full batches or when ``t`` is None)."""
+    return t if t is None or subsample is None else t[subsample]

@@ -1,0 +1,211 @@
+"""Variational autoencoder: a nonlinear Gaussian factor model with an amortized Gaussian encoder.
+
+Generative model (Kingma & Welling 2014)::
+
+    z_i ~ N(0, I_k),    x_i | z_i ~ N(f(z_i), diag(sigma^2))
+
+with f an MLP decoder and a learned per-feature noise scale sigma. The guide is the amortized encoder
+q(z_i | x_i,obs) = N(m(u_i), diag(s(u_i)^2)) with input u_i = [x_i * mask_i, mask_i] (x standardised with the
+training mean and scale), so it gives z for new and partially observed rows without refitting; it is trained
+with the fitting mask, and missing entries drop out of the likelihood through ``Distribution.mask``.
+Fitted by :func:`deconf.models.svi.run_svi` with ``Trace_ELBO``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.infer import ELBO, Trace_ELBO
+from torch import nn
+from torch.nn.functional import softplus
+
+from .base import NotFittedError
+from .svi import SVIFactorModel, lognormal_draws, take
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    """Linear layers of the given widths with tanh between them (a single Linear when len(sizes) == 2)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
+
+def check_widths(widths: Any, name: str, *, allow_empty: bool) -> tuple[int, ...]:
+    """A tuple of positive layer widths (lists from saved JSON are accepted)."""
+    if isinstance(widths, (int, bool)) or not hasattr(widths, "__iter__"):
+        raise TypeError(f"{name} must be a tuple of positive integers; got {widths!r}")
+    out = tuple(widths)
+    if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in out):
+        raise ValueError(f"{name} must hold positive integers; got {widths!r}")
+    if not out and not allow_empty:
+        raise ValueError(f"{name} needs at least one width")
+    return out
+
+
+class _VAENet(nn.Module):
+    """Encoder, decoder, noise scale and the standardisation constants of one fitted VAE."""
+
+    def __init__(self, p: int, k: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.encoder = mlp([2 * p, *hidden, 2 * k])
+        self.decoder = mlp([k, *reversed(hidden), p])
+        self.noise_raw = nn.Parameter(torch.full((p,), math.log(math.expm1(0.5))))
+        self.register_buffer("x_mean", torch.zeros(p))
+        self.register_buffer("x_scale", torch.ones(p))
+        self.zero_k = torch.zeros(k)  # prior location (not state)
+
+    def encode(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        u = (x - self.x_mean) / self.x_scale
+        m = torch.ones_like(u) if mask is None else mask.to(u.dtype)
+        loc, raw = self.encoder(torch.cat([u * m, m], -1)).chunk(2, -1)
+        return loc, softplus(raw) + 1e-4
+
+    def decode(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc = self.x_mean + self.x_scale * self.decoder(z)
+        return loc, self.x_scale * (softplus(self.noise_raw) + 1e-4)
+
+
+class VAE(SVIFactorModel):
+    """Variational autoencoder with a Gaussian decoder (learned noise) and an amortized Gaussian encoder.
+
+    Parameters
+    ----------
+    latent_dim : int
+        k, the width of z.
+    hidden : tuple of int
+        Hidden widths of the encoder (the decoder mirrors them); ``()`` gives a linear encoder and a linear
+        decoder, i.e. PPCA with a diagonal-noise likelihood fitted by amortized SVI.
+    lr : float
+        Adam learning rate.
+    batch_size : int or None
+        Minibatch size (``pyro.plate(subsample_size=...)``); None or >= n is full batch.
+    max_steps, tol : int, float
+        Step cap and the relative-ELBO-change rule of :mod:`deconf.models.svi`.
+    progress : bool or None
+        tqdm bar showing the ELBO; None shows it only when stderr is a terminal.
+
+    Attributes
+    ----------
+    net_ : torch.nn.Module
+        ``encoder``, ``decoder``, ``noise_raw`` and the training mean/scale ``x_mean``, ``x_scale``.
+    losses_ : list of float
+        Negative ELBO at every SVI step.
+    n_iter_ : int
+        SVI steps taken.
+
+    Notes
+    -----
+    ``posterior_mean`` is the encoder mean, ``sample_latent`` draws from the encoder, ``score_samples`` is the
+    importance-weighted estimate of :meth:`SVIFactorModel._score_samples` (64 encoder draws).
+
+    References
+    ----------
+    Kingma, D. P. & Welling, M. (2014). Auto-encoding variational Bayes. ICLR.
+    Rezende, D. J., Mohamed, S. & Wierstra, D. (2014). Stochastic backpropagation and approximate inference in
+    deep generative models. ICML.
+    """
+
+    kind = "vae"
+
+    def __init__(
+        self,
+        latent_dim: int = 1,
+        *,
+        hidden: tuple[int, ...] = (64,),
+        lr: float = 5e-3,
+        batch_size: int | None = 256,
+        max_steps: int = 3000,
+        tol: float = 1e-4,
+        progress: bool | None = None,
+    ) -> None:
+        super().__init__(latent_dim)
+        self.hidden = check_widths(hidden, "hidden", allow_empty=True)
+        self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
+
+    # ------------------------------------------------------------------ engine hooks
+    def _build(self, n_features: int) -> nn.Module:
+        return _VAENet(n_features, self.latent_dim, self.hidden)
+
+    def _elbo(self) -> ELBO:
+        return Trace_ELBO(max_plate_nesting=1)
+
+    def _init_from_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> None:
+        m = torch.ones_like(x) if mask is None else mask.to(x.dtype)
+        cnt = m.sum(0).clamp_min(1.0)
+        mean = (x * m).sum(0) / cnt
+        var = (((x - mean) * m) ** 2).sum(0) / cnt
+        self.net_.x_mean.copy_(mean)
+        self.net_.x_scale.copy_(var.sqrt().clamp_min(1e-6))
+
+    def _net(self) -> _VAENet:
+        if not hasattr(self, "net_"):
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call .fit(x) first.")
+        return self.net_
+
+    # ------------------------------------------------------------------ Pyro
+    def model(
+        self,
+        obs: torch.Tensor | None = None,
+        *,
+        mask: torch.Tensor | None = None,
+        num_rows: int | None = None,
+        subsample: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``z ~ N(0, I)`` and ``obs ~ N(f(z), sigma^2)`` (masked entries ignored) under ``plate("data")``."""
+        net = self._net()
+        n = obs.shape[0] if obs is not None else (num_rows or 1)
+        with pyro.plate("data", n, subsample=subsample):
+            z = pyro.sample("z", dist.Normal(net.zero_k, 1.0).to_event(1))
+            loc, scale = net.decode(z)
+            fx = dist.Normal(loc, scale)
+            if mask is not None:
+                fx = fx.mask(take(mask, subsample))
+            return pyro.sample("obs", fx.to_event(1), obs=take(obs, subsample))
+
+    def guide(
+        self,
+        obs: torch.Tensor | None = None,
+        *,
+        mask: torch.Tensor | None = None,
+        num_rows: int | None = None,
+        subsample: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The amortized encoder ``z ~ N(m(u), s(u)^2)``, u = [x * mask, mask] (the prior when ``obs`` is None)."""
+        net = self._net()
+        if obs is None:
+            with pyro.plate("data", num_rows or 1):
+                return pyro.sample("z", dist.Normal(net.zero_k, 1.0).to_event(1))
+        with pyro.plate("data", obs.shape[0], subsample=subsample):
+            loc, scale = net.encode(take(obs, subsample), take(mask, subsample))
+            return pyro.sample("z", dist.Normal(loc, scale).to_event(1))
+
+    # ------------------------------------------------------------------ posterior
+    def _posterior_mean(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        return self.net_.encode(x, mask)[0]
+
+    def _sample_latent(self, x: torch.Tensor, mask: torch.Tensor | None, s: int, gen: torch.Generator) -> torch.Tensor:
+        loc, scale = self.net_.encode(x, mask)
+        return lognormal_draws(loc, scale, s, gen, positive=False)[0]
+
+    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        loc, scale = self.net_.decode(z)
+        return dist.Normal(loc, scale).log_prob(x)
+
+    def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        loc, scale = self.net_.decode(z)
+        return loc + scale * torch.randn(loc.shape, generator=gen, dtype=loc.dtype)
+
+    def _log_weights(self, x: torch.Tensor, mask: torch.Tensor | None, s: int, gen: torch.Generator) -> torch.Tensor:
+        loc, scale = self.net_.encode(x, mask)
+        z, logq = lognormal_draws(loc, scale, s, gen, positive=False)
+        lp = dist.Normal(*self.net_.decode(z)).log_prob(x)
+        if mask is not None:
+            lp = lp * mask
+        return lp.sum(-1) + dist.Normal(0.0, 1.0).log_prob(z).sum(-1) - logq
