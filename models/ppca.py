@@ -220,7 +220,7 @@ class PPCA(FactorModel):
         mean, cov = self._posterior(x, mask)
         chol = torch.linalg.cholesky(cov)
         eps = torch.randn((s, *mean.shape), generator=gen, dtype=mean.dtype)
-        return mean + torch.einsum("...kl,snl->snk", chol, eps)
+        return mean + torch.einsum("...kl,s...l->s...k", chol, eps)  # chol (k, k) or per row (n, k, k)
 
     def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         loc = z @ self._W.T + self._mu
