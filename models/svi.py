@@ -174,6 +174,10 @@ class SVIFactorModel(FactorModel):
     def _init_from_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> None:
         """Data-dependent initialisation of ``self.net_`` (standardisation constants, biases); optional."""
 
+    def _fit_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """The ``obs`` the model and guide are fitted on (e.g. counts from binned data); ``x`` by default."""
+        return x
+
     @abstractmethod
     def _log_weights(self, x: torch.Tensor, mask: torch.Tensor | None, s: int, gen: torch.Generator) -> torch.Tensor:
         """log p(x_obs, z) - log q(z | x_obs) for ``s`` encoder draws per row, globals at their posterior mean: (s, n)."""
@@ -191,7 +195,7 @@ class SVIFactorModel(FactorModel):
             self.model, self.guide, self.net_.parameters(),
             elbo=self._elbo(), lr=self.lr, max_steps=self.max_steps, tol=self.tol,
             window=self.window, patience=self.patience, seed=seed, progress=progress,
-            desc=type(self).__name__, num_rows=n, batch_size=b, obs=x, mask=mask,
+            desc=type(self).__name__, num_rows=n, batch_size=b, obs=self._fit_data(x, mask), mask=mask,
         )  # fmt: skip
         self.n_iter_ = len(self.losses_)
         for prm in self.net_.parameters():
