@@ -12,6 +12,7 @@ from deconf.il.demonstrations import Demonstrations, generate_demonstrations, lo
 from deconf.il.envs import make_env
 from deconf.il.evaluate import evaluate
 from deconf.il.expert import EXPERT_PATH, ExpertActor, load_expert
+from deconf.il.mask_intervention import MaskInterventionConfig, mask_intervention
 
 STEPS = 40  # short episodes for the smoke tests
 
@@ -112,3 +113,7 @@ def test_bc_and_evaluate_smoke(demos):
     assert res.returns.shape == (3,) and np.all(res.lengths <= STEPS)
     assert res.ci_low <= res.mean <= res.ci_high
     assert res.seeds.tolist() == [0, 1, 2]
+    cfg = MaskInterventionConfig(iterations=2, episodes_per_iteration=2, eval_episodes=1)
+    mi = mask_intervention(pol, lambda: make_env(prev_action=True, max_episode_steps=STEPS), cfg, seed=0,
+                           progress=False)
+    assert mi.mask.shape == (14,) and mi.sampled_masks.shape == (2, 2, 14) and np.isfinite(mi.mode_returns).all()
