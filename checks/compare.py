@@ -1,0 +1,197 @@
+"""Compare factor models and latent dimensions with the held-out predictive check, and pick one.
+
+Every (model, k) pair is checked on the same held-out entries (one mask per seed), so their held-out
+log-likelihoods are comparable.
+
+Selection rule (:func:`select`)
+-------------------------------
+1. Keep the fits whose calibration is not rejected: the KS test of uniform per-row p-values has
+   ``calibration_pvalue >= alpha`` (0.05 by default). If every fit is rejected, keep them all and say so in
+   ``attrs["selection_note"]``.
+2. Among those, find the best held-out log-likelihood per entry, ``best``, and its standard error ``se``.
+3. Choose the simplest fit whose held-out log-likelihood is at least ``best - se`` (the one-standard-error
+   rule): the smallest latent dimension k, ties broken by the order of the ``models`` list.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import xarray as xr
+
+from deconf.models import MODELS, FactorModel
+from deconf.models.validation import as_data
+
+from .heldout import predictive_check
+
+__all__ = ["compare", "select", "VARIABLES"]
+
+#: per-fit variables of the comparison Dataset and their descriptions
+VARIABLES: dict[str, str] = {
+    "pvalue": "overall held-out predictive p-value (mean of the per-row p-values; Wang & Blei 2019)",
+    "calibration": "Kolmogorov-Smirnov distance of the per-row p-values from Uniform(0, 1)",
+    "calibration_pvalue": "p-value of the KS test of uniform per-row p-values",
+    "heldout_loglik": "log posterior predictive density per held-out entry",
+    "heldout_loglik_se": "standard error of heldout_loglik (over rows)",
+    "fit_seconds": "wall time of fitting on the observed entries, in seconds",
+}
+
+SELECTION_RULE = (
+    "among fits with calibration_pvalue >= alpha (all fits if none), the smallest latent_dim, then the earliest "
+    "model in the list, whose heldout_loglik is within one standard error of the best"
+)
+
+
+def _model_name(model: str | FactorModel) -> str:
+    if isinstance(model, FactorModel):
+        return model.kind
+    if isinstance(model, str) and model.lower() in MODELS:
+        return model.lower()
+    raise ValueError(f"models must be names in {sorted(MODELS)} or FactorModel instances; got {model!r}")
+
+
+def _build(model: str | FactorModel, latent_dim: int, kwargs: dict[str, Any]) -> FactorModel:
+    if isinstance(model, FactorModel):
+        return type(model)(**{**model.get_params(), "latent_dim": latent_dim})
+    return MODELS[model.lower()](latent_dim, **kwargs)
+
+
+def compare(
+    x: Any,
+    models: Sequence[str | FactorModel] = ("ppca",),
+    latent_dims: Sequence[int] = (1, 2, 3),
+    *,
+    seed: int = 0,
+    heldout_frac: float = 0.2,
+    num_samples: int = 200,
+    num_eval: int = 20,
+    alpha: float = 0.05,
+    model_kwargs: dict[str, dict[str, Any]] | None = None,
+    progress: bool = False,
+) -> xr.Dataset:
+    """Run the held-out predictive check for every (model, latent dimension) and choose one.
+
+    Parameters
+    ----------
+    x : array-like of shape (n, p)
+    models : sequence of str or FactorModel
+        Registry names ("ppca", "vae", "pf", "def") or instances (their hyperparameters are used, with each k).
+        Their order breaks ties in the selection rule.
+    latent_dims : sequence of int
+        Latent dimensions k to try (each 1 <= k < p).
+    seed : int
+        Seed of the held-out mask (shared by all fits), the fits and the draws.
+    heldout_frac, num_samples, num_eval
+        Passed to :func:`deconf.checks.predictive_check`.
+    alpha : float
+        Level at which a fit's calibration is rejected.
+    model_kwargs : dict, optional
+        Hyperparameters per model name, e.g. ``{"vae": {"hidden": 64}}``.
+    progress : bool
+        Show a progress bar over the fits.
+
+    Returns
+    -------
+    xarray.Dataset
+        Dimensions ``model`` (names) and ``latent_dim``; variables in :data:`VARIABLES`; ``attrs`` with
+        ``chosen_model`` (str), ``chosen_latent_dim`` (int), ``selection_rule``, ``alpha``, ``seed``,
+        ``heldout_frac``, ``num_samples``, ``selection_note`` (all netCDF-safe).
+
+    References
+    ----------
+    Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528), section 3.2.
+    Hastie, T., Tibshirani, R. & Friedman, J. (2009). The Elements of Statistical Learning, 7.10 (one-SE rule).
+    """
+    xt = as_data(x, "x")
+    p = xt.shape[1]
+    models = list(models)
+    if not models:
+        raise ValueError("models is empty; pass at least one model name")
+    names = [_model_name(m) for m in models]
+    if len(set(names)) != len(names):
+        raise ValueError(f"models must be distinct; got {names}")
+    dims = [int(k) for k in latent_dims]
+    if not dims or len(set(dims)) != len(dims):
+        raise ValueError(f"latent_dims must be distinct and non-empty; got {list(latent_dims)}")
+    bad = [k for k in dims if not 1 <= k < p]
+    if bad:
+        raise ValueError(f"latent_dims {bad} are out of range: each k must satisfy 1 <= k < p = {p}")
+    kwargs = model_kwargs or {}
+    unknown = set(kwargs) - set(names)
+    if unknown:
+        raise ValueError(f"model_kwargs names models not compared: {sorted(unknown)}")
+
+    values = {v: np.full((len(names), len(dims)), np.nan) for v in VARIABLES}
+    jobs = [(i, j) for i in range(len(names)) for j in range(len(dims))]
+    iterator: Any = jobs
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(jobs, desc="compare", unit="fit")
+    for i, j in iterator:
+        fm = _build(models[i], dims[j], kwargs.get(names[i], {}))
+        if progress:
+            iterator.set_postfix_str(f"{names[i]} k={dims[j]}")
+        res = predictive_check(
+            fm, xt, heldout_frac=heldout_frac, num_samples=num_samples, num_eval=num_eval, seed=seed
+        )
+        summary = res.summary()
+        for v in VARIABLES:
+            values[v][i, j] = summary[v]
+
+    ds = xr.Dataset(
+        {v: (("model", "latent_dim"), a, {"description": VARIABLES[v]}) for v, a in values.items()},
+        coords={"model": names, "latent_dim": dims},
+    )
+    ds.attrs.update(
+        {"alpha": float(alpha), "seed": int(seed), "heldout_frac": float(heldout_frac), "num_samples": int(num_samples)}
+    )
+    return select(ds, alpha=alpha)
+
+
+def select(ds: xr.Dataset, *, alpha: float = 0.05) -> xr.Dataset:
+    """Apply the selection rule (module docstring) to a comparison Dataset; returns a copy with the choice in attrs.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        Output of :func:`compare` (dimensions ``model`` and ``latent_dim``; the order of ``model`` breaks ties).
+    alpha : float
+        Level at which a fit's calibration is rejected.
+
+    Returns
+    -------
+    xarray.Dataset
+        ``ds`` with ``attrs["chosen_model"]``, ``attrs["chosen_latent_dim"]``, ``attrs["selection_rule"]`` and
+        ``attrs["selection_note"]``, and a variable ``chosen`` (1 for the chosen fit, else 0).
+    """
+    ds = ds.transpose("model", "latent_dim").copy()
+    ll = ds["heldout_loglik"].values
+    se = ds["heldout_loglik_se"].values
+    ok = ds["calibration_pvalue"].values >= alpha
+    note = "the chosen fit's calibration is not rejected"
+    if not ok.any():
+        ok = np.isfinite(ll)
+        note = f"every fit's calibration is rejected at alpha={alpha}; the rule was applied to all fits"
+    cand = ok & np.isfinite(ll)
+    if not cand.any():
+        raise ValueError("no fit has a finite held-out log-likelihood; nothing to choose")
+    best = np.unravel_index(np.argmax(np.where(cand, ll, -np.inf)), ll.shape)
+    threshold = ll[best] - (se[best] if np.isfinite(se[best]) else 0.0)
+    good = cand & (ll >= threshold)
+    order = np.argsort(ds["latent_dim"].values, kind="stable")
+    chosen = next((i, j) for j in order for i in range(ll.shape[0]) if good[i, j])
+    flag = np.zeros(ll.shape, dtype=np.int8)
+    flag[chosen] = 1
+    ds["chosen"] = (("model", "latent_dim"), flag, {"description": "1 for the fit chosen by the selection rule"})
+    ds.attrs.update(
+        {
+            "chosen_model": str(ds["model"].values[chosen[0]]),
+            "chosen_latent_dim": int(ds["latent_dim"].values[chosen[1]]),
+            "selection_rule": SELECTION_RULE,
+            "selection_note": note,
+            "alpha": float(alpha),
+        }
+    )
+    return ds

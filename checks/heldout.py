@@ -1,0 +1,369 @@
+"""The held-out posterior predictive check of a factor model (Wang & Blei 2019, section 3.2 and their code).
+
+A random subset H of the entries of x is held out, the model is refitted on the rest, and each row's held-out
+entries are compared with replicates drawn from the posterior predictive given the row's observed entries.
+
+The estimator, exactly. Let O_i and H_i be row i's observed and held-out entries. Draw two independent sets
+of posterior draws given the observed entries, z^(1..S) ("evaluation") and z^(1..R) ("replication"), both from
+``model.sample_latent(x, ., mask=observed)`` (exact Gaussian conditionals for PPCA; the fitted variational
+posterior for the SVI models). Replicate the held-out entries, ``x_rep^r ~ p(x | z^r)``. The test statistic is the
+expected held-out log-likelihood under the posterior, estimated with the evaluation draws::
+
+    T_i(x) = 1/S sum_s sum_{j in H_i} log p(x_ij | z_i^s)
+
+and is evaluated on the observed held-out entries and on each replicate with the *same* evaluation draws. The
+per-row p-value is ``p_i = P(T_i(x_rep) < T_i(x)) + P(T_i(x_rep) = T_i(x)) / 2`` over the R replicates (the mid-p
+value; ties only occur for discrete data), and the overall p-value of Wang & Blei is the mean of ``p_i`` over
+the rows that have held-out entries.
+
+Because the evaluation draws are independent of the replication draws, the observed and the replicated held-out
+entries are exchangeable given the observed entries and the evaluation draws when the model is true; the
+p-values are then uniform whatever S is (the Monte Carlo error of T only costs power). Wang & Blei's code
+(``deconfounder_tutorial``) also uses separate replication and evaluation draws; it averages over all columns
+with the observed ones zeroed, which changes T only by a row constant, and draws the held-out entries with
+replacement, where :func:`heldout_mask` holds out an exact fraction.
+
+The mean p-value is a weak test: a misspecified model can give p-values piling up at both 0 and 1 with a mean
+near 1/2. So the result also reports their calibration, the Kolmogorov-Smirnov distance of the ``p_i`` from
+Uniform(0, 1), and its p-value.
+
+The held-out log-likelihood is the log posterior predictive density of each row's held-out entries given its
+observed ones, estimated with all S + R draws, ``l_i = log 1/(S+R) sum_s exp(sum_{j in H_i} log p(x_ij | z_i^s))``,
+reported per held-out entry, ``sum_i l_i / |H|``, with the delta-method standard error of that ratio over rows.
+
+References
+----------
+Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528), section 3.2.
+Gelman, A., Meng, X.-L. & Stern, H. (1996). Posterior predictive assessment of model fitness via realized
+discrepancies. Statistica Sinica 6(4).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from deconf.models import MODELS, FactorModel
+from deconf.models.validation import as_data
+
+__all__ = ["CheckResult", "heldout_mask", "predictive_check"]
+
+
+def import_arviz() -> Any:
+    """Import ArviZ without its import-time notice about the 1.x refactor (it cannot be acted on here)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="\\s*ArviZ is undergoing a major refactor", category=FutureWarning)
+        import arviz
+
+    return arviz
+
+
+def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int = 0) -> np.ndarray:
+    """A random set of held-out entries: exactly ``round(heldout_frac * n * p)`` of them, none emptying a row.
+
+    Each row first keeps one entry chosen at random; the held-out entries are then drawn uniformly without
+    replacement from the other n (p - 1) entries.
+
+    Parameters
+    ----------
+    shape : (n, p)
+        Shape of the data.
+    heldout_frac : float
+        Fraction of all entries to hold out, in (0, (p - 1) / p].
+    seed : int
+        Seed; the same seed gives the same mask.
+
+    Returns
+    -------
+    ndarray of bool, shape (n, p)
+        True where an entry is held out (the model's ``mask=`` argument, True = observed, is its negation).
+    """
+    n, p = (int(v) for v in shape)
+    if n < 1 or p < 2:
+        raise ValueError(f"a held-out mask needs at least 1 row and 2 columns; got shape {(n, p)}")
+    if not 0 < heldout_frac <= (p - 1) / p:
+        raise ValueError(
+            f"heldout_frac must be in (0, {(p - 1) / p:.3g}] so that every row keeps an observed entry; got {heldout_frac!r}"
+        )
+    count = int(round(heldout_frac * n * p))
+    if count < 1:
+        raise ValueError(f"heldout_frac={heldout_frac} holds out no entry of a {n} x {p} matrix; increase it")
+    rng = np.random.default_rng(seed)
+    keep = rng.integers(p, size=n)
+    candidates = np.flatnonzero(np.arange(p)[None, :] != keep[:, None])  # flat indices, n (p - 1) of them
+    mask = np.zeros(n * p, dtype=bool)
+    mask[rng.choice(candidates, size=count, replace=False)] = True
+    return mask.reshape(n, p)
+
+
+@dataclass(repr=False)
+class CheckResult:
+    """Result of :func:`predictive_check`.
+
+    Shapes: n rows, p features, k latent, m rows with held-out entries, h held-out entries, R replicates.
+
+    Attributes
+    ----------
+    pvalue : float
+        Overall held-out predictive p-value, the mean of ``row_pvalues`` (Wang & Blei 2019).
+    row_pvalues : ndarray (m,)
+        Per-row p-values P(T(x_rep) < T(x)), for the rows listed in ``rows``.
+    calibration : float
+        Kolmogorov-Smirnov distance of ``row_pvalues`` from Uniform(0, 1): near 0 for a well-specified model.
+    calibration_pvalue : float
+        p-value of the KS test of uniformity (small: reject the model).
+    heldout_loglik, heldout_loglik_se : float
+        Log posterior predictive density per held-out entry and its standard error.
+    rows : ndarray of int (m,)
+        Rows that have held-out entries.
+    row_loglik : ndarray (m,)
+        Per-row log predictive density l_i of the held-out entries (for paired comparisons).
+    observed_stat, replicated_stat : ndarray (m,), (R, m)
+        T_i(x) and T_i(x_rep^r).
+    mask : ndarray of bool (n, p)
+        True where an entry was held out.
+    model : FactorModel
+        The model fitted on the observed entries (a copy; the model passed in is untouched).
+    fit_seconds : float
+        Wall time of that fit.
+    """
+
+    pvalue: float
+    row_pvalues: np.ndarray
+    calibration: float
+    calibration_pvalue: float
+    heldout_loglik: float
+    heldout_loglik_se: float
+    rows: np.ndarray
+    row_loglik: np.ndarray
+    observed_stat: np.ndarray
+    replicated_stat: np.ndarray
+    mask: np.ndarray
+    model: FactorModel
+    fit_seconds: float
+    heldout_frac: float
+    seed: int
+    # arrays behind to_inference_data
+    z: np.ndarray = field(repr=False)  # (R, n, k) replication draws
+    x_heldout: np.ndarray = field(repr=False)  # (h,)
+    x_rep: np.ndarray = field(repr=False)  # (R, h)
+    loglik: np.ndarray = field(repr=False)  # (R, h) log p(x_ij | z^r_i)
+
+    @property
+    def num_samples(self) -> int:
+        """R, the number of replicates."""
+        return int(self.replicated_stat.shape[0])
+
+    def summary(self) -> dict[str, Any]:
+        """The scalars as a JSON-able dict (what :meth:`deconf.Substitution.save` stores)."""
+        return {
+            "model": self.model.kind,
+            "latent_dim": int(self.model.latent_dim),
+            "pvalue": float(self.pvalue),
+            "calibration": float(self.calibration),
+            "calibration_pvalue": float(self.calibration_pvalue),
+            "heldout_loglik": float(self.heldout_loglik),
+            "heldout_loglik_se": float(self.heldout_loglik_se),
+            "heldout_frac": float(self.heldout_frac),
+            "num_samples": self.num_samples,
+            "num_rows": int(self.rows.size),
+            "num_heldout": int(self.x_heldout.size),
+            "fit_seconds": float(self.fit_seconds),
+            "seed": int(self.seed),
+        }
+
+    def __repr__(self) -> str:
+        s = self.summary()
+        return (
+            f"CheckResult(model={s['model']!r}, latent_dim={s['latent_dim']}, pvalue={s['pvalue']:.3f}, "
+            f"calibration={s['calibration']:.3f} (p={s['calibration_pvalue']:.3g}), "
+            f"heldout_loglik={s['heldout_loglik']:.4f} ± {s['heldout_loglik_se']:.4f})"
+        )
+
+    def to_inference_data(self) -> Any:
+        """The check as an :class:`arviz.InferenceData` (one chain, R draws).
+
+        Groups
+        ------
+        posterior
+            ``z`` (chain, draw, row, latent): the replication draws of p(z | observed entries).
+        posterior_predictive
+            ``x`` (chain, draw, heldout): replicated held-out entries; ``T`` (chain, draw, checked_row): the statistic
+            on each replicate.
+        observed_data
+            ``x`` (heldout): the held-out entries; ``T`` (checked_row): the statistic on them.
+        log_likelihood
+            ``x`` (chain, draw, heldout): log p(x_ij | z_i^r) of the held-out entries.
+
+        The ``heldout`` dimension carries the coordinates ``heldout_row`` and ``heldout_feature``; ``checked_row``
+        (the dimension of ``T``) lists the rows with held-out entries. The check's scalars are the attributes of
+        ``observed_data``. ``az.plot_bpv(idata, kind="u_value", var_names=["T"])`` plots the per-row p-values
+        against the uniform, ``az.plot_ppc(idata, var_names=["x"])`` the held-out densities. ``az.loo`` runs on
+        the log-likelihood, but the posterior never saw the held-out entries, so its importance weights are not
+        needed there: the plain held-out estimate is :attr:`heldout_loglik`.
+        """
+        az = import_arviz()
+        hr, hf = np.nonzero(self.mask)
+        n, k = self.z.shape[1], self.z.shape[2]
+        idata = az.from_dict(
+            posterior={"z": self.z[None]},
+            posterior_predictive={"x": self.x_rep[None], "T": self.replicated_stat[None]},
+            observed_data={"x": self.x_heldout, "T": self.observed_stat},
+            log_likelihood={"x": self.loglik[None]},
+            coords={"row": np.arange(n), "latent": np.arange(k), "heldout": np.arange(hr.size), "checked_row": self.rows},
+            dims={"z": ["row", "latent"], "x": ["heldout"], "T": ["checked_row"]},
+        )
+        entry = {"heldout_row": ("heldout", hr), "heldout_feature": ("heldout", hf)}
+        for group in ("posterior_predictive", "observed_data", "log_likelihood"):
+            setattr(idata, group, getattr(idata, group).assign_coords(entry))
+        idata.observed_data.attrs.update(self.summary())
+        return idata
+
+
+def _make_model(model: FactorModel | str, latent_dim: int | None) -> FactorModel:
+    """A fresh, unfitted model with ``model``'s hyperparameters (the caller's instance is never refitted)."""
+    if isinstance(model, FactorModel):
+        params = model.get_params()
+        if latent_dim is not None:
+            params["latent_dim"] = latent_dim
+        return type(model)(**params)
+    if isinstance(model, str) and model.lower() in MODELS:
+        return MODELS[model.lower()](1 if latent_dim is None else latent_dim)
+    raise ValueError(f"model must be one of {sorted(MODELS)} or a FactorModel instance; got {model!r}")
+
+
+def _mid_pvalues(observed: np.ndarray, replicated: np.ndarray) -> np.ndarray:
+    """P(T_rep < T_obs) + P(T_rep = T_obs) / 2 per column: observed (m,), replicated (R, m) -> (m,)."""
+    less = (replicated < observed).mean(0)
+    ties = (replicated == observed).mean(0)
+    return less + 0.5 * ties
+
+
+def _logmeanexp(a: np.ndarray, axis: int = 0) -> np.ndarray:
+    top = a.max(axis, keepdims=True)
+    return (top + np.log(np.exp(a - top).mean(axis, keepdims=True))).squeeze(axis)
+
+
+def predictive_check(
+    model: FactorModel | str,
+    x: Any,
+    heldout_frac: float = 0.2,
+    num_samples: int = 200,
+    *,
+    seed: int = 0,
+    num_eval: int = 20,
+    latent_dim: int | None = None,
+    progress: bool = False,
+) -> CheckResult:
+    """Held-out posterior predictive check of a factor model (Wang & Blei 2019).
+
+    Parameters
+    ----------
+    model : FactorModel or str
+        The model to check; a fresh copy with its hyperparameters is fitted on the observed entries
+        (the instance given is not modified). A registry name ("ppca", "vae", ...) builds a default model.
+    x : array-like of shape (n, p)
+        The data.
+    heldout_frac : float
+        Fraction of the entries held out (see :func:`heldout_mask`).
+    num_samples : int
+        R, the number of posterior predictive replicates (the p-values' resolution is 1 / R).
+    seed : int
+        Seed of the mask, the fit and every draw.
+    num_eval : int
+        S, the number of posterior draws averaged in the test statistic (independent of the replicates).
+    latent_dim : int, optional
+        Override the model's latent dimension k.
+    progress : bool
+        Show a progress bar over the replicates.
+
+    Returns
+    -------
+    CheckResult
+        ``pvalue``, ``row_pvalues``, ``calibration``, ``calibration_pvalue``, ``heldout_loglik`` (and ``_se``),
+        ``summary()``, ``to_inference_data()``. The estimator is described in :mod:`deconf.checks.heldout`.
+
+    References
+    ----------
+    Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528), section 3.2.
+    """
+    for name, v in (("num_samples", num_samples), ("num_eval", num_eval)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be a positive integer; got {v!r}")
+    fm = _make_model(model, latent_dim)
+    xt = as_data(x, "x", dtype=fm.dtype)
+    xn = xt.double().numpy()
+    n, p = xn.shape
+    held = heldout_mask((n, p), heldout_frac, seed=seed)
+    observed = ~held
+    s_mask, s_fit, s_eval, s_rep, s_obs = (int(v) for v in np.random.SeedSequence(seed).generate_state(5))
+    del s_mask  # the mask uses ``seed`` itself, so heldout_mask(shape, frac, seed=seed) reproduces it
+
+    start = time.perf_counter()
+    fm.fit(xt, mask=observed, seed=s_fit)
+    fit_seconds = time.perf_counter() - start
+
+    z_eval = fm.sample_latent(xt, num_eval, mask=observed, seed=s_eval)  # (S, n, k)
+    z_rep = fm.sample_latent(xt, num_samples, mask=observed, seed=s_rep)  # (R, n, k)
+    x_rep = fm.sample_obs(z_rep, seed=s_obs)  # (R, n, p)
+
+    rows = np.flatnonzero(held.any(1))
+    hm = held[rows].astype(np.float64)  # (m, p)
+
+    def stat(values: np.ndarray) -> np.ndarray:
+        """T_i for every row with held-out entries: the held-out entries of ``values`` (n, p) -> (m,)."""
+        lp = fm.log_prob_obs(values, z_eval)[:, rows]  # (S, m, p)
+        return (lp * hm).sum(-1).mean(0)
+
+    observed_stat = stat(xn)
+    replicated_stat = np.empty((num_samples, rows.size))
+    iterator = range(num_samples)
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(iterator, desc=f"check {fm.kind} k={fm.latent_dim}", leave=False)
+    for r in iterator:
+        replicated_stat[r] = stat(np.where(held, x_rep[r], xn))
+
+    row_pvalues = _mid_pvalues(observed_stat, replicated_stat)
+    ks = stats.kstest(row_pvalues, "uniform")
+
+    # held-out log predictive density per row with all S + R draws, then per entry with a ratio standard error
+    lp_rep = fm.log_prob_obs(xn, z_rep)  # (R, n, p)
+    lp_eval = fm.log_prob_obs(xn, z_eval)
+    lp_all = np.concatenate([lp_eval, lp_rep])[:, rows]
+    row_loglik = _logmeanexp((lp_all * hm).sum(-1), 0)  # (m,)
+    counts = hm.sum(1)
+    per_entry = row_loglik.sum() / counts.sum()
+    m = rows.size
+    resid = row_loglik - per_entry * counts
+    se = float(np.sqrt((resid**2).sum() / (m * (m - 1))) / counts.mean()) if m > 1 else float("nan")
+
+    hr, hf = np.nonzero(held)
+    return CheckResult(
+        pvalue=float(row_pvalues.mean()),
+        row_pvalues=row_pvalues,
+        calibration=float(ks.statistic),
+        calibration_pvalue=float(ks.pvalue),
+        heldout_loglik=float(per_entry),
+        heldout_loglik_se=se,
+        rows=rows,
+        row_loglik=row_loglik,
+        observed_stat=observed_stat,
+        replicated_stat=replicated_stat,
+        mask=held,
+        model=fm,
+        fit_seconds=float(fit_seconds),
+        heldout_frac=float(heldout_frac),
+        seed=int(seed),
+        z=z_rep,
+        x_heldout=xn[hr, hf],
+        x_rep=x_rep[:, hr, hf],
+        loglik=lp_rep[:, hr, hf],
+    )
