@@ -27,10 +27,14 @@ CASES = {
 SVI = [c for c in CASES if c != "ppca"]
 
 
-@pytest.fixture(autouse=True)
-def _pyro_validation():
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread_pyro_validation():
+    """Small tensors: one thread is much faster on a shared machine; Pyro's validation is on in tests."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     pyro.enable_validation(True)
     yield
+    torch.set_num_threads(threads)
 
 
 def data(kind: str, seed: int = 0) -> np.ndarray:
