@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pyro
+from pyro.infer.util import is_validation_enabled
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -74,7 +75,7 @@ def run() -> dict:
     results = {}
     detail: dict = {"n": N, "p": P, "k": K, "hidden": list(HIDDEN), "batch_size": BATCH, "steps": STEPS,
                     "torch_threads": 1, "elbo": "Trace_ELBO (1 particle)"}  # fmt: skip
-    validation = pyro.util.is_validation_enabled() if hasattr(pyro.util, "is_validation_enabled") else True
+    validation = is_validation_enabled()
     for val in (False, True):
         pyro.enable_validation(val)
         t = compare({"plain": _plain_steps(x, STEPS, BATCH), "pyro": _engine_steps(VAE(K, hidden=HIDDEN), x, STEPS, BATCH)},
@@ -85,7 +86,7 @@ def run() -> dict:
         detail[f"{tag}_plain_steps_per_s"] = STEPS / t["plain"]
     pyro.enable_validation(False)
     results["vae_svi_step"] = {"ratio": detail["validation_off_ratio"], "target": 1.2, "better": "lower",
-                               "detail": {**detail, "ratio_is": "validation_off (fitting default)"}}  # fmt: skip
+                               "detail": {**detail, "ratio_is": "validation_off_ratio (pyro.enable_validation(False)); fits run under the global Pyro setting"}}  # fmt: skip
 
     counts = torch.as_tensor(poisson_factor_data(N, P, K, seed=0).x, dtype=torch.float32)
     for name, fm in (("pf", PoissonFactorization(K)), ("def", DeepExponentialFamily(K, layers=(8,)))):
