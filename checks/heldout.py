@@ -12,8 +12,9 @@ expected held-out log-likelihood under the posterior, estimated with the evaluat
     T_i(x) = 1/S sum_s sum_{j in H_i} log p(x_ij | z_i^s)
 
 and is evaluated on the observed held-out entries and on each replicate with the *same* evaluation draws. The
-per-row p-value is ``p_i = P(T_i(x_rep) < T_i(x)) + P(T_i(x_rep) = T_i(x)) / 2`` over the R replicates (the mid-p
-value; ties only occur for discrete data), and the overall p-value of Wang & Blei is the mean of ``p_i`` over
+per-row p-value is ``p_i = P(T_i(x_rep) < T_i(x)) + U_i P(T_i(x_rep) = T_i(x))`` over the R replicates, with
+``U_i ~ Uniform(0, 1)`` breaking ties (they only occur for discrete data, where this randomized p-value is
+uniform under the model and the plain one is not), and the overall p-value of Wang & Blei is the mean of ``p_i`` over
 the rows that have held-out entries.
 
 Because the evaluation draws are independent of the replication draws, the observed and the replicated held-out
@@ -113,7 +114,7 @@ class CheckResult:
     pvalue : float
         Overall held-out predictive p-value, the mean of ``row_pvalues`` (Wang & Blei 2019).
     row_pvalues : ndarray (m,)
-        Per-row p-values P(T(x_rep) < T(x)), for the rows listed in ``rows``.
+        Per-row p-values P(T(x_rep) < T(x)) (ties broken at random), for the rows listed in ``rows``.
     calibration : float
         Kolmogorov-Smirnov distance of ``row_pvalues`` from Uniform(0, 1): near 0 for a well-specified model.
     calibration_pvalue : float
@@ -238,11 +239,15 @@ def _make_model(model: FactorModel | str, latent_dim: int | None) -> FactorModel
     raise ValueError(f"model must be one of {sorted(MODELS)} or a FactorModel instance; got {model!r}")
 
 
-def _mid_pvalues(observed: np.ndarray, replicated: np.ndarray) -> np.ndarray:
-    """P(T_rep < T_obs) + P(T_rep = T_obs) / 2 per column: observed (m,), replicated (R, m) -> (m,)."""
+def _row_pvalues(observed: np.ndarray, replicated: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """P(T_rep < T_obs) + U P(T_rep = T_obs), U ~ Uniform(0, 1), per column: (m,), (R, m) -> (m,).
+
+    Ties only occur for discrete data; breaking them at random makes the p-values uniform under the model
+    (a randomized probability integral transform) where the plain P(T_rep < T_obs) would pile up below 1/2.
+    """
     less = (replicated < observed).mean(0)
     ties = (replicated == observed).mean(0)
-    return less + 0.5 * ties
+    return less + rng.uniform(size=observed.shape) * ties
 
 
 def _logmeanexp(a: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -302,7 +307,7 @@ def predictive_check(
     n, p = xn.shape
     held = heldout_mask((n, p), heldout_frac, seed=seed)
     observed = ~held
-    s_mask, s_fit, s_eval, s_rep, s_obs = (int(v) for v in np.random.SeedSequence(seed).generate_state(5))
+    s_mask, s_fit, s_eval, s_rep, s_obs, s_ties = (int(v) for v in np.random.SeedSequence(seed).generate_state(6))
     del s_mask  # the mask uses ``seed`` itself, so heldout_mask(shape, frac, seed=seed) reproduces it
 
     start = time.perf_counter()
@@ -331,7 +336,7 @@ def predictive_check(
     for r in iterator:
         replicated_stat[r] = stat(np.where(held, x_rep[r], xn))
 
-    row_pvalues = _mid_pvalues(observed_stat, replicated_stat)
+    row_pvalues = _row_pvalues(observed_stat, replicated_stat, np.random.default_rng(s_ties))
     ks = stats.kstest(row_pvalues, "uniform")
 
     # held-out log predictive density per row with all S + R draws, then per entry with a ratio standard error
