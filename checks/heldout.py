@@ -12,9 +12,10 @@ expected held-out log-likelihood under the posterior, estimated with the evaluat
     T_i(x) = 1/S sum_s sum_{j in H_i} log p(x_ij | z_i^s)
 
 and is evaluated on the observed held-out entries and on each replicate with the *same* evaluation draws. The
-per-row p-value is ``p_i = P(T_i(x_rep) < T_i(x)) + U_i P(T_i(x_rep) = T_i(x))`` over the R replicates, with
-``U_i ~ Uniform(0, 1)`` breaking ties (they only occur for discrete data, where this randomized p-value is
-uniform under the model and the plain one is not), and the overall p-value of Wang & Blei is the mean of ``p_i`` over
+per-row p-value is the paper's ``P(T_i(x_rep) < T_i(x))`` computed as the randomized rank of the observed
+statistic among the R replicates, ``p_i = (L_i + U_i (E_i + 1)) / (R + 1)`` with L_i and E_i the replicates below
+and equal to it and ``U_i ~ Uniform(0, 1)``: exactly uniform under the model for any R, also with the ties of
+discrete data (where the plain fraction L_i / R piles up below 1/2), and the overall p-value of Wang & Blei is the mean of ``p_i`` over
 the rows that have held-out entries.
 
 Because the evaluation draws are independent of the replication draws, the observed and the replicated held-out
@@ -65,6 +66,11 @@ def import_arviz() -> Any:
     return arviz
 
 
+#: tags the mask's random stream, so it is independent of data drawn with ``np.random.default_rng(seed)``
+#: for the same seed (such as :mod:`deconf.testing`): held-out positions must not depend on the values
+_MASK_STREAM = 0x6D61736B
+
+
 def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int = 0) -> np.ndarray:
     """A random set of held-out entries: exactly ``round(heldout_frac * n * p)`` of them, none emptying a row.
 
@@ -78,7 +84,8 @@ def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int
     heldout_frac : float
         Fraction of all entries to hold out, in (0, (p - 1) / p].
     seed : int
-        Seed; the same seed gives the same mask.
+        Seed; the same seed gives the same mask. The stream is tagged, so it is independent of
+        ``np.random.default_rng(seed)`` (data simulated with the same seed).
 
     Returns
     -------
@@ -95,7 +102,7 @@ def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int
     count = int(round(heldout_frac * n * p))
     if count < 1:
         raise ValueError(f"heldout_frac={heldout_frac} holds out no entry of a {n} x {p} matrix; increase it")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng([_MASK_STREAM, int(seed)])
     keep = rng.integers(p, size=n)
     candidates = np.flatnonzero(np.arange(p)[None, :] != keep[:, None])  # flat indices, n (p - 1) of them
     mask = np.zeros(n * p, dtype=bool)
@@ -114,7 +121,7 @@ class CheckResult:
     pvalue : float
         Overall held-out predictive p-value, the mean of ``row_pvalues`` (Wang & Blei 2019).
     row_pvalues : ndarray (m,)
-        Per-row p-values P(T(x_rep) < T(x)) (ties broken at random), for the rows listed in ``rows``.
+        Per-row p-values P(T(x_rep) < T(x)) (a randomized rank, see above), for the rows listed in ``rows``.
     calibration : float
         Kolmogorov-Smirnov distance of ``row_pvalues`` from Uniform(0, 1): near 0 for a well-specified model.
     calibration_pvalue : float
@@ -240,14 +247,17 @@ def _make_model(model: FactorModel | str, latent_dim: int | None) -> FactorModel
 
 
 def _row_pvalues(observed: np.ndarray, replicated: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """P(T_rep < T_obs) + U P(T_rep = T_obs), U ~ Uniform(0, 1), per column: (m,), (R, m) -> (m,).
+    """Randomized rank of T_obs among the replicates, ``(L + U (E + 1)) / (R + 1)``: (m,), (R, m) -> (m,).
 
-    Ties only occur for discrete data; breaking them at random makes the p-values uniform under the model
-    (a randomized probability integral transform) where the plain P(T_rep < T_obs) would pile up below 1/2.
+    L and E count the replicates below and equal to the observed statistic and ``U ~ Uniform(0, 1)``. When the
+    R replicates and the observation are exchangeable (the model is right) this is exactly Uniform(0, 1) for any
+    R, with or without ties (discrete data), so the KS test of calibration is exact; as R grows it tends to
+    Wang & Blei's P(T_rep < T_obs).
     """
-    less = (replicated < observed).mean(0)
-    ties = (replicated == observed).mean(0)
-    return less + rng.uniform(size=observed.shape) * ties
+    num = replicated.shape[0]
+    less = (replicated < observed).sum(0)
+    ties = (replicated == observed).sum(0)
+    return (less + rng.uniform(size=observed.shape) * (ties + 1)) / (num + 1)
 
 
 def _logmeanexp(a: np.ndarray, axis: int = 0) -> np.ndarray:

@@ -1,0 +1,257 @@
+"""Held-out predictive check: the mask, calibration under the true model, misspecification, InferenceData."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import matplotlib
+import numpy as np
+import pytest
+import torch
+
+import deconf
+from deconf.checks import CheckResult, heldout_mask, plot_heldout_ppc, plot_row_pvalues, predictive_check
+from deconf.checks.heldout import import_arviz
+from deconf.models import MODELS, PPCA
+from deconf.testing import nonlinear_data, poisson_factor_data, ppca_data
+
+matplotlib.use("Agg")
+az = import_arviz()
+
+# the issue's setting (n=1500, p=15, true k=3): large enough that a misspecified model's KS distance is
+# several times the true model's (it shrinks like 1/sqrt(n) only under the true model)
+N, P, K = 1500, 15, 3
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Two threads on two shared cores run these small tensor ops ~10x slower than one."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ---------------------------------------------------------------------------------------------- the mask
+@pytest.mark.parametrize("shape,frac", [((50, 4), 0.2), ((7, 3), 0.5), ((100, 10), 0.9), ((33, 2), 0.5)])
+def test_mask_fraction_rows_and_seed(shape, frac):
+    m = heldout_mask(shape, frac, seed=3)
+    assert m.shape == shape and m.dtype == bool
+    assert m.sum() == round(frac * shape[0] * shape[1])
+    assert (~m).any(1).all(), "a row lost all its observed entries"
+    np.testing.assert_array_equal(m, heldout_mask(shape, frac, seed=3))
+    assert not np.array_equal(heldout_mask((200, 10), 0.2, seed=0), heldout_mask((200, 10), 0.2, seed=1))
+
+
+def test_mask_largest_fraction_keeps_one_entry_per_row():
+    m = heldout_mask((40, 5), 0.8, seed=0)
+    np.testing.assert_array_equal((~m).sum(1), 1)
+
+
+@pytest.mark.parametrize("frac", [0.0, -0.1, 0.95, 1.0])
+def test_mask_rejects_fractions_that_empty_rows(frac):
+    with pytest.raises(ValueError, match="heldout_frac"):
+        heldout_mask((10, 5), frac, seed=0)
+
+
+def test_check_uses_the_documented_mask():
+    x = ppca_data(60, 5, 1, seed=0).x
+    res = predictive_check(PPCA(1), x, heldout_frac=0.3, num_samples=20, seed=4)
+    np.testing.assert_array_equal(res.mask, heldout_mask(x.shape, 0.3, seed=4))
+    np.testing.assert_array_equal(res.rows, np.flatnonzero(res.mask.any(1)))
+
+
+# ---------------------------------------------------------------------------------------------- calibration
+@pytest.fixture(scope="module")
+def true_model_checks():
+    return [predictive_check(PPCA(K), ppca_data(N, P, K, seed=s).x, seed=s) for s in SEEDS]
+
+
+def test_calibrated_under_the_true_model(true_model_checks):
+    for res in true_model_checks:
+        assert 0.4 < res.pvalue < 0.6, res
+        assert res.calibration_pvalue > 0.05, res
+        assert res.calibration < 0.04, res
+        assert res.row_pvalues.shape == (res.rows.size,)
+        assert ((res.row_pvalues >= 0) & (res.row_pvalues <= 1)).all()
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["latent_dim too small", "heteroscedastic noise", "nonlinear decoder"],
+)
+def test_misspecification_is_flagged(true_model_checks, case):
+    if case == "latent_dim too small":
+        res = predictive_check(PPCA(1), ppca_data(N, P, K, seed=0).x, seed=0)
+    elif case == "heteroscedastic noise":
+        res = predictive_check(PPCA(K), ppca_data(N, P, K, seed=0, heteroscedastic=True).x, seed=0)
+    else:
+        res = predictive_check(PPCA(1), nonlinear_data(N, P, 1, seed=0).x, seed=0)
+    baseline = np.mean([r.calibration for r in true_model_checks])
+    assert res.calibration > 3 * baseline, (case, res.calibration, baseline)
+    assert res.calibration_pvalue < 1e-4, res
+
+
+def test_count_data_with_ties_calibrated_for_an_exact_poisson_model():
+    """Replicates equal to the observed statistic are broken at random, so discrete data stay uniform."""
+    data = poisson_factor_data(800, 8, 2, seed=0)
+    res = predictive_check(_PoissonOracle(data.params["rate"]), data.x, seed=0)
+    assert res.calibration_pvalue > 0.05, res
+    assert (res.replicated_stat == res.observed_stat).mean() > 0.05, "the test data should produce ties"
+
+
+class _PoissonOracle(PPCA):
+    """A 'model' that knows the true Poisson rates: its posterior is exact, so its p-values must be uniform."""
+
+    kind = "poisson_oracle"
+
+    def __init__(self, rate=None, latent_dim: int = 1) -> None:
+        super().__init__(latent_dim)
+        self.rate = rate
+
+    def get_params(self):
+        return {"rate": self.rate, "latent_dim": self.latent_dim}
+
+    def _fit(self, x, mask, *, seed):
+        self._rate = torch.as_tensor(self.rate, dtype=self.dtype)
+
+    def _sample_latent(self, x, mask, s, gen):  # z_i = row index (the rates are the truth)
+        return torch.arange(x.shape[0], dtype=self.dtype)[None, :, None].expand(s, -1, 1)
+
+    def _log_prob_obs(self, x, z):
+        return torch.distributions.Poisson(self._rate[z[..., 0].long()]).log_prob(x)
+
+    def _sample_obs(self, z, gen):
+        return torch.poisson(self._rate[z[..., 0].long()], generator=gen)
+
+
+# ---------------------------------------------------------------------------------------------- the result
+@pytest.fixture(scope="module")
+def small_check():
+    x = ppca_data(120, 6, 2, seed=0).x
+    return predictive_check(PPCA(2), x, num_samples=40, seed=0)
+
+
+def test_same_seed_same_result():
+    x = ppca_data(80, 5, 2, seed=1).x
+    a = predictive_check(PPCA(2), x, num_samples=30, seed=7)
+    b = predictive_check(PPCA(2), x, num_samples=30, seed=7)
+    np.testing.assert_array_equal(a.row_pvalues, b.row_pvalues)
+    assert a.heldout_loglik == b.heldout_loglik
+    c = predictive_check(PPCA(2), x, num_samples=30, seed=8)
+    assert not np.array_equal(a.mask, c.mask)
+
+
+def test_the_given_model_is_not_refitted():
+    x = ppca_data(100, 6, 2, seed=0).x
+    fm = PPCA(2).fit(x)
+    w = fm.components_.copy()
+    res = predictive_check(fm, x, num_samples=20, seed=0)
+    np.testing.assert_array_equal(fm.components_, w)
+    assert res.model is not fm and res.model.latent_dim == 2
+
+
+def test_heldout_loglik_matches_exact_ppca_predictive_density():
+    """For PPCA log p(x_H | x_O) = log p(x) - log p(x_O) exactly; the Monte Carlo estimate must agree."""
+    x = ppca_data(300, 8, 2, seed=2).x
+    res = predictive_check(PPCA(2), x, num_samples=400, seed=0)
+    observed = ~res.mask
+    exact = res.model.score_samples(x) - res.model.score_samples(x, mask=observed)
+    per_entry = exact[res.rows].sum() / res.mask.sum()
+    assert abs(res.heldout_loglik - per_entry) < 0.2 * res.heldout_loglik_se + 1e-3
+    assert 0 < res.heldout_loglik_se < 0.2
+
+
+def test_summary_is_json_and_repr_is_readable(small_check):
+    s = small_check.summary()
+    assert json.loads(json.dumps(s)) == s
+    for key in ("pvalue", "calibration", "calibration_pvalue", "heldout_loglik", "heldout_loglik_se", "fit_seconds"):
+        assert np.isfinite(s[key])
+    assert s["model"] == "ppca" and s["latent_dim"] == 2 and s["num_samples"] == 40
+    assert "pvalue=" in repr(small_check) and "calibration=" in repr(small_check)
+
+
+@pytest.mark.parametrize("kwargs", [{"num_samples": 0}, {"num_eval": -1}, {"heldout_frac": 0.99}])
+def test_bad_arguments(kwargs):
+    with pytest.raises(ValueError):
+        predictive_check(PPCA(1), ppca_data(20, 4, 1, seed=0).x, **kwargs)
+
+
+def test_bad_data_and_model():
+    x = ppca_data(20, 4, 1, seed=0).x
+    x[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        predictive_check(PPCA(1), x)
+    with pytest.raises(ValueError, match="model must be"):
+        predictive_check("nope", x)
+
+
+def test_model_by_name():
+    res = predictive_check("ppca", ppca_data(50, 4, 1, seed=0).x, latent_dim=2, num_samples=10)
+    assert isinstance(res, CheckResult) and res.model.latent_dim == 2
+
+
+# ---------------------------------------------------------------------------------------------- ArviZ
+def test_inference_data_round_trips_and_arviz_runs(small_check, tmp_path):
+    idata = small_check.to_inference_data()
+    for group in ("posterior", "posterior_predictive", "observed_data", "log_likelihood"):
+        assert group in idata.groups()
+    h = int(small_check.mask.sum())
+    assert idata.posterior["z"].shape == (1, 40, 120, 2)
+    assert idata.posterior_predictive["x"].shape == (1, 40, h)
+    assert idata.log_likelihood["x"].shape == (1, 40, h)
+    assert idata.observed_data["T"].shape == (small_check.rows.size,)
+    path = tmp_path / "check.nc"
+    idata.to_netcdf(str(path))
+    back = az.from_netcdf(str(path))
+    for group in ("posterior", "posterior_predictive", "observed_data", "log_likelihood"):
+        xr_a, xr_b = getattr(idata, group), getattr(back, group)
+        for v in xr_a.data_vars:
+            np.testing.assert_array_equal(xr_a[v].values, xr_b[v].values)
+    np.testing.assert_array_equal(back.observed_data["heldout_row"].values, np.nonzero(small_check.mask)[0])
+    assert back.observed_data.attrs["pvalue"] == pytest.approx(small_check.pvalue)
+
+    # ArviZ's own tools work on it; arviz/matplotlib warnings are theirs (1 chain, deprecations, Pareto k)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        summary = az.summary(back, var_names=["z"], kind="stats")
+        assert summary.shape[0] == 120 * 2
+        loo = az.loo(back, pointwise=True)
+        assert np.isfinite(loo["elpd_loo"])
+        az.plot_ppc(back, var_names=["x"], num_pp_samples=10, random_seed=0)
+        ax = az.plot_bpv(back, kind="u_value", var_names=["T"])
+    # plot_bpv's u-values of T are the per-row p-values up to their randomization (one rank in R + 1)
+    u = (back.posterior_predictive["T"].values[0] <= back.observed_data["T"].values).mean(0)
+    assert np.abs(u - small_check.row_pvalues).max() <= 1.0 / 40 + 1e-12
+    matplotlib.pyplot.close("all")
+    assert ax is not None
+
+
+def test_plots_save_png(small_check, tmp_path):
+    ax = plot_row_pvalues(small_check)
+    ax.figure.savefig(tmp_path / "p.png")
+    axes = plot_heldout_ppc(small_check, features=[0, 1, 2], num_pp_samples=10)
+    assert sum(a.get_visible() for a in axes.ravel()) == 3
+    axes.ravel()[0].figure.savefig(tmp_path / "ppc.png")
+    matplotlib.pyplot.close("all")
+    assert (tmp_path / "p.png").stat().st_size > 1000 and (tmp_path / "ppc.png").stat().st_size > 1000
+
+
+# ---------------------------------------------------------------------------------------------- integration
+def test_substitute_attaches_and_saves_the_check(tmp_path):
+    x = ppca_data(100, 6, 2, seed=0).x
+    sub = deconf.substitute(x, model="ppca", latent_dim=2, seed=0, check_kwargs={"num_samples": 20})
+    assert isinstance(sub.check, CheckResult)
+    path = sub.save(tmp_path / "sub.safetensors")
+    back = deconf.load(path)
+    assert back.check == sub.check.summary()
+
+
+@pytest.mark.skipif("vae" not in MODELS, reason="the VAE is not registered yet")
+def test_check_runs_for_the_vae():
+    x = nonlinear_data(200, 6, 1, seed=0).x
+    model = MODELS["vae"](1, max_steps=300, progress=False)
+    res = predictive_check(model, x, num_samples=30, seed=0)
+    assert res.model.kind == "vae" and np.isfinite(res.heldout_loglik) and 0 <= res.pvalue <= 1
