@@ -128,7 +128,7 @@ def compare(
     if progress:
         from tqdm.auto import tqdm
 
-        iterator = tqdm(jobs, desc="compare", unit="fit")
+        iterator = tqdm(jobs, desc="compare", unit="fit", disable=None)
     for i, j in iterator:
         fm = _build(models[i], dims[j], kwargs.get(names[i], {}))
         if progress:

@@ -342,7 +342,7 @@ def predictive_check(
     if progress:
         from tqdm.auto import tqdm
 
-        iterator = tqdm(iterator, desc=f"check {fm.kind} k={fm.latent_dim}", leave=False)
+        iterator = tqdm(iterator, desc=f"check {fm.kind} k={fm.latent_dim}", leave=False, disable=None)
     for r in iterator:
         replicated_stat[r] = stat(np.where(held, x_rep[r], xn))
 
