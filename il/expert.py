@@ -110,26 +110,40 @@ def train_expert(
 ) -> ExpertActor:
     """Train SAC on Hopper-v5 with stable-baselines3 and export the actor to ``out``.
 
-    The actor is exported every ``checkpoint_every`` steps (to ``checkpoint_dir``), so an
-    interrupted run keeps its latest actor. Takes about 25-35 minutes for 150k steps on 2 CPU cores.
+    Every ``checkpoint_every`` steps the actor is exported and the SB3 model and replay buffer are saved
+    to ``checkpoint_dir``; calling again with the same ``checkpoint_dir`` resumes from the latest
+    checkpoint, so an interrupted run loses at most ``checkpoint_every`` steps. Takes about 25-35
+    minutes for 150k steps on 2 CPU cores. (The SB3 checkpoint is SB3's own zip format: resume only from
+    checkpoints you wrote; the shipped artifact is the actor's safetensors file.)
     """
     import gymnasium as gym
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
     out = Path(out)
-    ckpt = Path(checkpoint_dir) if checkpoint_dir is not None else out.parent
+    ckpt = Path(checkpoint_dir) if checkpoint_dir is not None else out.parent / "sac_checkpoints"
     ckpt.mkdir(parents=True, exist_ok=True)
 
-    class _Export(BaseCallback):
+    class _Checkpoint(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % checkpoint_every == 0:
                 actor_from_sb3(self.model).save(ckpt / f"actor_{self.num_timesteps:07d}.safetensors")
+                self.model.save(ckpt / "sac_latest.zip")
+                self.model.save_replay_buffer(ckpt / "replay_latest.pkl")
             return True
 
     env = gym.make(ENV_ID)
-    model = SAC("MlpPolicy", env, seed=seed, learning_starts=10_000, verbose=0, device="cpu")
-    model.learn(total_timesteps=total_timesteps, callback=_Export(), progress_bar=progress_bar)
+    if (ckpt / "sac_latest.zip").exists() and (ckpt / "replay_latest.pkl").exists():
+        model = SAC.load(ckpt / "sac_latest.zip", env=env, device="cpu")
+        model.load_replay_buffer(ckpt / "replay_latest.pkl")
+        remaining = max(0, total_timesteps - model.num_timesteps)
+        reset = False
+    else:
+        model = SAC("MlpPolicy", env, seed=seed, learning_starts=10_000, verbose=0, device="cpu")
+        remaining, reset = total_timesteps, True
+    if remaining:
+        model.learn(total_timesteps=remaining, callback=_Checkpoint(), progress_bar=progress_bar,
+                    reset_num_timesteps=reset)
     actor = actor_from_sb3(model)
     actor.save(out)
     return actor
