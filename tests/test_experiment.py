@@ -1,0 +1,130 @@
+"""The experiment sweep: table layout, statistics, a smoke sweep, resume after SIGKILL, Ray parity, report."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from deconf.il.experiment import CellConfig, RandomProjection, heldout_r2
+from deconf.il.expert import EXPERT_PATH
+from deconf.il.report import bootstrap_ci, write_report
+from deconf.il.sweep import cell_path, sweep_cells, table_cells
+
+needs_expert = pytest.mark.skipif(not EXPERT_PATH.exists(), reason="bundled expert weights missing")
+SMOKE_ONLY = "drop2-ppca1"  # two configurations (with and without mask learning)
+
+
+def test_tables_have_the_papers_rows_and_the_extras():
+    t1 = {c.key for c in table_cells("1")}
+    for key in ("expert", "oracle", "drop2-none", "drop2-none-mask", "drop2-vae1-mask", "drop2-ppca1",
+                "drop2-pf1-mask", "drop2-def1", "drop2-random1", "drop2-random1-mask"):
+        assert key in t1
+    assert "drop1-vae1-mask" in {c.key for c in table_cells("2")}
+    t3 = [c for c in table_cells("3") if c.deconfounder not in ("expert", "oracle")]
+    assert all(c.mask_learning and c.drop_dims == (2, 3) for c in t3)
+    assert {"drop2_3-ppca2-mask", "drop2_3-vae1-mask", "drop2_3-none-mask", "drop2_3-random2-mask"} <= {c.key for c in t3}
+    keys = [c.key for c in sweep_cells(["1", "2", "3"])]
+    assert len(keys) == len(set(keys)) and keys.count("expert") == 1
+    with pytest.raises(ValueError, match="unknown table"):
+        table_cells("4")
+    with pytest.raises(ValueError, match="latent_dim"):
+        CellConfig(deconfounder="ppca", latent_dim=0)
+
+
+def test_bootstrap_interval_covers_the_mean_about_95_percent():
+    rng = np.random.default_rng(0)
+    hits = [lo <= 0 <= hi for lo, hi in (bootstrap_ci(rng.normal(size=30), n_boot=2000, seed=i) for i in range(300))]
+    assert 0.88 < np.mean(hits) < 0.99
+
+
+def test_heldout_r2_and_random_projection():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(1000, 4))
+    ids = np.repeat(np.arange(10), 100)
+    assert heldout_r2(x, x[:, :1] * 2 + 1, ids) > 0.999
+    assert heldout_r2(x, rng.normal(size=(1000, 1)), ids) < 0.05
+    rp = RandomProjection(x, 2, seed=0)
+    assert rp.transform(x[:5]).shape == (5, 2)
+    np.testing.assert_array_equal(rp.transform(x), RandomProjection(x, 2, seed=0).transform(x))
+
+
+def _sweep_cmd(out: Path, root: Path, seeds: int = 2) -> list[str]:
+    code = (
+        "from deconf.il.sweep import run_sweep; "
+        f"run_sweep(['1'], seeds={seeds}, profile='smoke', out={str(out)!r}, workers=1, only={SMOKE_ONLY!r}, "
+        f"root={str(root)!r}, progress=False)"
+    )
+    return [sys.executable, "-c", code]
+
+
+@needs_expert
+def test_sweep_survives_sigkill_and_resumes_without_losing_cells(tmp_path):
+    root = tmp_path / "datasets"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    clean = tmp_path / "clean"
+    subprocess.run(_sweep_cmd(clean, root), check=True, env=env, capture_output=True)
+    ref = xr.open_dataset(clean / "results.nc", engine="h5netcdf").load()
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_sweep_cmd(out, root), env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((out / "cells").glob("*.nc")):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = {p: p.stat().st_mtime_ns for p in (out / "cells").glob("*.nc")}
+    assert 1 <= len(finished) < 4, "the kill should land mid-sweep"
+    assert not (out / "results.nc").exists()
+
+    subprocess.run(_sweep_cmd(out, root), check=True, env=env, capture_output=True)
+    for p, mtime in finished.items():
+        assert p.stat().st_mtime_ns == mtime, f"{p.name} was recomputed"
+    res = xr.open_dataset(out / "results.nc", engine="h5netcdf").load()
+    assert res.sizes["config"] == 2 and res.sizes["seed"] == 2
+    np.testing.assert_array_equal(res["returns"].values, ref["returns"].values)  # same seeds, same numbers
+    np.testing.assert_array_equal(res["curve"].values, ref["curve"].values)
+    assert not list((out / "cells").glob("*.tmp*"))
+
+
+@needs_expert
+def test_ray_executor_matches_local_executor(tmp_path):
+    pytest.importorskip("ray")
+    from deconf.il.sweep import run_sweep
+
+    root = tmp_path / "datasets"
+    kw = dict(seeds=1, profile="smoke", only="drop2-ppca1-mask", root=str(root), progress=False, echo=lambda s: None)
+    local = run_sweep(["1"], out=tmp_path / "local", workers=1, **kw)
+    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    remote = run_sweep(["1"], out=tmp_path / "ray", executor="ray", **kw)
+    a = xr.open_dataset(local, engine="h5netcdf").load()
+    b = xr.open_dataset(remote, engine="h5netcdf").load()
+    for var in ("returns", "curve", "mask", "pvalue", "r2_z"):
+        np.testing.assert_array_equal(a[var].values, b[var].values)
+
+
+@needs_expert
+def test_report_renders_from_results_file_alone(tmp_path):
+    from deconf.il.sweep import run_sweep
+
+    path = run_sweep(["1"], seeds=2, profile="smoke", out=tmp_path / "r", workers=1, only=SMOKE_ONLY,
+                     root=str(tmp_path / "datasets"), progress=False, echo=lambda s: None)
+    res = xr.open_dataset(path, engine="h5netcdf")
+    assert set(res["returns"].dims) == {"config", "seed", "episode"}
+    assert res["curve"].dims == ("config", "seed", "iteration")
+    assert "versions" in res.attrs and "profile" in res.attrs
+    report_dir = tmp_path / "report"
+    out = write_report(path, report_dir)
+    md = (report_dir / "RESULTS.md").read_text()
+    assert "PPCA (k=1), mask learning" in md and "Table 1" in md
+    for f in out["files"]:
+        assert Path(f).stat().st_size > 0
+    assert cell_path(tmp_path / "r", table_cells("1")[0], 0).name == "expert__seed0.nc"
