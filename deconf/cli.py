@@ -305,6 +305,94 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- imitation learning
+def _tables(text: str) -> list[str]:
+    tables = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in tables if t not in ("1", "2", "3")]
+    if bad or not tables:
+        raise argparse.ArgumentTypeError(f"tables are 1, 2 and 3 (e.g. 1,2,3); got {text!r}")
+    return tables
+
+
+@command(
+    "demo",
+    "the main job: Hopper-v5 expert demonstrations, PPCA deconfounder and its check, BC, mask intervention",
+    arg("--profile", choices=["demo", "smoke"], default="demo", help="demo (~10 min on 2 cores) or smoke (seconds)"),
+    SEED,
+    arg("--out-dir", "-o", type=Path, default=Path("demo-output"), help="where the table and PNG go (default: demo-output)"),
+)
+def _demo(args: argparse.Namespace) -> int:
+    from deconf.il.demo import run_demo
+
+    run_demo(args.profile, seed=args.seed, out_dir=args.out_dir)
+    return 0
+
+
+@command(
+    "experiment",
+    "reproduce the paper's Tables 1-3 and Figure 3 (resumable; cells run in parallel processes or on Ray)",
+    arg("--tables", type=_tables, default=["1", "2", "3"], help="comma-separated tables (default: 1,2,3)"),
+    arg("--seeds", type=int, default=5, help="training seeds per cell (default: 5)"),
+    arg("--profile", choices=["smoke", "demo", "paper"], default="paper", help="budget (default: paper)"),
+    arg("--out", type=Path, default=Path("results"), help="output folder (default: results)"),
+    arg("--workers", type=int, default=None, help="local worker processes (default: CPU cores)"),
+    arg("--executor", choices=["local", "ray"], default="local", help="local processes or a Ray cluster"),
+    arg("--address", default=None, help="Ray cluster address (with --executor ray; default: a local instance)"),
+    arg("--only", default=None, help="run only configurations whose key contains this text (e.g. drop2-ppca)"),
+    arg("--no-report", action="store_true", help="skip writing RESULTS.md and figures"),
+)
+def _experiment(args: argparse.Namespace) -> int:
+    from deconf.il.report import write_report
+    from deconf.il.sweep import run_sweep
+
+    if args.seeds < 1:
+        raise CLIError("--seeds must be at least 1")
+    path = run_sweep(args.tables, seeds=args.seeds, profile=args.profile, out=args.out, workers=args.workers,
+                     executor=args.executor, address=args.address, only=args.only)
+    if not args.no_report:
+        rep = write_report(path)
+        print(rep["markdown"])
+        print("wrote " + ", ".join(rep["files"]))
+    return 0
+
+
+@command(
+    "report",
+    "render RESULTS.md and figures from a results.nc file written by `deconf experiment`",
+    arg("results", type=Path, help="the results.nc file"),
+    arg("--out-dir", "-o", type=Path, default=None, help="output folder (default: next to the results file)"),
+)
+def _report(args: argparse.Namespace) -> int:
+    from deconf.il.report import write_report
+
+    if not args.results.is_file():
+        raise CLIError(f"{args.results}: no such file")
+    rep = write_report(args.results, args.out_dir)
+    print(rep["markdown"])
+    print("wrote " + ", ".join(rep["files"]))
+    return 0
+
+
+@command(
+    "train-expert",
+    "train the SAC expert on Hopper-v5 with stable-baselines3 and export its actor (resumes from checkpoints)",
+    arg("--steps", type=int, default=150_000, help="environment steps (default: 150000)"),
+    SEED,
+    arg("--out", type=Path, default=None, help="actor weights file (default: the bundled expert's path)"),
+    arg("--checkpoint-dir", type=Path, default=Path("sac-checkpoints"), help="checkpoints, for resuming (default: sac-checkpoints)"),
+)
+def _train_expert(args: argparse.Namespace) -> int:
+    from deconf.il.evaluate import evaluate
+    from deconf.il.envs import make_env
+    from deconf.il.expert import EXPERT_PATH, train_expert
+
+    out = args.out or EXPERT_PATH
+    actor = train_expert(out, total_timesteps=args.steps, seed=args.seed, checkpoint_dir=args.checkpoint_dir)
+    res = evaluate(actor, make_env, 20, seed=1_000)
+    print(f"wrote {out}; deterministic return over 20 episodes: {res}")
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------- entry point
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every registered command."""

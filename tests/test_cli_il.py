@@ -1,0 +1,40 @@
+"""CLI commands of the IL layer: demo, experiment, report (smoke profiles)."""
+
+from __future__ import annotations
+
+import pytest
+
+from deconf.cli import main
+from deconf.il.expert import EXPERT_PATH
+
+pytestmark = pytest.mark.skipif(not EXPERT_PATH.exists(), reason="bundled expert weights missing")
+
+
+def test_demo_smoke_prints_table_and_writes_png(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    assert main(["demo", "--profile", "smoke", "-o", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    for row in ("| expert |", "| BC |", "| BC + z |", "| BC + z + mask |", "predictive check: p-value"):
+        assert row in out
+    assert (tmp_path / "demo" / "mask_learning.png").stat().st_size > 1000
+    assert (tmp_path / "demo" / "demo_results.md").read_text().count("|") > 20
+
+
+def test_experiment_and_report_smoke(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    out = tmp_path / "res"
+    args = ["experiment", "--tables", "1", "--seeds", "1", "--profile", "smoke", "--only", "drop2-none",
+            "--out", str(out), "--workers", "1"]
+    assert main(args) == 0
+    assert "no deconfounder, mask learning" in capsys.readouterr().out
+    assert (out / "RESULTS.md").exists() and (out / "figure3_mask_learning.png").exists()
+    assert main(["report", str(out / "results.nc"), "-o", str(tmp_path / "rep")]) == 0
+    assert (tmp_path / "rep" / "RESULTS.md").read_text().startswith("# Results")
+    assert main(["report", str(tmp_path / "missing.nc")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_experiment_rejects_bad_tables():
+    with pytest.raises(SystemExit) as e:
+        main(["experiment", "--tables", "7"])
+    assert e.value.code == 2
