@@ -21,6 +21,8 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector import VectorEnv, VectorObservationWrapper
+from gymnasium.vector.utils import batch_space
 
 
 class Substitution(Protocol):
@@ -195,6 +197,43 @@ class SubstituteObservation(gym.ObservationWrapper):
         if z.shape != (1, self.latent_dim):
             raise ValueError(f"substitution.transform returned shape {z.shape}, expected (1, {self.latent_dim})")
         return np.concatenate([obs, z[0]])
+
+
+class VectorSubstituteObservation(VectorObservationWrapper):
+    """Batched :class:`SubstituteObservation` for a vector env: one ``transform`` call per step for all sub-envs.
+
+    Parameters
+    ----------
+    env : gymnasium.vector.VectorEnv
+        Sub-env observations (q,), batched (num_envs, q).
+    substitution : Substitution
+        ``transform`` maps (num_envs, p) -> (num_envs, k).
+    base_dims : sequence of int, optional
+        Observation columns the factor model sees (all q by default).
+    """
+
+    def __init__(self, env: VectorEnv, substitution: Substitution, base_dims: Sequence[int] | None = None) -> None:
+        super().__init__(env)
+        single = SubstituteObservation(_SpaceOnly(env.single_observation_space), substitution, base_dims)
+        self.substitution, self.latent_dim = substitution, single.latent_dim
+        self._base = single._base
+        self.single_observation_space = single.observation_space
+        self.observation_space = batch_space(self.single_observation_space, env.num_envs)
+
+    def observations(self, observations: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observations, dtype=self.single_observation_space.dtype)
+        z = np.asarray(self.substitution.transform(obs[:, self._base]), dtype=obs.dtype)
+        if z.shape != (obs.shape[0], self.latent_dim):
+            raise ValueError(f"substitution.transform returned shape {z.shape}, expected ({obs.shape[0]}, {self.latent_dim})")
+        return np.concatenate([obs, z], axis=1)
+
+
+class _SpaceOnly(gym.Env):
+    """A stand-in env that only carries an observation space (to reuse a wrapper's space logic)."""
+
+    def __init__(self, observation_space: spaces.Space) -> None:
+        self.observation_space = observation_space
+        self.action_space = spaces.Discrete(1)
 
 
 def make_env(

@@ -10,14 +10,17 @@ with a ``seed`` outside the demonstration seeds to avoid re-using their initial 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from scipy import stats
+
+from deconf.il.envs import VectorSubstituteObservation
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 
@@ -75,6 +78,8 @@ def evaluate(
     *,
     seed: int = 0,
     num_envs: int | None = None,
+    substitution: Any = None,
+    base_dims: Sequence[int] | None = None,
 ) -> EvalResult:
     """Roll out a policy for ``n_episodes`` episodes and summarize the returns.
 
@@ -91,6 +96,11 @@ def evaluate(
         Episode j starts from ``reset(seed=seed + j)``.
     num_envs : int, optional
         Sub-environments stepped in lock-step; default ``min(n_episodes, 8)``.
+    substitution : Substitution, optional
+        Append z for all sub-envs at once (:class:`~deconf.il.envs.VectorSubstituteObservation`): the same
+        observations as ``make_env(..., substitution=...)`` with one batched ``transform`` per step.
+    base_dims : sequence of int, optional
+        Columns of the sub-env observation the substitution sees (default: all).
 
     Returns
     -------
@@ -101,6 +111,8 @@ def evaluate(
     act = _as_policy_fn(policy_fn)
     num_envs = min(n_episodes, 8) if num_envs is None else max(1, min(int(num_envs), n_episodes))
     envs = SyncVectorEnv([make_env_fn for _ in range(num_envs)], autoreset_mode=AutoresetMode.DISABLED)
+    if substitution is not None:
+        envs = VectorSubstituteObservation(envs, substitution, base_dims)
     returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
     episode = np.arange(num_envs)  # which episode each sub-env runs (>= n_episodes: idle)
     next_episode = num_envs

@@ -256,22 +256,24 @@ def run_cell(
     names = _input_names(demos.observations.shape[1], demos.kept_dims(drop), prev,
                          getattr(sub, "latent_dim", 0) if sub is not None else 0, demos.actions.shape[1])
 
-    def env_fn():
-        return make_env(drop_dims=drop, prev_action=prev, substitution=sub, **steps)
+    def env_fn():  # z is appended for all sub-envs at once by evaluate (VectorSubstituteObservation)
+        return make_env(drop_dims=drop, prev_action=prev, **steps)
+
+    venv = {"substitution": sub, "base_dims": range(x.shape[1])}
 
     policy = train_bc(inputs, demos.actions, epochs=profile.bc_epochs, seed=seed,
                       graph_conditioned=cell.mask_learning, progress=progress)
     curve = np.full(profile.mask.iterations, np.nan)
     mask_str = ""
     if cell.mask_learning:
-        search = mask_intervention(policy, env_fn, profile.mask, seed=seed, progress=progress)
+        search = mask_intervention(policy, env_fn, profile.mask, seed=seed, progress=progress, **venv)
         curve = np.asarray(search.mode_returns, dtype=np.float64)
         mask = search.mask.astype(np.float32)
         mask_str = "".join(str(int(b)) for b in search.mask)
         act = lambda obs: policy.predict(obs, mask=mask)  # noqa: E731
     else:
         act = policy.predict
-    res = evaluate(act, env_fn, profile.eval_episodes, seed=eval_seed)
+    res = evaluate(act, env_fn, profile.eval_episodes, seed=eval_seed, **venv)
     return CellResult(res.returns, res.seeds, curve, mask=mask_str, input_names=",".join(names),
                       seconds=time.perf_counter() - t0, **extra)
 

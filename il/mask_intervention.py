@@ -18,7 +18,7 @@ de Haan, Jayaraman & Levine 2019, "Causal Confusion in Imitation Learning", Sec.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -154,6 +154,8 @@ def mask_intervention(
     *,
     seed: int | None = None,
     progress: bool = True,
+    substitution: object = None,
+    base_dims: Sequence[int] | None = None,
 ) -> MaskResult:
     """Learn which policy inputs to use by executing the graph-conditioned policy (see module doc).
 
@@ -168,6 +170,8 @@ def mask_intervention(
         Seeds the mask sampling and the episode reset seeds; ``config.seed`` if None.
     progress : bool
         tqdm bar over iterations.
+    substitution, base_dims
+        Passed to :func:`~deconf.il.evaluate.evaluate` (z appended for all sub-envs in one batch).
 
     Returns
     -------
@@ -175,7 +179,9 @@ def mask_intervention(
     """
     seed = config.seed if seed is None else seed
     rng = np.random.default_rng(seed)
-    d = int(policy.input_dim) if hasattr(policy, "input_dim") else int(make_env_fn().observation_space.shape[0])
+    venv = {"substitution": substitution, "base_dims": base_dims}
+    d = (int(policy.input_dim) if hasattr(policy, "input_dim")
+         else int(make_env_fn().observation_space.shape[0]) + int(getattr(substitution, "latent_dim", 0) or 0))
     T, E = config.iterations, config.episodes_per_iteration
     w = np.zeros(d)
     sampled = np.zeros((T, E, d), dtype=np.int64)
@@ -191,7 +197,7 @@ def mask_intervention(
         g = (rng.random((E, d)) < p).astype(np.int64)
         s = int(rng.integers(2**31 - E))
         # one sub-env per episode, so env e always runs episode e with mask g[e] and seed s + e
-        res = evaluate(_masked(policy, g.astype(np.float32)), make_env_fn, E, seed=s, num_envs=E)
+        res = evaluate(_masked(policy, g.astype(np.float32)), make_env_fn, E, seed=s, num_envs=E, **venv)
         sampled[t], returns[t], seeds[t] = g, res.returns, res.seeds
         w = fit_energy(sampled[: t + 1].reshape(-1, d), returns[: t + 1].reshape(-1),
                        ridge_alpha=config.ridge_alpha, standardize=config.standardize_returns)
@@ -200,7 +206,7 @@ def mask_intervention(
             key = tuple(modes[t].tolist())
             if key not in eval_cache:
                 eval_cache[key] = evaluate(_masked(policy, modes[t].astype(np.float32)), make_env_fn,
-                                           config.eval_episodes, seed=config.eval_seed).mean
+                                           config.eval_episodes, seed=config.eval_seed, **venv).mean
             mode_returns[t] = eval_cache[key]
         bar.set_postfix(mode="".join(map(str, modes[t])))
     return MaskResult(mask=modes[-1].copy() if T else np.zeros(d, dtype=np.int64), weights=w,

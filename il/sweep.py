@@ -47,13 +47,16 @@ def table_cells(table: str) -> list[CellConfig]:
 
 
 def sweep_cells(tables: Iterable[str], only: str | None = None) -> list[CellConfig]:
-    """Unique cells over tables (the expert and oracle run once), optionally filtered by a key substring."""
+    """Unique cells over tables (the expert and oracle run once), optionally filtered by key substrings."""
     seen: dict[str, CellConfig] = {}
     for t in tables:
         for c in table_cells(t):
             seen.setdefault(c.key, c)
     cells = list(seen.values())
-    return [c for c in cells if only is None or only in c.key]
+    if only is None:
+        return cells
+    wanted = [w.strip() for w in only.split(",") if w.strip()]
+    return [c for c in cells if any(w in c.key for w in wanted)]
 
 
 def cell_path(out: Path, cell: CellConfig, seed: int) -> Path:
@@ -135,7 +138,7 @@ def run_sweep(
     executor : "local" or "ray"
         "ray" sends the cells to a Ray cluster (``address``; ``pip install deconf[ray]``).
     only : str, optional
-        Run only cells whose key contains this substring.
+        Run only cells whose key contains one of these comma-separated substrings (e.g. "ppca,expert").
     """
     from tqdm.auto import tqdm
 

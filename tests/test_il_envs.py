@@ -111,3 +111,30 @@ def test_make_env_composition_order():
 def test_make_env_plain_is_unwrapped_hopper():
     env = make_env()
     assert env.observation_space.shape == (11,)
+
+
+def test_vector_substitution_matches_per_env_wrapper():
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    from deconf.il.envs import VectorSubstituteObservation, make_env
+
+    class Lin:
+        latent_dim = 2
+
+        def transform(self, x):
+            return np.asarray(x)[:, :2] * 3.0 - 1.0
+
+    single = [make_env(drop_dims=(2,), prev_action=True, substitution=Lin()) for _ in range(3)]
+    venv = VectorSubstituteObservation(
+        SyncVectorEnv([lambda: make_env(drop_dims=(2,), prev_action=True)] * 3, autoreset_mode=AutoresetMode.DISABLED),
+        Lin(), base_dims=range(10))
+    assert venv.single_observation_space == single[0].observation_space
+    obs, _ = venv.reset(seed=[1, 2, 3])
+    ref = np.stack([e.reset(seed=s)[0] for e, s in zip(single, [1, 2, 3])])
+    np.testing.assert_allclose(obs, ref)
+    act = np.full((3, 3), 0.3, dtype=np.float32)
+    for _ in range(5):
+        obs, *_ = venv.step(act)
+        ref = np.stack([e.step(a)[0] for e, a in zip(single, act)])
+        np.testing.assert_allclose(obs, ref, rtol=1e-6)
+    assert obs.shape == (3, 10 + 3 + 2)
