@@ -1,6 +1,6 @@
 # Set-up is idempotent: .venv is created if missing, and the project is (re)installed only when
 # pyproject.toml changed since the last install.
-PYTHON ?= python3.11
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.deconf-installed
@@ -25,7 +25,7 @@ test: $(STAMP)
 	$(BIN)/pytest -q
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/run.py
+	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/run.py
 
 experiment: $(STAMP)
 	$(BIN)/deconf experiment --tables 1,2,3 --seeds 5 --profile paper --out results

@@ -322,8 +322,11 @@ def _tables(text: str) -> list[str]:
     arg("--out-dir", "-o", type=Path, default=Path("demo-output"), help="where the table and PNG go (default: demo-output)"),
 )
 def _demo(args: argparse.Namespace) -> int:
+    import torch
+
     from deconf.il.demo import run_demo
 
+    torch.set_num_threads(1)  # the networks are small: one thread is as fast, and immune to a busy second core
     run_demo(args.profile, seed=args.seed, out_dir=args.out_dir)
     return 0
 
