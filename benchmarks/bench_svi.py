@@ -2,7 +2,9 @@
 
 Both VAE loops use the same ``_VAENet`` (encoder, decoder, noise), batch size, Adam, epoch-wise shuffled batches,
 and the same single-sample ELBO estimator (Trace_ELBO: log p(x|z) + log p(z) - log q(z|x), scaled by n / b);
-the plain loop just writes it out in torch. One thread, interleaved repeats (``timing.compare``).
+the plain loop just writes it out in torch. The engine compiles it (``CompiledTrace_ELBO``, a JitTrace_ELBO) once
+per ``run_svi`` call, and every timed run is a fresh ``run_svi`` call, so the tracing cost is in the timing.
+One thread, interleaved repeats (``timing.compare``), median.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ def _engine_steps(fm, x: torch.Tensor, steps: int, batch: int):
     fm._init_from_data(x, None)
 
     def go():
-        run_svi(fm.model, fm.guide, fm.net_.parameters(), elbo=fm._elbo(), lr=1e-3, max_steps=steps,
+        run_svi(fm.model, fm.guide, fm.net_, elbo=fm._elbo(), lr=1e-3, max_steps=steps,
                 window=steps, patience=1, tol=0.0, num_rows=x.shape[0], batch_size=batch, obs=x, mask=None)  # fmt: skip
 
     return go
@@ -74,12 +76,12 @@ def run() -> dict:
     x = torch.as_tensor(nonlinear_data(N, P, K, seed=0).x, dtype=torch.float32)
     results = {}
     detail: dict = {"n": N, "p": P, "k": K, "hidden": list(HIDDEN), "batch_size": BATCH, "steps": STEPS,
-                    "torch_threads": 1, "elbo": "Trace_ELBO (1 particle)"}  # fmt: skip
+                    "torch_threads": 1, "elbo": "CompiledTrace_ELBO (JitTrace_ELBO, 1 particle)", "repeats": 9}  # fmt: skip
     validation = is_validation_enabled()
     for val in (False, True):
         pyro.enable_validation(val)
         t = compare({"plain": _plain_steps(x, STEPS, BATCH), "pyro": _engine_steps(VAE(K, hidden=HIDDEN), x, STEPS, BATCH)},
-                    repeats=5)  # fmt: skip
+                    repeats=9)  # fmt: skip
         tag = "validation_on" if val else "validation_off"
         detail[f"{tag}_ratio"] = t["pyro"] / t["plain"]
         detail[f"{tag}_pyro_steps_per_s"] = STEPS / t["pyro"]

@@ -9,7 +9,7 @@ log-normal: q(w) = prod LogNormal (global variational parameters) and the amorti
 q(z_i | x_i,obs) = LogNormal(m(u_i), s(u_i)^2) with u_i = [log1p(x_i) * mask_i, mask_i], which gives z for new and
 partially observed rows without refitting. Log-normal factors keep every draw positive and reparameterisable
 (Gamma draws have high-variance implicit gradients). Fitted by :func:`deconf.models.svi.run_svi` with
-``Trace_ELBO``.
+the compiled ``Trace_ELBO`` (``CompiledTrace_ELBO``).
 
 PF needs non-negative integer data. Real-valued data (e.g. Hopper observations) is first encoded as counts by
 :func:`quantile_counts` (each feature binned at its training quantiles); ``PoissonFactorization(k,
@@ -27,12 +27,12 @@ import numpy as np
 import pyro
 import pyro.distributions as dist
 import torch
-from pyro.infer import ELBO, Trace_ELBO
+from pyro.infer import ELBO
 from torch import nn
 from torch.nn.functional import softplus
 
 from .base import NotFittedError
-from .svi import SVIFactorModel, lognormal_draws, take
+from .svi import CompiledTrace_ELBO, SVIFactorModel, lognormal_draws, take
 from .vae import check_widths, mlp
 from .validation import as_data, as_mask
 
@@ -246,7 +246,7 @@ class PoissonFactorization(SVIFactorModel):
         return _PFNet(n_features, self.latent_dim, self.hidden, self.n_bins if self.encode else None)
 
     def _elbo(self) -> ELBO:
-        return Trace_ELBO(max_plate_nesting=1)
+        return CompiledTrace_ELBO(max_plate_nesting=1)
 
     def _fit(self, x: torch.Tensor, mask: torch.Tensor | None, *, seed: int) -> None:
         if self.encode is None:

@@ -1,9 +1,29 @@
 """One stochastic-variational-inference engine for every SVI factor model (VAE, PF, DEF).
 
-:func:`run_svi` fits a Pyro ``model``/``guide`` pair by maximising an ELBO with Adam. Parameters never touch
-Pyro's global parameter store: every learnable tensor lives in the fitted model's own ``torch.nn.Module``
-(``net_``), and the model/guide read those tensors directly. Two fitted models therefore never share
-parameters, and fitting one model cannot change another (tested in ``tests/test_models_contract.py``).
+:func:`run_svi` fits a Pyro ``model``/``guide`` pair by maximising an ELBO with Adam. Every learnable tensor
+lives in the fitted model's own ``torch.nn.Module`` (``net_``), and the model/guide read those tensors
+directly; Adam updates ``net_.parameters()``. Two fitted models therefore never share parameters, and fitting
+one model cannot change another (tested in ``tests/test_models_contract.py``).
+
+Speed
+-----
+A Pyro step pays a fixed Python cost (effect handlers, traces, plates, distribution objects) of about 1 ms,
+a third of a VAE step at batch 256. VAE and PF therefore use :class:`CompiledTrace_ELBO`, Pyro's
+``JitTrace_ELBO`` (same single-sample estimator as ``Trace_ELBO``, same numbers for the same random draws):
+the model and guide are traced once per fit by ``torch.jit.trace`` and every later step runs the traced
+graph, with no Python-level Pyro work. To make that possible, :func:`run_svi`
+
+- registers ``net_`` with ``pyro.module`` inside a *fresh* parameter store for the duration of the fit
+  (``ParamStoreDict.scope``), so the compiler sees the parameters as inputs; the caller's store is restored
+  afterwards and nothing leaks into it (the stored tensors *are* ``net_``'s parameters, nothing is copied);
+- passes the data, mask and minibatch indices as positional tensors (inputs of the compiled graph) and
+  draws one ``randperm`` per epoch rather than two per step inside the plates;
+- runs the graph unoptimised (``torch.jit.optimized_execution(False)``): the profiling executor's passes
+  cost ~0.15 s per fit and gain nothing for these small CPU graphs; tracing costs ~15 ms per fit.
+
+DEF keeps the uncompiled ``TraceMeanField_ELBO``: with ``JitTraceMeanField_ELBO`` it failed the DEF recovery
+test of ``tests/test_models_svi.py`` (a different random stream; not investigated further).
+``benchmarks/bench_svi.py`` times the VAE step against a plain torch loop of the same networks.
 
 :class:`SVIFactorModel` is the shared base of the three SVI models: it builds the module, runs the engine,
 saves/loads the module's ``state_dict`` as plain tensors, and estimates ``score_samples`` by importance
@@ -21,21 +41,41 @@ from __future__ import annotations
 
 import math
 import sys
+import warnings
 from abc import abstractmethod
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import pyro
 import torch
-from pyro.infer import ELBO
+from pyro.infer import ELBO, JitTrace_ELBO, JitTraceEnum_ELBO, JitTraceGraph_ELBO, JitTraceMeanField_ELBO
 from tqdm.auto import tqdm
 
 from .base import FactorModel, expect_shape
 
 
+class CompiledTrace_ELBO(JitTrace_ELBO):
+    """``JitTrace_ELBO`` whose ``differentiable_loss`` carries the gradient of the ELBO.
+
+    Pyro's ``JitTrace_ELBO.differentiable_loss`` returns ``loss + (surrogate - surrogate.detach())`` with a
+    ``loss`` that is not detached inside the compiled function, so reparameterised sites get twice the
+    gradient (checked against ``Trace_ELBO``); here ``loss`` is detached, as in ``Trace_ELBO``.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        kwargs.setdefault("ignore_jit_warnings", True)  # shape checks turned constants; shapes are fixed
+        super().__init__(**kwargs)
+
+    def differentiable_loss(
+        self, model: Callable[..., Any], guide: Callable[..., Any], *args: Any, **kwargs: Any
+    ) -> torch.Tensor:
+        loss, surrogate = self.loss_and_surrogate_loss(model, guide, *args, **kwargs)
+        return loss.detach() + (surrogate - surrogate.detach())
+
+
 def run_svi(
     model: Callable[..., Any],
     guide: Callable[..., Any],
-    params: Iterable[torch.Tensor],
+    module: torch.nn.Module,
     *,
     elbo: ELBO,
     lr: float = 1e-2,
@@ -57,11 +97,14 @@ def run_svi(
     model, guide : callable
         A Pyro model and guide with the same signature; both get ``**model_kwargs``, and with minibatches
         also ``subsample=idx``, which they pass on as ``pyro.plate("data", n, subsample=idx)``.
-    params : iterable of tensors
-        The learnable tensors (e.g. ``module.parameters()``); no ``pyro.param`` is used.
+    module : torch.nn.Module
+        Holds every learnable tensor. With a Jit ELBO it is registered (``pyro.module``) in a parameter
+        store private to this call, so the compiled function takes its parameters as inputs.
     elbo : pyro.infer.ELBO
-        ``Trace_ELBO``, ``TraceMeanField_ELBO``, ...; its ``differentiable_loss`` is backpropagated into
-        ``params`` (``loss_and_grads`` would only reach tensors registered with ``pyro.param``).
+        :class:`CompiledTrace_ELBO`, ``Trace_ELBO``, ``TraceMeanField_ELBO``, ...; its ``differentiable_loss`` is
+        backpropagated into ``module.parameters()``. With a Jit ELBO the model and guide must have static
+        structure; every tensor in ``model_kwargs`` (and the minibatch indices) is passed as an input of the
+        compiled function, everything else is fixed for the whole fit.
     lr : float
         Adam learning rate.
     max_steps, tol, window, patience : int, float, int, int
@@ -90,22 +133,44 @@ def run_svi(
     if max_steps < 1 or window < 1 or patience < 1:
         raise ValueError("max_steps, window and patience must be positive")
     pyro.set_rng_seed(seed)
-    params = list(params)
-    optim = torch.optim.Adam(params, lr=lr)
+    optim = torch.optim.Adam(module.parameters(), lr=lr)
     losses: list[float] = []
     prev = math.inf
     stale = 0
     minibatch = batch_size is not None and num_rows is not None and batch_size < num_rows
     batches: list[torch.Tensor] = []
-    with tqdm(total=max_steps, desc=desc, disable=not progress, leave=False) as bar:
+    # Jit ELBOs compile per distinct *args and freeze **kwargs at the first call: tensors go positionally.
+    tensors = {k: v for k, v in model_kwargs.items() if isinstance(v, torch.Tensor)}
+    static = {k: v for k, v in model_kwargs.items() if k not in tensors}
+    names = [*tensors, "subsample"] if minibatch else list(tensors)
+
+    jit = isinstance(elbo, (JitTrace_ELBO, JitTraceMeanField_ELBO, JitTraceGraph_ELBO, JitTraceEnum_ELBO))
+
+    def registered(fn: Callable[..., Any]) -> Callable[..., Any]:
+        def call(*args: torch.Tensor) -> Any:
+            if jit:  # the compiler finds its inputs through pyro.param; other ELBOs need no registration
+                pyro.module("net", module)
+            return fn(**static, **dict(zip(names, args)))
+
+        return call
+
+    fit_model, fit_guide = registered(model), registered(guide)
+    with (
+        pyro.get_param_store().scope(),  # a fresh, private store; the caller's store is restored afterwards
+        torch.jit.optimized_execution(False),  # skip the profiling executor's passes (~0.15 s/fit, no gain on CPU)
+        warnings.catch_warnings(),
+        tqdm(total=max_steps, desc=desc, disable=not progress, leave=False) as bar,
+    ):
+        warnings.filterwarnings("ignore", r"`torch\.jit\.trace` is deprecated", DeprecationWarning)
         for step in range(1, max_steps + 1):
+            args = list(tensors.values())
             if minibatch:
                 if not batches:
                     batches = list(torch.randperm(num_rows).split(batch_size))[::-1]
                     if len(batches) > 1 and len(batches[0]) < batch_size:
                         batches = batches[1:]  # drop the short last batch (constant batch size)
-                model_kwargs["subsample"] = batches.pop()
-            loss_t = elbo.differentiable_loss(model, guide, **model_kwargs)
+                args.append(batches.pop())
+            loss_t = elbo.differentiable_loss(fit_model, fit_guide, *args)
             loss_t.backward()
             optim.step()
             optim.zero_grad(set_to_none=True)
@@ -192,7 +257,7 @@ class SVIFactorModel(FactorModel):
         progress = default_progress() if self.progress is None else bool(self.progress)
         self.net_.train()
         self.losses_ = run_svi(
-            self.model, self.guide, self.net_.parameters(),
+            self.model, self.guide, self.net_,
             elbo=self._elbo(), lr=self.lr, max_steps=self.max_steps, tol=self.tol,
             window=self.window, patience=self.patience, seed=seed, progress=progress,
             desc=type(self).__name__, num_rows=n, batch_size=b, obs=self._fit_data(x, mask), mask=mask,

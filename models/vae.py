@@ -8,7 +8,7 @@ with f an MLP decoder and a learned per-feature noise scale sigma. The guide is 
 q(z_i | x_i,obs) = N(m(u_i), diag(s(u_i)^2)) with input u_i = [x_i * mask_i, mask_i] (x standardised with the
 training mean and scale), so it gives z for new and partially observed rows without refitting; it is trained
 with the fitting mask, and missing entries drop out of the likelihood through ``Distribution.mask``.
-Fitted by :func:`deconf.models.svi.run_svi` with ``Trace_ELBO``.
+Fitted by :func:`deconf.models.svi.run_svi` with the compiled ``Trace_ELBO`` (``CompiledTrace_ELBO``).
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ from typing import Any
 import pyro
 import pyro.distributions as dist
 import torch
-from pyro.infer import ELBO, Trace_ELBO
+from pyro.infer import ELBO
 from torch import nn
 from torch.nn.functional import softplus
 
 from .base import NotFittedError
-from .svi import SVIFactorModel, lognormal_draws, take
+from .svi import CompiledTrace_ELBO, SVIFactorModel, lognormal_draws, take
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -134,7 +134,7 @@ class VAE(SVIFactorModel):
         return _VAENet(n_features, self.latent_dim, self.hidden)
 
     def _elbo(self) -> ELBO:
-        return Trace_ELBO(max_plate_nesting=1)
+        return CompiledTrace_ELBO(max_plate_nesting=1)
 
     def _init_from_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> None:
         m = torch.ones_like(x) if mask is None else mask.to(x.dtype)
