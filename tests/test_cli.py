@@ -52,7 +52,10 @@ def test_help_lists_the_commands(capsys):
     for name in COMMANDS:
         with pytest.raises(SystemExit) as e:
             main([name, "--help"])
-        assert e.value.code == 0 and "--seed" in capsys.readouterr().out
+        help_text = capsys.readouterr().out
+        assert e.value.code == 0
+        if name != "report":  # every stochastic command takes a seed; report only renders a file
+            assert "--seed" in help_text
 
 
 @pytest.mark.parametrize("name", ["x.npy", "x.csv", "plain.csv", "x.nc"])
