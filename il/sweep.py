@@ -197,13 +197,19 @@ def _run_ray(todo, prof: Profile, out: Path, root: str | None, address: str | No
             ray.shutdown()
 
 
+def _strings_as_objects(ds: xr.Dataset) -> xr.Dataset:
+    """Fixed-width numpy strings would be cut to the first config's width by concat; use Python strings."""
+    return ds.assign({n: v.astype(object) for n, v in ds.data_vars.items() if v.dtype.kind == "U"})
+
+
 def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequence[str], profile: Profile) -> Path:
     """Stack the per-cell files into ``results.nc`` with dims (config, seed, episode, iteration)."""
     import importlib.metadata as md
 
     per_config = []
     for c in cells:
-        parts = [xr.open_dataset(cell_path(out, c, s), engine="h5netcdf").load() for s in range(seeds)]
+        parts = [_strings_as_objects(xr.open_dataset(cell_path(out, c, s), engine="h5netcdf").load())
+                 for s in range(seeds)]
         ds = xr.concat(parts, dim="seed", combine_attrs="drop_conflicts")
         per_config.append(ds.assign_coords(seed=np.arange(seeds)))
     res = xr.concat(per_config, dim="config", combine_attrs="drop")

@@ -128,3 +128,17 @@ def test_report_renders_from_results_file_alone(tmp_path):
     for f in out["files"]:
         assert Path(f).stat().st_size > 0
     assert cell_path(tmp_path / "r", table_cells("1")[0], 0).name == "expert__seed0.nc"
+
+
+def test_assemble_keeps_strings_of_different_widths(tmp_path):
+    from deconf.il.experiment import PROFILES, CellResult
+    from deconf.il.sweep import _write_atomic, assemble, result_to_dataset
+
+    cells = [CellConfig(deconfounder="expert"), CellConfig((2,), "none", 0, True)]
+    results = [CellResult(np.ones(2), np.arange(2), np.zeros(3)),
+               CellResult(np.ones(2), np.arange(2), np.zeros(3), mask="1101", input_names="x0,x1,x3,a_prev0")]
+    for c, r in zip(cells, results):
+        _write_atomic(result_to_dataset(c, 0, r), cell_path(tmp_path, c, 0))
+    res = xr.open_dataset(assemble(tmp_path, cells, 1, tables=["1"], profile=PROFILES["smoke"]), engine="h5netcdf")
+    assert str(res["mask"].sel(config="drop2-none-mask").values[0]) == "1101"
+    assert str(res["inputs"].sel(config="drop2-none-mask").values[0]) == "x0,x1,x3,a_prev0"
