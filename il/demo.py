@@ -75,6 +75,9 @@ def run_demo(
     chk = sub.check
     echo(f"      held-out predictive check: p-value {chk.pvalue:.3f}, per-row calibration KS {chk.calibration:.3f}"
          f" (p={chk.calibration_pvalue:.2g}), held-out log-lik/entry {chk.heldout_loglik:.3f}")
+    if chk.calibration_pvalue < 0.05:
+        echo("      calibration rejected at 0.05: PPCA k=1 misses structure in the kept state"
+             " (see `deconf compare` for better fits); the demo uses it anyway, as the paper did")
     echo("[3/4] behavioral cloning, with and without z, and mask intervention")
     rows = []
     curve = None
