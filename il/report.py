@@ -43,6 +43,7 @@ def summarize(res: xr.Dataset) -> xr.Dataset:
             "ci_high": ("config", np.array(hi)),
             "seed_sd": seed_means.std("seed", ddof=1) if res.sizes["seed"] > 1 else seed_means.mean("seed") * np.nan,
             "pvalue": res["pvalue"].mean("seed"),
+            "calibration": res["calibration"].mean("seed"),
             "r2_z": res["r2_z"].mean("seed"),
             "r2_x": res["r2_x"].mean("seed"),
         },
@@ -71,21 +72,23 @@ def markdown_tables(res: xr.Dataset) -> str:
     n_seeds, n_ep = res.sizes["seed"], res.sizes["episode"]
     out = [f"Each cell: {n_seeds} training seeds x {n_ep} evaluation episodes; mean over seeds and a 95% "
            "percentile-bootstrap interval over the seeds' mean returns. p: the factor model's held-out "
-           "predictive-check p-value (mean over seeds). R2: held-out R^2 with which z (or x alone) linearly "
+           "predictive-check p-value and KS: the KS distance of its per-row p-values from uniform (means over seeds; "
+           "about 0.02 for a well-specified model). R2: held-out R^2 with which z (or x alone) linearly "
            "predicts the dropped dims. Mask: the most common learned mask (kept inputs).", ""]
     for t in str(res.attrs.get("tables", "1,2,3")).split(","):
         rows = [c for c in res.config.values if t in str(summ["tables"].sel(config=c).values).split(",")]
         if not rows:
             continue
         out += [f"### {TITLES.get(t, 'Table ' + t)}", "",
-                "| configuration | return | 95% CI | paper | p | R2(z) | R2(x) | mask |",
-                "|---|---:|---|---:|---:|---:|---:|---|"]
+                "| configuration | return | 95% CI | paper | p | KS | R2(z) | R2(x) | mask |",
+                "|---|---:|---|---:|---:|---:|---:|---:|---|"]
         for c in rows:
             s = summ.sel(config=c)
             paper = PAPER.get((t, str(c)))
             out.append(
                 f"| {s.label.item()} | {_fmt(float(s['mean']))} | [{_fmt(float(s.ci_low))}, {_fmt(float(s.ci_high))}] "
-                f"| {'' if paper is None else paper} | {_fmt(float(s.pvalue), 2)} | {_fmt(float(s.r2_z), 2)} "
+                f"| {'' if paper is None else paper} | {_fmt(float(s.pvalue), 2)} | {_fmt(float(s.calibration), 2)} "
+                f"| {_fmt(float(s.r2_z), 2)} "
                 f"| {_fmt(float(s.r2_x), 2)} | {_masks(res, c)} |"
             )
         out.append("")
