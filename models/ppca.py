@@ -183,13 +183,8 @@ class PPCA(FactorModel):
         if mask is None:
             minv = torch.linalg.inv(w.T @ w + s2 * eye)
             a = w @ minv  # (p, k)
-            c = mu @ a
-            mean = torch.empty((x.shape[0], k), dtype=w.dtype)
-            for rows in _chunks(x.shape[0]):  # subtract the offset while each block is still in cache
-                block = mean[rows]
-                torch.mm(x[rows], a, out=block)
-                block.sub_(c)
-            return mean, s2 * minv
+            # one BLAS call with the offset folded in: measured faster than blocked mm + subtract (1 or 2 threads)
+            return torch.addmm(-(mu @ a), x, a), s2 * minv
         m = mask.to(w.dtype)
         mi = torch.einsum("np,pk,pl->nkl", m, w, w) + s2 * eye
         rhs = ((x - mu) * m) @ w  # (n, k)
