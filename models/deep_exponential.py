@@ -33,7 +33,6 @@ from pyro.infer import ELBO, TraceMeanField_ELBO
 from torch import nn
 from torch.nn.functional import softplus
 
-from .base import NotFittedError
 from .poisson import check_counts, init_encoder_output
 from .svi import SVIFactorModel, lognormal_draws, take
 from .vae import check_widths, mlp
@@ -211,11 +210,6 @@ class DeepExponentialFamily(SVIFactorModel):
             for l, v in sorted(locs):
                 last.bias[off : off + widths[l]] = v
                 off += widths[l]
-
-    def _net(self) -> _DEFNet:
-        if not hasattr(self, "net_"):
-            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call .fit(x) first.")
-        return self.net_
 
     # ------------------------------------------------------------------ Pyro
     def _site(self, name: str, l: int) -> str:

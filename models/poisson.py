@@ -31,7 +31,6 @@ from pyro.infer import ELBO
 from torch import nn
 from torch.nn.functional import softplus
 
-from .base import NotFittedError
 from .svi import CompiledTrace_ELBO, SVIFactorModel, lognormal_draws, take
 from .vae import check_widths, mlp
 from .validation import as_data, as_mask
@@ -268,11 +267,6 @@ class PoissonFactorization(SVIFactorModel):
 
     def _fit_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         return self._counts(x, mask)
-
-    def _net(self) -> _PFNet:
-        if not hasattr(self, "net_"):
-            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call .fit(x) first.")
-        return self.net_
 
     # ------------------------------------------------------------------ Pyro
     def model(

@@ -50,7 +50,7 @@ import torch
 from pyro.infer import ELBO, JitTrace_ELBO, JitTraceEnum_ELBO, JitTraceGraph_ELBO, JitTraceMeanField_ELBO
 from tqdm.auto import tqdm
 
-from .base import FactorModel, expect_shape
+from .base import FactorModel, NotFittedError, expect_shape
 
 
 class CompiledTrace_ELBO(JitTrace_ELBO):
@@ -227,6 +227,12 @@ class SVIFactorModel(FactorModel):
         self.max_steps = int(max_steps)
         self.tol = float(tol)
         self.progress = progress
+
+    def _net(self) -> torch.nn.Module:
+        """The fitted module ``net_`` (a clear error before ``fit``; model/guide use it)."""
+        if not hasattr(self, "net_"):
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call .fit(x) first.")
+        return self.net_
 
     # ------------------------------------------------------------------ subclass hooks
     @abstractmethod

@@ -23,7 +23,6 @@ from pyro.infer import ELBO
 from torch import nn
 from torch.nn.functional import softplus
 
-from .base import NotFittedError
 from .svi import CompiledTrace_ELBO, SVIFactorModel, lognormal_draws, take
 
 
@@ -143,11 +142,6 @@ class VAE(SVIFactorModel):
         var = (((x - mean) * m) ** 2).sum(0) / cnt
         self.net_.x_mean.copy_(mean)
         self.net_.x_scale.copy_(var.sqrt().clamp_min(1e-6))
-
-    def _net(self) -> _VAENet:
-        if not hasattr(self, "net_"):
-            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call .fit(x) first.")
-        return self.net_
 
     # ------------------------------------------------------------------ Pyro
     def model(
