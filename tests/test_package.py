@@ -33,7 +33,8 @@ def test_wheel_contains_only_the_deconf_package(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names}
     assert tops <= {"deconf", next(t for t in tops if t.endswith(".dist-info"))}, tops
-    for pkg in ("deconf/models/ppca.py", "deconf/checks/__init__.py", "deconf/il/expert.py"):
+    for pkg in ("deconf/models/ppca.py", "deconf/checks/__init__.py", "deconf/il/expert.py",
+                "deconf/il/assets/hopper_sac_actor.safetensors"):
         assert pkg in names
 
 
