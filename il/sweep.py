@@ -97,7 +97,7 @@ def _demos(profile: Profile, root: str | None):
 
 
 def run_one(cell_fields: dict[str, Any], seed: int, profile: Profile, out: str, root: str | None) -> str:
-    """Worker entry point: run one (cell, seed) and write its file; returns the path."""
+    """Worker entry point: run one (cell, seed) and write its file; returns a one-line summary."""
     import torch
 
     torch.set_num_threads(1)
@@ -106,7 +106,7 @@ def run_one(cell_fields: dict[str, Any], seed: int, profile: Profile, out: str, 
     res = run_cell(cell, demos, profile, seed=seed, expert=expert)
     path = cell_path(Path(out), cell, seed)
     _write_atomic(result_to_dataset(cell, seed, res), path)
-    return str(path)
+    return f"{cell.key} seed {seed}: return {res.mean:.0f} over {len(res.returns)} episodes ({res.seconds:.0f} s)"
 
 
 def run_sweep(
@@ -157,7 +157,9 @@ def run_sweep(
         workers = workers or os.cpu_count() or 1
         if workers == 1:
             for c, s in todo:
-                run_one(asdict(c), s, prof, str(out), root)
+                line = run_one(asdict(c), s, prof, str(out), root)
+                if progress:
+                    bar.write(line)
                 bar.update()
         else:
             import multiprocessing as mp
@@ -165,7 +167,9 @@ def run_sweep(
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
                 futs = [pool.submit(run_one, asdict(c), s, prof, str(out), root) for c, s in todo]
                 for f in as_completed(futs):
-                    f.result()
+                    line = f.result()
+                    if progress:
+                        bar.write(line)  # one line per finished cell above the overall bar
                     bar.update()
     else:
         raise ValueError(f"executor must be 'local' or 'ray'; got {executor!r}")
@@ -190,7 +194,9 @@ def _run_ray(todo, prof: Profile, out: Path, root: str | None, address: str | No
         refs = [remote.remote(asdict(c), s, prof, str(out.resolve()), root) for c, s in todo]
         while refs:
             ready, refs = ray.wait(refs, num_returns=1)
-            ray.get(ready)
+            for line in ray.get(ready):
+                if progress:
+                    bar.write(line)
             bar.update(len(ready))
     finally:
         if started:
