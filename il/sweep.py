@@ -152,7 +152,7 @@ def run_sweep(
     _demos(prof, root)  # generate (or load) the demonstrations once, before the workers read the cache
     bar = tqdm(total=len(todo), desc="cells", disable=not progress)
     if executor == "ray":
-        _run_ray(todo, prof, out, root, address, bar)
+        _run_ray(todo, prof, out, root, address, bar, progress)
     elif executor == "local":
         workers = workers or os.cpu_count() or 1
         if workers == 1:
@@ -179,7 +179,7 @@ def run_sweep(
     return path
 
 
-def _run_ray(todo, prof: Profile, out: Path, root: str | None, address: str | None, bar) -> None:
+def _run_ray(todo, prof: Profile, out: Path, root: str | None, address: str | None, bar, progress: bool) -> None:
     try:
         import ray
     except ImportError:
