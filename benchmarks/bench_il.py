@@ -41,15 +41,13 @@ def run() -> dict:
     sub = deconf.substitute(demos.states(drop), "ppca", 1, check=False)
     inputs = demos.inputs(drop, prev_action=True, substitution=sub)
     policy = train_bc(inputs, demos.actions, epochs=20, seed=0, progress=False)
+    policy_plain = train_bc(demos.inputs(drop, prev_action=True), demos.actions, epochs=20, seed=0, progress=False)
 
     def rollout(substitution):
-        res = evaluate(policy if substitution is not None else train_bc_plain,
+        res = evaluate(policy if substitution is not None else policy_plain,
                        lambda: make_env(drop_dims=drop, prev_action=True), 16, seed=10_000,
                        substitution=substitution, base_dims=range(10))
         return int(res.lengths.sum())
-
-    plain_inputs = demos.inputs(drop, prev_action=True)
-    train_bc_plain = train_bc(plain_inputs, demos.actions, epochs=20, seed=0, progress=False)
 
     raw, ours, ours_plain = [], [], []
     for _ in range(3):  # interleaved

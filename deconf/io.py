@@ -6,7 +6,6 @@ and its hyperparameters; tensors keep their dtype, so a round trip is exact.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -91,6 +90,3 @@ def load(path: str | Path) -> Any:
         return Substitution._from_state(tensors, meta)
     raise ValueError(f"{path}: unknown deconf object type {kind!r}")
 
-
-def dumps(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True)

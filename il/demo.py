@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from deconf.il.demonstrations import generate_demonstrations
+from deconf.il.evaluate import EvalResult
 from deconf.il.experiment import PROFILES, CellConfig, Profile, run_cell
 from deconf.il.expert import load_expert
 
@@ -24,14 +25,6 @@ DEMO_CELLS = (
     CellConfig(drop_dims=(2,), deconfounder="ppca", latent_dim=1, mask_learning=True),
 )
 DEMO_LABELS = ("expert", "BC", "BC + z", "BC + z + mask")
-
-
-def _interval(returns: np.ndarray) -> tuple[float, float, float]:
-    from scipy import stats
-
-    r = np.asarray(returns, dtype=float)
-    half = stats.t.ppf(0.975, len(r) - 1) * r.std(ddof=1) / np.sqrt(len(r)) if len(r) > 1 else 0.0
-    return float(r.mean()), float(r.mean() - half), float(r.mean() + half)
 
 
 def run_demo(
@@ -82,8 +75,11 @@ def run_demo(
     rows = []
     curve = None
     for cell, label in zip(DEMO_CELLS, DEMO_LABELS):
-        res = run_cell(cell, demos, prof, seed=seed, expert=expert, progress=progress)
-        mean, lo, hi = _interval(res.returns)
+        # the PPCA cells reuse the substitution fitted and checked above instead of refitting it
+        res = run_cell(cell, demos, prof, seed=seed, expert=expert, progress=progress,
+                       substitution=sub if cell.deconfounder == "ppca" else None)
+        ev = EvalResult.from_returns(res.returns, np.zeros(len(res.returns)), res.episode_seeds)
+        mean, lo, hi = ev.mean, ev.ci_low, ev.ci_high
         rows.append({"config": label, "mean": mean, "ci_low": lo, "ci_high": hi, "episodes": len(res.returns),
                      "mask": res.mask, "inputs": res.input_names})
         if cell.mask_learning:

@@ -20,7 +20,7 @@ Wang & Blei (2019). The blessings of multiple causes. JASA.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -191,7 +191,7 @@ def heldout_r2(features: np.ndarray, target: np.ndarray, episode_ids: np.ndarray
     return float(1 - (resid**2).sum() / ((target[te] - target[te].mean(0)) ** 2).sum())
 
 
-def _input_names(n_state: int, kept: tuple[int, ...], prev_action: bool, k: int, act_dim: int) -> list[str]:
+def _input_names(kept: tuple[int, ...], prev_action: bool, k: int, act_dim: int) -> list[str]:
     names = [f"x{d}" for d in kept]
     names += [f"a_prev{j}" for j in range(act_dim)] if prev_action else []
     return names + [f"z{j}" for j in range(k)]
@@ -204,6 +204,7 @@ def run_cell(
     *,
     seed: int,
     expert: Any = None,
+    substitution: Any = None,
     progress: bool = False,
 ) -> CellResult:
     """Train and evaluate one configuration with one seed.
@@ -219,6 +220,8 @@ def run_cell(
         ``10_000 * (seed + 1)`` so they never coincide with the demonstrations' reset seeds).
     expert : policy, optional
         Needed for ``deconfounder="expert"``.
+    substitution : Substitution, optional
+        An already fitted (and checked) substitution for this cell's factor model, reused instead of refitting.
     """
     import time
 
@@ -237,13 +240,15 @@ def run_cell(
     if cell.deconfounder in HOPPER_MODEL_KWARGS:
         import deconf
 
-        kwargs = {**HOPPER_MODEL_KWARGS[cell.deconfounder], **profile.model_kwargs.get(cell.deconfounder, {})}
-        check = profile.check_samples > 0
-        sub = deconf.substitute(
-            x, cell.deconfounder, cell.latent_dim, check=check, seed=seed,
-            check_kwargs={"num_samples": profile.check_samples} if check else None, **kwargs,
-        )
-        if check:
+        sub = substitution
+        if sub is None:
+            kwargs = {**HOPPER_MODEL_KWARGS[cell.deconfounder], **profile.model_kwargs.get(cell.deconfounder, {})}
+            check = profile.check_samples > 0
+            sub = deconf.substitute(
+                x, cell.deconfounder, cell.latent_dim, check=check, seed=seed,
+                check_kwargs={"num_samples": profile.check_samples} if check else None, **kwargs,
+            )
+        if sub.check is not None:
             extra = {"pvalue": float(sub.check.pvalue), "calibration": float(sub.check.calibration)}
     elif cell.deconfounder == "random":
         sub = RandomProjection(x, cell.latent_dim, seed=seed)
@@ -253,7 +258,7 @@ def run_cell(
         extra["r2_x"] = heldout_r2(x, demos.dropped_states(drop), demos.episode_ids)
 
     inputs = demos.inputs(drop, prev_action=prev, substitution=sub)
-    names = _input_names(demos.observations.shape[1], demos.kept_dims(drop), prev,
+    names = _input_names(demos.kept_dims(drop), prev,
                          getattr(sub, "latent_dim", 0) if sub is not None else 0, demos.actions.shape[1])
 
     def env_fn():  # z is appended for all sub-envs at once by evaluate (VectorSubstituteObservation)
@@ -277,7 +282,3 @@ def run_cell(
     return CellResult(res.returns, res.seeds, curve, mask=mask_str, input_names=",".join(names),
                       seconds=time.perf_counter() - t0, **extra)
 
-
-def with_overrides(profile: Profile, **changes: Any) -> Profile:
-    """A copy of ``profile`` with some fields changed."""
-    return replace(profile, **changes)

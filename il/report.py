@@ -137,7 +137,7 @@ def plot_returns(res: xr.Dataset, path: str | Path) -> Path:
 
     summ = summarize(res)
     tables = [t for t in str(res.attrs.get("tables", "1,2,3")).split(",") if t in TABLE_DROPS]
-    fig, axes = plt.subplots(len(tables), 1, figsize=(7, 3 + 0.28 * res.sizes["config"] * 1.0 / max(1, len(tables)) * len(tables)), squeeze=False)
+    fig, axes = plt.subplots(len(tables), 1, figsize=(7, 3 + 0.28 * res.sizes["config"]), squeeze=False)
     for ax, t in zip(axes[:, 0], tables):
         rows = [c for c in res.config.values if t in str(summ.tables.sel(config=c).values).split(",")]
         y = np.arange(len(rows))

@@ -128,7 +128,7 @@ class FactorModel(ABC):
 
     def log_prob_obs(self, x: Any, z: Any) -> np.ndarray:
         """Entry-wise log p(x_ij | z_i): x (n, p), z (s, n, k) -> (s, n, p)."""
-        t, _ = self._prepare(x, torch.ones(np.shape(x), dtype=torch.bool) if np.ndim(x) == 2 else None)
+        t, _ = self._prepare(x)
         zt = torch.as_tensor(np.asarray(z), dtype=self.dtype)
         if zt.ndim == 2:
             zt = zt[None]
