@@ -35,6 +35,8 @@ class FactorModel(ABC):
     kind: ClassVar[str] = ""
     #: torch dtype the model computes in
     dtype: ClassVar[torch.dtype] = torch.float32
+    #: True for sequence models (:class:`~deconf.models.sequence.SequenceFactorModel`), which take ``episode_starts``
+    sequential: ClassVar[bool] = False
 
     def __init__(self, latent_dim: int = 1) -> None:
         self.latent_dim = check_latent_dim(latent_dim)
