@@ -35,14 +35,16 @@ class OnlineFilter(Protocol):
     ``reset(env_mask)`` starts new episodes in the envs where ``env_mask`` is True (all when omitted); the next
     ``step`` treats their row as the first of an episode. ``step(x)`` takes the current observations
     (num_envs, p) and returns E[z_t | x_{1:t}] (num_envs, k), the same numbers as
-    ``model.posterior_mean(episode, episode_starts=...)`` row by row.
+    ``model.posterior_mean(episode, episode_starts=...)`` row by row. ``step(x, env_mask)`` advances only the
+    envs where ``env_mask`` is True (the others keep their state and return their current mean), which is what
+    a vector env's partial reset needs.
     """
 
     num_envs: int
 
     def reset(self, env_mask: np.ndarray | None = None) -> None: ...
 
-    def step(self, x: np.ndarray) -> np.ndarray: ...
+    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
