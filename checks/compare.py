@@ -69,6 +69,7 @@ def compare(
     alpha: float = 0.05,
     model_kwargs: dict[str, dict[str, Any]] | None = None,
     progress: bool = False,
+    episode_starts: Any = None,
 ) -> xr.Dataset:
     """Run the held-out predictive check for every (model, latent dimension) and choose one.
 
@@ -90,6 +91,11 @@ def compare(
         Hyperparameters per model name, e.g. ``{"vae": {"hidden": 64}}``.
     progress : bool
         Show a progress bar over the fits.
+    episode_starts : bool array-like of shape (n,), optional
+        Episode boundaries for sequence models ("lgssm", "dmm"), which may be ranked with static ones: every
+        model predicts the same held-out entries, a static one from the row's observed entries, a sequence
+        model also from the episode's past (its filtering posterior), so the held-out log-likelihoods compare
+        what each model can predict without the future.
 
     Returns
     -------
@@ -134,7 +140,8 @@ def compare(
         if progress:
             iterator.set_postfix_str(f"{names[i]} k={dims[j]}")
         res = predictive_check(
-            fm, xt, heldout_frac=heldout_frac, num_samples=num_samples, num_eval=num_eval, seed=seed
+            fm, xt, heldout_frac=heldout_frac, num_samples=num_samples, num_eval=num_eval, seed=seed,
+            episode_starts=episode_starts,
         )
         summary = res.summary()
         for v in VARIABLES:

@@ -275,6 +275,7 @@ def predictive_check(
     num_eval: int = 20,
     latent_dim: int | None = None,
     progress: bool = False,
+    episode_starts: Any = None,
 ) -> CheckResult:
     """Held-out posterior predictive check of a factor model (Wang & Blei 2019).
 
@@ -297,6 +298,10 @@ def predictive_check(
         Override the model's latent dimension k.
     progress : bool
         Show a progress bar over the replicates.
+    episode_starts : bool array-like of shape (n,), optional
+        Sequence models: True on each episode's first row (omitted: one episode). A row's held-out entries are
+        then predicted from the filtering posterior p(z_t | x_{1:t, obs}): the observed entries of the past
+        and of the row itself (never the future). Static models ignore it.
 
     Returns
     -------
@@ -320,12 +325,17 @@ def predictive_check(
     s_mask, s_fit, s_eval, s_rep, s_obs, s_ties = (int(v) for v in np.random.SeedSequence(seed).generate_state(6))
     del s_mask  # the mask uses ``seed`` itself, so heldout_mask(shape, frac, seed=seed) reproduces it
 
+    seq: dict[str, Any] = {}
+    if fm.sequential:
+        from deconf.models.sequence import as_starts
+
+        seq["episode_starts"] = as_starts(episode_starts, n)
     start = time.perf_counter()
-    fm.fit(xt, mask=observed, seed=s_fit)
+    fm.fit(xt, mask=observed, seed=s_fit, **seq)
     fit_seconds = time.perf_counter() - start
 
-    z_eval = fm.sample_latent(xt, num_eval, mask=observed, seed=s_eval)  # (S, n, k)
-    z_rep = fm.sample_latent(xt, num_samples, mask=observed, seed=s_rep)  # (R, n, k)
+    z_eval = fm.sample_latent(xt, num_eval, mask=observed, seed=s_eval, **seq)  # (S, n, k)
+    z_rep = fm.sample_latent(xt, num_samples, mask=observed, seed=s_rep, **seq)  # (R, n, k)
     x_rep = fm.sample_obs(z_rep, seed=s_obs)  # (R, n, p)
 
     rows = np.flatnonzero(held.any(1))

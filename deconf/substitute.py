@@ -48,13 +48,21 @@ class Substitution:
         Posterior means E[z | x] of the training rows.
     check : object or None
         The predictive-check result (:class:`deconf.checks.CheckResult`), None when not run.
+    episode_starts : ndarray of bool (n,) or None
+        For a sequence model: True on each episode's first row of ``obs`` (``z_values`` are filtered means).
     """
 
     model: FactorModel
     obs: np.ndarray
     z_values: np.ndarray
     check: Any = None
+    episode_starts: np.ndarray | None = None
     _template: Any = field(default=None, repr=False, compare=False)
+
+    @property
+    def sequential(self) -> bool:
+        """True when z_t depends on the episode's past (a sequence model): use :meth:`filter` online."""
+        return bool(getattr(self.model, "sequential", False))
 
     @property
     def latent_dim(self) -> int:
@@ -70,15 +78,41 @@ class Substitution:
         """[obs, z], shape (n, p + k)."""
         return _like(np.concatenate([self.obs, self.z_values], 1), self._template, "feature")
 
-    def transform(self, new_obs: Any) -> Any:
-        """Posterior means for new rows without refitting: (m, p) -> (m, k), same array kind as ``new_obs``."""
+    @property
+    def smoothed_z(self) -> np.ndarray:
+        """Sequence models: smoothed means E[z_t | x_{1:T}] (n, k) of the training rows (uses the future;
+        for analysis, not for a policy). Static models: the same as ``z``."""
+        if not self.sequential:
+            return self.z_values
+        return self.model.smoothed_mean(self.obs, episode_starts=self.episode_starts)
+
+    def transform(self, new_obs: Any, *, episode_starts: Any = None) -> Any:
+        """Posterior means for new rows without refitting: (m, p) -> (m, k), same array kind as ``new_obs``.
+
+        For a sequence model ``new_obs`` holds whole episodes (``episode_starts`` (m,) marks their first rows,
+        or pass a list of (T_i, p) arrays; omitted: one episode) and the result is the filtered means.
+        """
+        if self.sequential:
+            return _like(self.model.posterior_mean(new_obs, episode_starts=episode_starts), new_obs, "latent")
         return _like(self.model.posterior_mean(new_obs), new_obs, "latent")
+
+    def filter(self, num_envs: int = 1) -> Any:
+        """An online filter over ``num_envs`` parallel episodes: ``reset(env_mask)``, ``step(x) -> z``.
+
+        Sequence models only (:class:`deconf.models.sequence.OnlineFilter`); a static model's z is
+        ``transform`` row by row.
+        """
+        if not self.sequential:
+            raise TypeError(f"{type(self.model).__name__} is a static model: its z is transform(x) row by row")
+        return self.model.filter(num_envs)
 
     def save(self, path: str | Path) -> Path:
         """Save to a safetensors file (no pickle); :func:`deconf.load` restores it exactly."""
         tensors, meta = io.model_to_state(self.model)
         tensors["obs"] = torch.from_numpy(np.ascontiguousarray(self.obs))
         tensors["z"] = torch.from_numpy(np.ascontiguousarray(self.z_values))
+        if self.episode_starts is not None:
+            tensors["episode_starts"] = torch.from_numpy(np.ascontiguousarray(self.episode_starts, dtype=np.uint8))
         check = self.check.summary() if self.check is not None and hasattr(self.check, "summary") else None
         meta["check"] = json.dumps(check)
         return io.write(path, tensors, {"type": "substitution", **meta})
@@ -95,7 +129,12 @@ class Substitution:
             check = json.loads(meta.get("check", "null"))
         except json.JSONDecodeError as e:
             raise ValueError(f"saved substitution has a corrupt check summary: {e}") from None
-        return cls(model=model, obs=obs, z_values=z, check=check)
+        starts = None
+        if "episode_starts" in tensors:
+            from deconf.models.sequence import as_starts
+
+            starts = as_starts(tensors["episode_starts"].numpy(), obs.shape[0])
+        return cls(model=model, obs=obs, z_values=z, check=check, episode_starts=starts)
 
 
 def make_model(model: str | FactorModel, latent_dim: int, **model_kwargs: Any) -> FactorModel:
@@ -114,6 +153,7 @@ def substitute(
     model: str | FactorModel = "ppca",
     latent_dim: int = 1,
     *,
+    episode_starts: Any = None,
     check: bool = True,
     seed: int = 0,
     check_kwargs: dict[str, Any] | None = None,
@@ -123,12 +163,17 @@ def substitute(
 
     Parameters
     ----------
-    obs : array-like of shape (n, p)
+    obs : array-like of shape (n, p), or a list of (T_i, p) episodes
         numpy array, torch tensor or xarray DataArray (rows = samples).
     model : str or FactorModel
-        "ppca" (exact), "vae", "pf" (Poisson factorization), "def" (deep exponential family), or an instance.
+        Static: "ppca" (exact), "vae", "pf" (Poisson factorization), "def" (deep exponential family).
+        Sequence: "lgssm" (linear-Gaussian state space, exact Kalman filter), "dmm" (deep Markov model).
+        Or an instance.
     latent_dim : int
         k, the number of substitute confounders (1 <= k < p).
+    episode_starts : bool array-like of shape (n,), optional
+        Sequence models: True on each episode's first row (omitted: ``obs`` is one episode). ``z`` then holds
+        the *filtered* means E[z_t | x_{1:t}], what a policy can have online; static models ignore it.
     check : bool
         Run the held-out predictive check (:func:`deconf.checks.predictive_check`) and attach it.
     seed : int
@@ -147,13 +192,20 @@ def substitute(
     ----------
     Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528).
     """
-    x = as_data(obs, "obs")  # validates before anything is fitted
+    from deconf.models.sequence import as_starts, stack_episodes
+
+    rows, episode_starts = stack_episodes(obs, episode_starts, "obs")
+    x = as_data(rows, "obs")  # validates before anything is fitted
     fm = make_model(model, latent_dim, **model_kwargs)
-    fm.fit(x, seed=seed)
-    z = fm.posterior_mean(x)
+    seq: dict[str, Any] = {}
+    if fm.sequential:
+        seq["episode_starts"] = as_starts(episode_starts, x.shape[0])
+    fm.fit(x, seed=seed, **seq)
+    z = fm.posterior_mean(x, **seq)
     result = None
     if check:
         from deconf.checks import predictive_check
 
-        result = predictive_check(fm, x, seed=seed, **(check_kwargs or {}))
-    return Substitution(model=fm, obs=to_numpy(x).astype(np.float64), z_values=z, check=result, _template=obs)
+        result = predictive_check(fm, x, seed=seed, **seq, **(check_kwargs or {}))
+    return Substitution(model=fm, obs=to_numpy(x).astype(np.float64), z_values=z, check=result,
+                        episode_starts=seq.get("episode_starts"), _template=rows)
