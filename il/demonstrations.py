@@ -111,6 +111,13 @@ class Demonstrations:
         """True values of the dropped dims, (N, len(drop_dims)), for diagnostics only (e.g. R^2 of z)."""
         return self.observations[:, list(self._drop(drop_dims))]
 
+    def substitute(self, substitution: Substitution, drop_dims: Sequence[int] | None = None) -> np.ndarray:
+        """z for every row, (N, k): a sequential substitution is filtered episode by episode (never across)."""
+        x = self.states(drop_dims)
+        if getattr(substitution, "sequential", False):
+            return np.asarray(substitution.transform(x, episode_starts=self.episode_starts))
+        return np.asarray(substitution.transform(x))
+
     def inputs(self, drop_dims: Sequence[int] | None = None, prev_action: bool = False,
                substitution: Substitution | None = None) -> np.ndarray:
         """Policy inputs ``[x, prev_action, z]``, (N, p' + a * prev_action + k), as ``make_env`` builds them."""
@@ -119,7 +126,7 @@ class Demonstrations:
         if prev_action:
             cols.append(self.prev_actions.astype(x.dtype))
         if substitution is not None:
-            cols.append(np.asarray(substitution.transform(x), dtype=x.dtype))
+            cols.append(np.asarray(self.substitute(substitution, drop_dims), dtype=x.dtype))
         return np.concatenate(cols, axis=1)
 
 

@@ -26,12 +26,22 @@ from gymnasium.vector.utils import batch_space
 
 
 class Substitution(Protocol):
-    """Anything that maps observed rows to substitute confounders (e.g. :class:`deconf.Substitution`)."""
+    """Anything that maps observed rows to substitute confounders (e.g. :class:`deconf.Substitution`).
+
+    A *sequential* one (``sequential = True``: a sequence model's substitution, or the history control) also has
+    ``filter(num_envs)``, an online filter (``reset(env_mask)``, ``step(x, env_mask) -> z``) that the wrappers
+    below reset with the episode and step once per observation, so z_t depends on the episode's past only.
+    """
 
     latent_dim: int
 
     def transform(self, x: np.ndarray) -> np.ndarray:  # (m, p) -> (m, k)
         ...
+
+
+def is_sequential(substitution: Any) -> bool:
+    """True when ``substitution``'s z_t depends on the episode's past (it provides ``filter(num_envs)``)."""
+    return bool(getattr(substitution, "sequential", False))
 
 
 def validate_dims(dims: Sequence[int], n: int) -> tuple[int, ...]:
@@ -163,7 +173,8 @@ class SubstituteObservation(gym.ObservationWrapper):
 
     Notes
     -----
-    The new observation is (q + k,) with unbounded ``z`` bounds.
+    The new observation is (q + k,) with unbounded ``z`` bounds. A sequential substitution is filtered online:
+    its filter is reset with the env, and each observation is one filter step.
     """
 
     def __init__(self, env: gym.Env, substitution: Substitution,
@@ -190,10 +201,18 @@ class SubstituteObservation(gym.ObservationWrapper):
         dtype = np.result_type(box.dtype, np.float32)
         inf = np.full(self.latent_dim, np.inf)
         self.observation_space = _box(np.concatenate([box.low, -inf]), np.concatenate([box.high, inf]), dtype)
+        self._filter = substitution.filter(1) if is_sequential(substitution) else None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        if self._filter is not None:
+            self._filter.reset()
+        return super().reset(seed=seed, options=options)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
         obs = np.asarray(observation, dtype=self.observation_space.dtype)
-        z = np.asarray(self.substitution.transform(obs[self._base][None]), dtype=obs.dtype)
+        x = obs[self._base][None]
+        z = self._filter.step(x) if self._filter is not None else self.substitution.transform(x)
+        z = np.asarray(z, dtype=obs.dtype)
         if z.shape != (1, self.latent_dim):
             raise ValueError(f"substitution.transform returned shape {z.shape}, expected (1, {self.latent_dim})")
         return np.concatenate([obs, z[0]])
@@ -207,9 +226,16 @@ class VectorSubstituteObservation(VectorObservationWrapper):
     env : gymnasium.vector.VectorEnv
         Sub-env observations (q,), batched (num_envs, q).
     substitution : Substitution
-        ``transform`` maps (num_envs, p) -> (num_envs, k).
+        ``transform`` maps (num_envs, p) -> (num_envs, k); a sequential one is filtered online, one
+        ``filter(num_envs)`` for all sub-envs.
     base_dims : sequence of int, optional
         Observation columns the factor model sees (all q by default).
+
+    Notes
+    -----
+    A sequential substitution's filter is reset with the sub-envs: ``reset(options={"reset_mask": m})`` resets
+    and steps only the sub-envs in ``m``; the others keep their filter state and their last z (the vector env
+    returns their previous observation unchanged).
     """
 
     def __init__(self, env: VectorEnv, substitution: Substitution, base_dims: Sequence[int] | None = None) -> None:
@@ -219,10 +245,25 @@ class VectorSubstituteObservation(VectorObservationWrapper):
         self._base = single._base
         self.single_observation_space = single.observation_space
         self.observation_space = batch_space(self.single_observation_space, env.num_envs)
+        self._filter = substitution.filter(env.num_envs) if is_sequential(substitution) else None
+        self._step_mask: np.ndarray | None = None
+
+    def reset(self, *, seed: int | list[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        if self._filter is not None:
+            mask = None if not options or options.get("reset_mask") is None else np.asarray(options["reset_mask"], bool)
+            self._filter.reset(mask)
+            self._step_mask = mask
+        return super().reset(seed=seed, options=options)
 
     def observations(self, observations: np.ndarray) -> np.ndarray:
         obs = np.asarray(observations, dtype=self.single_observation_space.dtype)
-        z = np.asarray(self.substitution.transform(obs[:, self._base]), dtype=obs.dtype)
+        x = obs[:, self._base]
+        if self._filter is not None:
+            z, self._step_mask = self._filter.step(x, self._step_mask), None
+        else:
+            z = self.substitution.transform(x)
+        z = np.asarray(z, dtype=obs.dtype)
         if z.shape != (obs.shape[0], self.latent_dim):
             raise ValueError(f"substitution.transform returned shape {z.shape}, expected ({obs.shape[0]}, {self.latent_dim})")
         return np.concatenate([obs, z], axis=1)

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from deconf.il.bc import train_bc
+from deconf.il.controls import HistoryStack, RandomProjection
 from deconf.il.demonstrations import Demonstrations
 from deconf.il.envs import make_env
 from deconf.il.evaluate import evaluate
@@ -144,19 +145,6 @@ class CellConfig:
             self.deconfounder, f"{self.deconfounder.upper()} (k={self.latent_dim})"
         )
         return f"{dec}, {'mask learning' if self.mask_learning else 'no mask'}"
-
-
-class RandomProjection:
-    """The control for z: k random projections of the standardized x (same interface as a Substitution)."""
-
-    def __init__(self, x: np.ndarray, k: int, *, seed: int) -> None:
-        rng = np.random.default_rng(seed)
-        self.mean, self.std = x.mean(0), x.std(0) + 1e-8
-        self.proj = rng.normal(size=(x.shape[1], k)) / np.sqrt(x.shape[1])
-        self.latent_dim = k
-
-    def transform(self, x: np.ndarray) -> np.ndarray:
-        return ((np.asarray(x) - self.mean) / self.std) @ self.proj
 
 
 @dataclass

@@ -1,0 +1,103 @@
+"""Controls for a substitute confounder: what a learned z must beat.
+
+* :class:`RandomProjection`: k random projections of the standardized x_t (does z help more than extra inputs?).
+* :class:`HistoryStack`: lagged frames of the kept state, ``[x_{t-l_1}, ..., x_{t-l_H}]`` (frame stacking, no
+  actions): the obvious alternative to a sequence model's filtered z_t, which summarises the same past.
+
+Both follow the substitution interface of :mod:`deconf.il.envs` (``latent_dim``, ``transform``); the history
+stack is *sequential* like a sequence model's substitution (``transform(x, episode_starts=...)`` and an online
+``filter(num_envs)``), so :class:`~deconf.il.envs.SubstituteObservation` and the vector wrapper treat both alike.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from deconf.models.sequence import as_starts, stack_episodes
+
+
+class RandomProjection:
+    """The control for z: k random projections of the standardized x (same interface as a Substitution)."""
+
+    def __init__(self, x: np.ndarray, k: int, *, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        self.mean, self.std = x.mean(0), x.std(0) + 1e-8
+        self.proj = rng.normal(size=(x.shape[1], k)) / np.sqrt(x.shape[1])
+        self.latent_dim = k
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        return ((np.asarray(x) - self.mean) / self.std) @ self.proj
+
+
+class HistoryStack:
+    """Lagged copies of the kept state: z_t = [x_{t-l} for l in lags], (N, H p) for H lags and p features.
+
+    Before an episode's first row the first row is repeated (gymnasium's ``FrameStackObservation`` with
+    ``padding_type="reset"``), so z_1 = [x_1, ..., x_1].
+
+    Parameters
+    ----------
+    num_features : int
+        p, the width of x.
+    lags : sequence of int, optional
+        Positive lags l_1 < ... < l_H. Default ``4, 8, ..., 48``: 12 frames spanning 48 steps (on expert Hopper
+        data a linear readout of x_t and these frames predicts a dropped angle with held-out R² 0.98, against
+        0.80 for the last 10 consecutive frames; measured in ``tests/test_il_controls.py``).
+    """
+
+    sequential = True
+
+    def __init__(self, num_features: int, lags: Sequence[int] | None = None) -> None:
+        lags = tuple(range(4, 49, 4)) if lags is None else tuple(int(v) for v in lags)
+        if not lags or any(v < 1 for v in lags) or len(set(lags)) != len(lags):
+            raise ValueError(f"lags must be distinct positive integers; got {lags}")
+        if int(num_features) < 1:
+            raise ValueError(f"num_features must be positive; got {num_features}")
+        self.num_features, self.lags = int(num_features), tuple(sorted(lags))
+        self.latent_dim = len(self.lags) * self.num_features
+
+    def transform(self, x: Any, *, episode_starts: Any = None) -> np.ndarray:
+        """Lagged frames of whole episodes: (N, p) (+ ``episode_starts`` (N,)) -> (N, H p)."""
+        x, episode_starts = stack_episodes(x, episode_starts)
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.num_features:
+            raise ValueError(f"x must have shape (N, {self.num_features}); got {x.shape}")
+        starts = as_starts(episode_starts, x.shape[0])
+        first = np.flatnonzero(starts)
+        t = np.arange(len(x)) - np.repeat(first, np.diff(np.append(first, len(x))))
+        rows = np.arange(len(x))
+        return np.concatenate([x[rows - np.minimum(t, lag)] for lag in self.lags], axis=1)
+
+    def filter(self, num_envs: int = 1) -> "HistoryFilter":
+        """The online version: a ring of the last ``max(lags)`` frames per env."""
+        return HistoryFilter(self, num_envs)
+
+
+class HistoryFilter:
+    """Online :class:`HistoryStack` over ``num_envs`` episodes (the :class:`~deconf.models.sequence.OnlineFilter`
+    interface): ``reset(env_mask)``, ``step(x (num_envs, p), env_mask) -> (num_envs, H p)``."""
+
+    def __init__(self, stack: HistoryStack, num_envs: int) -> None:
+        self.stack, self.num_envs = stack, int(num_envs)
+        depth = max(stack.lags) + 1
+        self._frames = np.zeros((self.num_envs, depth, stack.num_features))  # [:, 0] is x_t
+        self._fresh = np.ones(self.num_envs, dtype=bool)
+        self._lags = np.asarray(stack.lags)
+
+    def reset(self, env_mask: np.ndarray | None = None) -> None:
+        self._fresh[np.ones(self.num_envs, bool) if env_mask is None else np.asarray(env_mask, bool)] = True
+
+    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != (self.num_envs, self.stack.num_features):
+            raise ValueError(f"x must have shape ({self.num_envs}, {self.stack.num_features}); got {x.shape}")
+        go = np.ones(self.num_envs, bool) if env_mask is None else np.asarray(env_mask, bool)
+        fresh, old = go & self._fresh, go & ~self._fresh
+        self._frames[old] = np.roll(self._frames[old], 1, axis=1)
+        self._frames[old, 0] = x[old]
+        self._frames[fresh] = x[fresh][:, None]  # padding: the first frame repeated
+        self._fresh[go] = False
+        return self._frames[:, self._lags].reshape(self.num_envs, -1)
