@@ -8,7 +8,10 @@ Deconfounder choices
 --------------------
 ``"none"``      BC on the confounded input ``[x, prev_action]``.
 ``"ppca" | "vae" | "pf" | "def"``  append z = E[Z | x] from that factor model (fitted on the kept state x).
+``"lgssm" | "dmm"``  append the filtered z_t = E[Z_t | x_{1:t}] of a sequence model (fitted on the episodes of
+                the kept state; filtered online in the environment).
 ``"random"``    control: append k random projections of the standardized x instead of z.
+``"history"``   control: append lagged frames of the kept state (:class:`~deconf.il.controls.HistoryStack`).
 ``"oracle"``    BC on the full clean observation (nothing dropped, no previous action).
 ``"expert"``    the bundled expert itself.
 
@@ -33,7 +36,7 @@ from deconf.il.envs import make_env
 from deconf.il.evaluate import evaluate
 from deconf.il.mask_intervention import MaskInterventionConfig, mask_intervention
 
-DECONFOUNDERS = ("none", "ppca", "vae", "pf", "def", "random", "oracle", "expert")
+DECONFOUNDERS = ("none", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random", "history", "oracle", "expert")
 
 #: factor-model settings for real-valued Hopper states (PF needs counts; DEF a Normal observation layer)
 HOPPER_MODEL_KWARGS: dict[str, dict[str, Any]] = {
@@ -41,6 +44,8 @@ HOPPER_MODEL_KWARGS: dict[str, dict[str, Any]] = {
     "vae": {},
     "pf": {"encode": "quantile"},
     "def": {"likelihood": "normal"},
+    "lgssm": {},
+    "dmm": {},
 }
 
 
@@ -121,7 +126,7 @@ class CellConfig:
     def __post_init__(self) -> None:
         if self.deconfounder not in DECONFOUNDERS:
             raise ValueError(f"deconfounder must be one of {DECONFOUNDERS}; got {self.deconfounder!r}")
-        if self.deconfounder in ("ppca", "vae", "pf", "def", "random") and self.latent_dim < 1:
+        if self.deconfounder in (*HOPPER_MODEL_KWARGS, "random") and self.latent_dim < 1:
             raise ValueError(f"deconfounder {self.deconfounder!r} needs latent_dim >= 1")
         object.__setattr__(self, "drop_dims", tuple(int(d) for d in self.drop_dims))
 
@@ -141,7 +146,8 @@ class CellConfig:
         """Row label for tables."""
         if self.deconfounder in ("expert", "oracle"):
             return {"expert": "expert (SAC)", "oracle": "BC, full clean observation (oracle)"}[self.deconfounder]
-        dec = {"none": "no deconfounder", "random": f"random projections (k={self.latent_dim})"}.get(
+        dec = {"none": "no deconfounder", "random": f"random projections (k={self.latent_dim})",
+               "history": "history control (frame stack)"}.get(
             self.deconfounder, f"{self.deconfounder.upper()} (k={self.latent_dim})"
         )
         return f"{dec}, {'mask learning' if self.mask_learning else 'no mask'}"
@@ -158,6 +164,7 @@ class CellResult:
     input_names: str = ""
     r2_z: float = float("nan")
     r2_x: float = float("nan")
+    r2_xz: float = float("nan")
     pvalue: float = float("nan")
     calibration: float = float("nan")
     seconds: float = float("nan")
@@ -233,17 +240,21 @@ def run_cell(
             kwargs = {**HOPPER_MODEL_KWARGS[cell.deconfounder], **profile.model_kwargs.get(cell.deconfounder, {})}
             check = profile.check_samples > 0
             sub = deconf.substitute(
-                x, cell.deconfounder, cell.latent_dim, check=check, seed=seed,
+                x, cell.deconfounder, cell.latent_dim, episode_starts=demos.episode_starts, check=check, seed=seed,
                 check_kwargs={"num_samples": profile.check_samples} if check else None, **kwargs,
             )
         if sub.check is not None:
             extra = {"pvalue": float(sub.check.pvalue), "calibration": float(sub.check.calibration)}
     elif cell.deconfounder == "random":
         sub = RandomProjection(x, cell.latent_dim, seed=seed)
+    elif cell.deconfounder == "history":
+        sub = HistoryStack(x.shape[1])
     if sub is not None and drop:
-        z = np.asarray(sub.transform(x))
-        extra["r2_z"] = heldout_r2(z, demos.dropped_states(drop), demos.episode_ids)
-        extra["r2_x"] = heldout_r2(x, demos.dropped_states(drop), demos.episode_ids)
+        z = demos.substitute(sub, drop)
+        target = demos.dropped_states(drop)
+        extra["r2_z"] = heldout_r2(z, target, demos.episode_ids)
+        extra["r2_x"] = heldout_r2(x, target, demos.episode_ids)
+        extra["r2_xz"] = heldout_r2(np.c_[x, z], target, demos.episode_ids)
 
     inputs = demos.inputs(drop, prev_action=prev, substitution=sub)
     names = _input_names(demos.kept_dims(drop), prev,

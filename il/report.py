@@ -46,6 +46,8 @@ def summarize(res: xr.Dataset) -> xr.Dataset:
             "calibration": res["calibration"].mean("seed"),
             "r2_z": res["r2_z"].mean("seed"),
             "r2_x": res["r2_x"].mean("seed"),
+            # files written before the sequence models have no R^2 of [x, z]
+            "r2_xz": res["r2_xz"].mean("seed") if "r2_xz" in res else res["r2_x"].mean("seed") * np.nan,
         },
         coords={k: res[k] for k in ("label", "tables")},
     )
@@ -74,14 +76,14 @@ def markdown_tables(res: xr.Dataset) -> str:
            "percentile-bootstrap interval over the seeds' mean returns. p: the factor model's held-out "
            "predictive-check p-value and KS: the KS distance of its per-row p-values from uniform (means over seeds; "
            "about 0.02 for a well-specified model). R2: held-out R^2 with which z (or x alone) linearly "
-           "predicts the dropped dims. Mask: the most common learned mask (kept inputs).", ""]
+           "predicts the dropped dims, R2(x,z) that of [x, z]. Mask: the most common learned mask (kept inputs).", ""]
     for t in str(res.attrs.get("tables", "1,2,3")).split(","):
         rows = [c for c in res.config.values if t in str(summ["tables"].sel(config=c).values).split(",")]
         if not rows:
             continue
         out += [f"### {TITLES.get(t, 'Table ' + t)}", "",
-                "| configuration | return | 95% CI | paper | p | KS | R2(z) | R2(x) | mask |",
-                "|---|---:|---|---:|---:|---:|---:|---:|---|"]
+                "| configuration | return | 95% CI | paper | p | KS | R2(z) | R2(x) | R2(x,z) | mask |",
+                "|---|---:|---|---:|---:|---:|---:|---:|---:|---|"]
         for c in rows:
             s = summ.sel(config=c)
             paper = PAPER.get((t, str(c)))
@@ -89,7 +91,7 @@ def markdown_tables(res: xr.Dataset) -> str:
                 f"| {s.label.item()} | {_fmt(float(s['mean']))} | [{_fmt(float(s.ci_low))}, {_fmt(float(s.ci_high))}] "
                 f"| {'' if paper is None else paper} | {_fmt(float(s.pvalue), 2)} | {_fmt(float(s.calibration), 2)} "
                 f"| {_fmt(float(s.r2_z), 2)} "
-                f"| {_fmt(float(s.r2_x), 2)} | {_masks(res, c)} |"
+                f"| {_fmt(float(s.r2_x), 2)} | {_fmt(float(s.r2_xz), 2)} | {_masks(res, c)} |"
             )
         out.append("")
     return "\n".join(out)

@@ -65,7 +65,7 @@ def cell_path(out: Path, cell: CellConfig, seed: int) -> Path:
 
 def result_to_dataset(cell: CellConfig, seed: int, res: CellResult) -> xr.Dataset:
     """One (cell, seed) as a small Dataset with dims (episode,) and (iteration,)."""
-    scalars = {n: getattr(res, n) for n in ("r2_z", "r2_x", "pvalue", "calibration", "seconds")}
+    scalars = {n: getattr(res, n) for n in ("r2_z", "r2_x", "r2_xz", "pvalue", "calibration", "seconds")}
     return xr.Dataset(
         {
             "returns": ("episode", np.asarray(res.returns, dtype=np.float64)),
