@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from .base import FactorModel, NotFittedError
 from .deep_exponential import DeepExponentialFamily
+from .dmm import DeepMarkovModel
 from .poisson import PoissonFactorization, quantile_counts
 from .ppca import PPCA
 from .vae import VAE
 
 #: registry: name used by ``deconf.substitute(model=...)`` and saved files -> class
-MODELS: dict[str, type[FactorModel]] = {m.kind: m for m in (PPCA, VAE, PoissonFactorization, DeepExponentialFamily)}
+MODELS: dict[str, type[FactorModel]] = {m.kind: m for m in (PPCA, VAE, PoissonFactorization, DeepExponentialFamily, DeepMarkovModel)}
 
 __all__ = [
     "FactorModel", "NotFittedError", "PPCA", "VAE", "PoissonFactorization", "DeepExponentialFamily",
-    "quantile_counts", "MODELS",
+    "quantile_counts", "MODELS", "DeepMarkovModel",
 ]  # fmt: skip

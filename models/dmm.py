@@ -1,0 +1,525 @@
+"""Deep Markov model: a nonlinear state-space model with a causal (filtering) amortized guide.
+
+Generative model (Krishnan, Shalit & Sontag 2017; Pyro's ``examples/dmm.py``), per episode of length T::
+
+    z_1 ~ N(m_0, diag(s_0^2))                                     (m_0, s_0 learned)
+    z_t | z_{t-1} ~ N(mu(z_{t-1}), diag(sigma(z_{t-1})^2))          (gated transition, t >= 2)
+    x_t | z_t ~ N(f(z_t), diag(r^2))                               (MLP emission, learned noise r)
+
+in the scale of x standardised by the training mean and standard deviation (stored; every public number is in
+the original scale). The gated transition is Pyro's: ``mu(z) = (1 - g(z)) * (A z + a) + g(z) * h(z)`` with an
+identity-initialised linear part ``A z + a``, MLPs ``g`` (sigmoid gate) and ``h``, and
+``sigma(z) = softplus(W relu(h(z)) + w)``.
+
+Guide: a *causal* amortized filter. A forward GRU reads u_t = [x_t * m_t, m_t] (standardised x with unobserved
+entries zeroed, and the observed-entries mask m_t), so its state h_t summarises x_{1:t, obs} only, and
+
+    q(z_t | x_{1:t}) = N(loc(h_t), diag(scale(h_t)^2)),   independently over t given x.
+
+We use q(z_t | h_t) rather than Pyro's combiner q(z_t | z_{t-1}, h_t) on purpose: (i) the guide's marginals are
+then exact and explicit, so the filtered mean E_q[z_t] (``posterior_mean``) and the filtering draws
+(``sample_latent``) need no deterministic propagation of the previous mean, and the online filter is just the
+GRU cell plus a linear head; (ii) every z_t is sampled in one vectorised operation after the GRU, while a
+combiner needs a Python loop over time steps inside the ELBO (1000-step Hopper episodes); (iii) z_t cannot see
+x_{t+1:} by construction (tested). The price is a guide that is mean-field over time given x; the true filtering
+distribution p(z_t | x_{1:t}) is a function of x_{1:t} alone, which is what q(z_t | h_t) is asked to match.
+
+Fitting (windows with the GRU run from the episode start)
+--------------------------------------------------------
+Episodes are cut into windows of ``window_len`` steps (the last one of an episode padded and masked). Each SVI step
+takes a minibatch of windows; for a window starting at step s > 1 the GRU state h_{s-1} is computed exactly from
+the episode start with the current parameters but without gradient (truncated backpropagation through time), and
+z_{s-1} ~ q(z_{s-1} | h_{s-1}) enters the window's first transition term. Because q factorises over time, the sum
+of the windows' ELBOs is exactly the ELBO of the whole episodes, so each step's objective is an unbiased
+estimate of the full-data ELBO; only the GRU's gradient is truncated at window starts. In Pyro terms z_{s-1} is
+the site ``"z_prev"``, drawn by the guide, read by the model, and masked out of both log-densities.
+Measured on Hopper (25 episodes of 1000 steps, 1 thread): a full-episode step costs ~0.19 s in the GRU alone
+(its backward is bound by the per-time-step overhead, so it does not shrink with the batch), a step over
+100-step windows ~0.02 s plus the no-gradient prefix. Fitted with :func:`deconf.models.svi.run_svi` and Pyro's
+uncompiled ``Trace_ELBO`` (prefix lengths vary from step to step, so the structure is not static; the few Pyro
+sites cost ~1 ms per step next to the GRU).
+
+Sites: ``"z"`` (b, L, k) with event shape (L, k) under ``plate("data")`` over episodes (or windows);
+``"obs"`` (b, L, p) with event shape (L, p); ``"z_prev"`` (b, k), guide-side auxiliary, only while fitting.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.distributions import constraints
+from pyro.distributions.torch_distribution import TorchDistribution
+from pyro.infer import ELBO, Trace_ELBO
+from torch import nn
+from torch.nn.functional import softplus
+
+from .sequence import Episodes, SequenceFactorModel
+from .svi import SVIFactorModel, default_progress, run_svi, take
+from .vae import check_widths, mlp
+
+_LOG_2PI = math.log(2 * math.pi)
+
+
+def _normal_logpdf(x: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Entry-wise log N(x; loc, scale^2) (broadcasting)."""
+    return -0.5 * ((x - loc) / scale) ** 2 - scale.log() - 0.5 * _LOG_2PI
+
+
+class _DMMNet(nn.Module):
+    """GRU filter and head (guide), gated transition, emission and standardisation constants of one fitted DMM."""
+
+    def __init__(self, p: int, k: int, hidden: tuple[int, ...], rnn_dim: int) -> None:
+        super().__init__()
+        self.rnn = nn.GRU(2 * p, rnn_dim, batch_first=True)
+        self.head = nn.Linear(rnn_dim, 2 * k)
+        self.gate = mlp([k, *hidden, k])
+        self.proposal = mlp([k, *hidden, k])
+        self.lin = nn.Linear(k, k)
+        self.trans_scale = nn.Linear(k, k)
+        self.emitter = mlp([k, *reversed(hidden), p])
+        self.noise_raw = nn.Parameter(torch.full((p,), math.log(math.expm1(0.5))))
+        self.z1_loc = nn.Parameter(torch.zeros(k))
+        self.z1_raw = nn.Parameter(torch.full((k,), math.log(math.expm1(1.0))))
+        self.register_buffer("x_mean", torch.zeros(p))
+        self.register_buffer("x_scale", torch.ones(p))
+        with torch.no_grad():
+            self.lin.weight.copy_(torch.eye(k))
+            self.lin.bias.zero_()
+
+    # ---------------------------------------------------------------- guide
+    def inputs(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """GRU inputs u = [standardised x * m, m]: (..., p) -> (..., 2p)."""
+        u = (x - self.x_mean) / self.x_scale
+        m = torch.ones_like(u) if mask is None else mask.to(u.dtype)
+        return torch.cat([u * m, m], -1)
+
+    def run(self, x: torch.Tensor, mask: torch.Tensor | None, h0: torch.Tensor | None = None) -> torch.Tensor:
+        """GRU states h_t for (b, L, p) inputs from the states h0 (b, H) before them (zeros: episode start): (b, L, H)."""
+        out, _ = self.rnn(self.inputs(x, mask), None if h0 is None else h0[None].contiguous())
+        return out
+
+    def q(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Guide loc and scale of z_t from the GRU state h_t: (..., H) -> (..., k), (..., k)."""
+        loc, raw = self.head(h).chunk(2, -1)
+        return loc, softplus(raw) + 1e-4
+
+    # ---------------------------------------------------------------- model
+    def z1(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.z1_loc, softplus(self.z1_raw) + 1e-4
+
+    def transition(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gated transition: loc and scale of z_t given z_{t-1}: (..., k) -> (..., k), (..., k)."""
+        g = torch.sigmoid(self.gate(z))
+        prop = self.proposal(z)
+        loc = (1 - g) * self.lin(z) + g * prop
+        return loc, softplus(self.trans_scale(torch.relu(prop))) + 1e-4
+
+    def emit(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Emission loc and scale of x_t in the original data scale: (..., k) -> (..., p), (p,)."""
+        return self.x_mean + self.x_scale * self.emitter(z), self.x_scale * (softplus(self.noise_raw) + 1e-4)
+
+
+class _MarkovChain(TorchDistribution):
+    """p(z_{1:L} | z_0) of one window per batch row, event shape (L, k).
+
+    ``first`` (b,) True where the window starts its episode: z_1 ~ N(m_0, s_0) there, z_1 ~ p(. | z_prev) elsewhere.
+    ``steps`` (b, L) True on real (not padded) steps; padded steps add nothing to ``log_prob``.
+    """
+
+    arg_constraints: dict = {}
+    support = constraints.independent(constraints.real, 2)
+    has_rsample = False
+
+    def __init__(
+        self, net: _DMMNet, first: torch.Tensor, z_prev: torch.Tensor | None, steps: torch.Tensor, validate_args: Any = None
+    ) -> None:
+        self.net, self.first, self.z_prev, self.steps = net, first, z_prev, steps
+        b, length = steps.shape
+        super().__init__(torch.Size([b]), torch.Size([length, net.z1_loc.shape[0]]), validate_args=validate_args)
+
+    def expand(self, batch_shape: Any, _instance: Any = None) -> "_MarkovChain":
+        if tuple(batch_shape) != tuple(self.batch_shape):
+            raise NotImplementedError("_MarkovChain cannot be expanded")
+        return self
+
+    def log_prob(self, z: torch.Tensor) -> torch.Tensor:
+        loc0, scale0 = self.net.z1()
+        lp_first = _normal_logpdf(z[..., 0, :], loc0, scale0).sum(-1)
+        if self.z_prev is not None:
+            tl, ts = self.net.transition(self.z_prev)
+            lp_first = torch.where(self.first, lp_first, _normal_logpdf(z[..., 0, :], tl, ts).sum(-1))
+        tl, ts = self.net.transition(z[..., :-1, :])
+        lp = torch.cat([lp_first[..., None], _normal_logpdf(z[..., 1:, :], tl, ts).sum(-1)], -1)
+        return (lp * self.steps).sum(-1)
+
+    def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
+        with torch.no_grad():
+            shape = torch.Size(sample_shape) + self.batch_shape
+            loc0, scale0 = self.net.z1()
+            z = loc0 + scale0 * torch.randn((*shape, loc0.shape[0]), dtype=loc0.dtype)
+            if self.z_prev is not None:
+                tl, ts = self.net.transition(self.z_prev)
+                z = torch.where(self.first[:, None], z, tl + ts * torch.randn(z.shape, dtype=z.dtype))
+            out = [z]
+            for _ in range(self.event_shape[0] - 1):
+                tl, ts = self.net.transition(out[-1])
+                out.append(tl + ts * torch.randn(tl.shape, dtype=tl.dtype))
+            return torch.stack(out, -2)
+
+
+class DMMFilter:
+    """The DMM's :class:`~deconf.models.sequence.OnlineFilter`: one GRU state per environment.
+
+    ``step`` runs the same ``nn.GRU`` and head as :meth:`DeepMarkovModel.posterior_mean` on a length-1 sequence
+    from each env's stored state, so its numbers are those of the offline filter (tested).
+
+    Parameters
+    ----------
+    net : the fitted DMM's module
+    num_envs : int
+        Number of parallel episodes.
+    """
+
+    def __init__(self, net: _DMMNet, num_envs: int = 1) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer; got {num_envs!r}")
+        self.net = net
+        self.num_envs = int(num_envs)
+        self.h = torch.zeros(self.num_envs, net.rnn.hidden_size, dtype=net.x_mean.dtype)
+        self.z = net.z1()[0].detach().expand(self.num_envs, -1).clone()
+
+    def _env_mask(self, env_mask: Any) -> torch.Tensor:
+        if env_mask is None:
+            return torch.ones(self.num_envs, dtype=torch.bool)
+        m = np.asarray(env_mask)
+        if m.shape != (self.num_envs,):
+            raise ValueError(f"env_mask must have shape ({self.num_envs},); got {m.shape}")
+        return torch.as_tensor(m.astype(bool))
+
+    def reset(self, env_mask: np.ndarray | None = None) -> None:
+        """Start new episodes where ``env_mask`` (num_envs,) is True (all when omitted); their mean is the prior's."""
+        m = self._env_mask(env_mask)
+        self.h[m] = 0.0
+        self.z[m] = self.net.z1()[0].detach()
+
+    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
+        """Advance the envs where ``env_mask`` is True with observations ``x`` (num_envs, p); return z (num_envs, k).
+
+        Envs outside ``env_mask`` keep their state and return their current mean (their rows of ``x`` are ignored).
+        """
+        m = self._env_mask(env_mask)
+        p = self.net.x_mean.shape[0]
+        xt = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=self.h.dtype)
+        if tuple(xt.shape) != (self.num_envs, p):
+            raise ValueError(f"x must have shape ({self.num_envs}, {p}); got {tuple(xt.shape)}")
+        if not bool(torch.isfinite(xt[m]).all()):
+            raise ValueError("x contains NaN or inf in an advanced env")
+        with torch.no_grad():
+            h = self.net.run(xt[m][:, None], None, self.h[m])[:, 0]
+            self.h[m] = h
+            self.z[m] = self.net.q(h)[0]
+        return self.z.double().numpy()
+
+
+class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
+    """Deep Markov model with Gaussian emissions and a causal GRU filter as guide (see the module docstring).
+
+    Parameters
+    ----------
+    latent_dim : int
+        k, the width of z_t.
+    hidden : tuple of int
+        Hidden widths of the transition MLPs (gate and proposal) and of the emission MLP (mirrored).
+    rnn_dim : int
+        Width H of the guide's GRU state.
+    window_len : int or None
+        Steps per training window (the GRU state at a window's start is computed from the episode start);
+        None trains on whole episodes.
+    lr : float
+        Adam learning rate.
+    batch_size : int or None
+        Windows per SVI step; None or >= the number of windows is full batch.
+    max_steps, tol : int, float
+        Step cap and the relative-ELBO-change rule of :mod:`deconf.models.svi`.
+    progress : bool or None
+        tqdm bar showing the ELBO; None shows it only when stderr is a terminal.
+
+    Attributes
+    ----------
+    net_ : torch.nn.Module
+        ``rnn``, ``head`` (guide), ``gate``, ``proposal``, ``lin``, ``trans_scale`` (transition), ``emitter``,
+        ``noise_raw`` (emission), ``z1_loc``, ``z1_raw`` (initial state) and the training ``x_mean``, ``x_scale``.
+    losses_ : list of float
+        Negative ELBO (full-data scale) at every SVI step.
+    n_iter_ : int
+        SVI steps taken.
+
+    Notes
+    -----
+    ``posterior_mean`` is the guide's mean E_q[z_t | x_{1:t}] (a filter); ``smoothed_mean`` returns the same
+    numbers (the guide never sees the future); ``sample_latent`` draws from q(z_t | x_{1:t}) per row;
+    ``score_samples`` is the marginal-particle-filter estimate of :meth:`_score_samples`.
+
+    References
+    ----------
+    Krishnan, R. G., Shalit, U. & Sontag, D. (2017). Structured inference networks for nonlinear state space
+    models. AAAI.
+    Kingma, D. P. & Welling, M. (2014). Auto-encoding variational Bayes. ICLR.
+    Bica, I., Alaa, A. M. & van der Schaar, M. (2020). Time series deconfounder: estimating treatment effects over
+    time in the presence of hidden confounders. ICML.
+    Klaas, M., de Freitas, N. & Doucet, A. (2005). Toward practical N^2 Monte Carlo: the marginal particle
+    filter. UAI.
+    """
+
+    kind = "dmm"
+
+    def __init__(
+        self,
+        latent_dim: int = 1,
+        *,
+        hidden: tuple[int, ...] = (64,),
+        rnn_dim: int = 64,
+        window_len: int | None = 100,
+        lr: float = 3e-3,
+        batch_size: int | None = 32,
+        max_steps: int = 2000,
+        tol: float = 1e-4,
+        progress: bool | None = None,
+    ) -> None:
+        super().__init__(latent_dim)
+        self.hidden = check_widths(hidden, "hidden", allow_empty=True)
+        if isinstance(rnn_dim, bool) or not isinstance(rnn_dim, int) or rnn_dim < 1:
+            raise ValueError(f"rnn_dim must be a positive integer; got {rnn_dim!r}")
+        if window_len is not None and (isinstance(window_len, bool) or not isinstance(window_len, int) or window_len < 2):
+            raise ValueError(f"window_len must be an integer >= 2 or None (whole episodes); got {window_len!r}")
+        self.rnn_dim = int(rnn_dim)
+        self.window_len = window_len
+        self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
+
+    # ------------------------------------------------------------------ engine hooks
+    def _build(self, n_features: int) -> nn.Module:
+        return _DMMNet(n_features, self.latent_dim, self.hidden, self.rnn_dim)
+
+    def _elbo(self) -> ELBO:
+        return Trace_ELBO()
+
+    def _log_weights(self, x: Any, mask: Any, s: int, gen: torch.Generator) -> torch.Tensor:  # pragma: no cover
+        raise NotImplementedError("the DMM scores episodes with a particle filter (_score_samples)")
+
+    def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
+        pyro.set_rng_seed(seed)
+        self.net_ = net = self._build(int(ep.x.shape[1]))
+        m = torch.ones_like(ep.x) if ep.mask is None else ep.mask.to(ep.x.dtype)
+        cnt = m.sum(0).clamp_min(1.0)
+        mean = (ep.x * m).sum(0) / cnt
+        net.x_mean.copy_(mean)
+        net.x_scale.copy_(((((ep.x - mean) * m) ** 2).sum(0) / cnt).sqrt().clamp_min(1e-6))
+        lengths = ep.lengths
+        t_max = int(lengths.max())
+        length = t_max if self.window_len is None else min(int(self.window_len), t_max)
+        n_win = -(-t_max // length)
+        obs, obs_mask = ep.pad(), ep.observed()
+        pad = n_win * length - t_max
+        if pad:
+            obs = torch.cat([obs, obs.new_zeros(obs.shape[0], pad, obs.shape[2])], 1)
+            obs_mask = torch.cat([obs_mask, obs_mask.new_zeros(obs.shape[0], pad, obs.shape[2])], 1)
+        e, w = np.nonzero(np.arange(n_win)[None] * length < lengths[:, None])  # windows holding real steps
+        windows = torch.as_tensor(np.stack([e, w * length], 1), dtype=torch.long)
+        n = int(windows.shape[0])
+        b = None if self.batch_size is None or self.batch_size >= n else self.batch_size
+        progress = default_progress() if self.progress is None else bool(self.progress)
+        net.train()
+        self.losses_ = run_svi(
+            self.model, self.guide, net,
+            elbo=self._elbo(), lr=self.lr, max_steps=self.max_steps, tol=self.tol,
+            window=self.window, patience=self.patience, seed=seed, progress=progress,
+            desc=type(self).__name__, num_rows=n, batch_size=b,
+            obs=obs, mask=obs_mask, windows=windows, length=length,
+        )  # fmt: skip
+        self.n_iter_ = len(self.losses_)
+        for prm in net.parameters():
+            prm.requires_grad_(False)
+        net.eval()
+
+    # ------------------------------------------------------------------ Pyro
+    @staticmethod
+    def _select(
+        obs: torch.Tensor,
+        mask: torch.Tensor | None,
+        windows: torch.Tensor | None,
+        length: int | None,
+        subsample: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor, int]:
+        """The minibatch's window data: x (b, L, p), mask (b, L, p), episode (b,), start (b,), and the number of rows."""
+        if windows is None:  # whole episodes
+            rows = int(obs.shape[0])
+            idx = torch.arange(rows) if subsample is None else subsample
+            return take(obs, subsample), take(mask, subsample), idx, torch.zeros(len(idx), dtype=torch.long), rows
+        sel = windows if subsample is None else windows[subsample]
+        ep, start = sel[:, 0], sel[:, 1]
+        t = start[:, None] + torch.arange(int(length or obs.shape[1]))
+        return obs[ep[:, None], t], None if mask is None else mask[ep[:, None], t], ep, start, int(windows.shape[0])
+
+    def model(
+        self,
+        obs: torch.Tensor | None = None,
+        *,
+        mask: torch.Tensor | None = None,
+        windows: torch.Tensor | None = None,
+        length: int | None = None,
+        num_rows: int | None = None,
+        num_steps: int | None = None,
+        subsample: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The generative model over padded episodes.
+
+        Parameters
+        ----------
+        obs : tensor of shape (B, T, p), optional
+            Padded episodes (``Episodes.pad()``); None samples ``num_rows`` episodes of ``num_steps`` steps.
+        mask : bool tensor of shape (B, T, p), optional
+            Observed entries, False in the padding (``Episodes.observed()``).
+        windows : long tensor of shape (W, 2), optional
+            (episode, start) of the training windows of ``length`` steps; the plate then runs over windows, and
+            windows not starting their episode condition on the guide's auxiliary ``"z_prev"``.
+        subsample : long tensor, optional
+            Minibatch indices into the plate (episodes, or windows).
+
+        Returns
+        -------
+        tensor of shape (b, L, p): the ``"obs"`` site's value.
+        """
+        net = self._net()
+        if obs is None:
+            b, length = num_rows or 1, num_steps or 2
+            with pyro.plate("data", b):
+                first = torch.ones(b, dtype=torch.bool)
+                z = pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length)))
+                return pyro.sample("obs", dist.Normal(*net.emit(z)).to_event(2))
+        x, m, _, start, rows = self._select(obs, mask, windows, length, subsample)
+        steps = torch.ones(x.shape[:2]) if m is None else m.any(-1).to(x.dtype)
+        first = start == 0
+        with pyro.plate("data", rows, subsample=subsample):
+            z_prev = None
+            if windows is not None:  # read the guide's draw of z_{s-1}; it adds nothing to log p or log q
+                k = self.latent_dim
+                z_prev = pyro.sample("z_prev", dist.Normal(torch.zeros(k), 1.0).to_event(1).mask(False))
+            z = pyro.sample("z", _MarkovChain(net, first, z_prev, steps))
+            fx = dist.Normal(*net.emit(z))
+            if m is not None:
+                fx = fx.mask(m)
+            return pyro.sample("obs", fx.to_event(2), obs=x)
+
+    def guide(
+        self,
+        obs: torch.Tensor | None = None,
+        *,
+        mask: torch.Tensor | None = None,
+        windows: torch.Tensor | None = None,
+        length: int | None = None,
+        num_rows: int | None = None,
+        num_steps: int | None = None,
+        subsample: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The causal filter q(z_t | x_{1:t}) = N(loc(h_t), scale(h_t)^2) over ``"z"`` (the prior when ``obs`` is None).
+
+        With ``windows``, the GRU state before each window is computed from the episode start without gradient
+        (truncated backpropagation), and z_{s-1} ~ q(z_{s-1} | x_{1:s-1}) is drawn as the auxiliary ``"z_prev"``.
+        """
+        net = self._net()
+        if obs is None:
+            b, length = num_rows or 1, num_steps or 2
+            with pyro.plate("data", b):
+                first = torch.ones(b, dtype=torch.bool)
+                return pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length)))
+        x, m, ep, start, rows = self._select(obs, mask, windows, length, subsample)
+        steps = torch.ones(x.shape[:2], dtype=torch.bool) if m is None else m.any(-1)
+        h0 = torch.zeros(x.shape[0], net.rnn.hidden_size)
+        if windows is not None and bool((start > 0).any()):
+            with torch.no_grad():  # the state before each window, from the episode start
+                eps, inv = torch.unique(ep, return_inverse=True)
+                end = int(start.max())
+                hs = net.run(obs[eps, :end], None if mask is None else mask[eps, :end])
+                h0 = torch.where((start > 0)[:, None], hs[inv, (start - 1).clamp_min(0)], h0)
+        with pyro.plate("data", rows, subsample=subsample):
+            if windows is not None:
+                loc, scale = net.q(h0)
+                pyro.sample("z_prev", dist.Normal(loc, scale).to_event(1).mask(False))
+            loc, scale = net.q(net.run(x, m, h0))
+            qz = dist.Normal(loc, scale).to_event(1).mask(steps).to_event(1)
+            return pyro.sample("z", qz)
+
+    # ------------------------------------------------------------------ posterior
+    def _filter(self, ep: Episodes) -> tuple[torch.Tensor, torch.Tensor]:
+        """Guide loc and scale of every row, (N, k) each: the GRU over each padded episode from a zero state."""
+        loc, scale = self.net_.q(self.net_.run(ep.pad(), ep.observed() if ep.mask is not None else None))
+        return ep.unpad(loc), ep.unpad(scale)
+
+    def _posterior_mean(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]
+        return self._filter(ep)[0]
+
+    def _smoothed_mean(self, ep: Episodes) -> torch.Tensor:
+        """The filtered means: the guide is a filter and never sees x_{t+1:}."""
+        return self._filter(ep)[0]
+
+    def _sample_latent(self, ep: Episodes, s: int, gen: torch.Generator) -> torch.Tensor:  # type: ignore[override]
+        loc, scale = self._filter(ep)
+        return loc + scale * torch.randn((s, *loc.shape), generator=gen, dtype=loc.dtype)
+
+    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        loc, scale = self.net_.emit(z)
+        return dist.Normal(loc, scale).log_prob(x)
+
+    def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        loc, scale = self.net_.emit(z)
+        return loc + scale * torch.randn(loc.shape, generator=gen, dtype=loc.dtype)
+
+    def filter(self, num_envs: int = 1) -> DMMFilter:
+        """An online filter over ``num_envs`` parallel episodes: the GRU state per env (see :class:`DMMFilter`)."""
+        self._check_fitted()
+        return DMMFilter(self.net_, num_envs)
+
+    # ------------------------------------------------------------------ score
+    def _score_samples(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]
+        """One-step predictive log p(x_t,obs | x_{1:t-1,obs}) per row, by a marginal particle filter.
+
+        With S = ``num_score_samples`` (64) draws z_t^(s) ~ q(z_t | x_{1:t}) (the guide as proposal) and the
+        previous step's weighted draws (z_{t-1}^(r), W_{t-1}^(r)),
+
+            w_t^(s) = p(x_t,obs | z_t^(s)) * sum_r W_{t-1}^(r) p(z_t^(s) | z_{t-1}^(r)) / q(z_t^(s) | x_{1:t}),
+            score_t = log (1/S) sum_s w_t^(s),    W_t^(s) = w_t^(s) / sum_s' w_t^(s'),
+
+        with p(z_1) in place of the mixture at t = 1 (Klaas et al. 2005: the proposal does not depend on the
+        ancestor, so the transition density is averaged over all of them, O(S^2) per step). exp(score_t) estimates
+        the fitted model's one-step predictive density (consistent as S grows; the product over an episode is
+        an unbiased estimate of its likelihood); at a fixed S it is biased low in expectation (Jensen), most
+        where q is narrower than the true filtering distribution. A fixed internal seed makes it deterministic.
+        """
+        net = self.net_
+        s = self.num_score_samples
+        gen = torch.Generator().manual_seed(0)
+        x, m = ep.pad(), ep.observed()
+        loc, scale = net.q(net.run(x, m if ep.mask is not None else None))  # (B, T, k)
+        out = torch.zeros(x.shape[:2], dtype=x.dtype)
+        logw_prev = z_prev = None
+        for t in range(x.shape[1]):
+            eps = torch.randn((s, *loc[:, t].shape), generator=gen, dtype=x.dtype)
+            z = loc[:, t] + scale[:, t] * eps  # (S, B, k)
+            logq = (-0.5 * eps**2 - scale[:, t].log() - 0.5 * _LOG_2PI).sum(-1)
+            el, es = net.emit(z)
+            lx = (_normal_logpdf(x[:, t], el, es) * m[:, t]).sum(-1)
+            if z_prev is None:
+                lz = _normal_logpdf(z, *net.z1()).sum(-1)
+            else:
+                tl, ts = net.transition(z_prev)  # (S_r, B, k)
+                lzz = _normal_logpdf(z[:, None], tl[None], ts[None]).sum(-1)  # (S, S_r, B)
+                lz = torch.logsumexp(lzz + logw_prev[None], 1)
+            logw = lx + lz - logq
+            out[:, t] = torch.logsumexp(logw, 0) - math.log(s)
+            logw_prev, z_prev = logw - torch.logsumexp(logw, 0, keepdim=True), z
+        return ep.unpad(out)
