@@ -76,6 +76,10 @@ class CopycatEnv(gym.Env):
         o = self._s + self.sensor_std * self.np_random.standard_normal()
         return np.array([self._s, o], dtype=np.float64)
 
+    def true_observation(self) -> np.ndarray:
+        """The noise-free observation ``[s_t, s_t]`` (what the expert reads; consumes no randomness)."""
+        return np.array([self._s, self._s], dtype=np.float64)
+
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)

@@ -1,15 +1,25 @@
-"""Policy-execution intervention: search for the causal graph (input mask) of a graph-conditioned policy.
+"""Targeted interventions: search for the causal graph (input mask) of a graph-conditioned policy.
 
-de Haan et al. 2019, Algorithm 2 ("policy execution intervention") with a linear energy model:
+The graph is searched over K *groups* of policy inputs (default: the groups the policy was trained with,
+:attr:`BCPolicy.groups`, else one group per input column); a group mask ``G`` (K,) switches its
+columns on or off together. Both modes of de Haan et al. 2019 (Sec. 4.2) keep a linear energy model
+``w`` (K,) and sample ``G ~ prod_k Bernoulli(sigmoid(w_k / tau))``:
 
-1. ``w = 0`` (one weight per policy input, d).
-2. Each iteration, per episode, sample a mask ``G ~ prod_i Bernoulli(sigmoid(w_i / tau))``, roll out
-   ``policy.predict(obs, mask=G)`` for one episode and record its return ``R`` (the episodes of an
-   iteration run side by side in one vector env, each with its own mask).
-3. Refit ``w`` by ridge regression of the returns on ``G`` over all (G, R) pairs collected so far
-   (both centered, i.e. an unpenalized intercept; returns optionally standardized so ``tau`` is in
-   units of the return's standard deviation).
-4. After the last iteration, the graph is the mode of the sampling distribution: ``G_i = [w_i > 0]``.
+**Policy execution** (``mode="policy"``, Algorithm 2): each iteration rolls out E episodes side by side
+(one vector sub-env per episode, each with its own sampled ``G``), records their returns ``R``, and
+refits ``w`` by ridge regression of the returns on ``G`` over all (G, R) pairs so far (both centered, i.e.
+an unpenalized intercept; returns optionally standardized so ``tau`` is in units of their standard
+deviation). The graph is the mode ``G_k = [w_k > 0]``. Budget: ``iterations * episodes_per_iteration``
+episodes.
+
+**Expert query** (``mode="expert"``): each iteration rolls out E episodes under sampled graphs, and the
+expert labels every visited state (from the env's true state, :mod:`deconf.il.expert_labels`; the label
+budget ``expert_labels`` is split evenly over the iterations). Each graph is scored by the imitation
+loss ``L(G) = mean ||pi(x * G, G) - a_expert||^2`` on all labeled states so far. With few groups
+(``K <= exact_max_groups``) every one of the ``2^K`` graphs is scored and the graph is the exact
+minimizer; otherwise ``score_graphs`` sampled graphs per iteration are scored and ``w`` is the ridge fit
+of ``-L`` on ``G`` (its mode is the graph). In both cases ``w`` (the ridge fit over the scored graphs)
+drives the sampling. Budget: expert labels and episodes, both recorded.
 
 References
 ----------
@@ -18,6 +28,7 @@ de Haan, Jayaraman & Levine 2019, "Causal Confusion in Imitation Learning", Sec.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -25,7 +36,10 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
+from deconf.il.bc import Groups, group_masks, validate_groups
 from deconf.il.evaluate import evaluate
+
+MODES = ("policy", "expert")
 
 
 @dataclass(frozen=True)
@@ -37,13 +51,14 @@ class MaskInterventionConfig:
     iterations : int
         Number of sample-rollout-refit rounds.
     tau : float
-        Temperature of ``P(G_i = 1) = sigmoid(w_i / tau)``; smaller is greedier.
+        Temperature of ``P(G_k = 1) = sigmoid(w_k / tau)``; smaller is greedier.
     episodes_per_iteration : int
-        Episodes (each with its own sampled mask) per round.
+        Episodes (each with its own sampled graph, run side by side in one vector env) per round.
     ridge_alpha : float
-        L2 penalty of the ridge regression of returns on masks.
+        L2 penalty of the ridge regression of returns (or negative losses) on graphs.
     standardize_returns : bool
-        Divide centered returns by their standard deviation before the fit (``tau`` becomes scale-free).
+        Divide centered returns (or losses) by their standard deviation before the fit (``tau`` becomes
+        scale-free).
     eval_episodes : int
         If > 0, evaluate the current mode mask with this many episodes after every iteration (for the
         paper's Figure 3); results are cached per distinct mask, so this is cheap once the mode settles.
@@ -51,6 +66,14 @@ class MaskInterventionConfig:
         Seed of those evaluation episodes (the same episodes for every mask).
     seed : int
         Default seed when :func:`mask_intervention` is called without one.
+    mode : {"policy", "expert"}
+        Policy execution (returns) or expert query (imitation loss on expert-labeled visited states).
+    expert_labels : int
+        Expert-query budget: at most this many labeled states in total (split evenly over iterations).
+    exact_max_groups : int
+        Expert query scores all ``2^K`` graphs exactly when ``K <= exact_max_groups``.
+    score_graphs : int
+        Otherwise, graphs sampled (from the current distribution) and scored per iteration.
     """
 
     iterations: int = 30
@@ -61,30 +84,46 @@ class MaskInterventionConfig:
     eval_episodes: int = 0
     eval_seed: int = 1_000_000
     seed: int = 0
+    mode: str = "policy"
+    expert_labels: int = 2000
+    exact_max_groups: int = 6
+    score_graphs: int = 64
 
 
 @dataclass(frozen=True)
 class MaskResult:
-    """Trace of a mask search (T iterations, E episodes per iteration, d inputs).
+    """Trace of a mask search (T iterations, E episodes per iteration, d inputs, K groups).
 
     Attributes
     ----------
     mask : numpy.ndarray of shape (d,)
-        Final mode mask, ``w > 0`` (int 0/1).
-    weights : numpy.ndarray of shape (d,)
-        Final energy-model weights ``w``.
+        Final graph as a per-input mask (int 0/1).
+    weights : numpy.ndarray of shape (K,)
+        Final energy-model weights ``w`` (K = d when searching per input).
     sampled_masks : numpy.ndarray of shape (T, E, d)
-        The masks that were rolled out.
+        The per-input masks that were rolled out.
     returns : numpy.ndarray of shape (T, E)
-        Their episode returns.
+        Their episode returns (expert mode: up to where the label budget stopped the episode).
     episode_seeds : numpy.ndarray of shape (T, E)
         Reset seeds of those episodes.
     mode_masks : numpy.ndarray of shape (T, d)
-        Mode mask after each iteration's refit.
-    weights_history : numpy.ndarray of shape (T, d)
-        ``w`` after each iteration's refit.
+        Chosen graph (per input) after each iteration.
+    weights_history : numpy.ndarray of shape (T, K)
+        ``w`` after each iteration.
     mode_returns : numpy.ndarray of shape (T,)
         Mean return of the mode mask after each iteration (NaN when ``eval_episodes == 0``).
+    mode : str
+        ``"policy"`` or ``"expert"``.
+    groups : tuple of tuple of int
+        The K searched groups of input columns.
+    group_mask : numpy.ndarray of shape (K,)
+        Final graph over groups.
+    episodes : int
+        Episodes rolled out by the search (``T * E``; not counting ``eval_episodes``).
+    expert_queries : int
+        Expert labels spent (0 in policy mode).
+    graphs, graph_losses : numpy.ndarray of shape (m, K) and (m,)
+        Expert mode: the scored graphs and their final imitation losses (all ``2^K`` when exact).
     """
 
     mask: np.ndarray
@@ -95,6 +134,13 @@ class MaskResult:
     mode_masks: np.ndarray
     weights_history: np.ndarray
     mode_returns: np.ndarray
+    mode: str = "policy"
+    groups: Groups = ()
+    group_mask: np.ndarray | None = None
+    episodes: int = 0
+    expert_queries: int = 0
+    graphs: np.ndarray | None = None
+    graph_losses: np.ndarray | None = None
 
 
 def fit_energy(masks: np.ndarray, returns: np.ndarray, *, ridge_alpha: float = 1.0,
@@ -119,6 +165,41 @@ def fit_energy(masks: np.ndarray, returns: np.ndarray, *, ridge_alpha: float = 1
         rc = rc / rc.std()
     d = g.shape[1]
     return np.linalg.solve(gc.T @ gc + ridge_alpha * np.eye(d), gc.T @ rc)
+
+
+def imitation_losses(policy: object, inputs: np.ndarray, expert_actions: np.ndarray, graphs: np.ndarray,
+                     groups: Groups, *, batch_rows: int = 65_536) -> np.ndarray:
+    """Mean squared error to the expert's actions of the policy under each graph.
+
+    Parameters
+    ----------
+    policy : graph-conditioned policy with ``predict(inputs (n, d), mask=(n, d'))``
+    inputs : array-like of shape (N, d)
+    expert_actions : array-like of shape (N, a)
+    graphs : array-like of shape (m, K)
+        Group masks.
+    groups : tuple of tuple of int
+        The K groups of the d' mask columns.
+
+    Returns
+    -------
+    numpy.ndarray of shape (m,)
+    """
+    x, y = np.asarray(inputs, dtype=np.float32), np.asarray(expert_actions, dtype=np.float32)
+    cols = group_masks(np.asarray(graphs, dtype=np.float32), groups, _mask_dim(policy))
+    out = np.empty(len(cols))
+    per = max(1, batch_rows // max(1, len(x)))
+    for start in range(0, len(cols), per):
+        block = cols[start:start + per]  # (b, d')
+        xb = np.broadcast_to(x, (len(block), *x.shape)).reshape(-1, x.shape[1])
+        mb = np.repeat(block, len(x), axis=0)
+        pred = np.asarray(policy.predict(xb, mask=mb)).reshape(len(block), len(x), -1)  # type: ignore[attr-defined]
+        out[start:start + len(block)] = ((pred - y) ** 2).mean(axis=(1, 2))
+    return out
+
+
+def _mask_dim(policy: object) -> int:
+    return int(getattr(policy, "mask_dim", getattr(policy, "input_dim")))
 
 
 def _masked(policy: object, mask: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
@@ -156,59 +237,121 @@ def mask_intervention(
     progress: bool = True,
     substitution: object = None,
     base_dims: Sequence[int] | None = None,
+    mode: str | None = None,
+    expert: object = None,
+    groups: Sequence[Sequence[int]] | None = None,
+    state_fn: Callable[[gym.Env], np.ndarray] | None = None,
 ) -> MaskResult:
-    """Learn which policy inputs to use by executing the graph-conditioned policy (see module doc).
+    """Learn which policy inputs to use by policy execution or expert query (see module doc).
 
     Parameters
     ----------
     policy : graph-conditioned policy
-        With ``predict(obs (n, d), mask=(n, d)) -> (n, a)`` (a graph-conditioned :class:`BCPolicy`).
+        With ``predict(obs (n, d), mask=(n, d')) -> (n, a)`` (a graph-conditioned :class:`BCPolicy`).
     make_env_fn : callable
-        Builds one environment whose observations are the policy inputs (d,).
+        Builds one environment whose observations are the policy inputs (before z).
     config : MaskInterventionConfig
     seed : int, optional
-        Seeds the mask sampling and the episode reset seeds; ``config.seed`` if None.
+        Seeds the graph sampling and the episode reset seeds; ``config.seed`` if None.
     progress : bool
         tqdm bar over iterations.
     substitution, base_dims
         Passed to :func:`~deconf.il.evaluate.evaluate` (z appended for all sub-envs in one batch).
+    mode : {"policy", "expert"}, optional
+        Overrides ``config.mode``.
+    expert : policy, optional
+        Expert mode: maps true full observations (m, p) to actions (e.g. :func:`~deconf.il.expert.load_expert`).
+    groups : sequence of sequence of int, optional
+        Partition of the d' mask columns to search over; default ``policy.groups``, else one per column.
+    state_fn : callable, optional
+        Expert mode: reads a sub-env's true full observation (default
+        :func:`~deconf.il.expert_labels.true_state`).
 
     Returns
     -------
     MaskResult
     """
+    mode = config.mode if mode is None else mode
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode == "expert" and expert is None:
+        raise ValueError("mode='expert' needs an expert")
     seed = config.seed if seed is None else seed
     rng = np.random.default_rng(seed)
     venv = {"substitution": substitution, "base_dims": base_dims}
-    d = (int(policy.input_dim) if hasattr(policy, "input_dim")
+    d = (_mask_dim(policy) if hasattr(policy, "input_dim")
          else int(make_env_fn().observation_space.shape[0]) + int(getattr(substitution, "latent_dim", 0) or 0))
+    if groups is None:
+        groups = getattr(policy, "groups", None) or [[i] for i in range(d)]
+    groups = validate_groups(groups, d)
+    K = len(groups)
     T, E = config.iterations, config.episodes_per_iteration
-    w = np.zeros(d)
+    w = np.zeros(K)
     sampled = np.zeros((T, E, d), dtype=np.int64)
+    sampled_groups = np.zeros((T, E, K), dtype=np.int64)
     returns = np.zeros((T, E))
     seeds = np.zeros((T, E), dtype=np.int64)
     modes = np.zeros((T, d), dtype=np.int64)
-    w_hist = np.zeros((T, d))
+    w_hist = np.zeros((T, K))
     mode_returns = np.full(T, np.nan)
     eval_cache: dict[tuple[int, ...], float] = {}
-    bar = tqdm(range(T), desc="mask intervention", disable=not progress, leave=False)
+    # expert mode: labeled data so far and the scored graphs
+    exact = mode == "expert" and K <= config.exact_max_groups
+    all_graphs = np.array(list(itertools.product([0, 1], repeat=K)), dtype=np.int64) if exact else None
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    scored = np.zeros((0, K), dtype=np.int64)
+    losses = np.zeros(0)
+    queries = 0
+    per_iter = config.expert_labels // max(T, 1)
+    g_mode = np.zeros(K, dtype=np.int64)
+    bar = tqdm(range(T), desc=f"mask intervention ({mode})", disable=not progress, leave=False)
     for t in bar:
         p = 1.0 / (1.0 + np.exp(-w / config.tau))
-        g = (rng.random((E, d)) < p).astype(np.int64)
+        g = (rng.random((E, K)) < p).astype(np.int64)
+        cols = group_masks(g, groups, d)
+        sampled_groups[t] = g
         s = int(rng.integers(2**31 - E))
-        # one sub-env per episode, so env e always runs episode e with mask g[e] and seed s + e
-        res = evaluate(_masked(policy, g.astype(np.float32)), make_env_fn, E, seed=s, num_envs=E, **venv)
-        sampled[t], returns[t], seeds[t] = g, res.returns, res.seeds
-        w = fit_energy(sampled[: t + 1].reshape(-1, d), returns[: t + 1].reshape(-1),
-                       ridge_alpha=config.ridge_alpha, standardize=config.standardize_returns)
-        w_hist[t], modes[t] = w, (w > 0).astype(np.int64)
+        act = _masked(policy, cols.astype(np.float32))
+        if mode == "policy":
+            # one sub-env per episode, so env e always runs episode e with mask g[e] and seed s + e
+            res = evaluate(act, make_env_fn, E, seed=s, num_envs=E, **venv)
+            sampled[t], returns[t], seeds[t] = cols, res.returns, res.seeds
+            w = fit_energy(sampled_groups[: t + 1].reshape(-1, K), returns[: t + 1].reshape(-1),
+                           ridge_alpha=config.ridge_alpha, standardize=config.standardize_returns)
+            g_mode = (w > 0).astype(np.int64)
+        else:
+            from deconf.il.expert_labels import collect_expert_labels, true_state
+
+            lab = collect_expert_labels(act, make_env_fn, expert, E, seed=s, max_labels=per_iter,
+                                        state_fn=state_fn or true_state, **venv)
+            sampled[t], returns[t], seeds[t] = cols, lab.returns, lab.seeds
+            queries += lab.expert_queries
+            xs.append(lab.inputs)
+            ys.append(lab.expert_actions)
+            x_all, y_all = np.concatenate(xs), np.concatenate(ys)
+            if exact:
+                scored = all_graphs
+            else:
+                new = (rng.random((config.score_graphs, K)) < p).astype(np.int64)
+                scored = np.unique(np.concatenate([scored, g, new]), axis=0)
+            if len(x_all):
+                losses = imitation_losses(policy, x_all, y_all, scored, groups)
+                w = fit_energy(scored, -losses, ridge_alpha=config.ridge_alpha,
+                               standardize=config.standardize_returns)
+                g_mode = scored[int(np.argmin(losses))] if exact else (w > 0).astype(np.int64)
+        w_hist[t], modes[t] = w, group_masks(g_mode, groups, d)
         if config.eval_episodes > 0:
             key = tuple(modes[t].tolist())
             if key not in eval_cache:
                 eval_cache[key] = evaluate(_masked(policy, modes[t].astype(np.float32)), make_env_fn,
                                            config.eval_episodes, seed=config.eval_seed, **venv).mean
             mode_returns[t] = eval_cache[key]
-        bar.set_postfix(mode="".join(map(str, modes[t])))
+        bar.set_postfix(mode="".join(map(str, g_mode)))
     return MaskResult(mask=modes[-1].copy() if T else np.zeros(d, dtype=np.int64), weights=w,
                       sampled_masks=sampled, returns=returns, episode_seeds=seeds, mode_masks=modes,
-                      weights_history=w_hist, mode_returns=mode_returns)
+                      weights_history=w_hist, mode_returns=mode_returns, mode=mode, groups=groups,
+                      group_mask=g_mode.copy(), episodes=T * E, expert_queries=queries,
+                      graphs=scored if mode == "expert" else None,
+                      graph_losses=losses if mode == "expert" else None)
+

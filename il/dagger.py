@@ -1,0 +1,116 @@
+"""DAgger: the upper reference for expert query (the same expert, the same label budget, no causal graph).
+
+Iteration t trains a BC policy on the demonstrations plus every expert label collected so far, rolls it
+out for E episodes side by side, and has the expert label every visited state (from the env's true state,
+:mod:`deconf.il.expert_labels`). The label budget is split evenly over the iterations; the returned policy
+is trained on everything once more after the last round (so T rounds cost T + 1 BC fits).
+
+References
+----------
+Ross, Gordon & Bagnell 2011, "A Reduction of Imitation Learning and Structured Prediction to No-Regret
+Online Learning" (DAgger, with beta = 0: the learner always drives).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from deconf.il.bc import BCPolicy, train_bc
+from deconf.il.expert_labels import collect_expert_labels, true_state
+
+
+@dataclass(frozen=True)
+class DaggerResult:
+    """Outcome of :func:`dagger` (T rounds, E episodes per round).
+
+    Attributes
+    ----------
+    policy : BCPolicy
+        Trained on the demonstrations and all labels.
+    returns : numpy.ndarray of shape (T, E)
+        Returns of the rollouts of round t's policy (cut short when the label budget ran out).
+    labels_per_round : numpy.ndarray of shape (T,)
+        Expert labels collected in each round.
+    expert_queries : int
+        Labels spent in total.
+    episodes : int
+        Episodes rolled out (``T * E``).
+    """
+
+    policy: BCPolicy
+    returns: np.ndarray
+    labels_per_round: np.ndarray
+    expert_queries: int
+    episodes: int
+
+
+def dagger(
+    expert: Any,
+    make_env_fn: Callable[[], gym.Env],
+    inputs: np.ndarray,
+    actions: np.ndarray,
+    *,
+    iterations: int = 4,
+    episodes_per_iteration: int = 4,
+    expert_labels: int = 2000,
+    seed: int = 0,
+    train_kwargs: dict[str, Any] | None = None,
+    substitution: Any = None,
+    base_dims: Sequence[int] | None = None,
+    state_fn: Callable[[gym.Env], np.ndarray] = true_state,
+    progress: bool = False,
+) -> DaggerResult:
+    """Dataset aggregation with the expert's labels on the learner's own states.
+
+    Parameters
+    ----------
+    expert : policy
+        Maps true full observations (m, p) to actions (m, a).
+    make_env_fn : callable
+        Builds one learner environment (observations = policy inputs before z).
+    inputs : array-like of shape (n, d)
+        Demonstration inputs, laid out as the environment's observations (plus z).
+    actions : array-like of shape (n, a)
+        Demonstration actions.
+    iterations, episodes_per_iteration : int
+        T rounds of E parallel episodes.
+    expert_labels : int
+        Total label budget (``expert_labels // T`` per round).
+    seed : int
+        Seeds BC and the episodes (round t's episodes start at ``reset(seed=seed * 1000 + 100 * t + e)``
+        offset by 10**6, away from demonstration seeds).
+    train_kwargs : dict, optional
+        Passed to :func:`~deconf.il.bc.train_bc` (default ``{"robust": True}``).
+    substitution, base_dims
+        Append z for all sub-envs in one batch, as in :func:`~deconf.il.evaluate.evaluate`.
+    state_fn : callable
+        Reads a sub-env's true full observation.
+    progress : bool
+        tqdm bar over rounds.
+
+    Returns
+    -------
+    DaggerResult
+    """
+    kw = {"robust": True, **(train_kwargs or {}), "seed": seed, "progress": False}
+    kw.pop("episode_ids", None)
+    kw.pop("val_frac", None)  # aggregated rows have no demonstration episode ids
+    x, y = [np.asarray(inputs, dtype=np.float32)], [np.asarray(actions, dtype=np.float32)]
+    T, E = int(iterations), int(episodes_per_iteration)
+    returns, per_round = np.zeros((T, E)), np.zeros(T, dtype=np.int64)
+    for t in tqdm(range(T), desc="DAgger", disable=not progress, leave=False):
+        policy = train_bc(np.concatenate(x), np.concatenate(y), **kw)
+        lab = collect_expert_labels(policy, make_env_fn, expert, E, seed=1_000_000 + 1000 * seed + 100 * t,
+                                    max_labels=expert_labels // max(T, 1), substitution=substitution,
+                                    base_dims=base_dims, state_fn=state_fn)
+        x.append(lab.inputs.astype(np.float32))
+        y.append(lab.expert_actions.astype(np.float32))
+        returns[t], per_round[t] = lab.returns, lab.expert_queries
+    policy = train_bc(np.concatenate(x), np.concatenate(y), **kw)
+    return DaggerResult(policy, returns, per_round, int(per_round.sum()), T * E)

@@ -1,0 +1,150 @@
+"""Expert labels for the states a policy visits (the data of expert-query interventions and DAgger).
+
+The learner's observation lacks what the expert needs (dropped dims, and it carries a previous action and
+z the expert never saw), so the label of a visited state comes from the environment's *true* full
+observation, read from the unwrapped sub-env after every reset and step:
+
+* MuJoCo envs (Hopper-v5): ``env.unwrapped._get_obs()`` (deterministic: no RNG is consumed);
+* any env with a ``true_observation()`` method (e.g. :class:`deconf.il.copycat.CopycatEnv`).
+
+Pass ``state_fn`` to read it differently. The expert is queried once per step for all active sub-envs
+(one batched forward), and every query is counted.
+
+References
+----------
+Ross, Gordon & Bagnell 2011, "A Reduction of Imitation Learning and Structured Prediction to No-Regret
+Online Learning" (DAgger).
+de Haan, Jayaraman & Levine 2019, "Causal Confusion in Imitation Learning", Sec. 4.2 (expert query).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+from deconf.il.envs import VectorSubstituteObservation
+from deconf.il.evaluate import _as_policy_fn
+
+
+def true_state(env: gym.Env) -> np.ndarray:
+    """The full clean observation of a (wrapped) env's current state, for the expert."""
+    base = env.unwrapped
+    if hasattr(base, "true_observation"):
+        return np.asarray(base.true_observation())
+    if hasattr(base, "_get_obs"):
+        return np.asarray(base._get_obs())
+    raise TypeError(f"cannot read the true state of {base!r}: give it a true_observation() method or pass state_fn")
+
+
+@dataclass(frozen=True)
+class LabeledStates:
+    """Visited states with expert labels (N labeled rows, E episodes).
+
+    Attributes
+    ----------
+    inputs : numpy.ndarray of shape (N, d)
+        The learner's observations (policy inputs) at the visited states.
+    states : numpy.ndarray of shape (N, p)
+        The true full observations the expert saw.
+    expert_actions : numpy.ndarray of shape (N, a)
+        The expert's actions there (the labels).
+    episode_of_row : numpy.ndarray of shape (N,)
+        Episode (0..E-1) of each row.
+    returns, lengths : numpy.ndarray of shape (E,)
+        Return and steps of each episode (cut short when the label budget ran out).
+    seeds : numpy.ndarray of shape (E,)
+        Reset seed of each episode.
+    expert_queries : int
+        Expert labels spent (= N).
+    """
+
+    inputs: np.ndarray
+    states: np.ndarray
+    expert_actions: np.ndarray
+    episode_of_row: np.ndarray
+    returns: np.ndarray
+    lengths: np.ndarray
+    seeds: np.ndarray
+
+    @property
+    def expert_queries(self) -> int:
+        return len(self.inputs)
+
+
+def collect_expert_labels(
+    policy_fn: Callable[[np.ndarray], np.ndarray] | object,
+    make_env_fn: Callable[[], gym.Env],
+    expert: Callable[[np.ndarray], np.ndarray] | object,
+    n_episodes: int,
+    *,
+    seed: int = 0,
+    max_labels: int | None = None,
+    substitution: Any = None,
+    base_dims: Sequence[int] | None = None,
+    state_fn: Callable[[gym.Env], np.ndarray] = true_state,
+) -> LabeledStates:
+    """Run ``n_episodes`` episodes side by side (one sub-env each) and label every visited state.
+
+    Parameters
+    ----------
+    policy_fn : callable or object with ``predict``
+        Maps observations (E, d) to actions (E, a); row e is sub-env e, which runs episode e (so a
+        per-episode graph can be a per-row mask).
+    make_env_fn : callable
+        Builds one learner environment (observations are the policy inputs, before z).
+    expert : callable or object with ``predict``
+        Maps true full observations (m, p) to actions (m, a).
+    n_episodes : int
+        E, episodes (and sub-envs).
+    seed : int
+        Episode e starts from ``reset(seed=seed + e)``.
+    max_labels : int, optional
+        Stop all episodes once this many states are labeled (the last step may label fewer rows).
+    substitution, base_dims
+        Append z for all sub-envs in one batch, as in :func:`~deconf.il.evaluate.evaluate`.
+    state_fn : callable
+        Reads the true full observation of a sub-env (default :func:`true_state`).
+
+    Returns
+    -------
+    LabeledStates
+    """
+    act, label = _as_policy_fn(policy_fn), _as_policy_fn(expert)
+    budget = np.inf if max_labels is None else int(max_labels)
+    E = int(n_episodes)
+    base = SyncVectorEnv([make_env_fn for _ in range(E)], autoreset_mode=AutoresetMode.DISABLED)
+    envs = base if substitution is None else VectorSubstituteObservation(base, substitution, base_dims)
+    inputs, states, labels, rows = [], [], [], []
+    returns, lengths = np.zeros(E), np.zeros(E, dtype=np.int64)
+    active = np.ones(E, dtype=bool)
+    n = 0
+    try:
+        obs, _ = envs.reset(seed=[seed + e for e in range(E)])
+        with torch.inference_mode():
+            while active.any() and n < budget:
+                idx = np.flatnonzero(active)[: int(min(budget - n, active.sum()))]
+                s = np.stack([state_fn(base.envs[i]) for i in idx])
+                inputs.append(np.asarray(obs)[idx].copy())
+                states.append(s)
+                labels.append(np.asarray(label(s)).reshape(len(idx), -1))
+                rows.append(idx)
+                n += len(idx)
+                actions = np.asarray(act(obs)).reshape((E, *envs.single_action_space.shape))
+                obs, rew, term, trunc, _ = envs.step(actions)
+                returns[active] += rew[active]
+                lengths[active] += 1
+                done = np.logical_or(term, trunc)
+                if done.any():  # finished sub-envs idle from a fresh state (never step a terminated env)
+                    active &= ~done
+                    obs, _ = envs.reset(options={"reset_mask": done})
+    finally:
+        envs.close()
+    cat = (lambda xs: np.concatenate(xs)) if inputs else (lambda xs: np.zeros((0, 0)))
+    return LabeledStates(cat(inputs), cat(states), cat(labels), cat(rows).astype(np.int64) if rows else
+                         np.zeros(0, dtype=np.int64), returns, lengths, seed + np.arange(E))
