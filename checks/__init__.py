@@ -9,11 +9,12 @@
 from __future__ import annotations
 
 from .compare import compare, select
-from .heldout import CheckResult, heldout_mask, predictive_check
+from .heldout import CheckResult, CheckSummary, heldout_mask, predictive_check
 from .plots import plot_compare, plot_heldout_ppc, plot_row_pvalues
 
 __all__ = [
     "CheckResult",
+    "CheckSummary",
     "heldout_mask",
     "predictive_check",
     "compare",

@@ -21,7 +21,7 @@ import numpy as np
 import xarray as xr
 
 from deconf.models import MODELS, FactorModel
-from deconf.models.validation import as_data
+from deconf.models.validation import as_data, check_latent_dim, check_seed
 
 from .heldout import predictive_check
 
@@ -109,15 +109,20 @@ def compare(
     Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528), section 3.2.
     Hastie, T., Tibshirani, R. & Friedman, J. (2009). The Elements of Statistical Learning, 7.10 (one-SE rule).
     """
+    seed = check_seed(seed)
     xt = as_data(x, "x")
     p = xt.shape[1]
-    models = list(models)
+    models = [models] if isinstance(models, (str, FactorModel)) else list(models)  # one model, not its letters
     if not models:
         raise ValueError("models is empty; pass at least one model name")
     names = [_model_name(m) for m in models]
     if len(set(names)) != len(names):
         raise ValueError(f"models must be distinct; got {names}")
-    dims = [int(k) for k in latent_dims]
+    if isinstance(latent_dims, str):
+        raise TypeError(f"latent_dims must be a sequence of integers like [1, 2, 3]; got the string {latent_dims!r}")
+    if isinstance(latent_dims, (int, np.integer)) and not isinstance(latent_dims, bool):
+        latent_dims = [latent_dims]
+    dims = [check_latent_dim(k, name="latent_dims") for k in latent_dims]
     if not dims or len(set(dims)) != len(dims):
         raise ValueError(f"latent_dims must be distinct and non-empty; got {list(latent_dims)}")
     bad = [k for k in dims if not 1 <= k < p]

@@ -50,9 +50,9 @@ import numpy as np
 from scipy import stats
 
 from deconf.models import MODELS, FactorModel
-from deconf.models.validation import as_data
+from deconf.models.validation import as_data, check_seed
 
-__all__ = ["CheckResult", "heldout_mask", "predictive_check"]
+__all__ = ["CheckResult", "CheckSummary", "heldout_mask", "predictive_check"]
 
 
 def import_arviz() -> Any:
@@ -108,6 +108,60 @@ def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int
     mask = np.zeros(n * p, dtype=bool)
     mask[rng.choice(candidates, size=count, replace=False)] = True
     return mask.reshape(n, p)
+
+
+@dataclass(frozen=True)
+class CheckSummary:
+    """The scalars of a predictive check: what :meth:`CheckResult.summary` returns and what a saved
+    :class:`deconf.Substitution` keeps (``sub.check``, the same type before and after save/load).
+
+    Attributes are those of :class:`CheckResult` with the same names; ``model`` is the model's kind and
+    ``fit_seconds`` the wall time of the check's refit on the observed entries (not of the user's fit).
+    ``s["pvalue"]`` also works (the dict of earlier versions); :meth:`to_dict` gives a JSON-able dict.
+    """
+
+    model: str
+    latent_dim: int
+    pvalue: float
+    calibration: float
+    calibration_pvalue: float
+    heldout_loglik: float
+    heldout_loglik_se: float
+    heldout_frac: float
+    num_samples: int
+    num_rows: int
+    num_heldout: int
+    fit_seconds: float
+    seed: int
+
+    def to_dict(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "CheckSummary":
+        """Rebuild from :meth:`to_dict` (unknown keys ignored); ``ValueError`` if a field is missing."""
+        from dataclasses import fields
+
+        names = [f.name for f in fields(cls)]
+        if not isinstance(d, dict) or any(n not in d for n in names):
+            missing = [n for n in names if not isinstance(d, dict) or n not in d]
+            raise ValueError(f"a check summary needs the fields {missing}")
+        return cls(**{n: d[n] for n in names})
+
+    def __getitem__(self, key: str) -> Any:
+        try:
+            return getattr(self, key)
+        except AttributeError:
+            raise KeyError(key) from None
+
+    def keys(self) -> list[str]:
+        return list(self.to_dict())
+
+    def rejected(self, alpha: float = 0.05) -> bool:
+        """True when the calibration of the per-row p-values is rejected at level ``alpha``."""
+        return bool(self.calibration_pvalue < alpha)
 
 
 @dataclass(repr=False)
@@ -168,9 +222,9 @@ class CheckResult:
         """R, the number of replicates."""
         return int(self.replicated_stat.shape[0])
 
-    def summary(self) -> dict[str, Any]:
-        """The scalars as a JSON-able dict (what :meth:`deconf.Substitution.save` stores)."""
-        return {
+    def summary(self) -> CheckSummary:
+        """The scalars as a frozen :class:`CheckSummary` (what :meth:`deconf.Substitution.save` stores)."""
+        return CheckSummary(**{
             "model": self.model.kind,
             "latent_dim": int(self.model.latent_dim),
             "pvalue": float(self.pvalue),
@@ -184,7 +238,7 @@ class CheckResult:
             "num_heldout": int(self.x_heldout.size),
             "fit_seconds": float(self.fit_seconds),
             "seed": int(self.seed),
-        }
+        })
 
     def __repr__(self) -> str:
         s = self.summary()
@@ -230,7 +284,7 @@ class CheckResult:
         entry = {"heldout_row": ("heldout", hr), "heldout_feature": ("heldout", hf)}
         for group in ("posterior_predictive", "observed_data", "log_likelihood"):
             setattr(idata, group, getattr(idata, group).assign_coords(entry))
-        idata.observed_data.attrs.update(self.summary())
+        idata.observed_data.attrs.update(self.summary().to_dict())
         return idata
 
 
@@ -313,6 +367,7 @@ def predictive_check(
     ----------
     Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528), section 3.2.
     """
+    seed = check_seed(seed)
     for name, v in (("num_samples", num_samples), ("num_eval", num_eval)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{name} must be a positive integer; got {v!r}")

@@ -4,18 +4,18 @@ Adding a command is one function decorated with :func:`command`, which names it 
 (reuse the shared ones below, e.g. ``DATA``, ``SEED``, ``OUT_DIR``). The function gets the parsed
 ``argparse.Namespace`` and returns the exit code. Errors a user can fix (a missing or non-numeric file, NaN,
 a bad option) raise :class:`CLIError`, ``ValueError`` or ``TypeError`` and end as one line on stderr and exit
-code 2, never a traceback.
+code 2, never a traceback; output folders are checked before any fitting, and a folder a failed command created
+is removed again. Heavy modules (numpy, torch) load inside the commands, so Ctrl-C at any time prints one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
-
-import numpy as np
 
 __all__ = ["main", "build_parser", "command", "load_matrix", "CLIError"]
 
@@ -97,16 +97,67 @@ def _positive(text: str) -> int:
     return v
 
 
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer; got {text!r}") from None
+    if not 0 <= v < 2**63:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer; got {text!r}")
+    return v
+
+
+def _model_arg(text: str) -> tuple[str | None, str, Any]:
+    """"key=value" or "model.key=value" -> (model or None, key, value); the value is JSON if it parses, else text."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected key=value (e.g. encode=quantile or pf.encode=quantile); got {text!r}")
+    model, _, name = key.rpartition(".")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return (model.lower() or None), name, value
+
+
+def _model_kwargs(name: str, items: Sequence[tuple[str | None, str, Any]], *, all_models: bool = True) -> dict[str, Any]:
+    """The ``--model-arg`` settings for model ``name`` (unprefixed ones apply to every model); checked against
+    the model's hyperparameters, so a typo is one clear error before any fitting."""
+    import inspect
+
+    from deconf.models import MODELS
+
+    if name not in MODELS:
+        raise CLIError(f"--model must be one of {sorted(MODELS)}; got {name!r}")
+    accepted = [q for q in inspect.signature(MODELS[name].__init__).parameters if q not in ("self", "latent_dim")]
+    out: dict[str, Any] = {}
+    for model, key, value in items:
+        if model is not None and model != name:
+            continue
+        if key not in accepted:
+            if model is None and not all_models:
+                continue
+            raise CLIError(f"--model-arg {key}: {name} has no such option; its options are {', '.join(accepted)}")
+        out[key] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 # shared arguments
 DATA = arg("data", type=Path, help="data matrix (rows = samples): .npy, .csv or netCDF (.nc)")
 VAR = arg("--var", default=None, help="netCDF variable holding the matrix (needed if the file has several)")
 MODEL = arg("--model", "-m", default="ppca", type=str.lower, help="factor model: ppca, vae, pf, def (default: ppca)")
 LATENT_DIM = arg("--latent-dim", "-k", type=_positive, default=1, help="latent dimension k (default: 1)")
-SEED = arg("--seed", type=int, default=0, help="random seed (default: 0)")
+SEED = arg("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
 OUT_DIR = arg("--out-dir", "-o", type=Path, default=Path("deconf-out"), help="output folder (default: deconf-out)")
 NO_FIGURES = arg("--no-figures", action="store_true", help="do not write PNG figures")
 HELDOUT_FRAC = arg("--heldout-frac", type=_fraction, default=0.2, help="fraction of entries held out (default: 0.2)")
 NUM_SAMPLES = arg("--num-samples", type=_positive, default=200, help="posterior predictive replicates (default: 200)")
+MODEL_ARG = arg("--model-arg", "-a", type=_model_arg, action="append", default=[], metavar="KEY=VALUE",
+                help="a model hyperparameter, repeatable: e.g. -a encode=quantile (pf), -a likelihood=normal (def), "
+                     "-a hidden=[64,64]; prefix the model in compare: -a pf.encode=quantile")
+STANDARDIZE = arg("--standardize", action="store_true",
+                  help="scale every column to mean 0 and sd 1 before fitting (for columns on unequal scales)")
 
 
 # ---------------------------------------------------------------------------------------------- data files
@@ -120,7 +171,11 @@ def load_matrix(path: str | Path, var: str | None = None) -> np.ndarray:
     """
     from deconf.models.validation import as_data
 
+    import numpy as np
+
     path = Path(path)
+    if path.is_dir():
+        raise CLIError(f"{path} is a folder, not a data file; give a .npy, .csv or .nc file")
     if not path.is_file():
         raise CLIError(f"{path}: no such file")
     suffix = path.suffix.lower()
@@ -143,16 +198,35 @@ def load_matrix(path: str | Path, var: str | None = None) -> np.ndarray:
         raise CLIError(str(e)) from None
 
 
-def _read_csv(path: Path) -> np.ndarray:
-    for skip in (0, 1):  # a header line is skipped when the first line is not numeric
-        try:
-            return np.loadtxt(path, delimiter=",", skiprows=skip, ndmin=2, dtype=np.float64)
-        except ValueError as e:
-            error = e
-    raise CLIError(f"{path}: not a numeric CSV ({str(error).splitlines()[0]})")
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
-def _read_netcdf(path: Path, var: str | None) -> np.ndarray:
+def _read_csv(path: Path) -> Any:
+    """A numeric CSV; the first line is a header only when none of its fields is a number."""
+    import numpy as np
+
+    with open(path, encoding="utf-8", errors="replace") as f:
+        first = f.readline()
+    fields = [t.strip() for t in first.strip().split(",")]
+    numeric = [_is_number(t) for t in fields]
+    if any(numeric) and not all(numeric):
+        bad = [t for t, ok in zip(fields, numeric) if not ok]
+        raise CLIError(
+            f"{path}: line 1 mixes numbers and text ({', '.join(repr(t) for t in bad[:3])}): a typo in the data, or a "
+            "header with numeric names? Fix the line, or make every field of a header a name"
+        )
+    try:
+        return np.loadtxt(path, delimiter=",", skiprows=0 if all(numeric) else 1, ndmin=2, dtype=np.float64)
+    except ValueError as e:
+        raise CLIError(f"{path}: not a numeric CSV ({str(e).splitlines()[0]})") from None
+
+
+def _read_netcdf(path: Path, var: str | None) -> Any:
     import xarray as xr
 
     with xr.open_dataset(path) as ds:
@@ -178,6 +252,8 @@ def _table(rows: list[dict[str, Any]], columns: Sequence[tuple[str, str]]) -> st
 
 
 def _fmt(v: Any) -> str:
+    import numpy as np
+
     if isinstance(v, (float, np.floating)):
         return f"{v:.4g}" if abs(v) < 1e-3 and v != 0 else f"{v:.4f}"
     return str(v)
@@ -197,69 +273,177 @@ def _figures_backend() -> None:
     matplotlib.use("Agg")  # files only; never open windows
 
 
+def _out_dir(args: argparse.Namespace, attr: str = "out_dir", flag: str = "--out-dir") -> Path:
+    """Check that the output folder can be written, before any work: create it (remembering what was created,
+    so :func:`main` removes it again if the command fails) and write a probe file."""
+    import tempfile
+
+    path = Path(getattr(args, attr))
+    if path.exists() and not path.is_dir():
+        raise CLIError(f"{flag} {path} is an existing file, not a folder; give a folder")
+    missing = [q for q in [path, *path.parents] if not q.exists()]
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        _remove_created(missing)
+        raise CLIError(f"{flag} {path} cannot be written: {e.strerror or e}") from None
+    args._created_dirs = getattr(args, "_created_dirs", []) + missing
+    return path
+
+
+def _remove_created(dirs: Sequence[Path]) -> None:
+    """Remove folders this command created, deepest first, if they are still empty."""
+    for d in dirs:
+        try:
+            d.rmdir()
+        except OSError:
+            pass
+
+
+def _load_x(args: argparse.Namespace, *, standardize: bool = True) -> Any:
+    """The data matrix of ``args.data`` (standardized with ``--standardize``), checked for fitting: constant,
+    overflowing or underflowing data is one error naming the file."""
+    import warnings
+
+    import torch
+
+    from deconf.models.validation import check_fit_data
+
+    x = load_matrix(args.data, args.var)
+    fit_x = x
+    if getattr(args, "standardize", False):
+        from deconf.substitute import Standardization
+
+        fit_x = Standardization.fit(x).apply(x, args.data.name)
+    with warnings.catch_warnings():  # the fit itself warns about degenerate shapes
+        warnings.simplefilter("ignore")
+        check_fit_data(torch.from_numpy(fit_x), args.data.name)
+    return fit_x if standardize else x
+
+
+def _scale_note(x: Any) -> str:
+    """A hint when the columns' scales differ by more than 10x (a likely cause of a rejected check)."""
+    import numpy as np
+
+    sd = np.asarray(x).std(0)
+    sd = sd[sd > 0]
+    if sd.size < 2 or sd.max() <= 10 * sd.min():
+        return ""
+    return (f"; the columns' standard deviations range from {sd.min():.3g} to {sd.max():.3g}, a likely cause: "
+            "try --standardize")
+
+
+def _verdict(summary: Any, x: Any, standardized: bool) -> str:
+    rejected = summary.calibration_pvalue < 0.05
+    text = f"calibration of the per-row p-values is {'rejected' if rejected else 'not rejected'} at 0.05"
+    return text + (_scale_note(x) if rejected and not standardized else "")
+
+
 # ---------------------------------------------------------------------------------------------- commands
 @command(
     "fit",
     "fit a factor model and save the substitute confounder z = E[Z | x]",
-    DATA, VAR, MODEL, LATENT_DIM, SEED, OUT_DIR,
+    DATA, VAR, MODEL, LATENT_DIM, MODEL_ARG, STANDARDIZE, SEED, OUT_DIR,
     arg("--no-check", action="store_true", help="skip the held-out predictive check"),
     HELDOUT_FRAC, NUM_SAMPLES,
 )
 def _fit(args: argparse.Namespace) -> int:
+    import time
+
+    import numpy as np
+
     import deconf
 
-    x = load_matrix(args.data, args.var)
+    out = _out_dir(args)
+    kwargs = _model_kwargs(args.model, args.model_arg)
+    x = _load_x(args, standardize=False)
+    start = time.perf_counter()
     sub = deconf.substitute(
-        x, model=args.model, latent_dim=args.latent_dim, seed=args.seed, check=not args.no_check,
-        check_kwargs={"heldout_frac": args.heldout_frac, "num_samples": args.num_samples, "progress": True},
+        x, model=args.model, latent_dim=args.latent_dim, seed=args.seed, check=False, standardize=args.standardize,
+        **kwargs,
     )
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    path = sub.save(args.out_dir / "substitution.safetensors")
-    np.save(args.out_dir / "z.npy", sub.z_values)
-    print(f"fitted {args.model} with k={args.latent_dim} on {x.shape[0]} rows x {x.shape[1]} features")
+    fit_seconds = time.perf_counter() - start
+    if not args.no_check:
+        from deconf.checks import predictive_check
+
+        sub.check_result = predictive_check(
+            sub.model, x if sub.standardization is None else sub.standardization.apply(x), seed=args.seed,
+            heldout_frac=args.heldout_frac, num_samples=args.num_samples, progress=True,
+        )
+        sub.check = sub.check_result.summary()
+    scaled = " (standardized columns)" if args.standardize else ""
+    print(f"fitted {args.model} with k={args.latent_dim} on {x.shape[0]} rows x {x.shape[1]} features{scaled} "
+          f"in {fit_seconds:.2f} s")
     if sub.check is not None:
-        print(_check_table(sub.check.summary()))
-    print(f"wrote {path} and {args.out_dir / 'z.npy'} (z: {sub.z_values.shape[0]} x {sub.z_values.shape[1]})")
+        print(_check_table(sub.check))
+        print(_verdict(sub.check, x, args.standardize))
+    path = sub.save(out / "substitution.safetensors")
+    np.save(out / "z.npy", sub.z_values)
+    print(f"wrote {path} and {out / 'z.npy'} (z: {sub.z_values.shape[0]} x {sub.z_values.shape[1]})")
     return 0
 
 
-def _check_table(s: dict[str, Any]) -> str:
+def _check_table(s: Any) -> str:
     rows = [
-        {"what": "overall p-value (Wang & Blei)", "value": s["pvalue"]},
-        {"what": "calibration: KS distance of row p-values", "value": s["calibration"]},
-        {"what": "calibration: KS p-value", "value": s["calibration_pvalue"]},
-        {"what": "held-out log-lik per entry", "value": f"{s['heldout_loglik']:.4f} ± {s['heldout_loglik_se']:.4f}"},
-        {"what": "rows checked / held-out entries", "value": f"{s['num_rows']} / {s['num_heldout']}"},
-        {"what": "fit time (s)", "value": s["fit_seconds"]},
+        {"what": "overall p-value (Wang & Blei)", "value": s.pvalue},
+        {"what": "calibration: KS distance of row p-values", "value": s.calibration},
+        {"what": "calibration: KS p-value", "value": s.calibration_pvalue},
+        {"what": "held-out log-lik per entry", "value": f"{s.heldout_loglik:.4f} ± {s.heldout_loglik_se:.4f}"},
+        {"what": "rows checked / held-out entries", "value": f"{s.num_rows} / {s.num_heldout}"},
+        {"what": "check's refit on observed entries (s)", "value": s.fit_seconds},
     ]
-    return _table(rows, [("what", f"{s['model']} k={s['latent_dim']}"), ("value", "")])
+    return _table(rows, [("what", f"{s.model} k={s.latent_dim}"), ("value", "")])
+
+
+def _compact_check(res: Any) -> Any:
+    """The check's summary (attributes) and per-row values, without the posterior draws: kilobytes, not 100 MB."""
+    import xarray as xr
+
+    return xr.Dataset(
+        {
+            "row_pvalue": ("checked_row", res.row_pvalues, {"description": "per-row p-value P(T(x_rep) < T(x))"}),
+            "row_loglik": ("checked_row", res.row_loglik, {"description": "log predictive density of the row's held-out entries"}),
+            "observed_stat": ("checked_row", res.observed_stat, {"description": "T_i(x) on the held-out entries"}),
+            "heldout_count": ("checked_row", res.mask[res.rows].sum(1), {"description": "held-out entries of the row"}),
+        },
+        coords={"checked_row": res.rows},
+        attrs=res.summary().to_dict(),
+    )
 
 
 @command(
     "check",
     "held-out posterior predictive check of one model (p-values, calibration, held-out log-likelihood)",
-    DATA, VAR, MODEL, LATENT_DIM, HELDOUT_FRAC, NUM_SAMPLES, SEED, OUT_DIR, NO_FIGURES,
+    DATA, VAR, MODEL, LATENT_DIM, MODEL_ARG, STANDARDIZE, HELDOUT_FRAC, NUM_SAMPLES, SEED, OUT_DIR, NO_FIGURES,
+    arg("--full", action="store_true",
+        help="write the full ArviZ InferenceData (every posterior and replicate draw; ~130 MB for 3000 x 60) "
+             "instead of the compact check.nc (summary and per-row p-values)"),
 )
 def _check(args: argparse.Namespace) -> int:
     from deconf.checks import plot_heldout_ppc, plot_row_pvalues, predictive_check
+    from deconf.substitute import make_model
 
-    x = load_matrix(args.data, args.var)
+    out = _out_dir(args)
+    model = make_model(args.model, args.latent_dim, **_model_kwargs(args.model, args.model_arg))
+    x = _load_x(args)
     res = predictive_check(
-        args.model, x, heldout_frac=args.heldout_frac, num_samples=args.num_samples, seed=args.seed,
-        latent_dim=args.latent_dim, progress=True,
+        model, x, heldout_frac=args.heldout_frac, num_samples=args.num_samples, seed=args.seed, progress=True,
     )
     print(_check_table(res.summary()))
-    verdict = "rejected" if res.calibration_pvalue < 0.05 else "not rejected"
-    print(f"calibration of the per-row p-values is {verdict} at 0.05")
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    idata = res.to_inference_data()
-    written = [args.out_dir / "check.nc"]
-    idata.to_netcdf(str(written[0]))
+    print(_verdict(res.summary(), x, args.standardize))
+    written = [out / "check.nc"]
+    idata = res.to_inference_data() if args.full or not args.no_figures else None
+    if args.full:
+        idata.to_netcdf(str(written[0]))
+    else:
+        _compact_check(res).to_netcdf(written[0])
     if not args.no_figures:
         _figures_backend()
-        written.append(_savefig(plot_row_pvalues(res, idata=idata).figure, args.out_dir / "check_row_pvalues.png"))
+        written.append(_savefig(plot_row_pvalues(res, idata=idata).figure, out / "check_row_pvalues.png"))
         axes = plot_heldout_ppc(res, idata=idata, seed=args.seed)
-        written.append(_savefig(axes.ravel()[0].figure, args.out_dir / "check_heldout_ppc.png"))
+        written.append(_savefig(axes.ravel()[0].figure, out / "check_heldout_ppc.png"))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
@@ -270,17 +454,24 @@ def _check(args: argparse.Namespace) -> int:
     DATA, VAR,
     arg("--models", type=_name_list, default=["ppca"], help="comma-separated models (default: ppca)"),
     arg("--latent-dims", "-k", type=_int_list, default=[1, 2, 3], help="latent dimensions, e.g. 1,2,3 or 1-5 (default: 1-3)"),
-    HELDOUT_FRAC, NUM_SAMPLES,
+    MODEL_ARG, STANDARDIZE, HELDOUT_FRAC, NUM_SAMPLES,
     arg("--alpha", type=_fraction, default=0.05, help="level at which calibration is rejected (default: 0.05)"),
     SEED, OUT_DIR, NO_FIGURES,
 )
 def _compare(args: argparse.Namespace) -> int:
     from deconf.checks import compare, plot_compare
 
-    x = load_matrix(args.data, args.var)
+    out = _out_dir(args)
+    kwargs = {m: _model_kwargs(m, args.model_arg, all_models=len(args.models) == 1) for m in args.models}
+    unused = [f"{m}.{k}" for m, k, _ in args.model_arg if m is not None and m not in args.models]
+    unused += [k for m, k, _ in args.model_arg if m is None and not any(k in kw for kw in kwargs.values())]
+    if unused:
+        raise CLIError(f"--model-arg {unused[0]}: no model in --models {','.join(args.models)} takes it")
+    x = _load_x(args)
     ds = compare(
         x, models=args.models, latent_dims=args.latent_dims, seed=args.seed, heldout_frac=args.heldout_frac,
         num_samples=args.num_samples, alpha=args.alpha, progress=True,
+        model_kwargs={m: kw for m, kw in kwargs.items() if kw} or None,
     )
     rows = []
     for name in ds["model"].values:
@@ -294,13 +485,15 @@ def _compare(args: argparse.Namespace) -> int:
             })
     print(_table(rows, [("model", "model"), ("k", "k"), ("pvalue", "p-value"), ("ks", "KS"), ("ks_p", "KS p"),
                         ("ll", "held-out ll/entry"), ("time", "fit s"), ("chosen", "chosen")]))
-    print(f"chosen: {ds.attrs['chosen_model']} with k={ds.attrs['chosen_latent_dim']} ({ds.attrs['selection_note']})")
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    written = [args.out_dir / "compare.nc"]
+    note = ds.attrs["selection_note"]
+    if "every fit" in note and not args.standardize:
+        note += _scale_note(x)
+    print(f"chosen: {ds.attrs['chosen_model']} with k={ds.attrs['chosen_latent_dim']} ({note})")
+    written = [out / "compare.nc"]
     ds.to_netcdf(written[0])
     if not args.no_figures:
         _figures_backend()
-        written.append(_savefig(plot_compare(ds)[0].figure, args.out_dir / "compare.png"))
+        written.append(_savefig(plot_compare(ds)[0].figure, out / "compare.png"))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
@@ -317,7 +510,8 @@ def _tables(text: str) -> list[str]:
 @command(
     "demo",
     "the main job: Hopper-v5 expert demonstrations, PPCA deconfounder and its check, BC, mask intervention",
-    arg("--profile", choices=["demo", "smoke"], default="demo", help="demo (~10 min on 2 cores) or smoke (seconds)"),
+    arg("--profile", choices=["demo", "smoke"], default="demo",
+        help="demo (about 2-3 min on 2 cores) or smoke (seconds)"),
     SEED,
     arg("--out-dir", "-o", type=Path, default=Path("demo-output"), help="where the table and PNG go (default: demo-output)"),
 )
@@ -326,8 +520,9 @@ def _demo(args: argparse.Namespace) -> int:
 
     from deconf.il.demo import run_demo
 
+    out = _out_dir(args)
     torch.set_num_threads(1)  # the networks are small: one thread is as fast, and immune to a busy second core
-    run_demo(args.profile, seed=args.seed, out_dir=args.out_dir)
+    run_demo(args.profile, seed=args.seed, out_dir=out)
     return 0
 
 
@@ -335,10 +530,10 @@ def _demo(args: argparse.Namespace) -> int:
     "experiment",
     "reproduce the paper's Tables 1-3 and Figure 3 (resumable; cells run in parallel processes or on Ray)",
     arg("--tables", type=_tables, default=["1", "2", "3"], help="comma-separated tables (default: 1,2,3)"),
-    arg("--seeds", type=int, default=5, help="training seeds per cell (default: 5)"),
+    arg("--seeds", type=_positive, default=5, help="training seeds per cell (default: 5)"),
     arg("--profile", choices=["smoke", "demo", "paper"], default="paper", help="budget (default: paper)"),
     arg("--out", type=Path, default=Path("results"), help="output folder (default: results)"),
-    arg("--workers", type=int, default=None, help="local worker processes (default: CPU cores)"),
+    arg("--workers", type=_positive, default=None, help="local worker processes (default: CPU cores)"),
     arg("--executor", choices=["local", "ray"], default="local", help="local processes or a Ray cluster"),
     arg("--address", default=None, help="Ray cluster address (with --executor ray; default: a local instance)"),
     arg("--only", default=None, help="run only configurations whose key contains this text (e.g. drop2-ppca)"),
@@ -346,10 +541,12 @@ def _demo(args: argparse.Namespace) -> int:
 )
 def _experiment(args: argparse.Namespace) -> int:
     from deconf.il.report import write_report
-    from deconf.il.sweep import run_sweep
+    from deconf.il.sweep import run_sweep, sweep_cells
 
-    if args.seeds < 1:
-        raise CLIError("--seeds must be at least 1")
+    if args.only is not None and not sweep_cells(args.tables, args.only):
+        keys = ", ".join(c.key for c in sweep_cells(args.tables))
+        raise CLIError(f"--only {args.only!r} matches no configuration of tables {','.join(args.tables)}; keys: {keys}")
+    _out_dir(args, "out", "--out")
     path = run_sweep(args.tables, seeds=args.seeds, profile=args.profile, out=args.out, workers=args.workers,
                      executor=args.executor, address=args.address, only=args.only)
     if not args.no_report:
@@ -361,16 +558,24 @@ def _experiment(args: argparse.Namespace) -> int:
 
 @command(
     "report",
-    "render RESULTS.md and figures from a results.nc file written by `deconf experiment`",
+    "print the tables of a results.nc file written by `deconf experiment`; with -o also write RESULTS.md and figures",
     arg("results", type=Path, help="the results.nc file"),
-    arg("--out-dir", "-o", type=Path, default=None, help="output folder (default: next to the results file)"),
+    arg("--out-dir", "-o", type=Path, default=None,
+        help="write RESULTS.md, figure3_mask_learning.png and returns.png into this folder (default: write nothing)"),
 )
 def _report(args: argparse.Namespace) -> int:
-    from deconf.il.report import write_report
+    from deconf.il.report import markdown_tables, open_results, write_report
 
+    if args.results.is_dir():
+        raise CLIError(f"{args.results} is a folder; give the results.nc file")
     if not args.results.is_file():
         raise CLIError(f"{args.results}: no such file")
-    rep = write_report(args.results, args.out_dir)
+    if args.out_dir is None:
+        print(markdown_tables(open_results(args.results)))
+        print("(printed only; pass -o FOLDER to write RESULTS.md and figures)")
+        return 0
+    open_results(args.results)  # a bad file fails before the folder is made
+    rep = write_report(args.results, _out_dir(args))
     print(rep["markdown"])
     print("wrote " + ", ".join(rep["files"]))
     return 0
@@ -379,7 +584,8 @@ def _report(args: argparse.Namespace) -> int:
 @command(
     "train-expert",
     "train the SAC expert on Hopper-v5 with stable-baselines3 and export its actor (resumes from checkpoints)",
-    arg("--steps", type=int, default=150_000, help="environment steps (default: 150000)"),
+    arg("--steps", type=_positive, default=160_000,
+        help="environment steps (default: 160000, the recipe of the bundled expert with --seed 0)"),
     SEED,
     arg("--out", type=Path, default=None, help="actor weights file (default: the bundled expert's path)"),
     arg("--checkpoint-dir", type=Path, default=Path("sac-checkpoints"), help="checkpoints, for resuming (default: sac-checkpoints)"),
@@ -416,15 +622,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``deconf`` with ``argv`` (``sys.argv[1:]`` by default); returns the exit code."""
-    args = build_parser().parse_args(argv)
+    args = None
     try:
+        args = build_parser().parse_args(argv)
         return int(args.run(args))
-    except (CLIError, ValueError, TypeError, OSError) as e:
+    except (CLIError, ValueError, TypeError, OSError, ArithmeticError) as e:
         message = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"deconf {args.command}: error: {message}", file=sys.stderr)
+        _remove_created(getattr(args, "_created_dirs", []))
         return 2
     except KeyboardInterrupt:
         print("deconf: interrupted", file=sys.stderr)
+        _remove_created(getattr(args, "_created_dirs", []))
         return 130
 
 

@@ -2,10 +2,16 @@
 
 A file holds a ``format`` tag, a ``format_version``, the object ``type`` and, for models, the model ``kind``
 and its hyperparameters; tensors keep their dtype, so a round trip is exact.
+
+Format versions: "2" adds ``checksum``, a SHA-256 of every tensor (name, dtype, shape and bytes), verified on
+load, so flipped bytes in the tensor data raise ``ValueError`` instead of loading silently; substitutions may
+also hold the standardization (``standardize.mean``, ``standardize.scale``). Version "1" files (no checksum)
+still load.
 """
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -16,17 +22,41 @@ from safetensors.torch import save_file
 from deconf.models import MODELS, FactorModel
 
 FORMAT = "deconf"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
+#: versions this deconf reads
+READABLE_VERSIONS = ("1", "2")
+
+
+def checksum(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over every tensor's name, dtype, shape and bytes, in name order: ``"sha256:<hex>"``."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().contiguous().cpu()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        if t.numel():
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return "sha256:" + h.hexdigest()
 
 
 def write(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, str]) -> Path:
-    """Write tensors and string metadata to ``path`` atomically (a temp file, then rename)."""
+    """Write tensors and string metadata to ``path`` atomically (a temp file, then rename).
+
+    ``format``, ``format_version`` and ``checksum`` are set here (any given in ``meta`` are replaced).
+    Raises ``ValueError`` when ``path`` is a folder; nothing is left behind when writing fails.
+    """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder; give a file name such as {path / 'substitution.safetensors'}")
     path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    meta = {**meta, "format": FORMAT, "format_version": FORMAT_VERSION, "checksum": checksum(tensors)}
     tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp),
-              metadata={"format": FORMAT, "format_version": FORMAT_VERSION, **meta})
-    tmp.replace(path)
+    try:
+        save_file(tensors, str(tmp), metadata=meta)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
@@ -43,10 +73,16 @@ def read(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         raise ValueError(f"{path} is not a readable deconf file (corrupt or not safetensors): {e}") from None
     if meta.get("format") != FORMAT:
         raise ValueError(f"{path} is a safetensors file but not a deconf file (format={meta.get('format')!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
+    version = meta.get("format_version")
+    if version not in READABLE_VERSIONS:
         raise ValueError(
-            f"{path} has deconf format version {meta.get('format_version')!r}; this deconf reads version {FORMAT_VERSION}"
+            f"{path} has deconf format version {version!r}; this deconf reads versions {', '.join(READABLE_VERSIONS)}"
         )
+    if version != "1":
+        if "checksum" not in meta:
+            raise ValueError(f"{path} is corrupt: a version {version} deconf file must carry a checksum")
+        if checksum(tensors) != meta["checksum"]:
+            raise ValueError(f"{path} is corrupt: its tensor data does not match the checksum stored in the file")
     return tensors, meta
 
 

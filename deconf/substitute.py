@@ -7,6 +7,7 @@ mean z = E[Z | x] as a substitute for unobserved confounders; downstream models 
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ import torch
 
 from deconf import io
 from deconf.models import MODELS, FactorModel
-from deconf.models.validation import as_data, to_numpy
+from deconf.models.validation import as_data, check_fit_data, check_seed, to_numpy
 
 
 def _like(values: np.ndarray, template: Any, dim_name: str) -> Any:
@@ -34,6 +35,37 @@ def _like(values: np.ndarray, template: Any, dim_name: str) -> Any:
     return values
 
 
+@dataclass(frozen=True)
+class Standardization:
+    """Column-wise ``(x - mean) / scale`` learned on the training rows (scale 1 for a constant column).
+
+    :func:`substitute` with ``standardize=True`` fits the model on the standardized rows and keeps this with the
+    :class:`Substitution`, so :meth:`Substitution.transform` (and a saved file) applies the same scaling.
+    """
+
+    mean: np.ndarray
+    scale: np.ndarray
+
+    @classmethod
+    def fit(cls, x: np.ndarray) -> "Standardization":
+        """Column means and standard deviations of ``x`` (n, p), computed without overflow for huge values."""
+        top = np.abs(x).max(0)
+        top[top == 0] = 1.0
+        mean = top * (x / top).mean(0)
+        dev = np.abs(x - mean).max(0)
+        dev[~(dev > 0) | ~np.isfinite(dev)] = 1.0
+        scale = dev * ((x - mean) / dev).std(0)
+        scale[~(scale > 0) | ~np.isfinite(scale)] = 1.0
+        return cls(mean=mean, scale=scale)
+
+    def apply(self, x: Any, name: str = "obs") -> Any:
+        """(m, p) -> standardized float64 (m, p); a list of (T_i, p) episodes maps element-wise."""
+        if isinstance(x, (list, tuple)) and len(x) > 0 and all(np.ndim(e) == 2 for e in x):
+            return [self.apply(e, name) for e in x]
+        t = as_data(x, name, min_rows=1, n_features=self.mean.shape[0])
+        return (t.numpy() - self.mean) / self.scale
+
+
 @dataclass
 class Substitution:
     """A fitted substitute confounder.
@@ -46,8 +78,9 @@ class Substitution:
         The observations it was fitted on (float64).
     z_values : ndarray (n, k)
         Posterior means E[z | x] of the training rows.
-    check : object or None
-        The predictive-check result (:class:`deconf.checks.CheckResult`), None when not run.
+    check : CheckSummary or None
+        The predictive check's scalars (:class:`deconf.checks.CheckSummary`: ``pvalue``, ``calibration``, ...),
+        the same type before and after save/load; None when not run.
     episode_starts : ndarray of bool (n,) or None
         For a sequence model: True on each episode's first row of ``obs`` (``z_values`` are filtered means).
     """
@@ -57,7 +90,21 @@ class Substitution:
     z_values: np.ndarray
     check: Any = None
     episode_starts: np.ndarray | None = None
+    #: the full :class:`deconf.checks.CheckResult` (per-row p-values, draws, ``to_inference_data()``) of a fresh
+    #: substitution; None after :func:`deconf.load` (files keep only ``check``, the summary)
+    check_result: Any = field(default=None, repr=False, compare=False)
+    #: the :class:`Standardization` the model was fitted with (``standardize=True``), else None
+    standardization: Standardization | None = None
     _template: Any = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        from deconf.checks.heldout import CheckSummary
+
+        if hasattr(self.check, "summary"):  # a CheckResult: keep it whole, expose its summary
+            self.check_result = self.check if self.check_result is None else self.check_result
+            self.check = self.check.summary()
+        elif isinstance(self.check, dict):
+            self.check = CheckSummary.from_dict(self.check)
 
     @property
     def sequential(self) -> bool:
@@ -92,9 +139,10 @@ class Substitution:
         For a sequence model ``new_obs`` holds whole episodes (``episode_starts`` (m,) marks their first rows,
         or pass a list of (T_i, p) arrays; omitted: one episode) and the result is the filtered means.
         """
+        rows = new_obs if self.standardization is None else self.standardization.apply(new_obs, "new_obs")
         if self.sequential:
-            return _like(self.model.posterior_mean(new_obs, episode_starts=episode_starts), new_obs, "latent")
-        return _like(self.model.posterior_mean(new_obs), new_obs, "latent")
+            return _like(self.model.posterior_mean(rows, episode_starts=episode_starts), new_obs, "latent")
+        return _like(self.model.posterior_mean(rows), new_obs, "latent")
 
     def filter(self, num_envs: int = 1) -> Any:
         """An online filter over ``num_envs`` parallel episodes: ``reset(env_mask)``, ``step(x) -> z``.
@@ -113,8 +161,10 @@ class Substitution:
         tensors["z"] = torch.from_numpy(np.ascontiguousarray(self.z_values))
         if self.episode_starts is not None:
             tensors["episode_starts"] = torch.from_numpy(np.ascontiguousarray(self.episode_starts, dtype=np.uint8))
-        check = self.check.summary() if self.check is not None and hasattr(self.check, "summary") else None
-        meta["check"] = json.dumps(check)
+        if self.standardization is not None:
+            tensors["standardize.mean"] = torch.from_numpy(np.ascontiguousarray(self.standardization.mean))
+            tensors["standardize.scale"] = torch.from_numpy(np.ascontiguousarray(self.standardization.scale))
+        meta["check"] = json.dumps(None if self.check is None else self.check.to_dict())
         return io.write(path, tensors, {"type": "substitution", **meta})
 
     @classmethod
@@ -125,35 +175,51 @@ class Substitution:
         obs, z = tensors["obs"].numpy(), tensors["z"].numpy()
         if obs.ndim != 2 or z.shape != (obs.shape[0], model.latent_dim) or obs.shape[1] != model.n_features_in_:
             raise ValueError(f"saved substitution has inconsistent shapes obs {obs.shape}, z {z.shape}")
+        from deconf.checks.heldout import CheckSummary
+
         try:
             check = json.loads(meta.get("check", "null"))
-        except json.JSONDecodeError as e:
+            check = None if check is None else CheckSummary.from_dict(check)
+        except (json.JSONDecodeError, TypeError, ValueError) as e:
             raise ValueError(f"saved substitution has a corrupt check summary: {e}") from None
+        scaling = None
+        if "standardize.mean" in tensors or "standardize.scale" in tensors:
+            mean, scale = (tensors.get(f"standardize.{k}") for k in ("mean", "scale"))
+            if mean is None or scale is None or mean.shape != (obs.shape[1],) or scale.shape != (obs.shape[1],):
+                raise ValueError("saved substitution has an incomplete or misshapen standardization")
+            scaling = Standardization(mean=mean.numpy(), scale=scale.numpy())
         starts = None
         if "episode_starts" in tensors:
             from deconf.models.sequence import as_starts
 
             starts = as_starts(tensors["episode_starts"].numpy(), obs.shape[0])
-        return cls(model=model, obs=obs, z_values=z, check=check, episode_starts=starts)
+        return cls(model=model, obs=obs, z_values=z, check=check, episode_starts=starts, standardization=scaling)
 
 
-def make_model(model: str | FactorModel, latent_dim: int, **model_kwargs: Any) -> FactorModel:
-    """A factor model from a registry name ("ppca", "vae", "pf", "def") or an instance (used as is)."""
+def make_model(model: str | FactorModel, latent_dim: int | None = None, **model_kwargs: Any) -> FactorModel:
+    """A factor model from a registry name ("ppca", "vae", "pf", "def"; k = ``latent_dim``, default 1) or an
+    instance (used as is; a ``latent_dim`` that differs from the instance's raises ``ValueError``)."""
     if isinstance(model, FactorModel):
         if model_kwargs:
             raise TypeError("model_kwargs are only used with a model name; configure the instance instead")
+        if latent_dim is not None and latent_dim != model.latent_dim:
+            raise ValueError(
+                f"latent_dim={latent_dim!r} conflicts with the model instance's latent_dim={model.latent_dim}; "
+                "omit latent_dim or build the instance with it"
+            )
         return model
     if not isinstance(model, str) or model.lower() not in MODELS:
         raise ValueError(f"model must be one of {sorted(MODELS)} or a FactorModel instance; got {model!r}")
-    return MODELS[model.lower()](latent_dim, **model_kwargs)
+    return MODELS[model.lower()](1 if latent_dim is None else latent_dim, **model_kwargs)
 
 
 def substitute(
     obs: Any,
     model: str | FactorModel = "ppca",
-    latent_dim: int = 1,
+    latent_dim: int | None = None,
     *,
     episode_starts: Any = None,
+    standardize: bool = False,
     check: bool = True,
     seed: int = 0,
     check_kwargs: dict[str, Any] | None = None,
@@ -169,11 +235,16 @@ def substitute(
         Static: "ppca" (exact), "vae", "pf" (Poisson factorization), "def" (deep exponential family).
         Sequence: "lgssm" (linear-Gaussian state space, exact Kalman filter), "dmm" (deep Markov model).
         Or an instance.
-    latent_dim : int
-        k, the number of substitute confounders (1 <= k < p).
+    latent_dim : int, optional
+        k, the number of substitute confounders (1 <= k < p); default 1 for a model name, the instance's own k
+        for an instance (a different value raises ``ValueError``).
     episode_starts : bool array-like of shape (n,), optional
         Sequence models: True on each episode's first row (omitted: ``obs`` is one episode). ``z`` then holds
         the *filtered* means E[z_t | x_{1:t}], what a policy can have online; static models ignore it.
+    standardize : bool
+        Fit on columns scaled to mean 0 and standard deviation 1 (for columns on unequal scales). The scaling is
+        kept with the result (``standardization``), so ``transform`` and a saved file apply it; ``obs`` and
+        ``augmented`` stay in the original units, and the check runs on the scaled columns.
     check : bool
         Run the held-out predictive check (:func:`deconf.checks.predictive_check`) and attach it.
     seed : int
@@ -186,7 +257,8 @@ def substitute(
     Returns
     -------
     Substitution
-        ``z`` (n, k), ``augmented`` (n, p + k), ``transform(new_obs)``, ``model``, ``check``.
+        ``z`` (n, k), ``augmented`` (n, p + k), ``transform(new_obs)``, ``model``, ``check`` (a
+        :class:`~deconf.checks.CheckSummary`) and ``check_result`` (the full :class:`~deconf.checks.CheckResult`).
 
     References
     ----------
@@ -194,18 +266,31 @@ def substitute(
     """
     from deconf.models.sequence import as_starts, stack_episodes
 
+    seed = check_seed(seed)
+    if not isinstance(standardize, bool):
+        raise TypeError(f"standardize must be True or False; got {standardize!r}")
     rows, episode_starts = stack_episodes(obs, episode_starts, "obs")
     x = as_data(rows, "obs")  # validates before anything is fitted
     fm = make_model(model, latent_dim, **model_kwargs)
+    scaling = Standardization.fit(x.numpy()) if standardize else None
+    x_fit = x if scaling is None else torch.from_numpy(scaling.apply(x))
+    with warnings.catch_warnings():  # only the errors here; the fit itself warns about degenerate shapes
+        warnings.simplefilter("ignore")
+        check_fit_data(x_fit, "obs")  # constant, overflowing or underflowing data: one clear error before fitting
     seq: dict[str, Any] = {}
     if fm.sequential:
         seq["episode_starts"] = as_starts(episode_starts, x.shape[0])
-    fm.fit(x, seed=seed, **seq)
-    z = fm.posterior_mean(x, **seq)
+    fm.fit(x_fit, seed=seed, **seq)
+    z = fm.posterior_mean(x_fit, **seq)
+    if not np.isfinite(z).all():
+        raise ValueError(
+            f"the {fm.kind} fit gave non-finite z for {int((~np.isfinite(z)).any(1).sum())} row(s) of obs; its columns' "
+            "scales are likely extreme or very unequal: try standardize=True"
+        )
     result = None
     if check:
         from deconf.checks import predictive_check
 
-        result = predictive_check(fm, x, seed=seed, **seq, **(check_kwargs or {}))
+        result = predictive_check(fm, x_fit, seed=seed, **seq, **(check_kwargs or {}))
     return Substitution(model=fm, obs=to_numpy(x).astype(np.float64), z_values=z, check=result,
-                        episode_starts=seq.get("episode_starts"), _template=rows)
+                        episode_starts=seq.get("episode_starts"), standardization=scaling, _template=rows)

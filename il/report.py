@@ -158,10 +158,35 @@ def plot_returns(res: xr.Dataset, path: str | Path) -> Path:
     return path
 
 
-def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
-    """Render RESULTS.md and PNG figures from ``results`` (a results.nc file)."""
+#: what :func:`open_results` requires of a results file (written by :func:`deconf.il.sweep.assemble`)
+REQUIRED = ("returns", "curve", "pvalue", "calibration", "r2_z", "r2_x", "mask", "inputs", "label", "tables",
+            "mask_learning")
+
+
+def open_results(results: str | Path) -> xr.Dataset:
+    """Load a results.nc file; ``ValueError`` naming the file if it is unreadable or not a results file."""
     results = Path(results)
-    res = xr.open_dataset(results, engine="h5netcdf").load()
+    if not results.is_file():
+        raise FileNotFoundError(f"{results}: no such file")
+    try:
+        res = xr.open_dataset(results, engine="h5netcdf").load()
+    except Exception as e:  # noqa: BLE001 - h5py/netCDF errors never name the file
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(f"{results} is not a readable netCDF file ({first})") from None
+    missing = [v for v in REQUIRED if v not in res.variables]
+    if missing or "config" not in res.dims:
+        raise ValueError(
+            f"{results} is not a results file written by `deconf experiment` (it lacks {', '.join(missing) or 'config'}"
+            f"; it has {', '.join(map(str, res.data_vars)) or 'no variables'})"
+        )
+    return res
+
+
+def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Render RESULTS.md and PNG figures from ``results`` (a results.nc file) into ``out_dir`` (default: the
+    results file's folder)."""
+    results = Path(results)
+    res = open_results(results)
     out = Path(out_dir) if out_dir is not None else results.parent
     out.mkdir(parents=True, exist_ok=True)
     md = markdown_tables(res)

@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from .validation import as_data, as_mask, check_latent_dim
+from .validation import as_data, as_mask, check_fit_data, check_latent_dim, check_seed
 
 
 class NotFittedError(RuntimeError):
@@ -84,6 +84,7 @@ class FactorModel(ABC):
         )
         if fitting:
             check_latent_dim(self.latent_dim, t.shape[1])
+            check_fit_data(t, mask=m)
         return t, m
 
     def fit(self, x: Any, *, mask: Any = None, seed: int = 0) -> "FactorModel":
@@ -101,6 +102,7 @@ class FactorModel(ABC):
         -------
         self
         """
+        seed = check_seed(seed)
         t, m = self._prepare(x, mask, fitting=True)
         self._fit(t, m, seed=seed)
         self.n_features_in_ = int(t.shape[1])

@@ -23,6 +23,8 @@ from .base import FactorModel, expect_shape
 from .validation import as_data
 
 _LOG_2PI = math.log(2 * math.pi)
+#: smallest noise variance, relative to the largest eigenvalue of the sample covariance
+_S2_FLOOR = 1e-12
 
 
 class PPCA(FactorModel):
@@ -104,7 +106,10 @@ class PPCA(FactorModel):
         cov /= n - self.ddof
         evals, evecs = torch.linalg.eigh(cov)
         evals, evecs = evals.flip(0).clamp_min(0.0), evecs.flip(1)
-        sigma2 = evals[k:].mean()
+        # floor: eigenvalues are only accurate to ~p * eps * the largest, so data of rank <= k (or columns on wildly
+        # different scales) would otherwise give sigma^2 = 0 and a singular posterior
+        self._s2_floor = (evals[0] * _S2_FLOOR).clamp_min(torch.finfo(x.dtype).tiny)
+        sigma2 = torch.maximum(evals[k:].mean(), self._s2_floor)
         u = _flip_signs(evecs[:, :k])
         self._mu = mu
         self._W = (u * (evals[:k] - sigma2).clamp_min(0.0).sqrt()).contiguous()
@@ -136,7 +141,7 @@ class PPCA(FactorModel):
             theta = torch.linalg.solve(a + 1e-12 * eye, b)  # (p, k+1) = [w_j, mu_j]
             resid = (m * x * x).sum() - 2 * (theta * b).sum() + torch.einsum("pa,pab,pb->", theta, a, theta)
             self._W, self._mu = theta[:, :k], theta[:, k].clone()
-            self._s2 = (resid / n_obs).clamp_min(1e-12)
+            self._s2 = torch.maximum(resid / n_obs, self._s2_floor)
             ll = float(self._score_samples(x, mask).sum())
             if abs(ll - prev) <= self.tol * abs(ll):
                 break

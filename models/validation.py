@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -72,6 +74,8 @@ def as_data(
         raise ValueError(f"{name} has {p} feature(s); a factor model needs at least 2 columns.")
     if n_features is not None and p != n_features:
         raise ValueError(f"{name} has {p} features but the model was fitted on {n_features}; pass the same columns.")
+    if not arr.flags.writeable:  # pandas .values, memory maps: torch would warn (and share read-only memory)
+        arr = np.array(arr, dtype=torch.empty((), dtype=dtype).numpy().dtype)
     t = torch.as_tensor(arr, dtype=dtype)
     if mask is not None:
         if not bool(torch.isfinite(t[mask]).all()):
@@ -85,6 +89,11 @@ def as_data(
         finite = torch.isfinite(t)
         if not bool(finite.all()):
             bad = int((~finite).any(1).sum())
+            if arr.dtype.kind in "iu" or bool(np.isfinite(arr).all()):  # finite, but beyond the model's dtype
+                raise ValueError(
+                    f"{name} has values up to {float(np.abs(arr).max()):.3g} in magnitude, beyond the range of "
+                    f"{str(dtype).replace('torch.', '')}; rescale it (e.g. standardize=True)."
+                )
             raise ValueError(
                 f"{name} contains NaN or inf in {bad} row(s); drop or impute them, or pass mask= to mark entries as missing."
             )
@@ -119,3 +128,60 @@ def check_latent_dim(latent_dim: Any, n_features: int | None = None, name: str =
             f"{name}={k} must be smaller than the number of features ({n_features}); choose k < {n_features}."
         )
     return k
+
+
+def check_seed(seed: Any, name: str = "seed") -> int:
+    """A seed is a non-negative integer below 2**63 (numpy's and torch's generators both take it)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"{name} must be a non-negative integer; got {seed!r} ({type(seed).__name__}).")
+    if not 0 <= int(seed) < 2**63:
+        raise ValueError(f"{name} must be a non-negative integer below 2**63; got {seed!r}.")
+    return int(seed)
+
+
+def check_fit_data(x: torch.Tensor, name: str = "x", *, mask: torch.Tensor | None = None) -> None:
+    """Reject data no factor model can be fitted to, before fitting; warn when the fit will be degenerate.
+
+    Raises ``ValueError`` when every column is constant (no variation to explain), when the magnitudes would
+    overflow the sums of squares of the fit (``|x| > sqrt(max) / n``, about 1e150 / n in float64), or when the
+    spread is so small that variances underflow. Warns when there are no more rows than features (the sample
+    covariance is singular: the noise variance and the held-out log-likelihood are then meaningless).
+    """
+    n, p = x.shape
+    info = torch.finfo(x.dtype)
+    values = x if mask is None else x[mask]
+    top = float(values.abs().max()) if values.numel() else 0.0
+    limit = math.sqrt(info.max) / (4 * n)
+    if top > limit:
+        raise ValueError(
+            f"{name} has values up to {top:.3g} in magnitude; fitting squares and sums them, which overflows "
+            f"{str(x.dtype).replace('torch.', '')} beyond about {limit:.2g} for {n} rows. Rescale it "
+            "(e.g. standardize=True, or divide by a constant)."
+        )
+    xd = x.double()
+    if mask is None:
+        spread = (xd.max(0).values - xd.min(0).values)
+    else:
+        big = torch.where(mask, xd, torch.full((), -math.inf, dtype=xd.dtype)).max(0).values
+        small = torch.where(mask, xd, torch.full((), math.inf, dtype=xd.dtype)).min(0).values
+        spread = torch.where(mask.any(0), big - small, torch.zeros((), dtype=xd.dtype))
+    widest = float(spread.max())
+    if widest == 0.0:
+        rows = "identical rows" if mask is None else "identical observed entries"
+        raise ValueError(
+            f"{name} has no variation: every column is constant ({n} {rows}), so there is nothing for a "
+            "factor model to explain and z would be constant. Check the data."
+        )
+    if widest < math.sqrt(info.tiny) * 1e3:
+        raise ValueError(
+            f"{name} varies by at most {widest:.3g}; variances this small underflow "
+            f"{str(x.dtype).replace('torch.', '')}. Rescale it (e.g. standardize=True, or multiply by a constant)."
+        )
+    if n <= p:
+        warnings.warn(
+            f"{name} has {n} rows for {p} features: with no more rows than features the fit is degenerate "
+            "(a singular sample covariance), and a predictive check's held-out log-likelihood and p-values are "
+            "meaningless. Use many more rows than features.",
+            UserWarning,
+            stacklevel=4,
+        )

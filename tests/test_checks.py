@@ -166,7 +166,8 @@ def test_heldout_loglik_matches_exact_ppca_predictive_density():
 
 def test_summary_is_json_and_repr_is_readable(small_check):
     s = small_check.summary()
-    assert json.loads(json.dumps(s)) == s
+    assert json.loads(json.dumps(s.to_dict())) == s.to_dict()
+    assert type(s).from_dict(s.to_dict()) == s
     for key in ("pvalue", "calibration", "calibration_pvalue", "heldout_loglik", "heldout_loglik_se", "fit_seconds"):
         assert np.isfinite(s[key])
     assert s["model"] == "ppca" and s["latent_dim"] == 2 and s["num_samples"] == 40
@@ -243,10 +244,11 @@ def test_plots_save_png(small_check, tmp_path):
 def test_substitute_attaches_and_saves_the_check(tmp_path):
     x = ppca_data(100, 6, 2, seed=0).x
     sub = deconf.substitute(x, model="ppca", latent_dim=2, seed=0, check_kwargs={"num_samples": 20})
-    assert isinstance(sub.check, CheckResult)
+    assert isinstance(sub.check_result, CheckResult) and sub.check == sub.check_result.summary()
     path = sub.save(tmp_path / "sub.safetensors")
     back = deconf.load(path)
-    assert back.check == sub.check.summary()
+    assert back.check == sub.check and back.check.pvalue == sub.check.pvalue  # one summary type, before and after
+    assert back.check_result is None
 
 
 @pytest.mark.skipif("vae" not in MODELS, reason="the VAE is not registered yet")

@@ -63,13 +63,20 @@ def test_check_on_each_format(files, name, tmp_path, capsys):
     d, _ = files
     figures = [] if name != "x.npy" else ["check_row_pvalues.png", "check_heldout_ppc.png"]
     extra = [] if figures else ["--no-figures"]
+    full = name in ("x.npy", "x.nc")
+    extra += ["--full"] if full else []
     rc = main(["check", str(d / name), "-k", "2", "--num-samples", "20", "--seed", "1", "-o", str(tmp_path), *extra])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "overall p-value" in out and "KS" in out
-    idata = import_arviz().from_netcdf(str(tmp_path / "check.nc"))
-    assert {"posterior", "posterior_predictive", "observed_data", "log_likelihood"} <= set(idata.groups())
-    assert idata.observed_data.attrs["seed"] == 1
+    assert "overall p-value" in out and "KS" in out and "calibration of the per-row p-values is" in out
+    if full:  # every draw, as ArviZ InferenceData
+        idata = import_arviz().from_netcdf(str(tmp_path / "check.nc"))
+        assert {"posterior", "posterior_predictive", "observed_data", "log_likelihood"} <= set(idata.groups())
+        assert idata.observed_data.attrs["seed"] == 1
+    else:  # compact by default: the summary and the per-row values
+        ds = xr.load_dataset(tmp_path / "check.nc")
+        assert ds.attrs["seed"] == 1 and ds["row_pvalue"].dims == ("checked_row",)
+        assert (tmp_path / "check.nc").stat().st_size < 50_000
     for f in figures:
         assert (tmp_path / f).stat().st_size > 1000
 
@@ -92,7 +99,7 @@ def test_fit_saves_a_loadable_substitution(files, tmp_path, capsys):
     sub = deconf.load(tmp_path / "substitution.safetensors")
     np.testing.assert_allclose(sub.obs, x)
     np.testing.assert_allclose(np.load(tmp_path / "z.npy"), sub.z_values)
-    assert sub.check["latent_dim"] == 2
+    assert sub.check.latent_dim == 2 and sub.check["latent_dim"] == 2
     rc = main(["fit", str(d / "x.npy"), "--no-check", "-o", str(tmp_path / "b")])
     assert rc == 0 and deconf.load(tmp_path / "b" / "substitution.safetensors").check is None
 
@@ -101,8 +108,9 @@ def test_same_seed_same_output(files, tmp_path):
     d, _ = files
     for sub in ("a", "b"):
         main(["check", str(d / "x.npy"), "--num-samples", "15", "--no-figures", "-o", str(tmp_path / sub)])
-    a, b = (xr.load_dataset(tmp_path / s / "check.nc", group="observed_data") for s in ("a", "b"))
-    xr.testing.assert_equal(a["T"], b["T"])
+    a, b = (xr.load_dataset(tmp_path / s / "check.nc") for s in ("a", "b"))
+    xr.testing.assert_equal(a["observed_stat"], b["observed_stat"])
+    xr.testing.assert_equal(a["row_pvalue"], b["row_pvalue"])
 
 
 @pytest.mark.parametrize(
