@@ -90,7 +90,7 @@ def run_demo(
     (out / "demo_results.md").write_text(table + "\n")
     png = _plot_curve(curve, out / "mask_learning.png", prof)
     echo(f"table: {out / 'demo_results.md'}\nmask-learning curve: {png}")
-    return {"rows": rows, "check": chk.summary(), "png": str(png), "table": table}
+    return {"rows": rows, "check": chk.to_dict(), "png": str(png), "table": table}
 
 
 def _table(rows: list[dict[str, Any]], prof: Profile, seed: int) -> str:
