@@ -1,0 +1,836 @@
+"""Linear-Gaussian state-space model: exact Kalman filter and RTS smoother, fitted by EM.
+
+Generative model (Shumway & Stoffer 1982; Ghahramani & Hinton 1996; Bishop, PRML 13.3), per episode::
+
+    z_1 ~ N(m0, V0),    z_t = A z_{t-1} + w_t,  w_t ~ N(0, Q),
+    x_t = C z_t + d + v_t,  v_t ~ N(0, diag(r)).
+
+Everything is exact. The substitute confounder of row t is the filtered mean E[z_t | x_{1:t, obs}]; its
+covariance, the smoothed moments, the one-step predictive densities (which sum to each episode's
+log-likelihood) and the EM statistics all come from one Kalman recursion batched over episodes.
+
+Implementation
+--------------
+- **Information-form update.** With m_t the row's observed entries, the posterior precision is
+  P_{t|t}^{-1} = P_{t|t-1}^{-1} + C^T diag(m_t / r) C and the gain K_t = P_{t|t} C^T diag(m_t / r), so missing
+  entries are handled exactly with (k, k) algebra only, whatever p is (Roweis & Ghahramani 1999, eq. 7-8 in
+  information form). The one-step predictive log-density follows from the determinant lemma and Woodbury:
+  log det S = sum_obs log r + log det P_{t|t-1} + log det P_{t|t}^{-1}, and
+  e^T S^{-1} e = sum_obs e^2 / r - b^T (m_{t|t} - m_{t|t-1}) with e = x - C m_{t|t-1} - d, b = C^T diag(m/r) e.
+- **Covariance schedule.** Without missing entries the covariances and gains depend only on the time index,
+  not on the data: :class:`_Schedule` computes them once per time step (shared by every episode and by the
+  online filter) and stops at the steady state, when P_{t+1|t} stops changing (relative change below 1e-14;
+  later steps reuse the last gain). Only the means are then batched over episodes: three small matrix
+  products per time step. With missing entries the covariances are per row, batched over episodes.
+- **One update for offline and online.** :func:`_correct` is the mean update used by the offline filter and
+  by :class:`KalmanFilter` (``LinearGaussianSSM.filter``), so the two give the same numbers.
+- **Episodes** are stacked time-major (T_max, B, ...) in order of decreasing length, so the episodes still
+  running at time t are a prefix of the batch (no work on padding).
+- **Memory.** With a mask, the per-row filtered covariances (N, k, k) are kept for the smoother.
+
+References
+----------
+Shumway, R. H. & Stoffer, D. S. (1982). An approach to time series smoothing and forecasting using the EM
+algorithm. Journal of Time Series Analysis 3(4).
+Ghahramani, Z. & Hinton, G. E. (1996). Parameter estimation for linear dynamical systems. Technical report
+CRG-TR-96-2, University of Toronto.
+Roweis, S. & Ghahramani, Z. (1999). A unifying review of linear Gaussian models. Neural Computation 11(2).
+Bishop, C. M. (2006). Pattern Recognition and Machine Learning, section 13.3.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import pyro
+import pyro.distributions as dist
+import torch
+from tqdm.auto import tqdm
+
+from .base import expect_shape
+from .sequence import Episodes, SequenceFactorModel, as_starts, stack_episodes
+from .svi import default_progress
+from .validation import as_data, as_mask, check_latent_dim, to_numpy
+
+_LOG_2PI = math.log(2 * math.pi)
+#: relative change of P_{t+1|t} below which the covariance schedule is taken as converged
+_STEADY_TOL = 1e-14
+#: eigenvalue floor (relative to the largest) applied to Q and V0 only if an M-step makes them singular
+_EIG_FLOOR = 1e-10
+#: smallest window length of the subspace start (see :func:`_initialise`)
+_INIT_LAGS = 10
+
+
+class _Theta(NamedTuple):
+    """Parameters as float64 tensors: A (k, k), C (p, k), d (p,), r (p,), Q (k, k), m0 (k,), V0 (k, k)."""
+
+    A: torch.Tensor
+    C: torch.Tensor
+    d: torch.Tensor
+    r: torch.Tensor
+    Q: torch.Tensor
+    m0: torch.Tensor
+    V0: torch.Tensor
+
+
+# ---------------------------------------------------------------------- the shared Kalman algebra
+def _sym(m: torch.Tensor) -> torch.Tensor:
+    return 0.5 * (m + m.mT)
+
+
+def _logdet_chol(chol: torch.Tensor) -> torch.Tensor:
+    return 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+
+def _update_cov(pp: torch.Tensor, w: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Information-form covariance update (batched over leading dims).
+
+    Parameters
+    ----------
+    pp : (..., k, k)
+        Predicted covariance P_{t|t-1}.
+    w : (..., p)
+        Observation weights m_t / r (0 for a missing entry).
+    c : (p, k)
+
+    Returns
+    -------
+    pf : (..., k, k)
+        Filtered covariance P_{t|t} = (P_{t|t-1}^{-1} + C^T diag(w) C)^{-1}.
+    gain : (..., k, p)
+        K_t = P_{t|t} C^T diag(w).
+    logdet : (...)
+        log det P_{t|t-1} + log det P_{t|t}^{-1} (= log det S_t - sum_obs log r).
+    """
+    lp = torch.linalg.cholesky(pp)
+    cw = c * w[..., :, None]  # (..., p, k)
+    prec = _sym(torch.cholesky_inverse(lp) + cw.mT @ c)
+    lj = torch.linalg.cholesky(prec)
+    pf = _sym(torch.cholesky_inverse(lj))
+    return pf, pf @ cw.mT, _logdet_chol(lp) + _logdet_chol(lj)
+
+
+def _predict_cov(pf: torch.Tensor, th: _Theta) -> torch.Tensor:
+    """P_{t+1|t} = A P_{t|t} A^T + Q."""
+    return _sym(th.A @ pf @ th.A.T + th.Q)
+
+
+def _correct(mp: torch.Tensor, e: torch.Tensor, gain: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean update m_{t|t} = m_{t|t-1} + K_t e_t: mp (n, k), e (n, p), gain (k, p) shared or (n, k, p) per row."""
+    if gain.ndim == 2:
+        return torch.addmm(mp, e, gain.T, out=out)
+    res = torch.baddbmm(mp[:, :, None], gain, e[:, :, None])[:, :, 0]
+    if out is None:
+        return res
+    return out.copy_(res)
+
+
+def _innovation(mp: torch.Tensor, xd: torch.Tensor, neg_ct: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """e_t = (x_t - d) - C m_{t|t-1}: mp (n, k), xd (n, p), neg_ct = -C^T (k, p)."""
+    return torch.addmm(xd, mp, neg_ct, out=out)
+
+
+class _Schedule:
+    """Covariances and gains of the filter without missing entries, per time index, up to the steady state.
+
+    Entry t holds P_{t|t-1} (``pp``), P_{t|t} (``pf``), the gain K_t (``gain``), the log-det term of
+    :func:`_update_cov` (``logdet``) and the RTS gain J_t = P_{t|t} A^T P_{t+1|t}^{-1} (``rts``), stacked along
+    the first axis. ``index(t)`` maps any time index to its entry (the last one once converged).
+    """
+
+    _names = ("pp", "pf", "gain", "logdet", "rts")
+
+    def __init__(self, th: _Theta) -> None:
+        self.th = th
+        self.w = 1.0 / th.r
+        self.converged = False
+        self._lists: dict[str, list[torch.Tensor]] = {n: [] for n in self._names}
+        self._stacked: dict[str, torch.Tensor] = {}
+        self._next_pp = th.V0
+
+    def __len__(self) -> int:
+        return len(self._lists["pf"])
+
+    def extend(self, t_max: int) -> None:
+        """Compute the entries of time indices 0 .. t_max - 1 (or up to the steady state)."""
+        th = self.th
+        while not self.converged and len(self) < t_max:
+            pp = self._next_pp
+            pf, gain, logdet = _update_cov(pp, self.w, th.C)
+            nxt = _predict_cov(pf, th)
+            rts = torch.cholesky_solve(th.A @ pf, torch.linalg.cholesky(nxt)).T  # P_{t|t} A^T P_{t+1|t}^{-1}
+            for name, v in zip(self._names, (pp, pf, gain, logdet, rts)):
+                self._lists[name].append(v)
+            self._stacked = {}
+            self._next_pp = nxt
+            self.converged = float((nxt - pp).abs().max()) <= _STEADY_TOL * float(pp.abs().max())
+
+    def get(self, name: str) -> torch.Tensor:
+        """The stacked entries of ``name`` (one of ``pp, pf, gain, logdet, rts``): (len, ...)."""
+        if name not in self._stacked:
+            self._stacked[name] = torch.stack(self._lists[name])
+        return self._stacked[name]
+
+    def index(self, t: Any) -> Any:
+        """Entry of time index ``t`` (int or int array)."""
+        return np.minimum(t, len(self) - 1)
+
+
+# ---------------------------------------------------------------------- episodes as a time-major batch
+@dataclass
+class _Batch:
+    """Episodes stacked time-major, (T_max, B, ...), in order of decreasing length (padding is zero)."""
+
+    x: torch.Tensor  # (T, B, p)
+    obs: torch.Tensor | None  # (T, B, p) float 0/1, None when nothing is missing
+    lengths: np.ndarray  # (B,) decreasing
+    time: torch.Tensor  # (N,) row -> time index
+    slot: torch.Tensor  # (N,) row -> batch slot
+
+    @property
+    def active(self) -> np.ndarray:
+        """(T,) number of episodes still running at each time index."""
+        return (self.lengths[None, :] > np.arange(self.x.shape[0])[:, None]).sum(1)
+
+    def rows(self, values: torch.Tensor) -> torch.Tensor:
+        """(T, B, ...) -> (N, ...) in the caller's row order."""
+        return values[self.time, self.slot]
+
+    def first_rows(self) -> np.ndarray:
+        return np.arange(len(self.lengths))
+
+
+def _batch(ep: Episodes) -> _Batch:
+    lengths = ep.lengths
+    order = np.argsort(-lengths, kind="stable")
+    slot_of = np.empty_like(order)
+    slot_of[order] = np.arange(len(order))
+    time = torch.as_tensor(ep.time)
+    slot = torch.as_tensor(slot_of[ep.episode])
+    t_max, b, p = int(lengths.max()), len(lengths), ep.x.shape[1]
+    x = torch.zeros((t_max, b, p), dtype=ep.x.dtype)
+    x[time, slot] = ep.x
+    obs = None
+    if ep.mask is not None:
+        obs = torch.zeros((t_max, b, p), dtype=ep.x.dtype)
+        obs[time, slot] = ep.mask.to(ep.x.dtype)
+    return _Batch(x, obs, lengths[order], time, slot)
+
+
+# ---------------------------------------------------------------------- filter and smoother
+@dataclass
+class _Filtered:
+    mf: torch.Tensor  # (T, B, k) filtered means
+    e: torch.Tensor  # (T, B, p) innovations
+    pf: torch.Tensor  # (T, B, k, k) per row (mask) or (T, 1, k, k) shared (no mask)
+    logdet: torch.Tensor  # (T, B) or (T, 1)
+    sched: _Schedule | None
+
+
+def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None) -> _Filtered:
+    """Kalman filter over a batch of episodes (exact; information-form update with a mask)."""
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    xd = b.x - th.d
+    neg_ct = -th.C.T.contiguous()
+    a_t = th.A.T.contiguous()
+    mf = torch.zeros((t_max, nb, k), dtype=b.x.dtype)
+    e = torch.zeros((t_max, nb, p), dtype=b.x.dtype)
+    active = b.active
+    m0 = th.m0.expand(nb, k)
+    if b.obs is None:
+        if sched is None:
+            sched = _Schedule(th)
+        sched.extend(t_max)
+        gains = sched.get("gain")
+        for t in range(t_max):
+            n = int(active[t])
+            mp = m0[:n] if t == 0 else mf[t - 1, :n] @ a_t
+            _innovation(mp, xd[t, :n], neg_ct, out=e[t, :n])
+            _correct(mp, e[t, :n], gains[min(t, len(sched) - 1)], out=mf[t, :n])
+        idx = torch.as_tensor(sched.index(np.arange(t_max)))
+        return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
+    w = b.obs / th.r
+    pf = torch.zeros((t_max, nb, k, k), dtype=b.x.dtype)
+    pf[:] = torch.eye(k, dtype=b.x.dtype)  # padding stays PD
+    logdet = torch.zeros((t_max, nb), dtype=b.x.dtype)
+    for t in range(t_max):
+        n = int(active[t])
+        if t == 0:
+            mp, pp = m0[:n], th.V0.expand(n, k, k)
+        else:
+            mp, pp = mf[t - 1, :n] @ a_t, _predict_cov(pf[t - 1, :n], th)
+        pf[t, :n], gain, logdet[t, :n] = _update_cov(pp, w[t, :n], th.C)
+        _innovation(mp, xd[t, :n], neg_ct, out=e[t, :n])
+        _correct(mp, e[t, :n], gain, out=mf[t, :n])
+    return _Filtered(mf, e, pf, logdet, None)
+
+
+def _loglik(th: _Theta, b: _Batch, f: _Filtered) -> torch.Tensor:
+    """One-step predictive log N(x_t,obs; C m_{t|t-1} + d, S_t) per (t, slot): (T, B); padding is 0."""
+    t_max, nb, p = b.x.shape
+    mp = torch.empty_like(f.mf)
+    mp[0] = th.m0
+    mp[1:] = f.mf[:-1] @ th.A.T
+    obs = torch.ones_like(b.x) if b.obs is None else b.obs
+    we = obs * f.e / th.r
+    quad = (we * f.e).sum(-1) - ((we @ th.C) * (f.mf - mp)).sum(-1)
+    n_obs = obs.sum(-1)
+    ll = -0.5 * (n_obs * _LOG_2PI + obs @ th.r.log() + f.logdet + quad)
+    live = torch.as_tensor(b.lengths[None, :] > np.arange(t_max)[:, None])
+    return torch.where(live, ll, torch.zeros((), dtype=ll.dtype))
+
+
+@dataclass
+class _Smoothed:
+    ms: torch.Tensor  # (T, B, k) smoothed means
+    # covariance sums over rows (the mean parts are added from ms by the caller)
+    s_all: torch.Tensor  # (p, k, k) sum_t m_tj Ps_t (per feature; every feature alike without a mask)
+    s_prev: torch.Tensor  # (k, k) sum over rows with a successor of Ps_t
+    s_next: torch.Tensor  # (k, k) sum over rows t >= 1 of Ps_t
+    s_cross: torch.Tensor  # (k, k) sum over rows t >= 1 of Cov(z_t, z_{t-1})
+    s_first: torch.Tensor  # (k, k) sum over episodes of Ps_1
+    ps: torch.Tensor | None  # (T, B, k, k) per-row smoothed covariances, when asked for
+
+
+def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _Smoothed:
+    """Rauch-Tung-Striebel smoother (PRML 13.100-13.102) and the covariance sums of the EM statistics.
+
+    Without a mask the filtered covariances are shared across episodes, so the smoothed ones depend only on
+    (t, episode length): they are computed once per distinct length ("group") and weighted by its count.
+    With a mask every episode is its own group. The RTS gains J_t = P_{t|t} A^T P_{t+1|t}^{-1} come from the
+    schedule (no mask) or are computed for all rows at once before the backward loop (mask).
+    """
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    dt = b.x.dtype
+    active = b.active
+    masked = b.obs is not None
+    if masked:
+        g_len, g_count = b.lengths, np.ones(nb, dtype=np.int64)
+        pf = f.pf  # (T, B, k, k)
+        pp_next = _predict_cov(pf[:-1], th)  # P_{t+1|t} of every row with a successor (padding stays PD)
+        rts = torch.cholesky_solve(th.A @ pf[:-1], torch.linalg.cholesky(pp_next)).mT
+        pf_at, pp_at, rts_at = pf.unbind(0), pp_next.unbind(0), rts.unbind(0)
+    else:
+        ul, cnt = np.unique(b.lengths, return_counts=True)
+        g_len, g_count = ul[::-1].copy(), cnt[::-1].copy()
+        sched = f.sched
+        idx = sched.index(np.arange(t_max + 1))
+        pf_l, pp_l, rts_l = sched.get("pf").unbind(0), sched.get("pp").unbind(0), sched.get("rts").unbind(0)
+        pf_at = [pf_l[i][None] for i in idx[:t_max]]
+        pp_at = [pp_l[i] for i in idx[1 : t_max + 1]]
+        rts_at = [rts_l[i] for i in idx[:t_max]]
+    g = len(g_len)
+    g_active = (g_len[None, :] > np.arange(t_max + 1)[:, None]).sum(1)
+    ms = f.mf.clone()
+    mp_next = f.mf @ th.A.T  # m_{t+1|t}
+    ps = torch.zeros((t_max, g, k, k), dtype=dt)  # P_{t|T} per (time, group)
+    cross = torch.zeros((t_max, g, k, k), dtype=dt)  # Cov(z_{t+1}, z_t | all) per (time, group)
+    for t in range(t_max - 1, -1, -1):
+        n_c, g_c, g_now = int(active[t + 1]) if t + 1 < t_max else 0, int(g_active[t + 1]), int(g_active[t])
+        ps[t, g_c:g_now] = pf_at[t][g_c:g_now] if masked else pf_at[t]  # groups whose episodes end at t
+        if g_c == 0:
+            continue
+        j = rts_at[t][:g_c] if masked else rts_at[t]
+        dm = ms[t + 1, :n_c] - mp_next[t, :n_c]
+        if masked:  # m_{t|T} = m_{t|t} + J_t (m_{t+1|T} - m_{t+1|t})
+            ms[t, :n_c] += (j @ dm[:, :, None])[:, :, 0]
+        else:
+            ms[t, :n_c].addmm_(dm, j.T)
+        nxt = ps[t + 1, :g_c]
+        jt = j.mT
+        cross[t, :g_c] = nxt @ jt
+        pf_t = pf_at[t][:g_c] if masked else pf_at[t]
+        ps[t, :g_c] = pf_t + j @ (nxt - (pp_at[t][:g_c] if masked else pp_at[t])) @ jt
+    ps = _sym(ps)
+    # EM sums: weights count_g on the (time, group) cells with a row, and on those whose row has a successor
+    tt = np.arange(t_max)[:, None]
+    w_row = torch.as_tensor((g_len[None, :] > tt) * g_count[None, :], dtype=dt)
+    w_cont = torch.as_tensor((g_len[None, :] > tt + 1) * g_count[None, :], dtype=dt)
+    if masked:
+        s_all = torch.einsum("tbp,tbkl->pkl", b.obs, ps)
+    else:
+        s_all = torch.einsum("tg,tgkl->kl", w_row, ps).expand(p, k, k)
+    s_prev = torch.einsum("tg,tgkl->kl", w_cont, ps)
+    s_next = torch.einsum("tg,tgkl->kl", w_row[1:], ps[1:])
+    s_cross = torch.einsum("tg,tgkl->kl", w_cont, cross)
+    s_first = torch.einsum("g,gkl->kl", torch.as_tensor(g_count, dtype=dt), ps[0])
+    keep = None
+    if keep_cov:
+        slot_group = torch.as_tensor(np.repeat(np.arange(g), g_count))
+        keep = ps[:, slot_group]
+    return _Smoothed(ms, s_all, s_prev, s_next, s_cross, s_first, keep)
+
+
+# ---------------------------------------------------------------------- the estimator
+class LinearGaussianSSM(SequenceFactorModel):
+    """Linear-Gaussian state-space model (Kalman filter/smoother), fitted by exact EM.
+
+    Parameters
+    ----------
+    latent_dim : int
+        State dimension k (any k >= 1; k >= p is allowed, unlike the static models).
+    max_iter : int
+        Largest number of EM iterations (E-steps).
+    tol : float
+        Stop when the relative change of the training log-likelihood falls below ``tol``.
+    progress : bool or None
+        tqdm bar showing the log-likelihood; None shows it only when stderr is a terminal.
+
+    Attributes
+    ----------
+    A_ : ndarray (k, k)
+        Transition matrix.
+    C_ : ndarray (p, k)
+        Emission matrix.
+    d_ : ndarray (p,)
+        Emission offset.
+    Q_ : ndarray (k, k)
+        Process-noise covariance (symmetric positive definite).
+    r_ : ndarray (p,)
+        Observation-noise variances.
+    m0_, V0_ : ndarray (k,), (k, k)
+        Mean and covariance of z_1.
+    loglik_ : ndarray (n_iter_,)
+        Training log-likelihood (sum over all rows) before each M-step; the last entry is that of the fitted
+        parameters. EM never decreases it.
+    n_iter_ : int
+        Number of E-steps run.
+
+    Notes
+    -----
+    The parameters are identified only up to an invertible change of latent basis z -> S z (A -> S A S^-1,
+    C -> C S^-1, Q -> S Q S^T, ...); the eigenvalues of A, C's column space products like C A^j C^T and the
+    likelihood are invariant. EM starts from PPCA (:class:`~deconf.models.PPCA`) on standardized rows, stacked
+    with the next ceil((k+1)/p) - 1 rows when k >= p, then least squares for C, d, r and for A, Q.
+
+    References
+    ----------
+    Shumway, R. H. & Stoffer, D. S. (1982). J. Time Series Analysis 3(4).
+    Ghahramani, Z. & Hinton, G. E. (1996). Parameter estimation for linear dynamical systems. CRG-TR-96-2.
+    Roweis, S. & Ghahramani, Z. (1999). A unifying review of linear Gaussian models. Neural Computation 11(2).
+    Bishop, C. M. (2006). Pattern Recognition and Machine Learning, section 13.3.
+    """
+
+    kind = "lgssm"
+    dtype = torch.float64
+
+    def __init__(self, latent_dim: int = 1, *, max_iter: int = 300, tol: float = 1e-6, progress: bool | None = None) -> None:
+        super().__init__(latent_dim)
+        self.max_iter = int(max_iter)
+        if self.max_iter < 1:
+            raise ValueError(f"max_iter must be at least 1; got {max_iter!r}")
+        self.tol = float(tol)
+        self.progress = progress
+
+    # ------------------------------------------------------------------ validation
+    def _episodes(self, x: Any, episode_starts: Any, mask: Any, *, fitting: bool = False) -> Episodes:
+        """As the base class, but k >= p is allowed: a state can have more dimensions than an observation."""
+        if not fitting:
+            self._check_fitted()
+        x, episode_starts = stack_episodes(x, episode_starts)
+        arr = x if isinstance(x, torch.Tensor) else to_numpy(x)
+        shape = tuple(arr.shape)
+        m = None
+        if mask is not None:
+            if len(shape) != 2:
+                raise ValueError(f"x must be 2-D of shape (n_samples, n_features); got shape {shape}")
+            m = as_mask(mask, shape)
+            if bool(m.all()):
+                m = None
+        t = as_data(x, dtype=self.dtype, mask=m, min_rows=2, n_features=None if fitting else self.n_features_in_)
+        check_latent_dim(self.latent_dim)
+        return Episodes(t, m, as_starts(episode_starts, t.shape[0]))
+
+    # ------------------------------------------------------------------ fitting
+    def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
+        b = _batch(ep)
+        th = _initialise(ep, self.latent_dim, seed)
+        progress = default_progress() if self.progress is None else bool(self.progress)
+        history: list[float] = []
+        with tqdm(total=self.max_iter, desc=type(self).__name__, disable=not progress, leave=False) as bar:
+            for it in range(1, self.max_iter + 1):
+                f = _filter(th, b)
+                ll = float(_loglik(th, b, f).sum())
+                history.append(ll)
+                bar.update(1)
+                bar.set_postfix(loglik=f"{ll:.6g}")
+                if it > 1 and abs(ll - history[-2]) <= self.tol * abs(ll):
+                    break
+                if it == self.max_iter:
+                    break
+                th = _m_step(th, b, f, _smooth(th, b, f))
+        self._theta = th
+        self._sched = _Schedule(th)
+        self.loglik_ = np.asarray(history)
+        self.n_iter_ = len(history)
+
+    # ------------------------------------------------------------------ fitted values
+    def _param(self, name: str) -> np.ndarray:
+        self._check_fitted()
+        return getattr(self._theta, name).numpy().copy()
+
+    A_ = property(lambda self: self._param("A"), doc="Transition matrix (k, k).")
+    C_ = property(lambda self: self._param("C"), doc="Emission matrix (p, k).")
+    d_ = property(lambda self: self._param("d"), doc="Emission offset (p,).")
+    r_ = property(lambda self: self._param("r"), doc="Observation-noise variances (p,).")
+    Q_ = property(lambda self: self._param("Q"), doc="Process-noise covariance (k, k).")
+    m0_ = property(lambda self: self._param("m0"), doc="Mean of z_1 (k,).")
+    V0_ = property(lambda self: self._param("V0"), doc="Covariance of z_1 (k, k).")
+
+    # ------------------------------------------------------------------ posterior
+    def _run(self, ep: Episodes) -> tuple[_Batch, _Filtered]:
+        b = _batch(ep)
+        return b, _filter(self._theta, b, None if ep.mask is not None else self._sched)
+
+    def _posterior_mean(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]
+        b, f = self._run(ep)
+        return b.rows(f.mf)
+
+    def _filtered_cov(self, b: _Batch, f: _Filtered) -> torch.Tensor:
+        if f.pf.shape[1] == 1:  # shared per time index
+            return f.pf[b.time, 0]
+        return b.rows(f.pf)
+
+    def posterior_cov(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
+        """Filtered covariances Cov[z_t | x_{1:t, obs}]: (N, p) -> (N, k, k).
+
+        References
+        ----------
+        Bishop, C. M. (2006). PRML, eq. 13.84-13.89.
+        """
+        ep = self._episodes(x, episode_starts, mask)
+        with torch.no_grad():
+            b, f = self._run(ep)
+            return self._filtered_cov(b, f).numpy()
+
+    def _smoothed_mean(self, ep: Episodes) -> torch.Tensor:
+        b, f = self._run(ep)
+        return b.rows(_smooth(self._theta, b, f).ms)
+
+    def smoothed_cov(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
+        """Smoothed covariances Cov[z_t | x_{1:T, obs}] (RTS, PRML 13.100-13.102): (N, p) -> (N, k, k)."""
+        ep = self._episodes(x, episode_starts, mask)
+        with torch.no_grad():
+            b, f = self._run(ep)
+            return b.rows(_smooth(self._theta, b, f, keep_cov=True).ps).numpy()
+
+    def _sample_latent(self, ep: Episodes, s: int, gen: torch.Generator) -> torch.Tensor:  # type: ignore[override]
+        b, f = self._run(ep)
+        mean = b.rows(f.mf)
+        if f.pf.shape[1] == 1:  # one Cholesky factor per time index
+            chol = torch.linalg.cholesky(f.pf[:, 0])[b.time]
+        else:
+            chol = torch.linalg.cholesky(self._filtered_cov(b, f))
+        eps = torch.randn((s, *mean.shape), generator=gen, dtype=mean.dtype)
+        return mean + torch.einsum("nkl,snl->snk", chol, eps)
+
+    def _score_samples(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]
+        b, f = self._run(ep)
+        return b.rows(_loglik(self._theta, b, f))
+
+    # ------------------------------------------------------------------ emission p(x_t | z_t)
+    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        th = self._theta
+        return dist.Normal(z @ th.C.T + th.d, th.r.sqrt()).log_prob(x)
+
+    def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        th = self._theta
+        loc = z @ th.C.T + th.d
+        return loc + th.r.sqrt() * torch.randn(loc.shape, generator=gen, dtype=loc.dtype)
+
+    # ------------------------------------------------------------------ online
+    def filter(self, num_envs: int = 1) -> "KalmanFilter":
+        """An online filter over ``num_envs`` parallel episodes giving :meth:`posterior_mean`'s numbers."""
+        self._check_fitted()
+        return KalmanFilter(self, num_envs)
+
+    # ------------------------------------------------------------------ Pyro
+    def _hmm(self, b: _Batch) -> dist.GaussianHMM:
+        """GaussianHMM over the padded episodes (batch (B,), event (T_max, p)); missing entries have density 1.
+
+        Pyro's first transition acts on ``initial_dist``: a zero transition matrix with noise N(m0, V0) at
+        t = 1 makes z_1 ~ N(m0, V0), then A^T and N(0, Q). A missing entry (and all of the padding) gets a
+        zero emission column and the noise N(0, 1 / (2 pi)), whose density at the value 0 is exactly 1.
+        """
+        th = self._theta
+        t_max, nb, p = b.x.shape
+        k = th.A.shape[0]
+        trans = th.A.T.expand(t_max, k, k).clone()
+        trans[0] = 0.0
+        loc = torch.zeros((t_max, k), dtype=self.dtype)
+        loc[0] = th.m0
+        cov = th.Q.expand(t_max, k, k).clone()
+        cov[0] = th.V0
+        live = torch.as_tensor(b.lengths[None, :] > np.arange(t_max)[:, None], dtype=self.dtype)[..., None]
+        obs = live if b.obs is None else b.obs  # (T, B, p)
+        obs = obs.expand(t_max, nb, p).transpose(0, 1)  # (B, T, p)
+        unit = torch.full((), 1 / math.sqrt(2 * math.pi), dtype=self.dtype)
+        return dist.GaussianHMM(
+            dist.MultivariateNormal(torch.zeros(k, dtype=self.dtype), torch.eye(k, dtype=self.dtype)),
+            trans,
+            dist.MultivariateNormal(loc, covariance_matrix=cov),
+            th.C.T[None, None] * obs[:, :, None, :],
+            dist.Normal(th.d * obs, torch.where(obs > 0, th.r.sqrt(), unit)).to_event(1),
+        )
+
+    def model(
+        self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None,
+        episode_starts: Any = None,
+    ) -> torch.Tensor:  # fmt: skip
+        """The LGSSM as a Pyro model: one site ``"obs"`` ~ ``GaussianHMM`` with z integrated out exactly.
+
+        Parameters
+        ----------
+        obs : tensor of shape (N, p), optional
+            Rows of the episodes; None samples ``num_rows`` rows.
+        mask : bool tensor of shape (N, p), optional
+            Observed entries of ``obs``.
+        num_rows : int, optional
+            Rows to sample when ``obs`` is None (default 2).
+        episode_starts : bool array-like of shape (N,), optional
+            Episode boundaries (default: one episode).
+
+        Returns
+        -------
+        tensor of shape (N, p)
+            The rows (observed or sampled). The site ``"obs"`` itself holds the padded (B, T_max, p) episodes,
+            in order of decreasing length, under ``pyro.plate("episodes", B)``; its log-density is the exact
+            log-likelihood of each episode.
+        """
+        self._check_fitted()
+        if obs is None:
+            n = int(num_rows or 2)
+            ep = Episodes(torch.zeros((n, self.n_features_in_), dtype=self.dtype), None, as_starts(episode_starts, n))
+        else:
+            ep = self._episodes(obs, episode_starts, mask)
+        b = _batch(ep)
+        hmm = self._hmm(b)
+        with pyro.plate("episodes", b.x.shape[1]):
+            value = pyro.sample("obs", hmm, obs=None if obs is None else b.x.transpose(0, 1))
+        return b.rows(value.transpose(0, 1))
+
+    def guide(
+        self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None,
+        episode_starts: Any = None,
+    ) -> None:  # fmt: skip
+        """Empty: the model has no latent sample site (GaussianHMM integrates z out), so with this guide the
+        ELBO is the exact log-likelihood. The filtering posterior of z is :meth:`sample_latent`."""
+        return None
+
+    # ------------------------------------------------------------------ state
+    def _get_state(self) -> dict[str, torch.Tensor]:
+        th = self._theta
+        state = {f"{n}_": getattr(th, n) for n in _Theta._fields}
+        state["loglik_"] = torch.as_tensor(self.loglik_, dtype=torch.float64)
+        state["n_iter_"] = torch.tensor([self.n_iter_], dtype=torch.int64)
+        return state
+
+    def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
+        p, k = n_features, self.latent_dim
+        shapes = {"A": (k, k), "C": (p, k), "d": (p,), "r": (p,), "Q": (k, k), "m0": (k,), "V0": (k, k)}
+        th = _Theta(**{n: expect_shape(tensors, f"{n}_", s).to(self.dtype).clone() for n, s in shapes.items()})
+        if not bool((th.r > 0).all()):
+            raise ValueError("saved r_ must be positive")
+        for n in ("Q", "V0"):
+            m = getattr(th, n)
+            if not torch.equal(m, m.T) or torch.linalg.cholesky_ex(m).info != 0:
+                raise ValueError(f"saved {n}_ must be symmetric positive definite")
+        self.n_iter_ = int(expect_shape(tensors, "n_iter_", (1,))[0])
+        self.loglik_ = expect_shape(tensors, "loglik_", (self.n_iter_,)).double().numpy().copy()
+        self._theta = th
+        self._sched = _Schedule(th)
+
+
+class KalmanFilter:
+    """Online Kalman filter over ``num_envs`` parallel episodes (an :class:`~deconf.models.sequence.OnlineFilter`).
+
+    Each env keeps its filtered mean and its time index; its covariance is the model's covariance schedule at
+    that index (without missing entries the covariance does not depend on the data), so a step is a few
+    batched (num_envs, k) products. After ``reset`` an env is at the prior: ``mean`` m0, ``cov`` V0.
+    The numbers equal ``model.posterior_mean`` row by row (same update function, same schedule).
+
+    Parameters
+    ----------
+    model : LinearGaussianSSM
+        A fitted model.
+    num_envs : int
+        Number of parallel episodes.
+    """
+
+    def __init__(self, model: LinearGaussianSSM, num_envs: int = 1) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer; got {num_envs!r}")
+        self.num_envs = int(num_envs)
+        self._th = model._theta
+        self._sched = model._sched
+        self._p = model.n_features_in_
+        self._neg_ct = -self._th.C.T.contiguous()
+        self._a_t = self._th.A.T.contiguous()
+        self._mf = self._th.m0.expand(self.num_envs, -1).clone()
+        self._t = np.zeros(self.num_envs, dtype=np.int64)  # steps taken in the current episode
+
+    def reset(self, env_mask: np.ndarray | None = None) -> None:
+        """Start new episodes in the envs where ``env_mask`` (num_envs,) is True (all when omitted)."""
+        if env_mask is None:
+            self._t[:] = 0
+            return
+        m = np.asarray(env_mask)
+        if m.shape != (self.num_envs,):
+            raise ValueError(f"env_mask must have shape ({self.num_envs},); got {m.shape}")
+        self._t[m.astype(bool)] = 0
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Current E[z_t | x_{1:t}] per env, (num_envs, k); m0 right after a reset."""
+        first = torch.as_tensor(self._t == 0)
+        return torch.where(first[:, None], self._th.m0, self._mf).numpy().copy()
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Current covariance per env, (num_envs, k, k); V0 right after a reset."""
+        out = self._th.V0.expand(self.num_envs, *self._th.V0.shape).clone()
+        live = self._t > 0
+        if live.any():
+            self._sched.extend(int(self._t.max()))
+            out[torch.as_tensor(live)] = self._sched.get("pf")[torch.as_tensor(self._sched.index(self._t[live] - 1))]
+        return out.numpy()
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """Observe x_t (num_envs, p), fully observed; return E[z_t | x_{1:t}] (num_envs, k)."""
+        xt = torch.as_tensor(np.asarray(x, dtype=np.float64))
+        if xt.shape != (self.num_envs, self._p):
+            raise ValueError(f"x must have shape ({self.num_envs}, {self._p}); got {tuple(xt.shape)}")
+        if not bool(torch.isfinite(xt).all()):
+            raise ValueError("x contains NaN or inf; the online filter needs complete observations.")
+        th, t = self._th, self._t
+        self._sched.extend(int(t.max()) + 1)
+        mp = self._mf @ self._a_t
+        first = t == 0
+        if first.any():
+            mp[torch.as_tensor(first)] = th.m0
+        idx = self._sched.index(t)
+        gain = self._sched.get("gain")[int(idx[0])] if (idx == idx[0]).all() else self._sched.get("gain")[torch.as_tensor(idx)]
+        e = _innovation(mp, xt - th.d, self._neg_ct)
+        self._mf = _correct(mp, e, gain)
+        self._t = t + 1
+        return self._mf.numpy().copy()
+
+
+# ---------------------------------------------------------------------- EM
+def _m_step(th: _Theta, b: _Batch, f: _Filtered, s: _Smoothed) -> _Theta:
+    """Closed-form M-step (Ghahramani & Hinton 1996, section 3; PRML 13.110-13.116)."""
+    dt = b.x.dtype
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    ms = b.rows(s.ms)  # (N, k)
+    x = b.rows(b.x)
+    obs = torch.ones_like(x) if b.obs is None else b.rows(b.obs)
+    time = b.time
+    n_rows = x.shape[0]
+    # initial state
+    first = s.ms[0]  # (B, k) every episode has a row at t = 0
+    m0 = first.mean(0)
+    dev = first - m0
+    v0 = (s.s_first + dev.T @ dev) / nb
+    # dynamics: pairs (t-1, t) within episodes are consecutive rows with time >= 1
+    cur = torch.nonzero(time >= 1)[:, 0]
+    z1, z0 = ms[cur], ms[cur - 1]
+    s10 = s.s_cross + z1.T @ z0
+    s00 = s.s_prev + z0.T @ z0
+    s11 = s.s_next + z1.T @ z1
+    a = torch.linalg.solve(s00, s10.T).T  # S10 S00^{-1}
+    q = (s11 - a @ s10.T) / len(cur)
+    # emission, per feature over its observed rows: [c_j, d_j] = (sum m x E[u]) (sum m E[u u^T])^{-1}
+    u = torch.cat([ms, torch.ones(n_rows, 1, dtype=dt)], 1)
+    if b.obs is None:
+        suu = (u.T @ u).expand(p, k + 1, k + 1).clone()
+    else:
+        suu = torch.stack([u.T @ (u * obs[:, j, None]) for j in range(p)])
+    suu[:, :k, :k] += s.s_all
+    sxu = (obs * x).T @ u
+    theta = torch.linalg.solve(suu, sxu)  # (p, k+1)
+    n_obs = obs.sum(0)
+    resid = ((obs * x * x).sum(0) - (theta * sxu).sum(1)) / n_obs
+    scale = ((obs * x * x).sum(0) / n_obs - ((obs * x).sum(0) / n_obs) ** 2).clamp_min(1e-300)
+    r = torch.maximum(resid, 1e-12 * scale)
+    return _Theta(a, theta[:, :k].contiguous(), theta[:, k].contiguous(), r, _pd(q), m0, _pd(v0))
+
+
+def _pd(m: torch.Tensor) -> torch.Tensor:
+    """Symmetrise; floor the eigenvalues at ``_EIG_FLOOR`` x the largest only if the matrix is (near) singular."""
+    m = _sym(m)
+    evals, evecs = torch.linalg.eigh(m)
+    floor = _EIG_FLOOR * float(evals.abs().max().clamp_min(1e-300))
+    if float(evals.min()) >= floor:
+        return m
+    return _sym((evecs * evals.clamp_min(floor)) @ evecs.T)
+
+
+def _initialise(ep: Episodes, k: int, seed: int) -> _Theta:
+    """Subspace start for EM: canonical variate analysis (CVA) of past and future windows, then least squares.
+
+    On standardized rows (missing entries set to the mean, for the start only), the state estimate of row t
+    is the top-k canonical variates of the past window [x_{t-1}, ..., x_{t-L}] with respect to the future
+    window [x_t, ..., x_{t+L-1}] (Larimore 1990; Van Overschee & De Moor 1996, ch. 3): the directions of the
+    past that best predict the future, which is what a state is. C, d, r then come from regressing x_t on
+    z_t, and A, Q from regressing z_t on z_{t-1}. Canonical directions beyond the rank L p, if k needs them,
+    are filled with seeded Gaussian noise. A static start (PPCA on the rows) leaves EM near a poor fixed
+    point on dynamics that PPCA cannot see (a hidden integrator); see ``tests/test_lgssm.py``.
+    """
+    x, mask = ep.x, ep.mask
+    n, p = x.shape
+    dt = x.dtype
+    obs = torch.ones_like(x) if mask is None else mask.to(dt)
+    cnt = obs.sum(0)
+    mu = (obs * x).sum(0) / cnt
+    sd = ((obs * (x - mu) ** 2).sum(0) / cnt).sqrt().clamp_min(1e-12)
+    xs = (x - mu) / sd * obs
+    time, lengths = ep.time, ep.lengths
+    length = np.repeat(lengths, lengths)  # each row's episode length
+    lags = max(math.ceil(k / p) + 1, _INIT_LAGS)
+    while lags > 1 and ((time >= lags) & (time + lags <= length)).sum() < 4 * lags * p:
+        lags -= 1  # short episodes: shorter windows
+    ok = torch.as_tensor((time >= lags) & (time + lags <= length))
+    rows = torch.nonzero(ok)[:, 0]
+    if len(rows) < 2:
+        rows = torch.nonzero(torch.as_tensor(time >= 1))[:, 0]
+        lags = 1
+    past = torch.cat([xs[rows - j] for j in range(1, lags + 1)], 1)
+    fut = torch.cat([xs[rows + j] for j in range(lags)], 1)
+    m = len(rows)
+    spp = past.T @ past / m + 1e-8 * torch.eye(past.shape[1], dtype=dt)
+    sff = fut.T @ fut / m + 1e-8 * torch.eye(fut.shape[1], dtype=dt)
+    wp, wf = _inv_sqrt(spp), _inv_sqrt(sff)
+    _, _, vt = torch.linalg.svd(wf @ (fut.T @ past / m) @ wp)
+    kk = min(k, vt.shape[0])
+    proj = wp @ vt[:kk].T  # (L p, kk): canonical variates of the past
+    z = torch.zeros((n, k), dtype=dt)
+    gen = torch.Generator().manual_seed(int(seed))
+    z[:, kk:] = torch.randn((n, k - kk), generator=gen, dtype=dt)
+    z[rows, :kk] = past @ proj
+    z = z / z[rows].std(0).clamp_min(1e-12)
+    zr, xr, orr = z[rows], xs[rows], obs[rows]
+    # emission: x_t ~ C z_t + d on the standardized features, then back to the data's units
+    u = torch.cat([zr, torch.ones(m, 1, dtype=dt)], 1)
+    theta = torch.linalg.lstsq(u, xr).solution.T  # (p, k+1)
+    resid = ((orr * (xr - u @ theta.T) ** 2).sum(0) / orr.sum(0).clamp_min(1)).clamp_min(1e-2)
+    c, d, r = theta[:, :k] * sd[:, None], mu + theta[:, k] * sd, resid * sd**2
+    # dynamics: z_t ~ A z_{t-1} over consecutive rows that both have a state estimate
+    has = torch.zeros(n + 1, dtype=torch.bool)
+    has[rows] = True
+    cur = rows[has[rows - 1]]
+    z1, z0 = z[cur], z[cur - 1]
+    a = torch.linalg.lstsq(z0, z1).solution.T
+    res = z1 - z0 @ a.T
+    q = _pd(res.T @ res / len(cur) + 1e-6 * torch.eye(k, dtype=dt))
+    return _Theta(a, c.contiguous(), d, r, q, zr.mean(0), _pd(torch.cov(zr.T).reshape(k, k)))
+
+
+def _inv_sqrt(s: torch.Tensor) -> torch.Tensor:
+    evals, evecs = torch.linalg.eigh(s)
+    return (evecs * evals.clamp_min(1e-12 * float(evals.max())).rsqrt()) @ evecs.T
