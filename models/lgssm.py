@@ -61,7 +61,7 @@ _STEADY_TOL = 1e-14
 #: eigenvalue floor (relative to the largest) applied to Q and V0 only if an M-step makes them singular
 _EIG_FLOOR = 1e-10
 #: smallest window length of the subspace start (see :func:`_initialise`)
-_INIT_LAGS = 10
+_INIT_LAGS = 5
 
 
 class _Theta(NamedTuple):
