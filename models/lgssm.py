@@ -245,12 +245,18 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None) -> _Filtered:
         if sched is None:
             sched = _Schedule(th)
         sched.extend(t_max)
-        gains = sched.get("gain")
+        gain_l = sched.get("gain").unbind(0)
+        gains = [gain_l[i] for i in sched.index(np.arange(t_max))]
+        mf_t, e_t, xd_t = mf.unbind(0), e.unbind(0), xd.unbind(0)  # per-step views: no indexing in the loop
+        mp = m0
         for t in range(t_max):
             n = int(active[t])
-            mp = m0[:n] if t == 0 else mf[t - 1, :n] @ a_t
-            _innovation(mp, xd[t, :n], neg_ct, out=e[t, :n])
-            _correct(mp, e[t, :n], gains[min(t, len(sched) - 1)], out=mf[t, :n])
+            if t > 0:
+                mp = torch.mm(mf_t[t - 1], a_t) if n == nb else mf_t[t - 1][:n] @ a_t
+            if n == nb:
+                _correct(mp, _innovation(mp, xd_t[t], neg_ct, out=e_t[t]), gains[t], out=mf_t[t])
+            else:
+                _correct(mp[:n], _innovation(mp[:n], xd_t[t][:n], neg_ct, out=e_t[t][:n]), gains[t], out=mf_t[t][:n])
         idx = torch.as_tensor(sched.index(np.arange(t_max)))
         return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
     w = b.obs / th.r
@@ -299,71 +305,101 @@ class _Smoothed:
 def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _Smoothed:
     """Rauch-Tung-Striebel smoother (PRML 13.100-13.102) and the covariance sums of the EM statistics.
 
-    Without a mask the filtered covariances are shared across episodes, so the smoothed ones depend only on
-    (t, episode length): they are computed once per distinct length ("group") and weighted by its count.
-    With a mask every episode is its own group. The RTS gains J_t = P_{t|t} A^T P_{t+1|t}^{-1} come from the
-    schedule (no mask) or are computed for all rows at once before the backward loop (mask).
+    The means are batched over episodes. Without a mask the covariances do not depend on the data: the
+    smoothed ones depend only on (t, episode length), so they are computed once per distinct length
+    (:func:`_smooth_cov_shared`) and weighted by its count. With a mask they are batched per episode.
     """
     t_max, nb, p = b.x.shape
     k = th.A.shape[0]
     dt = b.x.dtype
     active = b.active
-    masked = b.obs is not None
-    if masked:
-        g_len, g_count = b.lengths, np.ones(nb, dtype=np.int64)
-        pf = f.pf  # (T, B, k, k)
-        pp_next = _predict_cov(pf[:-1], th)  # P_{t+1|t} of every row with a successor (padding stays PD)
-        rts = torch.cholesky_solve(th.A @ pf[:-1], torch.linalg.cholesky(pp_next)).mT
-        pf_at, pp_at, rts_at = pf.unbind(0), pp_next.unbind(0), rts.unbind(0)
-    else:
-        ul, cnt = np.unique(b.lengths, return_counts=True)
-        g_len, g_count = ul[::-1].copy(), cnt[::-1].copy()
+    if b.obs is None:
         sched = f.sched
-        idx = sched.index(np.arange(t_max + 1))
-        pf_l, pp_l, rts_l = sched.get("pf").unbind(0), sched.get("pp").unbind(0), sched.get("rts").unbind(0)
-        pf_at = [pf_l[i][None] for i in idx[:t_max]]
-        pp_at = [pp_l[i] for i in idx[1 : t_max + 1]]
-        rts_at = [rts_l[i] for i in idx[:t_max]]
-    g = len(g_len)
-    g_active = (g_len[None, :] > np.arange(t_max + 1)[:, None]).sum(1)
-    ms = f.mf.clone()
-    mp_next = f.mf @ th.A.T  # m_{t+1|t}
-    ps = torch.zeros((t_max, g, k, k), dtype=dt)  # P_{t|T} per (time, group)
-    cross = torch.zeros((t_max, g, k, k), dtype=dt)  # Cov(z_{t+1}, z_t | all) per (time, group)
-    for t in range(t_max - 1, -1, -1):
-        n_c, g_c, g_now = int(active[t + 1]) if t + 1 < t_max else 0, int(g_active[t + 1]), int(g_active[t])
-        ps[t, g_c:g_now] = pf_at[t][g_c:g_now] if masked else pf_at[t]  # groups whose episodes end at t
-        if g_c == 0:
-            continue
-        j = rts_at[t][:g_c] if masked else rts_at[t]
-        dm = ms[t + 1, :n_c] - mp_next[t, :n_c]
-        if masked:  # m_{t|T} = m_{t|t} + J_t (m_{t+1|T} - m_{t+1|t})
-            ms[t, :n_c] += (j @ dm[:, :, None])[:, :, 0]
-        else:
-            ms[t, :n_c].addmm_(dm, j.T)
-        nxt = ps[t + 1, :g_c]
-        jt = j.mT
-        cross[t, :g_c] = nxt @ jt
-        pf_t = pf_at[t][:g_c] if masked else pf_at[t]
-        ps[t, :g_c] = pf_t + j @ (nxt - (pp_at[t][:g_c] if masked else pp_at[t])) @ jt
-    ps = _sym(ps)
-    # EM sums: weights count_g on the (time, group) cells with a row, and on those whose row has a successor
-    tt = np.arange(t_max)[:, None]
-    w_row = torch.as_tensor((g_len[None, :] > tt) * g_count[None, :], dtype=dt)
-    w_cont = torch.as_tensor((g_len[None, :] > tt + 1) * g_count[None, :], dtype=dt)
-    if masked:
-        s_all = torch.einsum("tbp,tbkl->pkl", b.obs, ps)
+        idx = sched.index(np.arange(t_max))
+        rts_l = sched.get("rts").unbind(0)
+        rts_at = [rts_l[i] for i in idx]
     else:
-        s_all = torch.einsum("tg,tgkl->kl", w_row, ps).expand(p, k, k)
-    s_prev = torch.einsum("tg,tgkl->kl", w_cont, ps)
-    s_next = torch.einsum("tg,tgkl->kl", w_row[1:], ps[1:])
-    s_cross = torch.einsum("tg,tgkl->kl", w_cont, cross)
-    s_first = torch.einsum("g,gkl->kl", torch.as_tensor(g_count, dtype=dt), ps[0])
-    keep = None
-    if keep_cov:
-        slot_group = torch.as_tensor(np.repeat(np.arange(g), g_count))
-        keep = ps[:, slot_group]
+        pp_next = _predict_cov(f.pf[:-1], th)  # P_{t+1|t} of every row with a successor (padding stays PD)
+        rts = torch.cholesky_solve(th.A @ f.pf[:-1], torch.linalg.cholesky(pp_next)).mT  # (T-1, B, k, k)
+        rts_at = rts.unbind(0)
+    # means: m_{t|T} = m_{t|t} + J_t (m_{t+1|T} - m_{t+1|t}), for the episodes that go on after t
+    ms = f.mf.clone()
+    mp_next = f.mf @ th.A.T
+    ms_t, mp_t = ms.unbind(0), mp_next.unbind(0)
+    for t in range(t_max - 2, -1, -1):
+        n = int(active[t + 1])
+        full = n == nb
+        dm = ms_t[t + 1] - mp_t[t] if full else ms_t[t + 1][:n] - mp_t[t][:n]
+        out = ms_t[t] if full else ms_t[t][:n]
+        j = rts_at[t]
+        if j.ndim == 2:
+            out.addmm_(dm, j.T)
+        else:
+            out += (j[:n] @ dm[:, :, None])[:, :, 0]
+    zero = torch.zeros((k, k), dtype=dt)
+    s_prev, s_next, s_cross, s_first = zero.clone(), zero.clone(), zero.clone(), zero.clone()
+    keep = torch.zeros((t_max, nb, k, k), dtype=dt) if keep_cov else None
+    if b.obs is None:
+        s_all = zero.clone()
+        lengths, counts = np.unique(b.lengths, return_counts=True)
+        for length, count in zip(lengths, counts):
+            ps, cross = _smooth_cov_shared(f.sched, int(length))
+            s_all += count * ps.sum(0)
+            s_prev += count * ps[:-1].sum(0)
+            s_next += count * ps[1:].sum(0)
+            s_cross += count * cross.sum(0)
+            s_first += count * ps[0]
+            if keep is not None:
+                keep[:length, torch.as_tensor(b.lengths == length)] = ps[:, None]
+        return _Smoothed(ms, s_all.expand(p, k, k), s_prev, s_next, s_cross, s_first, keep)
+    ps = f.pf.clone()  # becomes P_{t|T}; an episode's last row keeps P_{t|t}
+    cross = torch.zeros((t_max - 1, nb, k, k), dtype=dt)  # Cov(z_{t+1}, z_t | all)
+    for t in range(t_max - 2, -1, -1):
+        n = int(active[t + 1])
+        j, nxt = rts_at[t][:n], ps[t + 1, :n]
+        cross[t, :n] = nxt @ j.mT
+        ps[t, :n] = _sym(f.pf[t, :n] + j @ (nxt - pp_next[t, :n]) @ j.mT)
+    tt = np.arange(t_max)[:, None]
+    row = torch.as_tensor(b.lengths[None, :] > tt, dtype=dt)  # (T, B): cell holds a row
+    cont = torch.as_tensor(b.lengths[None, :] > tt + 1, dtype=dt)  # ... that has a successor
+    s_all = torch.einsum("tbp,tbkl->pkl", b.obs, ps)
+    s_prev = torch.einsum("tb,tbkl->kl", cont, ps)
+    s_next = torch.einsum("tb,tbkl->kl", row[1:], ps[1:])
+    s_cross = torch.einsum("tb,tbkl->kl", cont[:-1], cross)
+    s_first = ps[0].sum(0)
+    if keep is not None:
+        keep = ps * row[:, :, None, None]
     return _Smoothed(ms, s_all, s_prev, s_next, s_cross, s_first, keep)
+
+
+def _smooth_cov_shared(sched: _Schedule, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Smoothed covariances P_{t|T} (T, k, k) and Cov(z_{t+1}, z_t | all) (T-1, k, k) of an episode of length T
+    without missing entries (they depend only on T).
+
+    Where the schedule is at its steady state the backward recursion converges too; once two consecutive
+    P_{t|T} agree to ``_STEADY_TOL`` the rest of the steady stretch is filled with that value.
+    """
+    k = sched.th.A.shape[0]
+    dt = sched.th.A.dtype
+    idx = sched.index(np.arange(length + 1))
+    pf_l, pp_l, rts_l = (sched.get(n).unbind(0) for n in ("pf", "pp", "rts"))
+    last = len(sched) - 1 if sched.converged else length  # time indices >= last share one schedule entry
+    ps = torch.empty((length, k, k), dtype=dt)
+    cross = torch.empty((max(length - 1, 0), k, k), dtype=dt)
+    ps_t, cross_t = ps.unbind(0), cross.unbind(0)
+    ps_t[length - 1].copy_(pf_l[idx[length - 1]])
+    t = length - 2
+    while t >= 0:
+        j, nxt = rts_l[idx[t]], ps_t[t + 1]
+        torch.mm(nxt, j.T, out=cross_t[t])
+        torch.addmm(pf_l[idx[t]], j, (nxt - pp_l[idx[t + 1]]) @ j.T, out=ps_t[t])
+        if t > last and (t - length) % 8 == 0 and float((ps_t[t] - nxt).abs().max()) <= _STEADY_TOL * float(nxt.abs().max()):
+            ps[last:t] = ps_t[t]
+            cross[last:t] = cross_t[t]
+            t = last
+        t -= 1
+    ps = _sym(ps)
+    return ps, cross
 
 
 # ---------------------------------------------------------------------- the estimator

@@ -88,6 +88,19 @@ def joint_gaussian_smoother(x, mask, prm):
     return pm.reshape(n, k), np.array([ps[t * k : (t + 1) * k, t * k : (t + 1) * k] for t in range(n)]), ll
 
 
+def textbook_rts(x, mask, prm):
+    """Rauch-Tung-Striebel smoother on top of :func:`textbook_kalman` (PRML 13.100-13.102), plain numpy."""
+    a, q = prm["a"], prm["q"]
+    mf, pf, _ = textbook_kalman(x, mask, prm)
+    ms, ps = mf.copy(), pf.copy()
+    for t in range(len(x) - 2, -1, -1):
+        pp = a @ pf[t] @ a.T + q
+        j = pf[t] @ a.T @ np.linalg.inv(pp)
+        ms[t] = mf[t] + j @ (ms[t + 1] - a @ mf[t])
+        ps[t] = pf[t] + j @ (ps[t + 1] - pp) @ j.T
+    return ms, ps
+
+
 def split(values, lengths):
     return np.split(values, np.cumsum(lengths)[:-1])
 
@@ -225,6 +238,21 @@ def test_smoother_matches_joint_gaussian_conditioning(missing):
         np.testing.assert_allclose(sm_e, ref_m, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(sc_e, ref_c, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(ll_e.sum(), ref_ll, rtol=1e-10)  # one-step predictives sum to the episode's
+
+
+def test_long_episodes_match_textbook_filter_and_smoother():
+    # long enough for the covariance schedule and the backward recursion to reach their steady states
+    model, prm = random_ssm(3, 4, seed=20)
+    lengths = [300, 260, 300, 40]
+    x, s, _ = stacked(lengths, 4, seed=21)
+    got = [model.posterior_mean(x, episode_starts=s), model.posterior_cov(x, episode_starts=s),
+           model.smoothed_mean(x, episode_starts=s), model.smoothed_cov(x, episode_starts=s)]  # fmt: skip
+    for i, xe in enumerate(split(x, lengths)):
+        full = np.ones(xe.shape, dtype=bool)
+        mf, pf, _ = textbook_kalman(xe, full, prm)
+        ms, ps = textbook_rts(xe, full, prm)
+        for value, ref in zip(got, (mf, pf, ms, ps)):
+            np.testing.assert_allclose(split(value, lengths)[i], ref, rtol=1e-9, atol=1e-11)
 
 
 def test_filter_equals_smoother_at_the_last_step():
