@@ -1,0 +1,195 @@
+"""DeepMarkovModel: recovery on a known nonlinear state-space model, causality, online filter, save/load, seeds.
+
+The recovery test simulates a 2-D latent with a nonlinear (squashed rotation) transition and a tanh-MLP
+emission, and compares the DMM's held-out one-step predictive log-density with the true model's, computed by a
+bootstrap particle filter with 4000 particles (error well below 0.01 nats/row at this size).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyro
+import pytest
+import torch
+from scipy.special import logsumexp
+
+import deconf
+from deconf.models import MODELS, PPCA, DeepMarkovModel
+
+P, K = 6, 2
+TRANS_STD, EMIT_STD = 0.2, 0.1
+
+
+def _params(seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {"A": rng.normal(size=(K, 8)), "a": 0.3 * rng.normal(size=8), "B": rng.normal(size=(8, P)) / np.sqrt(8)}
+
+
+def _transition(z: np.ndarray) -> np.ndarray:
+    c, s = np.cos(0.5), np.sin(0.5)
+    return 1.5 * np.tanh(z @ np.array([[c, s], [-s, c]]) * 1.1)
+
+
+def _emit(z: np.ndarray, prm: dict) -> np.ndarray:
+    return np.tanh(z @ prm["A"] + prm["a"]) @ prm["B"]
+
+
+def simulate(n_episodes: int, length: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    prm, rng = _params(), np.random.default_rng(seed)
+    xs, zs = [], []
+    for _ in range(n_episodes):
+        z = np.empty((length, K))
+        z[0] = rng.normal(size=K)
+        for t in range(1, length):
+            z[t] = _transition(z[t - 1]) + TRANS_STD * rng.normal(size=K)
+        xs.append(_emit(z, prm) + EMIT_STD * rng.normal(size=(length, P)))
+        zs.append(z)
+    return xs, zs
+
+
+def true_one_step_loglik(xs: list[np.ndarray], num_particles: int = 4000, seed: int = 0) -> np.ndarray:
+    """log p(x_t | x_{1:t-1}) of the true model per row, by a bootstrap particle filter (multinomial resampling)."""
+    prm, rng = _params(), np.random.default_rng(seed)
+    out = []
+    for x in xs:
+        z = rng.normal(size=(num_particles, K))
+        for t in range(len(x)):
+            if t > 0:
+                z = _transition(z) + TRANS_STD * rng.normal(size=z.shape)
+            r = (x[t] - _emit(z, prm)) / EMIT_STD
+            logw = -0.5 * (r**2).sum(1) - P * (np.log(EMIT_STD) + 0.5 * np.log(2 * np.pi))
+            out.append(logsumexp(logw) - np.log(num_particles))
+            w = np.exp(logw - logw.max())
+            z = z[rng.choice(num_particles, num_particles, p=w / w.sum())]
+    return np.array(out)
+
+
+def stack(xs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    return np.concatenate(xs), np.concatenate([np.arange(len(x)) == 0 for x in xs])
+
+
+def small(**kw) -> DeepMarkovModel:
+    args = {"hidden": (16,), "rnn_dim": 16, "window_len": 10, "batch_size": 8, "max_steps": 30, "progress": False}
+    return DeepMarkovModel(K, **{**args, **kw})
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return simulate(48, 40, seed=0)[0]
+
+
+@pytest.fixture(scope="module")
+def fitted(episodes):
+    return DeepMarkovModel(K, max_steps=600, progress=False).fit(episodes[:40], seed=0)
+
+
+def test_registered():
+    assert MODELS["dmm"] is DeepMarkovModel and DeepMarkovModel.sequential
+
+
+def test_recovers_nonlinear_state_space_model(fitted, episodes):
+    test = episodes[40:]
+    x, starts = stack(test)
+    truth = true_one_step_loglik(test).mean()
+    ours = fitted.score(x, episode_starts=starts)
+    assert ours > truth - 0.4, (ours, truth)  # within 0.4 nats/row (0.07 per entry) of the truth (observed 0.29)
+    assert ours > PPCA(K).fit(np.concatenate(episodes[:40])).score(x) + 1.0  # a static model cannot predict
+
+
+def test_guide_is_causal(fitted, episodes):
+    x, starts = stack(episodes[40:42])
+    z = fitted.posterior_mean(x, episode_starts=starts)
+    x2 = x.copy()
+    x2[15:40] += 5.0  # change the future of episode 0 from t = 15 on
+    z2 = fitted.posterior_mean(x2, episode_starts=starts)
+    np.testing.assert_array_equal(z2[:15], z[:15])
+    np.testing.assert_array_equal(z2[40:], z[40:])  # the other episode is untouched
+    assert not np.allclose(z2[15:40], z[15:40])
+    np.testing.assert_array_equal(fitted.smoothed_mean(x, episode_starts=starts), z)  # the guide is a filter
+
+
+def test_online_filter_matches_offline(fitted, episodes):
+    a, b, c = episodes[40], episodes[41], episodes[42]
+    x, starts = stack([a, b, c])
+    z = fitted.posterior_mean(x, episode_starts=starts)
+    za, zb, zc = z[:40], z[40:80], z[80:]
+    f = fitted.filter(2)
+    assert f.num_envs == 2
+    f.reset()
+    for t in range(10):  # env 0 runs alone for 10 steps, env 1 waits
+        out = f.step(np.stack([a[t], np.full(P, np.nan)]), env_mask=np.array([True, False]))
+        np.testing.assert_allclose(out[0], za[t], atol=1e-5)
+    f.reset(np.array([False, True]))
+    for t in range(10, 40):  # now both run, at different positions of their episodes
+        out = f.step(np.stack([a[t], b[t - 10]]))
+        assert out.shape == (2, K) and out.dtype == np.float64
+        np.testing.assert_allclose(out, np.stack([za[t], zb[t - 10]]), atol=1e-5)
+    f.reset(np.array([True, False]))  # env 0 starts episode c, env 1 continues b
+    for t in range(10):
+        out = f.step(np.stack([c[t], b[30 + t]]))
+        np.testing.assert_allclose(out, np.stack([zc[t], zb[30 + t]]), atol=1e-5)
+
+
+def test_save_load_exact(fitted, episodes, tmp_path):
+    x, starts = stack(episodes[40:43])
+    path = deconf.save_model(fitted, tmp_path / "dmm.safetensors")
+    m2 = deconf.load(path)
+    assert isinstance(m2, DeepMarkovModel) and m2.get_params() == fitted.get_params()
+    np.testing.assert_array_equal(m2.posterior_mean(x, episode_starts=starts), fitted.posterior_mean(x, episode_starts=starts))
+    np.testing.assert_array_equal(m2.score_samples(x, episode_starts=starts), fitted.score_samples(x, episode_starts=starts))
+    z = fitted.sample_latent(x, 2, episode_starts=starts, seed=3)
+    np.testing.assert_array_equal(m2.log_prob_obs(x, z), fitted.log_prob_obs(x, z))
+    np.testing.assert_array_equal(m2.sample_obs(z, seed=1), fitted.sample_obs(z, seed=1))
+
+
+def test_seed_reproducible_and_no_param_store_leak(episodes):
+    store = pyro.get_param_store()
+    store.clear()
+    x, starts = stack(episodes[:12])
+    a = small().fit(x, episode_starts=starts, seed=1)
+    b = small().fit(x, episode_starts=starts, seed=1)
+    c = small().fit(x, episode_starts=starts, seed=2)
+    assert a.losses_ == b.losses_
+    np.testing.assert_array_equal(a.posterior_mean(x, episode_starts=starts), b.posterior_mean(x, episode_starts=starts))
+    assert a.losses_ != c.losses_
+    assert len(store) == 0
+
+
+def test_shapes_masks_and_pyro_sites(episodes):
+    xs = [episodes[0][:25], episodes[1][:13]]  # unequal lengths (padding), one mask
+    x, starts = stack(xs)
+    mask = np.random.default_rng(0).random(x.shape) > 0.2
+    mask[:, 0] = True
+    m = small(window_len=None).fit(x, episode_starts=starts, mask=mask, seed=0)
+    n = x.shape[0]
+    assert m.posterior_mean(x, episode_starts=starts, mask=mask).shape == (n, K)
+    assert m.sample_latent(x, 3, episode_starts=starts).shape == (3, n, K)
+    lp = m.log_prob_obs(x, m.sample_latent(x, 3, episode_starts=starts))
+    assert lp.shape == (3, n, P) and np.isfinite(lp).all()
+    assert np.isfinite(m.score_samples(x, episode_starts=starts, mask=mask)).all()
+    assert m.sample_posterior_predictive(2).shape == (2, n, P)
+    # held-out entries do not change the filtered means
+    x2 = np.where(mask, x, 123.0)
+    np.testing.assert_array_equal(m.posterior_mean(x2, episode_starts=starts, mask=mask), m.posterior_mean(x, episode_starts=starts, mask=mask))
+    out = pyro.infer.Predictive(m.model, guide=m.guide, num_samples=2)(num_rows=3, num_steps=5)
+    assert out["z"].shape == (2, 3, 5, K) and out["obs"].shape == (2, 3, 5, P)
+    tr = pyro.poutine.trace(m.guide).get_trace(torch.as_tensor(np.stack([xs[0][:13], xs[1]]), dtype=torch.float32))
+    assert tr.nodes["z"]["value"].shape == (2, 13, K)
+
+
+def test_bad_input(fitted, episodes):
+    x, starts = stack(episodes[:3])
+    with pytest.raises(ValueError, match="episode_starts"):
+        fitted.posterior_mean(x, episode_starts=starts[:-1])
+    bad = starts.copy()
+    bad[-1] = True  # the last row alone: a length-1 episode
+    with pytest.raises(ValueError, match="length 1"):
+        small().fit(x, episode_starts=bad)
+    xn = x.copy()
+    xn[5, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        small().fit(xn, episode_starts=starts)
+    with pytest.raises(ValueError, match="NaN"):
+        fitted.filter(1).step(xn[5:6])
+    with pytest.raises(ValueError):
+        DeepMarkovModel(2, window_len=1)
