@@ -1,0 +1,101 @@
+"""Sequence models through the public API: substitute, transform, filter, save/load, the check and compare."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import deconf
+from deconf.checks import predictive_check
+
+
+def simulate_lgssm(num_episodes: int, length: int, p: int = 6, k: int = 2, *, seed: int = 0):
+    """Episodes of a stable linear-Gaussian state-space model with known parameters; rows (N, p), starts (N,)."""
+    rng = np.random.default_rng(seed)
+    angles = np.linspace(0.15, 0.4, (k + 1) // 2)
+    a = np.zeros((k, k))
+    for i, th in enumerate(angles):  # damped rotations: a latent that must be tracked over time
+        blk = 0.97 * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        s = slice(2 * i, min(2 * i + 2, k))
+        a[s, s] = blk[: s.stop - s.start, : s.stop - s.start]
+    c = rng.normal(size=(p, k))
+    r = rng.uniform(0.2, 0.5, size=p)
+    rows, starts = [], []
+    for _ in range(num_episodes):
+        z = rng.normal(size=k)
+        for t in range(length):
+            if t:
+                z = a @ z + 0.3 * rng.normal(size=k)
+            rows.append(c @ z + 1.0 + np.sqrt(r) * rng.normal(size=p))
+            starts.append(t == 0)
+    return np.asarray(rows), np.asarray(starts)
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return simulate_lgssm(12, 60, seed=0)
+
+
+def test_substitute_sequence_filtered_z_transform_and_filter(episodes):
+    x, starts = episodes
+    sub = deconf.substitute(x, "lgssm", 2, episode_starts=starts, check=False, seed=0)
+    assert sub.sequential and sub.z.shape == (len(x), 2)
+    np.testing.assert_allclose(sub.transform(x, episode_starts=starts), sub.z, rtol=1e-10, atol=1e-12)
+    # a list of episodes is the same as rows + starts
+    cut = np.flatnonzero(starts)[1:]
+    np.testing.assert_allclose(sub.transform(np.split(x, cut)), sub.z, rtol=1e-10, atol=1e-12)
+    # filtered z never sees the future: the first episode's z is unchanged when later rows change
+    first = np.flatnonzero(starts)[1]
+    x2 = x.copy()
+    x2[30:first] += 5.0
+    z2 = sub.transform(x2, episode_starts=starts)
+    np.testing.assert_array_equal(z2[:30], sub.z[:30])
+    assert sub.smoothed_z.shape == sub.z.shape and not np.allclose(sub.smoothed_z[:-1], sub.z[:-1])
+    # the online filter over two envs gives the offline numbers
+    f = sub.filter(2)
+    e0, e1 = np.split(x, cut)[:2]
+    out = np.stack([f.step(np.stack([e0[t], e1[t]])) for t in range(len(e0))])
+    np.testing.assert_allclose(out[:, 0], sub.z[: len(e0)], rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(out[:, 1], sub.z[len(e0): 2 * len(e0)], rtol=1e-8, atol=1e-10)
+
+
+def test_substitute_sequence_save_load_round_trip(episodes, tmp_path):
+    x, starts = episodes
+    sub = deconf.substitute(x, "lgssm", 2, episode_starts=starts, check=False, seed=0)
+    back = deconf.load(sub.save(tmp_path / "seq.safetensors"))
+    assert back.sequential
+    np.testing.assert_array_equal(back.episode_starts, starts)
+    np.testing.assert_array_equal(back.z, sub.z)
+    np.testing.assert_array_equal(back.transform(x, episode_starts=starts), sub.transform(x, episode_starts=starts))
+
+
+def test_substitute_sequence_bad_episode_starts(episodes):
+    x, starts = episodes
+    with pytest.raises(ValueError, match="episode_starts"):
+        deconf.substitute(x, "lgssm", 2, episode_starts=starts[:-1], check=False)
+    bad = starts.copy()
+    bad[5] = True
+    bad[6] = True
+    with pytest.raises(ValueError, match="length 1"):
+        deconf.substitute(x, "lgssm", 2, episode_starts=bad, check=False)
+    with pytest.raises(TypeError, match="static"):
+        deconf.substitute(x, "ppca", 2, check=False).filter(1)
+
+
+def test_sequence_check_is_calibrated_for_the_true_model_and_not_for_a_wrong_one():
+    """Per-row p-values are near uniform when the LGSSM has the true k, clearly not with k=1 (k=4 data)."""
+    x, starts = simulate_lgssm(40, 100, p=8, k=4, seed=1)
+    right = predictive_check(deconf.models.MODELS["lgssm"](4), x, num_samples=100, seed=0, episode_starts=starts)
+    wrong = predictive_check(deconf.models.MODELS["lgssm"](1), x, num_samples=100, seed=0, episode_starts=starts)
+    assert right.calibration < 0.05 and right.calibration_pvalue > 0.01, right
+    assert wrong.calibration > right.calibration and wrong.calibration_pvalue < 1e-3, wrong
+    assert right.heldout_loglik > wrong.heldout_loglik + 3 * right.heldout_loglik_se
+
+
+def test_compare_ranks_static_and_sequence_models_together():
+    x, starts = simulate_lgssm(20, 60, p=6, k=2, seed=2)
+    table = deconf.compare(x, models=["ppca", "lgssm"], latent_dims=[1, 2], num_samples=60, seed=0,
+                           episode_starts=starts)
+    ll = table["heldout_loglik"].sel(latent_dim=2)
+    assert float(ll.sel(model="lgssm")) > float(ll.sel(model="ppca"))  # the past predicts the held-out entries
+    assert table.attrs["chosen_model"] == "lgssm" and table.attrs["chosen_latent_dim"] == 2
