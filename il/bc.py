@@ -141,7 +141,7 @@ class BCPolicy(nn.Module):
             h = torch.cat([h * m, m], dim=-1)
         elif mask is not None:
             raise ValueError("mask given to a policy that is not graph-conditioned")
-        out = torch.stack([net(h) for net in self.nets])
+        out = self.net(h)[None] if self.members == 1 else torch.stack([net(h) for net in self.nets])
         return self.action_scale * torch.tanh(out) if self.output == "tanh" else out
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

@@ -1,8 +1,9 @@
-"""Evaluate a policy: n seeded episodes on a synchronous vector env, mean return and a 95% interval.
+"""Evaluate a policy: n seeded episodes on a lean synchronous vector env, mean return and a 95% interval.
 
 Episode ``j`` (0-based) always starts from ``reset(seed=seed + j)``, whichever sub-environment runs
 it, so a deterministic policy gets the same per-episode returns for any ``num_envs``. (The vector
-env runs with autoreset disabled and resets finished sub-envs explicitly with ``reset_mask``; the
+env, :class:`~deconf.il.vector_env.LeanVectorEnv`, runs without autoreset and resets finished sub-envs
+explicitly with ``reset(seed=[...], options={"reset_mask": done})``; the
 gymnasium 1.x default next-step autoreset would reseed nothing and insert a dummy step.)
 :func:`deconf.il.demonstrations.generate_demonstrations` uses the same convention, so evaluate
 with a ``seed`` outside the demonstration seeds to avoid re-using their initial states.
@@ -17,10 +18,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from scipy import stats
 
 from deconf.il.envs import VectorSubstituteObservation
+from deconf.il.vector_env import LeanVectorEnv
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 
@@ -110,7 +111,7 @@ def evaluate(
         raise ValueError("n_episodes must be >= 1")
     act = _as_policy_fn(policy_fn)
     num_envs = min(n_episodes, 8) if num_envs is None else max(1, min(int(num_envs), n_episodes))
-    envs = SyncVectorEnv([make_env_fn for _ in range(num_envs)], autoreset_mode=AutoresetMode.DISABLED)
+    envs = LeanVectorEnv([make_env_fn for _ in range(num_envs)])
     if substitution is not None:
         envs = VectorSubstituteObservation(envs, substitution, base_dims)
     returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)

@@ -26,10 +26,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from deconf.il.envs import VectorSubstituteObservation
 from deconf.il.evaluate import _as_policy_fn
+from deconf.il.vector_env import LeanVectorEnv
 
 
 def true_state(env: gym.Env) -> np.ndarray:
@@ -118,7 +118,7 @@ def collect_expert_labels(
     act, label = _as_policy_fn(policy_fn), _as_policy_fn(expert)
     budget = np.inf if max_labels is None else int(max_labels)
     E = int(n_episodes)
-    base = SyncVectorEnv([make_env_fn for _ in range(E)], autoreset_mode=AutoresetMode.DISABLED)
+    base = LeanVectorEnv([make_env_fn for _ in range(E)])
     envs = base if substitution is None else VectorSubstituteObservation(base, substitution, base_dims)
     inputs, states, labels, rows = [], [], [], []
     returns, lengths = np.zeros(E), np.zeros(E, dtype=np.int64)
