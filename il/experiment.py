@@ -89,7 +89,8 @@ PROFILES: dict[str, Profile] = {
     "smoke": Profile(
         "smoke", demo_episodes=3, max_episode_steps=100, bc_epochs=2, eval_episodes=2,
         mask=MaskInterventionConfig(iterations=3, eval_episodes=1), check_samples=20,
-        model_kwargs={"vae": {"max_steps": 50}, "pf": {"max_steps": 50}, "def": {"max_steps": 50}},
+        model_kwargs={"vae": {"max_steps": 50}, "pf": {"max_steps": 50}, "def": {"max_steps": 50},
+                      "dmm": {"max_steps": 50}, "lgssm": {"max_iter": 20}},
     ),
     "demo": Profile(
         "demo", demo_episodes=25, bc_epochs=30, eval_episodes=20,

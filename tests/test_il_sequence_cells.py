@@ -1,0 +1,36 @@
+"""Sequence substitutes in the IL cells: smoke runs of the lgssm, dmm and history cells on short Hopper episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deconf.il.demonstrations import generate_demonstrations
+from deconf.il.experiment import PROFILES, CellConfig, run_cell
+from deconf.il.expert import EXPERT_PATH, load_expert
+
+pytestmark = pytest.mark.skipif(not EXPERT_PATH.exists(), reason="bundled expert weights missing")
+
+
+@pytest.fixture(scope="module")
+def smoke_demos(tmp_path_factory):
+    prof = PROFILES["smoke"]
+    return generate_demonstrations(load_expert(), prof.demo_episodes, seed=0, root=tmp_path_factory.mktemp("minari"),
+                                   max_episode_steps=prof.max_episode_steps, progress=False)
+
+
+@pytest.mark.parametrize("cell", [
+    CellConfig(deconfounder="lgssm", latent_dim=2),
+    CellConfig(deconfounder="dmm", latent_dim=2),
+    CellConfig(deconfounder="history"),
+    CellConfig(deconfounder="lgssm", latent_dim=2, mask_learning=True),
+], ids=lambda c: c.key)
+def test_sequence_cells_run_and_are_reproducible(cell, smoke_demos):
+    prof = PROFILES["smoke"]
+    res = run_cell(cell, smoke_demos, prof, seed=0)
+    assert res.returns.shape == (prof.eval_episodes,) and np.isfinite(res.returns).all()
+    assert np.isfinite([res.r2_z, res.r2_x, res.r2_xz]).all()
+    k = 12 * 10 if cell.deconfounder == "history" else cell.latent_dim
+    assert len(res.input_names.split(",")) == 10 + 3 + k
+    again = run_cell(cell, smoke_demos, prof, seed=0)
+    np.testing.assert_array_equal(again.returns, res.returns)
