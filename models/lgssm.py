@@ -128,9 +128,9 @@ def _correct(mp: torch.Tensor, e: torch.Tensor, gain: torch.Tensor, out: torch.T
     return out.copy_(res)
 
 
-def _innovation(mp: torch.Tensor, xd: torch.Tensor, neg_ct: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """e_t = (x_t - d) - C m_{t|t-1}: mp (n, k), xd (n, p), neg_ct = -C^T (k, p)."""
-    return torch.addmm(xd, mp, neg_ct, out=out)
+def _innovation(mp: torch.Tensor, x: torch.Tensor, d: torch.Tensor, neg_ct: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """e_t = x_t - C m_{t|t-1} - d: mp (n, k), x (n, p), neg_ct = -C^T (k, p)."""
+    return torch.addmm(x, mp, neg_ct, out=out).sub_(d)
 
 
 class _Schedule:
@@ -180,44 +180,64 @@ class _Schedule:
 
 
 # ---------------------------------------------------------------------- episodes as a time-major batch
-@dataclass
 class _Batch:
-    """Episodes stacked time-major, (T_max, B, ...), in order of decreasing length (padding is zero)."""
+    """Episodes as cells (T_max, B, ...), time-major, in order of decreasing length; the padding is zero.
 
-    x: torch.Tensor  # (T, B, p)
-    obs: torch.Tensor | None  # (T, B, p) float 0/1, None when nothing is missing
-    lengths: np.ndarray  # (B,) decreasing
-    time: torch.Tensor  # (N,) row -> time index
-    slot: torch.Tensor  # (N,) row -> batch slot
+    When all episodes have the same length the cells are a strided view of the rows themselves (no copy);
+    otherwise rows are copied in and out through a flat index ``pos`` (row -> t * B + slot).
+    """
+
+    def __init__(self, ep: Episodes) -> None:
+        lengths = ep.lengths
+        t_max, nb = int(lengths.max()), len(lengths)
+        self.ep = ep
+        self.equal = bool((lengths == t_max).all())
+        order = np.argsort(-lengths, kind="stable")
+        self.lengths = lengths[order]  # (B,) decreasing
+        if self.equal:
+            self.pos = None
+        else:
+            slot_of = np.empty_like(order)
+            slot_of[order] = np.arange(nb)
+            self.pos = torch.as_tensor(ep.time * nb + slot_of[ep.episode])
+        self.x = self.to_cells(ep.x)  # (T, B, p)
+        self.obs = None if ep.mask is None else self.to_cells(ep.mask.to(ep.x.dtype))  # (T, B, p) 0/1
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return int(self.lengths[0]), len(self.lengths)
 
     @property
     def active(self) -> np.ndarray:
         """(T,) number of episodes still running at each time index."""
-        return (self.lengths[None, :] > np.arange(self.x.shape[0])[:, None]).sum(1)
+        return (self.lengths[None, :] > np.arange(self.shape[0])[:, None]).sum(1)
+
+    @property
+    def time(self) -> torch.Tensor:
+        """(N,) time index of each row."""
+        return torch.as_tensor(self.ep.time)
+
+    def empty(self, *tail: int) -> torch.Tensor:
+        """Uninitialised cells (T, B, *tail) laid out like the rows (zero padding)."""
+        t_max, nb = self.shape
+        if self.equal:
+            return torch.empty((nb, t_max, *tail), dtype=self.ep.x.dtype).transpose(0, 1)
+        return torch.zeros((t_max, nb, *tail), dtype=self.ep.x.dtype)
+
+    def to_cells(self, values: torch.Tensor) -> torch.Tensor:
+        """Rows (N, ...) -> cells (T, B, ...)."""
+        t_max, nb = self.shape
+        if self.equal:
+            return values.reshape(nb, t_max, *values.shape[1:]).transpose(0, 1)
+        out = torch.zeros((t_max * nb, *values.shape[1:]), dtype=values.dtype)
+        out.index_copy_(0, self.pos, values)
+        return out.reshape(t_max, nb, *values.shape[1:])
 
     def rows(self, values: torch.Tensor) -> torch.Tensor:
-        """(T, B, ...) -> (N, ...) in the caller's row order."""
-        return values[self.time, self.slot]
-
-    def first_rows(self) -> np.ndarray:
-        return np.arange(len(self.lengths))
-
-
-def _batch(ep: Episodes) -> _Batch:
-    lengths = ep.lengths
-    order = np.argsort(-lengths, kind="stable")
-    slot_of = np.empty_like(order)
-    slot_of[order] = np.arange(len(order))
-    time = torch.as_tensor(ep.time)
-    slot = torch.as_tensor(slot_of[ep.episode])
-    t_max, b, p = int(lengths.max()), len(lengths), ep.x.shape[1]
-    x = torch.zeros((t_max, b, p), dtype=ep.x.dtype)
-    x[time, slot] = ep.x
-    obs = None
-    if ep.mask is not None:
-        obs = torch.zeros((t_max, b, p), dtype=ep.x.dtype)
-        obs[time, slot] = ep.mask.to(ep.x.dtype)
-    return _Batch(x, obs, lengths[order], time, slot)
+        """Cells (T, B, ...) -> rows (N, ...) in the caller's order (a view when the layout allows)."""
+        if self.equal:
+            return values.transpose(0, 1).reshape(-1, *values.shape[2:])
+        return values.reshape(-1, *values.shape[2:]).index_select(0, self.pos)
 
 
 # ---------------------------------------------------------------------- filter and smoother
@@ -230,15 +250,19 @@ class _Filtered:
     sched: _Schedule | None
 
 
-def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None) -> _Filtered:
-    """Kalman filter over a batch of episodes (exact; information-form update with a mask)."""
+def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True) -> _Filtered:
+    """Kalman filter over a batch of episodes (exact; information-form update with a mask).
+
+    ``keep_e=False`` keeps only the last step's innovations (``e`` is then (B, p); the means need no more).
+    """
     t_max, nb, p = b.x.shape
     k = th.A.shape[0]
-    xd = b.x - th.d
-    neg_ct = -th.C.T.contiguous()
-    a_t = th.A.T.contiguous()
-    mf = torch.zeros((t_max, nb, k), dtype=b.x.dtype)
-    e = torch.zeros((t_max, nb, p), dtype=b.x.dtype)
+    dt = b.x.dtype
+    neg_ct, a_t, d = -th.C.T.contiguous(), th.A.T.contiguous(), th.d
+    mf = b.empty(k)
+    e = b.empty(p) if keep_e else torch.empty((nb, p), dtype=dt)
+    mf_t, x_t = mf.unbind(0), b.x.unbind(0)  # per-step views: no indexing inside the loops
+    e_t = e.unbind(0) if keep_e else [e] * t_max
     active = b.active
     m0 = th.m0.expand(nb, k)
     if b.obs is None:
@@ -247,31 +271,29 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None) -> _Filtered:
         sched.extend(t_max)
         gain_l = sched.get("gain").unbind(0)
         gains = [gain_l[i] for i in sched.index(np.arange(t_max))]
-        mf_t, e_t, xd_t = mf.unbind(0), e.unbind(0), xd.unbind(0)  # per-step views: no indexing in the loop
         mp = m0
         for t in range(t_max):
             n = int(active[t])
-            if t > 0:
-                mp = torch.mm(mf_t[t - 1], a_t) if n == nb else mf_t[t - 1][:n] @ a_t
             if n == nb:
-                _correct(mp, _innovation(mp, xd_t[t], neg_ct, out=e_t[t]), gains[t], out=mf_t[t])
+                if t > 0:
+                    mp = torch.mm(mf_t[t - 1], a_t)
+                _correct(mp, _innovation(mp, x_t[t], d, neg_ct, out=e_t[t]), gains[t], out=mf_t[t])
             else:
-                _correct(mp[:n], _innovation(mp[:n], xd_t[t][:n], neg_ct, out=e_t[t][:n]), gains[t], out=mf_t[t][:n])
+                mp = mf_t[t - 1][:n] @ a_t
+                _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gains[t], out=mf_t[t][:n])
         idx = torch.as_tensor(sched.index(np.arange(t_max)))
         return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
     w = b.obs / th.r
-    pf = torch.zeros((t_max, nb, k, k), dtype=b.x.dtype)
-    pf[:] = torch.eye(k, dtype=b.x.dtype)  # padding stays PD
-    logdet = torch.zeros((t_max, nb), dtype=b.x.dtype)
+    pf = torch.eye(k, dtype=dt).repeat(t_max, nb, 1, 1)  # the padding stays PD
+    logdet = torch.zeros((t_max, nb), dtype=dt)
     for t in range(t_max):
         n = int(active[t])
         if t == 0:
             mp, pp = m0[:n], th.V0.expand(n, k, k)
         else:
-            mp, pp = mf[t - 1, :n] @ a_t, _predict_cov(pf[t - 1, :n], th)
+            mp, pp = mf_t[t - 1][:n] @ a_t, _predict_cov(pf[t - 1, :n], th)
         pf[t, :n], gain, logdet[t, :n] = _update_cov(pp, w[t, :n], th.C)
-        _innovation(mp, xd[t, :n], neg_ct, out=e[t, :n])
-        _correct(mp, e[t, :n], gain, out=mf[t, :n])
+        _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gain, out=mf_t[t][:n])
     return _Filtered(mf, e, pf, logdet, None)
 
 
@@ -484,7 +506,7 @@ class LinearGaussianSSM(SequenceFactorModel):
 
     # ------------------------------------------------------------------ fitting
     def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
-        b = _batch(ep)
+        b = _Batch(ep)
         th = _initialise(ep, self.latent_dim, seed)
         progress = default_progress() if self.progress is None else bool(self.progress)
         history: list[float] = []
@@ -519,17 +541,17 @@ class LinearGaussianSSM(SequenceFactorModel):
     V0_ = property(lambda self: self._param("V0"), doc="Covariance of z_1 (k, k).")
 
     # ------------------------------------------------------------------ posterior
-    def _run(self, ep: Episodes) -> tuple[_Batch, _Filtered]:
-        b = _batch(ep)
-        return b, _filter(self._theta, b, None if ep.mask is not None else self._sched)
+    def _run(self, ep: Episodes, *, keep_e: bool = True) -> tuple[_Batch, _Filtered]:
+        b = _Batch(ep)
+        return b, _filter(self._theta, b, None if ep.mask is not None else self._sched, keep_e=keep_e)
 
     def _posterior_mean(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]
-        b, f = self._run(ep)
+        b, f = self._run(ep, keep_e=False)
         return b.rows(f.mf)
 
     def _filtered_cov(self, b: _Batch, f: _Filtered) -> torch.Tensor:
         if f.pf.shape[1] == 1:  # shared per time index
-            return f.pf[b.time, 0]
+            return f.pf[:, 0].index_select(0, b.time)
         return b.rows(f.pf)
 
     def posterior_cov(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
@@ -556,10 +578,10 @@ class LinearGaussianSSM(SequenceFactorModel):
             return b.rows(_smooth(self._theta, b, f, keep_cov=True).ps).numpy()
 
     def _sample_latent(self, ep: Episodes, s: int, gen: torch.Generator) -> torch.Tensor:  # type: ignore[override]
-        b, f = self._run(ep)
+        b, f = self._run(ep, keep_e=False)
         mean = b.rows(f.mf)
         if f.pf.shape[1] == 1:  # one Cholesky factor per time index
-            chol = torch.linalg.cholesky(f.pf[:, 0])[b.time]
+            chol = torch.linalg.cholesky(f.pf[:, 0]).index_select(0, b.time)
         else:
             chol = torch.linalg.cholesky(self._filtered_cov(b, f))
         eps = torch.randn((s, *mean.shape), generator=gen, dtype=mean.dtype)
@@ -644,7 +666,7 @@ class LinearGaussianSSM(SequenceFactorModel):
             ep = Episodes(torch.zeros((n, self.n_features_in_), dtype=self.dtype), None, as_starts(episode_starts, n))
         else:
             ep = self._episodes(obs, episode_starts, mask)
-        b = _batch(ep)
+        b = _Batch(ep)
         hmm = self._hmm(b)
         with pyro.plate("episodes", b.x.shape[1]):
             value = pyro.sample("obs", hmm, obs=None if obs is None else b.x.transpose(0, 1))
@@ -751,7 +773,7 @@ class KalmanFilter:
             mp[torch.as_tensor(first)] = th.m0
         idx = self._sched.index(t)
         gain = self._sched.get("gain")[int(idx[0])] if (idx == idx[0]).all() else self._sched.get("gain")[torch.as_tensor(idx)]
-        e = _innovation(mp, xt - th.d, self._neg_ct)
+        e = _innovation(mp, xt, th.d, self._neg_ct)
         self._mf = _correct(mp, e, gain)
         self._t = t + 1
         return self._mf.numpy().copy()
@@ -764,8 +786,8 @@ def _m_step(th: _Theta, b: _Batch, f: _Filtered, s: _Smoothed) -> _Theta:
     t_max, nb, p = b.x.shape
     k = th.A.shape[0]
     ms = b.rows(s.ms)  # (N, k)
-    x = b.rows(b.x)
-    obs = torch.ones_like(x) if b.obs is None else b.rows(b.obs)
+    x = b.ep.x
+    obs = torch.ones_like(x) if b.ep.mask is None else b.ep.mask.to(dt)
     time = b.time
     n_rows = x.shape[0]
     # initial state
