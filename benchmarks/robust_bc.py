@@ -4,7 +4,7 @@ Every candidate trains on the bundled expert's 25 cached demonstrations with tra
 evaluated on the same E episodes (reset seeds 10_000..10_000+E-1) for every seed, so seeds are paired.
 One JSON line per (candidate, seed) is appended to ``--out`` as it finishes (long run: poll the file).
 
-Usage: ``python benchmarks/robust_bc.py [--seeds 10] [--episodes 20] [--out FILE] [candidate ...]``;
+Usage: ``python benchmarks/robust_bc.py [--seeds 10] [--first-seed 0] [--episodes 20] [--out FILE] [candidate ...]``;
 ``summarize(FILE)`` prints the table (mean, 95% t interval over seeds, min seed, % of the expert).
 """
 
@@ -29,7 +29,8 @@ CANDIDATES: dict[str, dict] = {
 EVAL_SEED = 10_000
 
 
-def run(names: list[str], seeds: int, episodes: int, out: Path, demo_episodes: int = 25) -> None:
+def run(names: list[str], seeds: int, episodes: int, out: Path, demo_episodes: int = 25, first_seed: int = 0,
+        expert_row: bool = True) -> None:
     import torch
 
     from deconf.il.bc import train_bc
@@ -43,11 +44,12 @@ def run(names: list[str], seeds: int, episodes: int, out: Path, demo_episodes: i
     demos = generate_demonstrations(expert, demo_episodes, seed=0, progress=False)
     x = demos.inputs(())
     with out.open("a") as f:
-        res = evaluate(expert, make_env, episodes, seed=EVAL_SEED)
-        f.write(json.dumps({"candidate": "expert", "seed": 0, "returns": res.returns.tolist()}) + "\n")
-        f.flush()
+        if expert_row:
+            res = evaluate(expert, make_env, episodes, seed=EVAL_SEED)
+            f.write(json.dumps({"candidate": "expert", "seed": 0, "returns": res.returns.tolist()}) + "\n")
+            f.flush()
         for name in names:
-            for s in range(seeds):
+            for s in range(first_seed, first_seed + seeds):
                 t0 = time.perf_counter()
                 pol = train_bc(x, demos.actions, seed=s, progress=False, episode_ids=demos.episode_ids,
                                **CANDIDATES[name])
@@ -83,8 +85,9 @@ if __name__ == "__main__":
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--out", type=Path, default=Path("robust_bc.jsonl"))
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--summarize", action="store_true")
     a = ap.parse_args()
     if not a.summarize:
-        run(a.candidates, a.seeds, a.episodes, a.out)
+        run(a.candidates, a.seeds, a.episodes, a.out, first_seed=a.first_seed, expert_row=a.first_seed == 0)
     print(summarize(a.out))

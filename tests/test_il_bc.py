@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from deconf.il.bc import BCPolicy, load_policy, train_bc
+from deconf.il.bc import BCPolicy, load_policy, refit_bc, train_bc
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -73,3 +73,67 @@ def test_save_load_round_trip(tmp_path, data):
     (tmp_path / "junk.safetensors").write_bytes(b"not a file")
     with pytest.raises(Exception):
         load_policy(tmp_path / "junk.safetensors")
+
+
+def test_robust_preset_tanh_output_is_bounded(data):
+    x, y = data
+    pol = train_bc(x, 3 * y, epochs=2, hidden=(16,), seed=0, robust=True, progress=False)
+    assert pol.output == "tanh"
+    np.testing.assert_allclose(pol.action_scale.numpy(), np.abs(3 * y).max(0), rtol=1e-6)
+    far = pol.predict(x[:20] * 1e3)
+    assert np.all(np.abs(far) <= pol.action_scale.numpy() + 1e-6)
+    lin = train_bc(x, y, epochs=2, hidden=(16,), seed=0, robust=True, output="linear", progress=False)
+    assert lin.output == "linear"
+
+
+def test_groups_sample_one_bit_per_group(data):
+    x, y = data
+    pol = train_bc(x, y, epochs=3, hidden=(32,), seed=0, graph_conditioned=True, groups=[[0, 2], [1]],
+                   progress=False)
+    assert pol.groups == ((0, 2), (1,))
+    x2 = x[:20].copy()
+    x2[:, [0, 2]] += 5.0
+    np.testing.assert_allclose(pol.predict(x[:20], mask=[0, 1, 0]), pol.predict(x2, mask=[0, 1, 0]), atol=1e-6)
+    with pytest.raises(ValueError):
+        train_bc(x, y, epochs=1, graph_conditioned=True, groups=[[0], [1]], progress=False)  # not a partition
+
+
+def test_refit_uses_only_the_chosen_columns(data):
+    x, y = data
+    pol = refit_bc(x, y, np.array([1, 0, 1]), epochs=2, hidden=(16,), seed=0, progress=False)
+    assert pol.columns == (0, 2) and not pol.graph_conditioned and pol.input_dim == 3
+    x2 = x[:30].copy()
+    x2[:, 1] = 1e6
+    np.testing.assert_array_equal(pol.predict(x[:30]), pol.predict(x2))
+
+
+def test_checkpoint_selection_and_ensemble(data):
+    x, y = data
+    ep = np.repeat(np.arange(10), 200)
+    pol = train_bc(x, y, epochs=4, hidden=(16,), seed=0, val_frac=0.2, episode_ids=ep, members=2,
+                   input_noise=0.05, progress=False)
+    assert pol.val_losses_.shape == (4,) and pol.members == 2
+    ens = torch.stack([net((torch.as_tensor(x[:5], dtype=torch.float32) - pol.input_mean) / pol.input_std)
+                       for net in pol.nets]).mean(0)
+    np.testing.assert_allclose(pol.predict(x[:5]), ens.detach().numpy(), atol=1e-6)
+    with pytest.raises(ValueError):
+        train_bc(x, y, epochs=1, val_frac=0.2, progress=False)  # no episode ids
+
+
+def test_save_load_v2_fields_and_v1_files(tmp_path, data):
+    from safetensors.torch import save_file
+
+    x, y = data
+    pol = train_bc(x, y, epochs=1, hidden=(8,), seed=0, robust=True, members=2, columns=[0, 2],
+                   graph_conditioned=True, groups=[[0], [1]], progress=False)
+    pol.save(tmp_path / "v2.safetensors")
+    back = load_policy(tmp_path / "v2.safetensors")
+    assert (back.output, back.members, back.columns, back.groups) == ("tanh", 2, (0, 2), ((0,), (1,)))
+    np.testing.assert_array_equal(back.predict(x[:7]), pol.predict(x[:7]))
+    old = BCPolicy(3, 2, (8,))  # a version-1 file: one linear net stored as "net.*"
+    state = {k.replace("nets.0.", "net."): v for k, v in old.state_dict().items() if k != "action_scale"}
+    save_file(state, str(tmp_path / "v1.safetensors"),
+              metadata={"format": "deconf.bc", "version": "1", "input_dim": "3", "action_dim": "2",
+                        "hidden": "[8]", "graph_conditioned": "false"})
+    v1 = load_policy(tmp_path / "v1.safetensors")
+    np.testing.assert_array_equal(v1.predict(x[:4]), old.eval().predict(x[:4]))
