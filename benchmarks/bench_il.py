@@ -1,4 +1,5 @@
-"""IL throughput: policy rollouts against raw Hopper-v5 random-action steps; BC training against a plain loop."""
+"""IL throughput: policy rollouts against raw Hopper-v5 random-action steps; BC training against a plain loop;
+expert query (rollouts whose every visited state the expert labels) against the same rollouts unlabeled."""
 
 from __future__ import annotations
 
@@ -84,14 +85,35 @@ def run() -> dict:
         train_bc(inputs, demos.actions, epochs=epochs, batch_size=bs, seed=0, progress=False)
 
     t = compare({"bare": bare, "ours": ours_bc}, repeats=3)
+
+    # expert query: the same 8 parallel episodes with and without one batched expert forward per step
+    from deconf.il.expert_labels import collect_expert_labels
+
+    expert = load_expert()
+    env_fn = lambda: make_env(drop_dims=drop, prev_action=True, max_episode_steps=300)  # noqa: E731
+    lab_steps: list[int] = []
+
+    def labeled():
+        lab_steps.append(collect_expert_labels(policy_plain, env_fn, expert, 8, seed=10_000).expert_queries)
+
+    def unlabeled():
+        evaluate(policy_plain, env_fn, 8, seed=10_000, num_envs=8)
+
+    tq = compare({"labeled": labeled, "unlabeled": unlabeled}, repeats=3)
     samples = epochs * len(x)
     return {
         "il_rollout_vs_raw_hopper": {
             "ratio": ours_m / raw_m, "target": 0.8, "better": "higher",
             "detail": {"raw_random_steps_per_s": raw_m, "policy_steps_per_s_with_ppca_z": ours_m,
                        "policy_steps_per_s_without_z": plain_m, "num_envs": 8, "episodes": 16,
-                       "pipeline": "SyncVectorEnv(8) of Hopper-v5 + DropObservationDims + PreviousAction + "
+                       "pipeline": "LeanVectorEnv(8) of Hopper-v5 + DropObservationDims + PreviousAction + "
                                    "VectorSubstituteObservation(PPCA k=1); batched BC inference under inference_mode"},
+        },
+        "il_expert_query_vs_rollout": {
+            "ratio": tq["unlabeled"] / tq["labeled"], "target": 0.8, "better": "higher",
+            "detail": {"expert_labels_per_s": lab_steps[-1] / tq["labeled"], "labels_per_run": lab_steps[-1],
+                       "pipeline": "collect_expert_labels: 8 parallel Hopper-v5 episodes (<= 300 steps), true state "
+                                   "from each sub-env, one batched expert forward per step"},
         },
         "bc_train_vs_bare_torch_loop": {
             "ratio": t["ours"] / t["bare"], "target": 1.2, "better": "lower",
