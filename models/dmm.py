@@ -40,7 +40,8 @@ uncompiled ``Trace_ELBO`` (prefix lengths vary from step to step, so the structu
 sites cost ~1 ms per step next to the GRU).
 
 Sites: ``"z"`` (b, L, k) with event shape (L, k) under ``plate("data")`` over episodes (or windows);
-``"obs"`` (b, L, p) with event shape (L, p); ``"z_prev"`` (b, k), guide-side auxiliary, only while fitting.
+``"obs"`` (b, L, p) with event shape (L, p); ``"z_prev"`` (b, k), z_{s-1} before each window, in both model and
+guide with masked (zero) log-density, only while fitting on windows.
 """
 
 from __future__ import annotations
@@ -288,7 +289,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         window_len: int | None = 100,
         lr: float = 3e-3,
         batch_size: int | None = 32,
-        max_steps: int = 2000,
+        max_steps: int = 1000,
         tol: float = 1e-4,
         progress: bool | None = None,
     ) -> None:
