@@ -20,10 +20,10 @@ import numpy as np
 #: candidate name -> train_bc keyword arguments (on top of epochs=50, 2 x 256)
 CANDIDATES: dict[str, dict] = {
     "plain (linear, Adam)": {},
-    "tanh + AdamW 1e-4": {"robust": True},
-    "tanh + AdamW + early stop (20% episodes)": {"robust": True, "val_frac": 0.2},
-    "tanh + AdamW + input noise 0.1": {"robust": True, "input_noise": 0.1},
-    "tanh + AdamW, 3-member ensemble": {"robust": True, "members": 3},
+    "tanh + AdamW 1e-4": {"robust": True, "members": 1},
+    "tanh + AdamW + early stop (20% episodes)": {"robust": True, "members": 1, "val_frac": 0.2},
+    "tanh + AdamW + input noise 0.1": {"robust": True, "members": 1, "input_noise": 0.1},
+    "tanh + AdamW, 3-member ensemble": {"robust": True, "members": 3},  # = robust=True
     "linear + AdamW 1e-4": {"optimizer": "adamw", "weight_decay": 1e-4},
 }
 EVAL_SEED = 10_000

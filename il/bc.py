@@ -9,9 +9,12 @@ kept state | previous action | z) one Bernoulli(0.5) is drawn per group and copi
 network only has to represent the ``2^K`` graphs that will be searched. Masked columns are set to the
 training mean (0 after standardization), not to a raw 0.
 
-Robust BC (``robust=True``, measured in ``benchmarks/robust_bc.py``): a tanh-squashed output scaled to
-the action bound and AdamW weight decay 1e-4. On the bundled expert's 25 Hopper-v5 demonstrations the
-plain recipe (linear output, Adam) collapses on some training seeds; the robust one does not (README).
+Robust BC (``robust=True``, measured with ``benchmarks/robust_bc.py``): a 3-member ensemble (mean action)
+of tanh-squashed MLPs (output scaled to the action bound) trained with AdamW weight decay 1e-4. On the
+bundled expert's 25 Hopper-v5 demonstrations (oracle observation, 20 episodes per seed) the plain recipe
+(linear output, Adam) collapsed on seed 3 (906, 28% of the expert) and fell to 1103 on one episode of
+seed 4; tanh + AdamW alone had 10-seed mean 3098 (97% of the expert) but seed 0 at 2529 (79%); the
+ensemble, whose first member is exactly that single network, lifted seed 0 to 3178.
 
 References
 ----------
@@ -35,9 +38,9 @@ from tqdm.auto import tqdm
 Groups = tuple[tuple[int, ...], ...]
 
 #: The settings ``robust=True`` fills in (any of them can still be overridden by keyword).
-ROBUST_BC = {"output": "tanh", "optimizer": "adamw", "weight_decay": 1e-4}
+ROBUST_BC = {"output": "tanh", "optimizer": "adamw", "weight_decay": 1e-4, "members": 3}
 #: The settings of the original plain BC (``robust=False``).
-PLAIN_BC = {"output": "linear", "optimizer": "adam", "weight_decay": 0.0}
+PLAIN_BC = {"output": "linear", "optimizer": "adam", "weight_decay": 0.0, "members": 1}
 
 
 def validate_groups(groups: Sequence[Sequence[int]], d: int) -> Groups:
@@ -245,7 +248,7 @@ def train_bc(
     robust: bool = False,
     output: str | None = None,
     optimizer: str | None = None,
-    members: int = 1,
+    members: int | None = None,
     input_noise: float = 0.0,
     val_frac: float = 0.0,
     episode_ids: np.ndarray | None = None,
@@ -273,14 +276,16 @@ def train_bc(
     progress : bool
         Show a tqdm bar over epochs.
     robust : bool
-        Use the robust recipe :data:`ROBUST_BC` (tanh output, AdamW 1e-4) for every setting not given.
+        Use the robust recipe :data:`ROBUST_BC` (3-member tanh ensemble, AdamW 1e-4) for every setting
+        not given.
     output : {"linear", "tanh"}, optional
         Output layer (default: linear, tanh with ``robust``). The tanh bound per action column is
         ``max(1, max |actions|)`` (1 for Hopper's [-1, 1] actions).
     optimizer : {"adam", "adamw"}, optional
         Default: adam, adamw with ``robust``.
-    members : int
-        Ensemble size (members differ in their initialization; the action is their mean).
+    members : int, optional
+        Ensemble size (default 1, 3 with ``robust``). Members differ in their initialization only (same
+        minibatches; member 0 follows exactly the single network's trajectory); the action is their mean.
     input_noise : float
         Std of Gaussian noise added to the standardized inputs during training (noise injection).
     val_frac : float
@@ -302,11 +307,13 @@ def train_bc(
         In eval mode, with ``input_mean`` / ``input_std`` from ``inputs`` (std floored at 1e-6 -> 1).
     """
     preset = {**(ROBUST_BC if robust else PLAIN_BC)}
-    for key, val in (("output", output), ("optimizer", optimizer), ("weight_decay", weight_decay)):
+    for key, val in (("output", output), ("optimizer", optimizer), ("weight_decay", weight_decay),
+                     ("members", members)):
         if val is not None:
             preset[key] = val
     if preset["optimizer"] not in ("adam", "adamw"):
         raise ValueError(f"optimizer must be 'adam' or 'adamw', got {preset['optimizer']!r}")
+    members = int(preset["members"])
     x = torch.as_tensor(np.asarray(inputs), dtype=torch.float32)
     y = torch.as_tensor(np.asarray(actions), dtype=torch.float32)
     if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):

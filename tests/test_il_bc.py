@@ -78,7 +78,7 @@ def test_save_load_round_trip(tmp_path, data):
 def test_robust_preset_tanh_output_is_bounded(data):
     x, y = data
     pol = train_bc(x, 3 * y, epochs=2, hidden=(16,), seed=0, robust=True, progress=False)
-    assert pol.output == "tanh"
+    assert pol.output == "tanh" and pol.members == 3
     np.testing.assert_allclose(pol.action_scale.numpy(), np.abs(3 * y).max(0), rtol=1e-6)
     far = pol.predict(x[:20] * 1e3)
     assert np.all(np.abs(far) <= pol.action_scale.numpy() + 1e-6)

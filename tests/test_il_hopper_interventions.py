@@ -60,5 +60,5 @@ def test_grouped_expert_query_refit_and_dagger(demos, actor):
                      progress=False)
     assert refit.columns == tuple(range(10))
     dag = dagger(actor, _env, x, demos.actions, iterations=1, episodes_per_iteration=2, expert_labels=40,
-                 train_kwargs={"epochs": 1, "hidden": (16,)})
+                 train_kwargs={"epochs": 1, "hidden": (16,), "members": 1})
     assert dag.expert_queries <= 40 and dag.policy.predict(x[:3]).shape == (3, 3)

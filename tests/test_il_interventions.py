@@ -113,7 +113,7 @@ def test_expert_query_same_seed_same_numbers(policies):
 
 def test_dagger_beats_confused_bc_within_budget(demos):
     x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)
-    kw = {"epochs": 20, "hidden": (64, 64)}
+    kw = {"epochs": 20, "hidden": (64, 64), "members": 1}
     res = dagger(CopycatExpert(), _env, x, demos.actions, iterations=2, episodes_per_iteration=4,
                  expert_labels=1000, seed=0, train_kwargs=kw)
     assert res.expert_queries <= 1000 and res.episodes == 8 and res.returns.shape == (2, 4)
