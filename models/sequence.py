@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .base import FactorModel
-from .validation import as_data, as_mask, check_latent_dim, to_numpy
+from .validation import as_data, as_mask, check_fit_data, check_latent_dim, check_seed, to_numpy
 
 
 @runtime_checkable
@@ -164,8 +164,9 @@ class SequenceFactorModel(FactorModel):
             if bool(m.all()):
                 m = None
         t = as_data(x, dtype=self.dtype, mask=m, min_rows=2, n_features=None if fitting else self.n_features_in_)
-        if fitting:
-            check_latent_dim(self.latent_dim, t.shape[1])
+        if fitting:  # k >= p is allowed: a state may have more dimensions than an observation
+            check_latent_dim(self.latent_dim)
+            check_fit_data(t, mask=m)
         return Episodes(t, m, as_starts(episode_starts, t.shape[0]))
 
     # ------------------------------------------------------------------ public methods
@@ -187,6 +188,7 @@ class SequenceFactorModel(FactorModel):
         -------
         self
         """
+        seed = check_seed(seed)
         ep = self._episodes(x, episode_starts, mask, fitting=True)
         self._fit(ep, seed=seed)
         self.n_features_in_ = int(ep.x.shape[1])

@@ -99,3 +99,14 @@ def test_compare_ranks_static_and_sequence_models_together():
     ll = table["heldout_loglik"].sel(latent_dim=2)
     assert float(ll.sel(model="lgssm")) > float(ll.sel(model="ppca"))  # the past predicts the held-out entries
     assert table.attrs["chosen_model"] == "lgssm" and table.attrs["chosen_latent_dim"] == 2
+
+
+@pytest.mark.parametrize("name", ["lgssm", "dmm"])
+def test_sequence_models_reject_unfittable_data_and_bad_seeds(name):
+    model = deconf.models.MODELS[name](1)
+    with pytest.raises(ValueError, match="no variation"):
+        model.fit(np.ones((20, 3)))
+    with pytest.raises(ValueError, match="magnitude"):
+        model.fit(np.r_[np.random.default_rng(0).normal(size=(19, 3)), [[1e300, 0, 0]]])
+    with pytest.raises(TypeError, match="seed"):
+        model.fit(np.random.default_rng(0).normal(size=(20, 3)), seed=1.5)
