@@ -85,7 +85,7 @@ def _logdet_chol(chol: torch.Tensor) -> torch.Tensor:
     return 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
 
-def _update_cov(pp: torch.Tensor, w: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
+def _update_cov(pp: torch.Tensor, w: torch.Tensor, c: torch.Tensor, *, logdet: bool = True) -> tuple[torch.Tensor, ...]:
     """Information-form covariance update (batched over leading dims).
 
     Parameters
@@ -102,14 +102,16 @@ def _update_cov(pp: torch.Tensor, w: torch.Tensor, c: torch.Tensor) -> tuple[tor
         Filtered covariance P_{t|t} = (P_{t|t-1}^{-1} + C^T diag(w) C)^{-1}.
     gain : (..., k, p)
         K_t = P_{t|t} C^T diag(w).
-    logdet : (...)
+    logdet : (...), only when ``logdet``
         log det P_{t|t-1} + log det P_{t|t}^{-1} (= log det S_t - sum_obs log r).
     """
+    # Cholesky reads one triangle and cholesky_inverse returns a symmetric matrix: no symmetrising needed
     lp = torch.linalg.cholesky(pp)
     cw = c * w[..., :, None]  # (..., p, k)
-    prec = _sym(torch.cholesky_inverse(lp) + cw.mT @ c)
-    lj = torch.linalg.cholesky(prec)
-    pf = _sym(torch.cholesky_inverse(lj))
+    lj = torch.linalg.cholesky(torch.cholesky_inverse(lp) + cw.mT @ c)
+    pf = torch.cholesky_inverse(lj)
+    if not logdet:
+        return pf, pf @ cw.mT
     return pf, pf @ cw.mT, _logdet_chol(lp) + _logdet_chol(lj)
 
 
@@ -285,15 +287,17 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
         return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
     w = b.obs / th.r
     pf = torch.eye(k, dtype=dt).repeat(t_max, nb, 1, 1)  # the padding stays PD
-    logdet = torch.zeros((t_max, nb), dtype=dt)
     for t in range(t_max):
         n = int(active[t])
         if t == 0:
             mp, pp = m0[:n], th.V0.expand(n, k, k)
         else:
             mp, pp = mf_t[t - 1][:n] @ a_t, _predict_cov(pf[t - 1, :n], th)
-        pf[t, :n], gain, logdet[t, :n] = _update_cov(pp, w[t, :n], th.C)
+        pf[t, :n], gain = _update_cov(pp, w[t, :n], th.C, logdet=False)
         _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gain, out=mf_t[t][:n])
+    # log det P_{t|t-1} - log det P_{t|t} for all cells at once (padding cells are dropped by _loglik)
+    pp = torch.cat([th.V0.expand(1, nb, k, k), _predict_cov(pf[:-1], th)])
+    logdet = _logdet_chol(torch.linalg.cholesky(pp)) - _logdet_chol(torch.linalg.cholesky(pf))
     return _Filtered(mf, e, pf, logdet, None)
 
 
@@ -763,19 +767,22 @@ class KalmanFilter:
         xt = torch.as_tensor(np.asarray(x, dtype=np.float64))
         if xt.shape != (self.num_envs, self._p):
             raise ValueError(f"x must have shape ({self.num_envs}, {self._p}); got {tuple(xt.shape)}")
-        if not bool(torch.isfinite(xt).all()):
+        if not math.isfinite(float(xt.sum())) and not bool(torch.isfinite(xt).all()):
             raise ValueError("x contains NaN or inf; the online filter needs complete observations.")
-        th, t = self._th, self._t
-        self._sched.extend(int(t.max()) + 1)
+        th, t, sched = self._th, self._t, self._sched
+        t_min, t_max = int(t.min()), int(t.max())
+        if not sched.converged:
+            sched.extend(t_max + 1)
         mp = self._mf @ self._a_t
-        first = t == 0
-        if first.any():
-            mp[torch.as_tensor(first)] = th.m0
-        idx = self._sched.index(t)
-        gain = self._sched.get("gain")[int(idx[0])] if (idx == idx[0]).all() else self._sched.get("gain")[torch.as_tensor(idx)]
-        e = _innovation(mp, xt, th.d, self._neg_ct)
-        self._mf = _correct(mp, e, gain)
-        self._t = t + 1
+        if t_min == 0:
+            mp[torch.as_tensor(t == 0)] = th.m0
+        last = len(sched) - 1
+        if t_min >= last or t_min == t_max:  # every env at one schedule entry: one shared gain
+            gain = sched.get("gain")[min(t_min, last)]
+        else:
+            gain = sched.get("gain")[torch.as_tensor(sched.index(t))]
+        self._mf = _correct(mp, _innovation(mp, xt, th.d, self._neg_ct), gain)
+        t += 1
         return self._mf.numpy().copy()
 
 
