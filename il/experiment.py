@@ -23,18 +23,19 @@ Wang & Blei (2019). The blessings of multiple causes. JASA.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 import torch
 
-from deconf.il.bc import train_bc
+from deconf.il.bc import refit_bc, train_bc
+from deconf.il.dagger import dagger
 from deconf.il.controls import HistoryStack, RandomProjection
 from deconf.il.demonstrations import Demonstrations
 from deconf.il.envs import make_env
 from deconf.il.evaluate import evaluate
-from deconf.il.mask_intervention import MaskInterventionConfig, mask_intervention
+from deconf.il.mask_intervention import MODES, MaskInterventionConfig, mask_intervention
 
 DECONFOUNDERS = ("none", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random", "history", "oracle", "expert")
 
@@ -70,6 +71,14 @@ class Profile:
         Posterior-predictive draws in the factor model's held-out check (0: skip the check).
     model_kwargs : dict
         Extra hyperparameters per factor model (e.g. fewer SVI steps in the smoke profile).
+    bc : dict
+        Extra :func:`~deconf.il.bc.train_bc` settings for every BC in the cell (e.g. ``{"robust": True}``).
+    mask_groups : bool
+        Search (and train the graph-conditioned policy) over three input groups, kept state | previous action
+        | z, instead of per input.
+    refit : bool
+        After a mask search, also refit a plain BC on exactly the chosen inputs and evaluate it
+        (``CellResult.refit_returns``).
     """
 
     name: str
@@ -80,6 +89,9 @@ class Profile:
     mask: MaskInterventionConfig = field(default_factory=lambda: MaskInterventionConfig(iterations=30, eval_episodes=3))
     check_samples: int = 100
     model_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    bc: dict[str, Any] = field(default_factory=dict)
+    mask_groups: bool = False
+    refit: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -116,6 +128,12 @@ class CellConfig:
         Train a graph-conditioned policy and choose its input mask by mask intervention.
     prev_action : bool
         Append the previous action (the observed confounder).
+    mask_mode : {"policy", "expert"}
+        The intervention of a mask search: policy execution (returns) or expert query (imitation loss on
+        expert-labeled visited states).
+    dagger : bool
+        Train by DAgger with the expert-query budget of the profile's mask settings (the upper reference of
+        expert query) instead of plain BC.
     """
 
     drop_dims: tuple[int, ...] = (2,)
@@ -123,10 +141,16 @@ class CellConfig:
     latent_dim: int = 0
     mask_learning: bool = False
     prev_action: bool = True
+    mask_mode: str = "policy"
+    dagger: bool = False
 
     def __post_init__(self) -> None:
         if self.deconfounder not in DECONFOUNDERS:
             raise ValueError(f"deconfounder must be one of {DECONFOUNDERS}; got {self.deconfounder!r}")
+        if self.mask_mode not in MODES:
+            raise ValueError(f"mask_mode must be one of {MODES}; got {self.mask_mode!r}")
+        if self.dagger and self.mask_learning:
+            raise ValueError("a cell is trained by DAgger or by a mask search, not both")
         if self.deconfounder in (*HOPPER_MODEL_KWARGS, "random") and self.latent_dim < 1:
             raise ValueError(f"deconfounder {self.deconfounder!r} needs latent_dim >= 1")
         object.__setattr__(self, "drop_dims", tuple(int(d) for d in self.drop_dims))
@@ -140,7 +164,9 @@ class CellConfig:
             return "oracle"
         drop = "drop" + "_".join(str(d) for d in self.drop_dims)
         dec = self.deconfounder + (str(self.latent_dim) if self.latent_dim else "")
-        return f"{drop}-{dec}{'-mask' if self.mask_learning else ''}{'' if self.prev_action else '-noprev'}"
+        how = ("-mask" + ("exp" if self.mask_mode == "expert" else "")) if self.mask_learning else ""
+        how += "-dagger" if self.dagger else ""
+        return f"{drop}-{dec}{how}{'' if self.prev_action else '-noprev'}"
 
     @property
     def label(self) -> str:
@@ -151,7 +177,10 @@ class CellConfig:
                "history": "history control (frame stack)"}.get(
             self.deconfounder, f"{self.deconfounder.upper()} (k={self.latent_dim})"
         )
-        return f"{dec}, {'mask learning' if self.mask_learning else 'no mask'}"
+        how = "DAgger" if self.dagger else "no mask"
+        if self.mask_learning:
+            how = "mask learning" + (" (expert query)" if self.mask_mode == "expert" else "")
+        return f"{dec}, {how}{'' if self.prev_action else ', no previous action'}"
 
 
 @dataclass
@@ -169,6 +198,9 @@ class CellResult:
     pvalue: float = float("nan")
     calibration: float = float("nan")
     seconds: float = float("nan")
+    refit_returns: np.ndarray | None = None
+    expert_queries: int = 0
+    episodes_used: int = 0
 
     @property
     def mean(self) -> float:
@@ -265,20 +297,43 @@ def run_cell(
         return make_env(drop_dims=drop, prev_action=prev, **steps)
 
     venv = {"substitution": sub, "base_dims": range(x.shape[1])}
-
-    policy = train_bc(inputs, demos.actions, epochs=profile.bc_epochs, seed=seed,
-                      graph_conditioned=cell.mask_learning, progress=progress)
+    bc = {"epochs": profile.bc_epochs, "seed": seed, "progress": progress, **profile.bc}
     curve = np.full(profile.mask.iterations, np.nan)
     mask_str = ""
-    if cell.mask_learning:
-        search = mask_intervention(policy, env_fn, profile.mask, seed=seed, progress=progress, **venv)
+    if cell.dagger:
+        if expert is None:
+            raise ValueError("a DAgger cell needs the expert (expert=)")
+        dag = dagger(expert, env_fn, inputs, demos.actions, iterations=profile.mask.iterations,
+                     episodes_per_iteration=profile.mask.episodes_per_iteration,
+                     expert_labels=profile.mask.expert_labels, seed=seed,
+                     train_kwargs={k: v for k, v in bc.items() if k not in ("seed", "progress")}, **venv)
+        extra.update(expert_queries=int(dag.expert_queries), episodes_used=int(dag.episodes))
+        act = dag.policy.predict
+    elif cell.mask_learning:
+        groups = _input_groups(x.shape[1], demos.actions.shape[1] if prev else 0, len(names)) if profile.mask_groups else None
+        policy = train_bc(inputs, demos.actions, graph_conditioned=True, groups=groups, **bc)
+        if cell.mask_mode == "expert" and expert is None:
+            raise ValueError("an expert-query mask search needs the expert (expert=)")
+        search = mask_intervention(policy, env_fn, replace(profile.mask, mode=cell.mask_mode), seed=seed,
+                                   progress=progress, expert=expert if cell.mask_mode == "expert" else None,
+                                   groups=groups, **venv)
         curve = np.asarray(search.mode_returns, dtype=np.float64)
         mask = search.mask.astype(np.float32)
         mask_str = "".join(str(int(b)) for b in search.mask)
+        extra.update(expert_queries=int(search.expert_queries), episodes_used=int(search.episodes))
         act = lambda obs: policy.predict(obs, mask=mask)  # noqa: E731
+        if profile.refit:
+            refit = refit_bc(inputs, demos.actions, search.mask, **{"robust": False, **bc})
+            extra["refit_returns"] = evaluate(refit, env_fn, profile.eval_episodes, seed=eval_seed, **venv).returns
     else:
-        act = policy.predict
+        act = train_bc(inputs, demos.actions, **bc).predict
     res = evaluate(act, env_fn, profile.eval_episodes, seed=eval_seed, **venv)
     return CellResult(res.returns, res.seeds, curve, mask=mask_str, input_names=",".join(names),
                       seconds=time.perf_counter() - t0, **extra)
+
+
+def _input_groups(p: int, a: int, d: int) -> list[list[int]]:
+    """The default graph groups of an input ``[x (p), a_prev (a), z (d - p - a)]``: kept state | previous action | z."""
+    bounds = [0, p, p + a, d]
+    return [list(range(lo, hi)) for lo, hi in zip(bounds, bounds[1:]) if hi > lo]
 

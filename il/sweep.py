@@ -65,10 +65,13 @@ def cell_path(out: Path, cell: CellConfig, seed: int) -> Path:
 
 def result_to_dataset(cell: CellConfig, seed: int, res: CellResult) -> xr.Dataset:
     """One (cell, seed) as a small Dataset with dims (episode,) and (iteration,)."""
-    scalars = {n: getattr(res, n) for n in ("r2_z", "r2_x", "r2_xz", "pvalue", "calibration", "seconds")}
+    scalars = {n: getattr(res, n) for n in ("r2_z", "r2_x", "r2_xz", "pvalue", "calibration", "seconds",
+                                            "expert_queries", "episodes_used")}
+    refit = np.full(len(res.returns), np.nan) if res.refit_returns is None else res.refit_returns
     return xr.Dataset(
         {
             "returns": ("episode", np.asarray(res.returns, dtype=np.float64)),
+            "refit_returns": ("episode", np.asarray(refit, dtype=np.float64)),
             "episode_seed": ("episode", np.asarray(res.episode_seeds, dtype=np.int64)),
             "curve": ("iteration", np.asarray(res.curve, dtype=np.float64)),
             **{n: ((), float(v)) for n, v in scalars.items()},

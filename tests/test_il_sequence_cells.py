@@ -34,3 +34,19 @@ def test_sequence_cells_run_and_are_reproducible(cell, smoke_demos):
     assert len(res.input_names.split(",")) == 10 + 3 + k
     again = run_cell(cell, smoke_demos, prof, seed=0)
     np.testing.assert_array_equal(again.returns, res.returns)
+
+
+@pytest.mark.parametrize("cell", [
+    CellConfig(deconfounder="lgssm", latent_dim=2, mask_learning=True, mask_mode="expert"),
+    CellConfig(deconfounder="none", dagger=True),
+], ids=lambda c: c.key)
+def test_remedy_cells_run_with_groups_refit_and_budgets(cell, smoke_demos):
+    from dataclasses import replace
+
+    prof = replace(PROFILES["smoke"], bc={"robust": True}, mask_groups=True, refit=True,
+                   mask=replace(PROFILES["smoke"].mask, episodes_per_iteration=2, expert_labels=60))
+    res = run_cell(cell, smoke_demos, prof, seed=0, expert=load_expert())
+    assert np.isfinite(res.returns).all() and 0 < res.expert_queries <= 60
+    if cell.mask_learning:
+        assert res.refit_returns is not None and np.isfinite(res.refit_returns).all()
+        assert len(res.mask) == 10 + 3 + 2 and res.mask in {m * 10 + n * 3 + o * 2 for m in "01" for n in "01" for o in "01"}
