@@ -59,9 +59,8 @@ from pyro.infer import ELBO, Trace_ELBO
 from torch import nn
 from torch.nn.functional import softplus
 
-from .sequence import Episodes, SequenceFactorModel, as_starts, stack_episodes
+from .sequence import Episodes, SequenceFactorModel
 from .svi import SVIFactorModel, default_progress, run_svi, take
-from .validation import as_data, as_mask, to_numpy
 from .vae import check_widths, mlp
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -302,21 +301,6 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         self.rnn_dim = int(rnn_dim)
         self.window_len = window_len
         self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
-
-    def _episodes(self, x: Any, episode_starts: Any, mask: Any, *, fitting: bool = False) -> Episodes:
-        """As the base, but a state may be wider than an observation: k >= p is allowed when fitting."""
-        if not fitting:
-            return super()._episodes(x, episode_starts, mask)
-        x, episode_starts = stack_episodes(x, episode_starts)
-        shape = tuple((x if isinstance(x, torch.Tensor) else to_numpy(x)).shape)
-        m = None
-        if mask is not None:
-            if len(shape) != 2:
-                raise ValueError(f"x must be 2-D of shape (n_samples, n_features); got shape {shape}")
-            m = as_mask(mask, shape)
-            m = None if bool(m.all()) else m
-        t = as_data(x, dtype=self.dtype, mask=m, min_rows=2)
-        return Episodes(t, m, as_starts(episode_starts, t.shape[0]))
 
     # ------------------------------------------------------------------ engine hooks
     def _build(self, n_features: int) -> nn.Module:
