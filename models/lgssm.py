@@ -882,7 +882,7 @@ def _initialise(ep: Episodes, k: int, seed: int) -> _Theta:
     zr, xr, orr = z[rows], xs[rows], obs[rows]
     # emission: x_t ~ C z_t + d on the standardized features, then back to the data's units
     u = torch.cat([zr, torch.ones(m, 1, dtype=dt)], 1)
-    theta = torch.linalg.lstsq(u, xr).solution.T  # (p, k+1)
+    theta = _least_squares(u, xr).T  # (p, k+1)
     resid = ((orr * (xr - u @ theta.T) ** 2).sum(0) / orr.sum(0).clamp_min(1)).clamp_min(1e-2)
     c, d, r = theta[:, :k] * sd[:, None], mu + theta[:, k] * sd, resid * sd**2
     # dynamics: z_t ~ A z_{t-1} over consecutive rows that both have a state estimate
@@ -890,10 +890,18 @@ def _initialise(ep: Episodes, k: int, seed: int) -> _Theta:
     has[rows] = True
     cur = rows[has[rows - 1]]
     z1, z0 = z[cur], z[cur - 1]
-    a = torch.linalg.lstsq(z0, z1).solution.T
+    a = _least_squares(z0, z1).T
     res = z1 - z0 @ a.T
     q = _pd(res.T @ res / len(cur) + 1e-6 * torch.eye(k, dtype=dt))
     return _Theta(a, c.contiguous(), d, r, q, zr.mean(0), _pd(torch.cov(zr.T).reshape(k, k)))
+
+
+def _least_squares(u: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """argmin_b ||u b - y||^2 by the normal equations with a tiny ridge (``torch.linalg.lstsq`` is not
+    bit-reproducible on CPU, measured)."""
+    g = u.T @ u
+    ridge = 1e-10 * float(g.diagonal().mean()) * torch.eye(g.shape[0], dtype=g.dtype)
+    return torch.linalg.solve(g + ridge, u.T @ y)
 
 
 def _inv_sqrt(s: torch.Tensor) -> torch.Tensor:

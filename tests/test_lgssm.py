@@ -419,8 +419,8 @@ def test_bad_input_raises_clear_errors():
 
 def test_seed_reproducibility():
     x, s, _ = simulate(oscillator_params(), [80, 70], seed=16)
-    a = LinearGaussianSSM(5, max_iter=8, progress=False).fit(x, episode_starts=s, seed=3)
-    b = LinearGaussianSSM(5, max_iter=8, progress=False).fit(x, episode_starts=s, seed=3)
-    for name in ("A_", "C_", "Q_", "r_", "loglik_"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    np.testing.assert_array_equal(a.sample_posterior_predictive(3, seed=1), b.sample_posterior_predictive(3, seed=1))
+    fits = [LinearGaussianSSM(5, max_iter=8, progress=False).fit(x, episode_starts=s, seed=3) for _ in range(3)]
+    for b in fits[1:]:  # bit for bit (torch.linalg.lstsq, once used in the start, was not)
+        for name in ("A_", "C_", "Q_", "r_", "m0_", "V0_", "loglik_"):
+            np.testing.assert_array_equal(getattr(fits[0], name), getattr(b, name))
+    np.testing.assert_array_equal(fits[0].sample_posterior_predictive(3, seed=1), fits[1].sample_posterior_predictive(3, seed=1))
