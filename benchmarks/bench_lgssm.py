@@ -71,6 +71,15 @@ def _bare_filter(x_tm: torch.Tensor, prm: dict[str, torch.Tensor]) -> torch.Tens
 
 
 def run() -> dict:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # per-step products of (B, k) by (k, k): threads only add overhead and noise
+    try:
+        return _run()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run() -> dict:
     results = {}
     # (1) filtered means of 10^6 rows: 1000 episodes x 1000 steps, p = 10
     episodes, steps, p = 1000, 1000, 10
@@ -97,7 +106,7 @@ def run() -> dict:
             for t in range(steps):
                 f.step(xs[:, t])
 
-        tm = compare({"floor": lambda: _bare_filter(x_tm, prm_t), "ours": ours_fn, "online": online_fn}, repeats=3)
+        tm = compare({"floor": lambda: _bare_filter(x_tm, prm_t), "ours": ours_fn, "online": online_fn}, repeats=5)
         detail = {"rows": episodes * steps, "episodes": episodes, "steps": steps, "p": p, "k": k,
                   "ours_s": tm["ours"], "floor_s": tm["floor"], "online_s": tm["online"],
                   "max_abs_diff_vs_floor": err, "torch_threads": torch.get_num_threads(),
@@ -126,6 +135,5 @@ def run() -> dict:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(1)
     for name, e in run().items():
         print(name, round(e["ratio"], 3), e["detail"])

@@ -22,11 +22,24 @@ Implementation
   online filter) and stops at the steady state, when P_{t+1|t} stops changing (relative change below 1e-14;
   later steps reuse the last gain). Only the means are then batched over episodes: three small matrix
   products per time step. With missing entries the covariances are per row, batched over episodes.
-- **One update for offline and online.** :func:`_correct` is the mean update used by the offline filter and
-  by :class:`KalmanFilter` (``LinearGaussianSSM.filter``), so the two give the same numbers.
-- **Episodes** are stacked time-major (T_max, B, ...) in order of decreasing length, so the episodes still
-  running at time t are a prefix of the batch (no work on padding).
-- **Memory.** With a mask, the per-row filtered covariances (N, k, k) are kept for the smoother.
+- **One update for offline and online.** :func:`_innovation` and :func:`_correct` are the mean update of the
+  offline filter and of :class:`KalmanFilter` (``LinearGaussianSSM.filter``), and both read the same schedule,
+  so the two agree to rounding (a shared gain is one ``addmm``; envs at different time indices use a batched
+  ``baddbmm``, which may differ in the last bit).
+- **Episodes** are cells (T_max, B, ...) time-major, in order of decreasing length, so the episodes still
+  running at time t are a prefix of the batch (no work on padding). When all episodes have the same length
+  the cells are a strided view of the caller's rows (no copy in or out).
+- **Smoother.** Without a mask the smoothed covariances depend only on (t, episode length): one backward
+  recursion per distinct length, which also reaches a steady state in the middle of long episodes.
+- **Start.** Canonical variate analysis of past and future windows (:func:`_initialise`); EM from a PPCA
+  start stalled on a hidden integrator (held-out R^2 of the hidden coordinate 0.01 after 300 iterations).
+- **Positive definiteness.** Q and V0 are symmetrised after each M-step; an eigenvalue floor of
+  1e-10 x the largest eigenvalue applies only if the M-step makes one (numerically) singular, and r has a
+  floor of 1e-12 x the feature's variance; both are for degenerate fits only. While they are inactive EM is
+  exact and the log-likelihood cannot decrease.
+- **Cost.** EM is slow to converge near the optimum (hundreds of iterations are common); each iteration is
+  one filter and one smoother pass, a Python loop over time with batched work inside. With a mask the per-row
+  filtered and smoothed covariances (N, k, k) are kept in memory.
 
 References
 ----------
@@ -130,7 +143,9 @@ def _correct(mp: torch.Tensor, e: torch.Tensor, gain: torch.Tensor, out: torch.T
     return out.copy_(res)
 
 
-def _innovation(mp: torch.Tensor, x: torch.Tensor, d: torch.Tensor, neg_ct: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+def _innovation(
+    mp: torch.Tensor, x: torch.Tensor, d: torch.Tensor, neg_ct: torch.Tensor, out: torch.Tensor | None = None
+) -> torch.Tensor:
     """e_t = x_t - C m_{t|t-1} - d: mp (n, k), x (n, p), neg_ct = -C^T (k, p)."""
     return torch.addmm(x, mp, neg_ct, out=out).sub_(d)
 
@@ -466,9 +481,9 @@ class LinearGaussianSSM(SequenceFactorModel):
     Notes
     -----
     The parameters are identified only up to an invertible change of latent basis z -> S z (A -> S A S^-1,
-    C -> C S^-1, Q -> S Q S^T, ...); the eigenvalues of A, C's column space products like C A^j C^T and the
-    likelihood are invariant. EM starts from PPCA (:class:`~deconf.models.PPCA`) on standardized rows, stacked
-    with the next ceil((k+1)/p) - 1 rows when k >= p, then least squares for C, d, r and for A, Q.
+    C -> C S^-1, Q -> S Q S^T, ...); the eigenvalues of A, the distribution of x and the likelihood are
+    invariant. EM starts from a subspace estimate of the states (canonical variate analysis of
+    past and future windows), then least squares for C, d, r and for A, Q; see :func:`_initialise`.
 
     References
     ----------
@@ -844,8 +859,10 @@ def _initialise(ep: Episodes, k: int, seed: int) -> _Theta:
     window [x_t, ..., x_{t+L-1}] (Larimore 1990; Van Overschee & De Moor 1996, ch. 3): the directions of the
     past that best predict the future, which is what a state is. C, d, r then come from regressing x_t on
     z_t, and A, Q from regressing z_t on z_{t-1}. Canonical directions beyond the rank L p, if k needs them,
-    are filled with seeded Gaussian noise. A static start (PPCA on the rows) leaves EM near a poor fixed
-    point on dynamics that PPCA cannot see (a hidden integrator); see ``tests/test_lgssm.py``.
+    are filled with seeded Gaussian noise. A static start (PPCA on the rows, then least squares for A, Q) left
+    EM near a poor fixed point on a damped oscillator with a hidden position like the one in
+    ``tests/test_lgssm.py`` (held-out log-likelihood 0.09 per row below the true model's, R^2 of the hidden
+    coordinate 0.01 after 300 iterations).
     """
     x, mask = ep.x, ep.mask
     n, p = x.shape
