@@ -64,9 +64,8 @@ import torch
 from tqdm.auto import tqdm
 
 from .base import expect_shape
-from .sequence import Episodes, SequenceFactorModel, as_starts, stack_episodes
+from .sequence import Episodes, SequenceFactorModel, as_starts
 from .svi import default_progress
-from .validation import as_data, as_mask, check_latent_dim, to_numpy
 
 _LOG_2PI = math.log(2 * math.pi)
 #: relative change of P_{t+1|t} below which the covariance schedule is taken as converged
@@ -503,25 +502,6 @@ class LinearGaussianSSM(SequenceFactorModel):
             raise ValueError(f"max_iter must be at least 1; got {max_iter!r}")
         self.tol = float(tol)
         self.progress = progress
-
-    # ------------------------------------------------------------------ validation
-    def _episodes(self, x: Any, episode_starts: Any, mask: Any, *, fitting: bool = False) -> Episodes:
-        """As the base class, but k >= p is allowed: a state can have more dimensions than an observation."""
-        if not fitting:
-            self._check_fitted()
-        x, episode_starts = stack_episodes(x, episode_starts)
-        arr = x if isinstance(x, torch.Tensor) else to_numpy(x)
-        shape = tuple(arr.shape)
-        m = None
-        if mask is not None:
-            if len(shape) != 2:
-                raise ValueError(f"x must be 2-D of shape (n_samples, n_features); got shape {shape}")
-            m = as_mask(mask, shape)
-            if bool(m.all()):
-                m = None
-        t = as_data(x, dtype=self.dtype, mask=m, min_rows=2, n_features=None if fitting else self.n_features_in_)
-        check_latent_dim(self.latent_dim)
-        return Episodes(t, m, as_starts(episode_starts, t.shape[0]))
 
     # ------------------------------------------------------------------ fitting
     def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
