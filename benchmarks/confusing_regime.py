@@ -45,6 +45,8 @@ FS2_R2 = Regime(frame_skip=2, repeat=2, max_episode_steps=2000)
 FS2 = Regime(frame_skip=2, max_episode_steps=2000)
 REGIMES: dict[str, tuple[Regime, int]] = {
     "fs1 r4, 5 demos": (FS1_R4, 5),
+    "fs1 r4 learner-repeat, 5 demos": (Regime(frame_skip=1, repeat=4, max_episode_steps=4000, learner_repeat=True), 5),
+    "fs1 r4 learner-repeat, 2 demos": (Regime(frame_skip=1, repeat=4, max_episode_steps=4000, learner_repeat=True), 2),
     "fs1 r4, 2 demos": (FS1_R4, 2),
     "fs2 r2, 5 demos": (FS2_R2, 5),
     "fs2 (no repeat), 5 demos": (FS2, 5),
@@ -52,6 +54,11 @@ REGIMES: dict[str, tuple[Regime, int]] = {
     "noise 0.3, 25 demos": (Regime(noise=0.3), 25),
     "fs1 r4, 3rd dropped, 5 demos": (Regime(frame_skip=1, repeat=4, max_episode_steps=4000, drop_dims=(2,)), 5),
     "fs1 r4, noise 0.2, 5 demos": (Regime(frame_skip=1, repeat=4, max_episode_steps=4000, noise=0.2), 5),
+    "fs1 r4, noise 0.5, 5 demos": (Regime(frame_skip=1, repeat=4, max_episode_steps=4000, noise=0.5), 5),
+    "noise 0.5, 5 demos": (Regime(noise=0.5), 5),
+    "noise 1.0, 5 demos": (Regime(noise=1.0), 5),
+    "fs2, noise 0.5, 5 demos": (Regime(frame_skip=2, max_episode_steps=2000, noise=0.5), 5),
+    "fs2 r2, noise 0.5, 5 demos": (Regime(frame_skip=2, repeat=2, max_episode_steps=2000, noise=0.5), 5),
 }
 EVAL_SEED = 10_000
 

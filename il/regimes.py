@@ -124,6 +124,20 @@ class ObservationNoise(gym.ObservationWrapper):
         return (obs + noise).astype(obs.dtype, copy=False)
 
 
+class PreviousAppliedAction(PreviousActionObservation):
+    """:class:`~deconf.il.envs.PreviousActionObservation` that appends the action actually applied.
+
+    Inside :class:`ActionRepeat` the agent's action is ignored between decision steps; the appended previous
+    action is then the held one (``info["applied_action"]``), as in demonstrations recorded in the regime.
+    """
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        a = np.asarray(info.get("applied_action", action), dtype=self._prev.dtype).reshape(self._prev.shape)
+        self._prev = np.clip(a, self._act_low, self._act_high)
+        return self.observation(obs), reward, terminated, truncated, info
+
+
 @dataclass(frozen=True)
 class Regime:
     """A Hopper-v5 setting for causal-confusion experiments.
@@ -146,6 +160,8 @@ class Regime:
         Time limit (default: the env's, 1000).
     learner_repeat : bool
         Also hold the learner's actions for ``repeat`` steps at test time (default: the learner acts every step).
+        Then the learner controls at the expert's rate while the demonstrations are logged every step (logging
+        rate ``repeat`` times the control rate), and its previous-action input is the held (applied) action.
     """
 
     repeat: int = 1
@@ -194,7 +210,7 @@ class Regime:
         if drop:
             env = DropObservationDims(env, validate_dims(drop, env.observation_space.shape[0]))
         if prev_action:
-            env = PreviousActionObservation(env)
+            env = PreviousAppliedAction(env)
         return env
 
     def oracle(self) -> Regime:

@@ -125,3 +125,21 @@ def test_regime_demonstrations_noise_expert_sees_clean_state():
     o, _ = r.make_env(drop_dims=()).reset(seed=1)
     np.testing.assert_allclose(o, ep["observations"][0])
     assert expert_returns(LinearExpert(), r, 2, seed=0).shape == (2,)
+
+
+def test_learner_repeat_prev_action_is_the_applied_one():
+    r = Regime(repeat=2, learner_repeat=True, max_episode_steps=10)
+    env = r.make_env(prev_action=True)
+    env.reset(seed=0)
+    o1, *_ = env.step(np.full(3, 0.5))   # decision step: applied
+    o2, *_ = env.step(np.full(3, -0.5))  # held step: ignored, the previous action stays 0.5
+    o3, *_ = env.step(np.full(3, -0.5))  # decision step
+    np.testing.assert_allclose(o1[-3:], 0.5)
+    np.testing.assert_allclose(o2[-3:], 0.5)
+    np.testing.assert_allclose(o3[-3:], -0.5)
+    # without learner_repeat every action is applied and appended
+    env = Regime(repeat=2, max_episode_steps=10).make_env(prev_action=True)
+    env.reset(seed=0)
+    env.step(np.full(3, 0.5))
+    o2, *_ = env.step(np.full(3, -0.5))
+    np.testing.assert_allclose(o2[-3:], -0.5)
