@@ -757,11 +757,24 @@ class KalmanFilter:
             out[torch.as_tensor(live)] = self._sched.get("pf")[torch.as_tensor(self._sched.index(self._t[live] - 1))]
         return out.numpy()
 
-    def step(self, x: np.ndarray) -> np.ndarray:
-        """Observe x_t (num_envs, p), fully observed; return E[z_t | x_{1:t}] (num_envs, k)."""
+    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
+        """Observe x_t (num_envs, p), fully observed; return E[z_t | x_{1:t}] (num_envs, k).
+
+        With ``env_mask`` (num_envs,) only those envs advance (their rows of ``x`` are read); the others keep
+        their state and return their current mean.
+        """
         xt = torch.as_tensor(np.asarray(x, dtype=np.float64))
         if xt.shape != (self.num_envs, self._p):
             raise ValueError(f"x must have shape ({self.num_envs}, {self._p}); got {tuple(xt.shape)}")
+        if env_mask is not None:
+            go = np.asarray(env_mask)
+            if go.shape != (self.num_envs,) or go.dtype != bool:
+                raise ValueError(f"env_mask must be a bool array of shape ({self.num_envs},); got {go.dtype} {go.shape}")
+            if not go.all():
+                keep, t_keep = self._mf.clone(), self._t.copy()
+                self.step(torch.where(torch.as_tensor(go)[:, None], xt, torch.zeros(())).numpy())
+                self._mf[~go], self._t[~go] = keep[~go], t_keep[~go]
+                return self._mf.numpy().copy()
         if not math.isfinite(float(xt.sum())) and not bool(torch.isfinite(xt).all()):
             raise ValueError("x contains NaN or inf; the online filter needs complete observations.")
         th, t, sched = self._th, self._t, self._sched

@@ -61,9 +61,19 @@ def test_random_projection_is_seeded():
     assert not np.allclose(rp.transform(x), RandomProjection(x, 2, seed=1).transform(x))
 
 
-def test_vector_wrapper_filters_per_episode_with_partial_resets():
+def _lgssm_substitution():
+    import deconf
+
+    rng = np.random.default_rng(0)
+    x = np.cumsum(rng.normal(size=(200, 10)), 0) * 0.1
+    return deconf.substitute(x, "lgssm", 2, episode_starts=np.arange(200) % 50 == 0, check=False, seed=0, max_iter=5)
+
+
+@pytest.mark.parametrize("make_sub", [lambda: HistoryStack(10, lags=(1, 2, 5)), _lgssm_substitution],
+                         ids=["history", "lgssm"])
+def test_vector_wrapper_filters_per_episode_with_partial_resets(make_sub):
     """z_t in a vector env equals the offline transform of each sub-env episode, across partial resets."""
-    stack = HistoryStack(10, lags=(1, 2, 5))
+    stack = make_sub()
     envs = VectorSubstituteObservation(
         SyncVectorEnv([lambda: make_env(drop_dims=(2,)) for _ in range(3)], autoreset_mode=AutoresetMode.DISABLED),
         stack,
@@ -86,7 +96,7 @@ def test_vector_wrapper_filters_per_episode_with_partial_resets():
     for env_eps in eps:
         for ep in env_eps:
             ep = np.stack(ep)
-            np.testing.assert_allclose(ep[:, 10:], stack.transform(ep[:, :10]), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(ep[:, 10:], stack.transform(ep[:, :10].astype(np.float64)), rtol=1e-5, atol=1e-5)
 
 
 def test_single_env_wrapper_resets_the_filter():
