@@ -44,6 +44,7 @@ FS1_R4 = Regime(frame_skip=1, repeat=4, max_episode_steps=4000)
 FS2_R2 = Regime(frame_skip=2, repeat=2, max_episode_steps=2000)
 FS2 = Regime(frame_skip=2, max_episode_steps=2000)
 REGIMES: dict[str, tuple[Regime, int]] = {
+    "plain Hopper-v5, 2 demos": (Regime(), 2),
     "fs1 r4, 5 demos": (FS1_R4, 5),
     "fs1 r4 learner-repeat, 5 demos": (Regime(frame_skip=1, repeat=4, max_episode_steps=4000, learner_repeat=True), 5),
     "fs1 r4 learner-repeat, 2 demos": (Regime(frame_skip=1, repeat=4, max_episode_steps=4000, learner_repeat=True), 2),

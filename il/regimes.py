@@ -17,6 +17,18 @@ A :class:`Regime` bundles the settings: :meth:`Regime.make_env` builds the learn
 :class:`~deconf.il.demonstrations.Demonstrations` whose ``observations`` are what the learner observes (noisy
 if the regime is) and whose ``actions`` are the actions actually applied (held ones included), so
 ``Demonstrations.inputs(drop_dims, prev_action=True)`` has the same columns as ``Regime.make_env(...)``.
+
+The confusing regime (measured with ``benchmarks/confusing_regime.py``) is :data:`COPYCAT`: Hopper-v5 at
+``frame_skip=1`` (4x the control rate) with the bundled expert's action held for 4 steps, which is exactly the
+expert's own training rate (same physics as ``frame_skip=4``; returns are 4x larger over the 4000-step
+horizon), and 2 demonstrations.
+
+Example
+-------
+>>> from deconf.il.regimes import COPYCAT, generate_regime_demonstrations
+>>> demos = generate_regime_demonstrations(load_expert(), COPYCAT, 2)          # doctest: +SKIP
+>>> pol = train_bc(demos.inputs(prev_action=True), demos.actions, robust=True)  # doctest: +SKIP
+>>> evaluate(pol, lambda: COPYCAT.make_env(prev_action=True), 10, seed=10_000)  # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -216,6 +228,10 @@ class Regime:
     def oracle(self) -> Regime:
         """The same physics and expert hold, with a clean full state (oracle BC's regime)."""
         return replace(self, noise=0.0, drop_dims=())
+
+
+#: The copycat regime: frame_skip 1, the expert's action held 4 steps (its training rate), 4000-step episodes.
+COPYCAT = Regime(frame_skip=1, repeat=4, max_episode_steps=4000)
 
 
 def rollout_expert(expert: Any, regime: Regime, seed: int) -> dict[str, np.ndarray]:
