@@ -142,19 +142,23 @@ def summarize(path: str | Path) -> str:
         if "oracle" in r:
             oracle.setdefault(key, []).append(np.mean(r["oracle"]))
     out = ["| setting | BC | seeds x episodes | expert | oracle BC | BC without prev. action | "
-           "BC with prev. action | without − with [95% CI] | gap / expert |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "BC with prev. action | without − with [95% t CI] | [95% bootstrap CI] | seeds with diff > 0 | "
+           "gap / expert |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for (name, recipe), v in rows.items():
         a = np.asarray(v)
         diff = a[:, 0] - a[:, 1]
         half = stats.t.ppf(0.975, len(a) - 1) * diff.std(ddof=1) / np.sqrt(len(a)) if len(a) > 1 else np.nan
+        boot = np.random.default_rng(0).choice(diff, (10_000, len(diff))).mean(1)
+        lo, hi = np.percentile(boot, [2.5, 97.5])
         ex = expert.get(name)
         orc = oracle.get((name, recipe))
         out.append(f"| {name} | {recipe} | {len(a)} x {int(a[0, 2])} | {'' if ex is None else f'{ex:.0f}'} | "
                    f"{'' if orc is None else f'{np.mean(orc):.0f} (min {np.min(orc):.0f})'} | "
                    f"{a[:, 0].mean():.0f} (min {a[:, 0].min():.0f}) | "
                    f"{a[:, 1].mean():.0f} (min {a[:, 1].min():.0f}) | {diff.mean():.0f} "
-                   f"[{diff.mean() - half:.0f}, {diff.mean() + half:.0f}] | "
+                   f"[{diff.mean() - half:.0f}, {diff.mean() + half:.0f}] | [{lo:.0f}, {hi:.0f}] | "
+                   f"{int(np.sum(diff > 0))}/{len(diff)} | "
                    f"{'' if ex is None else f'{diff.mean() / ex:.0%}'} |")
     return "\n".join(out)
 
