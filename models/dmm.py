@@ -39,6 +39,23 @@ Measured on Hopper (25 episodes of 1000 steps, 1 thread): a full-episode step co
 uncompiled ``Trace_ELBO`` (prefix lengths vary from step to step, so the structure is not static; the few Pyro
 sites cost ~1 ms per step next to the GRU).
 
+Warm-up: observation overshooting, then the ELBO
+------------------------------------------------
+The ELBO alone lets z_t be little more than a code of x_t: on expert Hopper demonstrations with a joint angle
+dropped, the GRU state h_t linearly predicts the hidden angle (R^2 0.96-0.98) but z_t = loc(h_t) kept little of it
+(R^2 of [x_t, z_t] 0.72-0.90 at k = 4-16, and swinging from step to step while the ELBO improved). A hidden
+integrator of observed rates is what a latent needs to predict *several* steps ahead, so the first
+``warmup * max_steps`` SVI steps maximise the ELBO plus w times an observation-overshooting term (the multi-step
+prediction terms of Hafner et al. 2019, with the transition's mean as the rollout)::
+
+    (1 / D) sum_{d=1..D} sum_t log p(x_{t+d} | z_t rolled forward d steps by the mean of the transition),
+
+z_t ~ q(z_t | h_t) the guide's draw, D = ``overshoot``, w falling linearly from 1 to 0 over the warm-up. This
+is only an optimisation schedule: the remaining steps maximise the ELBO itself (a
+fresh :func:`run_svi` call, so Adam restarts and the convergence rule applies there only), and the fitted model
+and guide are the plain ones above. ``overshoot=0`` fits the ELBO from the first step. Measured on Hopper
+(25 episodes, k = 16, seed 0, 1000 steps): R^2 0.83 (ELBO only) -> 0.92 (warm-up) with the 3rd dim dropped.
+
 Sites: ``"z"`` (b, L, k) with event shape (L, k) under ``plate("data")`` over episodes (or windows);
 ``"obs"`` (b, L, p) with event shape (L, p); ``"z_prev"`` (b, k), z_{s-1} before each window, in both model and
 guide with masked (zero) log-density, only while fitting on windows.
@@ -124,6 +141,19 @@ class _DMMNet(nn.Module):
         """Emission loc and scale of x_t in the original data scale: (..., k) -> (..., p), (p,)."""
         return self.x_mean + self.x_scale * self.emitter(z), self.x_scale * (softplus(self.noise_raw) + 1e-4)
 
+    def overshoot(self, z: torch.Tensor, x: torch.Tensor, m: torch.Tensor | None, depth: int) -> torch.Tensor:
+        """Mean over d = 1..depth of sum_t log p(x_{t+d} | mean rollout of z_t by d transitions), per row: (b,).
+
+        ``z`` (b, L, k) are the guide's draws of a window, ``x`` (b, L, p) its observations, ``m`` its mask; the
+        rollout applies the transition's mean d times, and the emission density is that of the model.
+        """
+        zz, total = z, z.new_zeros(z.shape[0])
+        for d in range(1, min(depth, z.shape[1] - 1) + 1):
+            zz = self.transition(zz[:, :-1])[0]
+            lp = _normal_logpdf(x[:, d:], *self.emit(zz))
+            total = total + (lp if m is None else lp * m[:, d:]).sum((-2, -1))
+        return total / depth
+
 
 class _MarkovChain(TorchDistribution):
     """p(z_{1:L} | z_0) of one window per batch row, event shape (L, k).
@@ -171,6 +201,18 @@ class _MarkovChain(TorchDistribution):
                 tl, ts = self.net.transition(out[-1])
                 out.append(tl + ts * torch.randn(tl.shape, dtype=tl.dtype))
             return torch.stack(out, -2)
+
+
+class _Warmup:
+    """The warm-up's overshooting weight, 1 - n / steps at the n-th model call (one call per SVI step)."""
+
+    def __init__(self, depth: int, steps: int) -> None:
+        self.depth, self.steps, self.n = depth, steps, 0
+
+    def weight(self) -> float:
+        w = max(0.0, 1.0 - self.n / self.steps)
+        self.n += 1
+        return w
 
 
 class DMMFilter:
@@ -247,6 +289,10 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         Windows per SVI step; None or >= the number of windows is full batch.
     max_steps, tol : int, float
         Step cap and the relative-ELBO-change rule of :mod:`deconf.models.svi`.
+    overshoot : int
+        Depth D of the warm-up's observation-overshooting term (module docstring); 0: no warm-up.
+    warmup : float
+        Fraction of ``max_steps`` spent in the warm-up; the overshooting weight falls linearly from 1 to 0 over it.
     progress : bool or None
         tqdm bar showing the ELBO; None shows it only when stderr is a terminal.
 
@@ -256,7 +302,10 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         ``rnn``, ``head`` (guide), ``gate``, ``proposal``, ``lin``, ``trans_scale`` (transition), ``emitter``,
         ``noise_raw`` (emission), ``z1_loc``, ``z1_raw`` (initial state) and the training ``x_mean``, ``x_scale``.
     losses_ : list of float
-        Negative ELBO (full-data scale) at every SVI step.
+        Loss (full-data scale) at every SVI step: during the warm-up the negative ELBO minus the weighted
+        overshooting term, after it the negative ELBO.
+    warmup_steps_ : int
+        Warm-up steps taken (``round(warmup * max_steps)``, 0 when ``overshoot`` is 0).
     n_iter_ : int
         SVI steps taken.
 
@@ -273,6 +322,8 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
     Kingma, D. P. & Welling, M. (2014). Auto-encoding variational Bayes. ICLR.
     Bica, I., Alaa, A. M. & van der Schaar, M. (2020). Time series deconfounder: estimating treatment effects over
     time in the presence of hidden confounders. ICML.
+    Hafner, D., Lillicrap, T., Fischer, I., Villegas, R., Ha, D., Lee, H. & Davidson, J. (2019). Learning latent
+    dynamics for planning from pixels. ICML.
     Klaas, M., de Freitas, N. & Doucet, A. (2005). Toward practical N^2 Monte Carlo: the marginal particle
     filter. UAI.
     """
@@ -290,6 +341,8 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         batch_size: int | None = 32,
         max_steps: int = 1000,
         tol: float = 1e-4,
+        overshoot: int = 10,
+        warmup: float = 0.5,
         progress: bool | None = None,
     ) -> None:
         super().__init__(latent_dim)
@@ -298,8 +351,14 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
             raise ValueError(f"rnn_dim must be a positive integer; got {rnn_dim!r}")
         if window_len is not None and (isinstance(window_len, bool) or not isinstance(window_len, int) or window_len < 2):
             raise ValueError(f"window_len must be an integer >= 2 or None (whole episodes); got {window_len!r}")
+        if isinstance(overshoot, bool) or not isinstance(overshoot, int) or overshoot < 0:
+            raise ValueError(f"overshoot must be a non-negative integer; got {overshoot!r}")
+        if isinstance(warmup, bool) or not isinstance(warmup, (int, float)) or not 0 <= warmup <= 1:
+            raise ValueError(f"warmup must be a fraction of max_steps in [0, 1]; got {warmup!r}")
         self.rnn_dim = int(rnn_dim)
         self.window_len = window_len
+        self.overshoot = int(overshoot)
+        self.warmup = float(warmup)
         self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
 
     # ------------------------------------------------------------------ engine hooks
@@ -335,13 +394,22 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         b = None if self.batch_size is None or self.batch_size >= n else self.batch_size
         progress = default_progress() if self.progress is None else bool(self.progress)
         net.train()
-        self.losses_ = run_svi(
-            self.model, self.guide, net,
-            elbo=self._elbo(), lr=self.lr, max_steps=self.max_steps, tol=self.tol,
-            window=self.window, patience=self.patience, seed=seed, progress=progress,
+        common: dict[str, Any] = dict(
+            elbo=self._elbo(), lr=self.lr, tol=self.tol, window=self.window, progress=progress,
             desc=type(self).__name__, num_rows=n, batch_size=b,
             obs=obs, mask=obs_mask, windows=windows, length=length,
         )  # fmt: skip
+        warm = int(round(self.warmup * self.max_steps)) if self.overshoot else 0
+        losses: list[float] = []
+        if warm:  # warm-up: ELBO + decaying overshooting term, no early stop
+            sched = _Warmup(self.overshoot, warm)
+            losses += run_svi(self.model, self.guide, net, max_steps=warm, patience=warm, seed=seed, overshoot=sched, **common)
+        if self.max_steps > warm:  # the ELBO itself, with the convergence rule
+            losses += run_svi(
+                self.model, self.guide, net, max_steps=self.max_steps - warm, patience=self.patience, seed=seed + warm, **common
+            )
+        self.warmup_steps_ = warm
+        self.losses_ = losses
         self.n_iter_ = len(self.losses_)
         for prm in net.parameters():
             prm.requires_grad_(False)
@@ -376,6 +444,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         num_rows: int | None = None,
         num_steps: int | None = None,
         subsample: torch.Tensor | None = None,
+        overshoot: _Warmup | None = None,
     ) -> torch.Tensor:
         """The generative model over padded episodes.
 
@@ -390,6 +459,9 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
             windows not starting their episode condition on the guide's auxiliary ``"z_prev"``.
         subsample : long tensor, optional
             Minibatch indices into the plate (episodes, or windows).
+        overshoot : optional
+            During the warm-up only: adds the factor ``"overshoot"``, w times the observation-overshooting term
+            (:meth:`_DMMNet.overshoot`), w from the schedule (module docstring). None: the plain model.
 
         Returns
         -------
@@ -411,6 +483,11 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
                 k = self.latent_dim
                 z_prev = pyro.sample("z_prev", dist.Normal(torch.zeros(k), 1.0).to_event(1).mask(False))
             z = pyro.sample("z", _MarkovChain(net, first, z_prev, steps))
+            if overshoot is not None:
+                w = overshoot.weight()
+                if w > 0:
+                    mf = None if m is None else m.to(x.dtype)
+                    pyro.factor("overshoot", w * net.overshoot(z, x, mf, overshoot.depth))
             fx = dist.Normal(*net.emit(z))
             if m is not None:
                 fx = fx.mask(m)
@@ -426,6 +503,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         num_rows: int | None = None,
         num_steps: int | None = None,
         subsample: torch.Tensor | None = None,
+        overshoot: _Warmup | None = None,
     ) -> torch.Tensor:
         """The causal filter q(z_t | x_{1:t}) = N(loc(h_t), scale(h_t)^2) over ``"z"`` (the prior when ``obs`` is None).
 

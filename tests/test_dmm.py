@@ -193,3 +193,21 @@ def test_bad_input(fitted, episodes):
         fitted.filter(1).step(xn[5:6])
     with pytest.raises(ValueError):
         DeepMarkovModel(2, window_len=1)
+    with pytest.raises(ValueError, match="overshoot"):
+        DeepMarkovModel(2, overshoot=-1)
+    with pytest.raises(ValueError, match="warmup"):
+        DeepMarkovModel(2, warmup=1.5)
+
+
+def test_warmup_is_only_a_schedule(episodes):
+    """The overshooting term acts during the warm-up only; the fitted model and its ELBO are the plain ones."""
+    x, starts = stack(episodes[:12])
+    m = small(overshoot=3, warmup=1 / 3).fit(x, episode_starts=starts, seed=0)
+    assert m.warmup_steps_ == 10 and len(m.losses_) == m.n_iter_ == 30
+    plain = small(overshoot=0).fit(x, episode_starts=starts, seed=0)
+    assert plain.warmup_steps_ == 0 and len(plain.losses_) == 30
+    xt = torch.as_tensor(np.stack(episodes[:2]), dtype=torch.float32)
+    tr = pyro.poutine.trace(m.model).get_trace(xt)
+    assert "overshoot" not in tr.nodes  # the fitted model has no auxiliary factor
+    z = tr.nodes["z"]["value"]
+    assert m.net_.overshoot(z, xt, None, 3).shape == (2,)
