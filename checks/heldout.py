@@ -423,7 +423,10 @@ def predictive_check(
     per_entry = row_loglik.sum() / counts.sum()
     m = rows.size
     resid = row_loglik - per_entry * counts
-    se = float(np.sqrt((resid**2).sum() / (m * (m - 1))) / counts.mean()) if m > 1 else float("nan")
+    scale = float(np.abs(resid).max()) if m > 1 else 0.0  # scaled, so astronomically bad fits do not overflow
+    se = float("nan") if m < 2 else (
+        0.0 if scale == 0 else scale * float(np.sqrt(((resid / scale) ** 2).sum() / (m * (m - 1)))) / counts.mean()
+    )
 
     hr, hf = np.nonzero(held)
     return CheckResult(
