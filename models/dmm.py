@@ -54,7 +54,10 @@ z_t ~ q(z_t | h_t) the guide's draw, D = ``overshoot``, w falling linearly from 
 is only an optimisation schedule: the remaining steps maximise the ELBO itself (a
 fresh :func:`run_svi` call, so Adam restarts and the convergence rule applies there only), and the fitted model
 and guide are the plain ones above. ``overshoot=0`` fits the ELBO from the first step. Measured on Hopper
-(25 episodes, k = 16, seed 0, 1000 steps): R^2 0.83 (ELBO only) -> 0.92 (warm-up) with the 3rd dim dropped.
+(``benchmarks/hopper_recovery.py``, 25 episodes, k = 16, 1000 steps, ~2 min CPU): R^2 of [x_t, z_t] for the 3rd
+dim 0.87 (ELBO only, seed 0) -> 0.92 / 0.88 (warm-up, seeds 0 / 1); for the 2nd dim 0.90 -> 0.88 / 0.88. So it
+helps the 3rd dim, not the 2nd, and the issue's 0.9 bar is not met reliably; D = 25 gave 0.89 (2nd, seed 0) and
+0.86 (3rd, seed 1) at 1.4x the cost.
 
 Sites: ``"z"`` (b, L, k) with event shape (L, k) under ``plate("data")`` over episodes (or windows);
 ``"obs"`` (b, L, p) with event shape (L, p); ``"z_prev"`` (b, k), z_{s-1} before each window, in both model and
