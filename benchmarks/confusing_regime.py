@@ -14,6 +14,12 @@ Two families of settings:
   the expert's return on the same evaluation episodes and, when the regime hides or corrupts the state, an
   oracle BC (full clean state, no previous action) per seed.
 
+Measured (robust BC, 20 seeds x 10 episodes, see :mod:`deconf.il.regimes`): plain Hopper-v5 with 2 demos,
+without 3023 vs with 2166, paired 857 [277, 1437] (27% of the expert's 3188); frame_skip 1 with the expert's
+action held 4 steps and 2 demos, 9271 vs 7132, 2139 [-906, 5183] (16/20 seeds positive). Screens (3 seeds x 5
+episodes): held action with 5 demos -3% (1 seed); observation noise 0.5 x state std with 5 demos: both fail
+(437 vs 340, oracle 3132); held action at frame_skip 2 with noise 0.5: both fail (369 vs 276, oracle 832).
+
 Usage: ``python benchmarks/confusing_regime.py [--seeds 5] [--episodes 10] [--out FILE] [setting ...]``
 (settings: keys of :data:`SETTINGS` or :data:`REGIMES`); ``--plain`` uses the plain BC recipe instead of the
 robust one; ``--summarize`` prints the table of a results file.

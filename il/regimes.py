@@ -18,17 +18,28 @@ A :class:`Regime` bundles the settings: :meth:`Regime.make_env` builds the learn
 if the regime is) and whose ``actions`` are the actions actually applied (held ones included), so
 ``Demonstrations.inputs(drop_dims, prev_action=True)`` has the same columns as ``Regime.make_env(...)``.
 
-The confusing regime (measured with ``benchmarks/confusing_regime.py``) is :data:`COPYCAT`: Hopper-v5 at
-``frame_skip=1`` (4x the control rate) with the bundled expert's action held for 4 steps, which is exactly the
-expert's own training rate (same physics as ``frame_skip=4``; returns are 4x larger over the 4000-step
-horizon), and 2 demonstrations.
+The confusing regime (measured with ``benchmarks/confusing_regime.py``; robust BC, 20 training seeds x the
+same 10 evaluation episodes, reset seeds 10_000..10_009; paired difference ``without - with`` over seeds):
+
+=========================================  ======  ================  ================  ============================
+regime                                     expert  BC without prev.  BC with prev.     without - with [95% t CI]
+=========================================  ======  ================  ================  ============================
+:data:`FEW_DEMOS` (plain, 2 demos)         3188    3023 (min 2524)   2166 (min 442)    857 [277, 1437], 27% of expert
+:data:`COPYCAT` (fs 1, hold 4, 2 demos)    12765   9271 (min 1791)   7132 (min 1612)   2139 [-906, 5183], 16/20 > 0
+=========================================  ======  ================  ================  ============================
+
+In both the BC without the previous action is the oracle BC (full clean state). With the previous action the
+policy collapses on about half the seeds and is harmless on the others (FEW_DEMOS: below 85% of the expert on
+9/20 seeds with it, 2/20 without; median paired difference 40, so the mean gap is carried by the collapses); with 5 demonstrations it is harmless (plain Hopper: 3381 / 3387; the held-action
+regime -3%, 1 seed x 5 episodes). The held action makes the shortcut exact on 75% of the rows but also makes BC
+without the previous action collapse on some seeds, so its interval covers 0.
 
 Example
 -------
->>> from deconf.il.regimes import COPYCAT, generate_regime_demonstrations
->>> demos = generate_regime_demonstrations(load_expert(), COPYCAT, 2)          # doctest: +SKIP
+>>> from deconf.il.regimes import FEW_DEMOS, generate_regime_demonstrations
+>>> demos = generate_regime_demonstrations(load_expert(), FEW_DEMOS)          # doctest: +SKIP
 >>> pol = train_bc(demos.inputs(prev_action=True), demos.actions, robust=True)  # doctest: +SKIP
->>> evaluate(pol, lambda: COPYCAT.make_env(prev_action=True), 10, seed=10_000)  # doctest: +SKIP
+>>> evaluate(pol, lambda: FEW_DEMOS.make_env(prev_action=True), 10, seed=10_000)  # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -174,6 +185,8 @@ class Regime:
         Also hold the learner's actions for ``repeat`` steps at test time (default: the learner acts every step).
         Then the learner controls at the expert's rate while the demonstrations are logged every step (logging
         rate ``repeat`` times the control rate), and its previous-action input is the held (applied) action.
+    n_demos : int
+        Demonstration episodes :func:`generate_regime_demonstrations` makes by default.
     """
 
     repeat: int = 1
@@ -184,6 +197,7 @@ class Regime:
     frame_skip: int = 4
     max_episode_steps: int | None = None
     learner_repeat: bool = False
+    n_demos: int = 25
 
     def __post_init__(self) -> None:
         if int(self.repeat) < 1:
@@ -230,8 +244,11 @@ class Regime:
         return replace(self, noise=0.0, drop_dims=())
 
 
-#: The copycat regime: frame_skip 1, the expert's action held 4 steps (its training rate), 4000-step episodes.
-COPYCAT = Regime(frame_skip=1, repeat=4, max_episode_steps=4000)
+#: The confusing regime: plain Hopper-v5 (frame_skip 4, clean full state) with 2 demonstrations.
+FEW_DEMOS = Regime(n_demos=2)
+#: The held-action copycat regime: frame_skip 1, the expert's action held 4 steps (its training rate), 4000-step
+#: episodes, 2 demonstrations (confusing in 16/20 seeds, but BC without the previous action collapses too).
+COPYCAT = Regime(frame_skip=1, repeat=4, max_episode_steps=4000, n_demos=2)
 
 
 def rollout_expert(expert: Any, regime: Regime, seed: int) -> dict[str, np.ndarray]:
@@ -267,7 +284,7 @@ def rollout_expert(expert: Any, regime: Regime, seed: int) -> dict[str, np.ndarr
             "actions": np.asarray(actions), "rewards": np.asarray(rewards, dtype=np.float64)}
 
 
-def generate_regime_demonstrations(expert: Any, regime: Regime, n_episodes: int, *, seed: int = 0,
+def generate_regime_demonstrations(expert: Any, regime: Regime, n_episodes: int | None = None, *, seed: int = 0,
                                    clean: bool = False) -> Demonstrations:
     """Roll out the expert in the regime for episodes with reset seeds ``seed .. seed + n_episodes - 1``.
 
@@ -276,7 +293,8 @@ def generate_regime_demonstrations(expert: Any, regime: Regime, n_episodes: int,
     expert : object with ``predict`` or callable
         Deterministic policy on the clean full state, (1, p) -> (1, a).
     regime : Regime
-    n_episodes : int
+    n_episodes : int, optional
+        Default ``regime.n_demos``.
     seed : int
     clean : bool
         Store the clean observations instead of the observed (noisy) ones (diagnostics, oracle BC).
@@ -288,6 +306,7 @@ def generate_regime_demonstrations(expert: Any, regime: Regime, n_episodes: int,
         the applied actions, so ``prev_actions`` equals the learner env's previous-action columns. Not cached
         (a 1000-step episode takes about a second).
     """
+    n_episodes = regime.n_demos if n_episodes is None else int(n_episodes)
     obs, acts, rews, ids = [], [], [], []
     for i in range(n_episodes):
         ep = rollout_expert(expert, regime, seed + i)

@@ -143,3 +143,12 @@ def test_learner_repeat_prev_action_is_the_applied_one():
     env.step(np.full(3, 0.5))
     o2, *_ = env.step(np.full(3, -0.5))
     np.testing.assert_allclose(o2[-3:], -0.5)
+
+
+def test_presets_and_default_demo_count():
+    from deconf.il.regimes import COPYCAT, FEW_DEMOS
+
+    assert FEW_DEMOS.n_demos == 2 and FEW_DEMOS.repeat == 1 and FEW_DEMOS.frame_skip == 4 and FEW_DEMOS.noise == 0
+    assert COPYCAT.frame_skip == 1 and COPYCAT.repeat == 4 and COPYCAT.max_episode_steps == 4000
+    d = generate_regime_demonstrations(LinearExpert(), Regime(n_demos=2, max_episode_steps=5))
+    assert d.n_episodes == 2
