@@ -80,7 +80,8 @@ def compare(
         Registry names ("ppca", "vae", "pf", "def") or instances (their hyperparameters are used, with each k).
         Their order breaks ties in the selection rule.
     latent_dims : sequence of int
-        Latent dimensions k to try (each 1 <= k < p).
+        Latent dimensions k to try (each 1 <= k < p; sequence models may take k >= p, where static models are
+        skipped: their fits are NaN and listed in ``attrs["skipped"]``).
     seed : int
         Seed of the held-out mask (shared by all fits), the fits and the draws.
     heldout_frac, num_samples, num_eval
@@ -125,8 +126,9 @@ def compare(
     dims = [check_latent_dim(k, name="latent_dims") for k in latent_dims]
     if not dims or len(set(dims)) != len(dims):
         raise ValueError(f"latent_dims must be distinct and non-empty; got {list(latent_dims)}")
+    sequential = {n for n, m in zip(names, models) if (MODELS[n] if isinstance(m, str) else type(m)).sequential}
     bad = [k for k in dims if not 1 <= k < p]
-    if bad:
+    if bad and not sequential:
         raise ValueError(f"latent_dims {bad} are out of range: each k must satisfy 1 <= k < p = {p}")
     kwargs = model_kwargs or {}
     unknown = set(kwargs) - set(names)
@@ -140,7 +142,11 @@ def compare(
         from tqdm.auto import tqdm
 
         iterator = tqdm(jobs, desc="compare", unit="fit", disable=None)
+    skipped = []
     for i, j in iterator:
+        if dims[j] >= p and names[i] not in sequential:  # a static model needs k < p; a state may be wider
+            skipped.append(f"{names[i]} k={dims[j]}")
+            continue
         fm = _build(models[i], dims[j], kwargs.get(names[i], {}))
         if progress:
             iterator.set_postfix_str(f"{names[i]} k={dims[j]}")
@@ -157,7 +163,8 @@ def compare(
         coords={"model": names, "latent_dim": dims},
     )
     ds.attrs.update(
-        {"alpha": float(alpha), "seed": int(seed), "heldout_frac": float(heldout_frac), "num_samples": int(num_samples)}
+        {"alpha": float(alpha), "seed": int(seed), "heldout_frac": float(heldout_frac), "num_samples": int(num_samples),
+         "skipped": ", ".join(skipped)}  # static fits with k >= p (left NaN)
     )
     return select(ds, alpha=alpha)
 

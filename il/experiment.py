@@ -105,8 +105,9 @@ PROFILES: dict[str, Profile] = {
                       "dmm": {"max_steps": 50}, "lgssm": {"max_iter": 20}},
     ),
     "demo": Profile(
-        "demo", demo_episodes=25, bc_epochs=30, eval_episodes=20,
-        mask=MaskInterventionConfig(iterations=15, eval_episodes=2), check_samples=100,
+        "demo", demo_episodes=25, bc_epochs=30, eval_episodes=20, check_samples=50,
+        mask=MaskInterventionConfig(iterations=4, episodes_per_iteration=4, expert_labels=2000, eval_episodes=2),
+        model_kwargs={"lgssm": {"max_iter": 100}}, bc={"robust": True}, mask_groups=True,
     ),
     "paper": Profile("paper"),
 }

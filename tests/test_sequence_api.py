@@ -110,3 +110,14 @@ def test_sequence_models_reject_unfittable_data_and_bad_seeds(name):
         model.fit(np.r_[np.random.default_rng(0).normal(size=(19, 3)), [[1e300, 0, 0]]])
     with pytest.raises(TypeError, match="seed"):
         model.fit(np.random.default_rng(0).normal(size=(20, 3)), seed=1.5)
+
+
+def test_compare_skips_static_fits_wider_than_the_data_but_not_sequence_ones():
+    x, starts = simulate_lgssm(6, 40, p=3, k=2, seed=3)
+    table = deconf.compare(x, models=["ppca", "lgssm"], latent_dims=[2, 4], num_samples=20, seed=0,
+                           episode_starts=starts, model_kwargs={"lgssm": {"max_iter": 20}})
+    assert np.isnan(float(table["heldout_loglik"].sel(model="ppca", latent_dim=4)))
+    assert np.isfinite(float(table["heldout_loglik"].sel(model="lgssm", latent_dim=4)))
+    assert table.attrs["skipped"] == "ppca k=4"
+    with pytest.raises(ValueError, match="out of range"):
+        deconf.compare(x, models=["ppca"], latent_dims=[4])
