@@ -30,7 +30,8 @@ MASK = {"iterations": 8, "episodes_per_iteration": 4, "eval_episodes": 0, "exper
 EXPERT_MASK = {"iterations": 4, "episodes_per_iteration": 4}
 
 
-def run(setting: str, seeds: list[int], out: Path, episodes: int) -> None:
+def run(setting: str, seeds: list[int], out: Path, episodes: int, rows_wanted: list[str] | None = None,
+        policy_iterations: int | None = None) -> None:
     import torch
 
     from deconf.il.demonstrations import generate_demonstrations
@@ -42,16 +43,20 @@ def run(setting: str, seeds: list[int], out: Path, episodes: int) -> None:
     demos = generate_demonstrations(expert, SETTINGS[setting], seed=0, progress=False)
     base = replace(PROFILES["paper"], demo_episodes=SETTINGS[setting], eval_episodes=episodes, check_samples=0,
                    bc={"robust": True}, mask_groups=True, refit=True, mask=replace(PROFILES["paper"].mask, **MASK))
+    policy_mask = base.mask if policy_iterations is None else replace(base.mask, iterations=policy_iterations)
     rows = {
         "bc_prev": (CellConfig(drop_dims=(), deconfounder="none"), base),
         "bc_noprev": (CellConfig(drop_dims=(), deconfounder="none", prev_action=False), base),
-        "mask_policy": (CellConfig(drop_dims=(), deconfounder="none", mask_learning=True), base),
+        "mask_policy": (CellConfig(drop_dims=(), deconfounder="none", mask_learning=True),
+                        replace(base, mask=policy_mask)),
         "mask_expert": (CellConfig(drop_dims=(), deconfounder="none", mask_learning=True, mask_mode="expert"),
                         replace(base, mask=replace(base.mask, **EXPERT_MASK))),
     }
     with out.open("a") as f:
         for seed in seeds:
             for name, (cell, prof) in rows.items():
+                if rows_wanted and name not in rows_wanted:
+                    continue
                 t0 = time.perf_counter()
                 res = run_cell(cell, demos, prof, seed=seed, expert=expert)
                 rec = {"setting": setting, "seed": seed, "row": name, "returns": res.returns.tolist(),
@@ -111,12 +116,14 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--out", type=Path, default=Path("results/remedies/targets.jsonl"))
+    ap.add_argument("--rows", nargs="*", help="only these rows (default: all)")
+    ap.add_argument("--policy-iterations", type=int, help="policy-execution iterations of 4 episodes (default 8)")
     ap.add_argument("--summarize", action="store_true")
     a = ap.parse_args()
     if a.summarize:
         print(summarize(a.out))
         return
-    run(a.setting, list(range(a.first_seed, a.first_seed + a.seeds)), a.out, a.episodes)
+    run(a.setting, list(range(a.first_seed, a.first_seed + a.seeds)), a.out, a.episodes, a.rows, a.policy_iterations)
 
 
 if __name__ == "__main__":
