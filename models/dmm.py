@@ -238,6 +238,13 @@ class DMMFilter:
         self.num_envs = int(num_envs)
         self.h = torch.zeros(self.num_envs, net.rnn.hidden_size, dtype=net.x_mean.dtype)
         self.z = net.z1()[0].detach().expand(self.num_envs, -1).clone()
+        # the per-step fast path: the same GRU cell and head as ``net.run``/``net.q`` on detached weights,
+        # without nn.Module dispatch (a vector env calls this once per step)
+        rnn = net.rnn
+        self._cell = tuple(getattr(rnn, f"{n}_l0").detach() for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+        self._head = (net.head.weight.detach(), net.head.bias.detach())
+        self._k = self.z.shape[1]
+        self._ones = torch.ones(self.num_envs, net.x_mean.shape[0], dtype=self.h.dtype)
 
     def _env_mask(self, env_mask: Any) -> torch.Tensor:
         if env_mask is None:
@@ -258,11 +265,19 @@ class DMMFilter:
 
         Envs outside ``env_mask`` keep their state and return their current mean (their rows of ``x`` are ignored).
         """
-        m = self._env_mask(env_mask)
         p = self.net.x_mean.shape[0]
         xt = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=self.h.dtype)
         if tuple(xt.shape) != (self.num_envs, p):
             raise ValueError(f"x must have shape ({self.num_envs}, {p}); got {tuple(xt.shape)}")
+        if env_mask is None:  # every env advances: no masked copies
+            if not bool(torch.isfinite(xt.sum())):
+                raise ValueError("x contains NaN or inf in an advanced env")
+            with torch.no_grad():  # (not inference_mode: reset and masked steps update h and z in place)
+                u = torch.cat([(xt - self.net.x_mean) / self.net.x_scale, self._ones], 1)
+                self.h = torch.gru_cell(u, self.h, *self._cell)
+                self.z = torch.nn.functional.linear(self.h, *self._head)[:, : self._k]
+            return self.z.double().numpy()
+        m = self._env_mask(env_mask)
         if not bool(torch.isfinite(xt[m]).all()):
             raise ValueError("x contains NaN or inf in an advanced env")
         with torch.no_grad():
