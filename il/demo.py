@@ -29,7 +29,7 @@ DEMO_CELLS = (
     CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K),
     CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K, mask_learning=True, mask_mode="expert"),
 )
-DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "BC + z + mask (expert query)")
+DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "BC + z + graph (expert query)")
 
 
 def run_demo(
@@ -91,6 +91,11 @@ def run_demo(
         if cell.mask_learning:
             curve = res.curve
         echo(f"      {label:30s} {ev.mean:8.1f}  [{ev.ci_low:7.1f}, {ev.ci_high:7.1f}]  ({res.seconds:.0f} s)")
+        if res.refit_returns is not None:  # a plain robust BC on exactly the chosen inputs
+            ev = EvalResult.from_returns(res.refit_returns, np.zeros(len(res.refit_returns)), res.episode_seeds)
+            rows.append({**rows[-1], "config": label + ", refit", "mean": ev.mean, "ci_low": ev.ci_low,
+                         "ci_high": ev.ci_high})
+            echo(f"      {label + ', refit':30s} {ev.mean:8.1f}  [{ev.ci_low:7.1f}, {ev.ci_high:7.1f}]")
     table = _table(rows, prof, seed)
     echo("[4/4] results\n" + table)
     (out / "demo_results.md").write_text(table + "\n")

@@ -107,7 +107,7 @@ PROFILES: dict[str, Profile] = {
     "demo": Profile(
         "demo", demo_episodes=25, bc_epochs=30, eval_episodes=20, check_samples=50,
         mask=MaskInterventionConfig(iterations=4, episodes_per_iteration=4, expert_labels=2000, eval_episodes=2),
-        model_kwargs={"lgssm": {"max_iter": 100}}, bc={"robust": True}, mask_groups=True,
+        model_kwargs={"lgssm": {"max_iter": 100}}, bc={"robust": True}, mask_groups=True, refit=True,
     ),
     "paper": Profile("paper"),
 }
