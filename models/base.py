@@ -82,8 +82,8 @@ class FactorModel(ABC):
             min_rows=2 if fitting else 1,
             n_features=None if fitting else self.n_features_in_,
         )
-        if fitting:
-            check_latent_dim(self.latent_dim, t.shape[1])
+        if fitting:  # a sequence model's state may be wider than an observation (k >= p)
+            check_latent_dim(self.latent_dim, None if self.sequential else t.shape[1])
             check_fit_data(t, mask=m)
         return t, m
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .base import FactorModel
-from .validation import as_data, as_mask, check_fit_data, check_latent_dim, check_seed, to_numpy
+from .validation import check_latent_dim, check_seed, to_numpy
 
 
 @runtime_checkable
@@ -151,22 +151,9 @@ class SequenceFactorModel(FactorModel):
 
     # ------------------------------------------------------------------ validation
     def _episodes(self, x: Any, episode_starts: Any, mask: Any, *, fitting: bool = False) -> Episodes:
-        if not fitting:
-            self._check_fitted()
-        x, episode_starts = stack_episodes(x, episode_starts)
-        arr = x if isinstance(x, torch.Tensor) else to_numpy(x)
-        shape = tuple(arr.shape)
-        m = None
-        if mask is not None:
-            if len(shape) != 2:
-                raise ValueError(f"x must be 2-D of shape (n_samples, n_features); got shape {shape}")
-            m = as_mask(mask, shape)
-            if bool(m.all()):
-                m = None
-        t = as_data(x, dtype=self.dtype, mask=m, min_rows=2, n_features=None if fitting else self.n_features_in_)
-        if fitting:  # k >= p is allowed: a state may have more dimensions than an observation
-            check_latent_dim(self.latent_dim)
-            check_fit_data(t, mask=m)
+        """Validate rows (or a list of episodes), mask and starts as the static models do (``_prepare``)."""
+        rows, episode_starts = stack_episodes(x, episode_starts)
+        t, m = self._prepare(rows, mask, fitting=fitting)
         return Episodes(t, m, as_starts(episode_starts, t.shape[0]))
 
     # ------------------------------------------------------------------ public methods
