@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -634,6 +635,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("deconf: interrupted", file=sys.stderr)
         _remove_created(getattr(args, "_created_dirs", []))
+        if argv is None:  # run as the program: exit now with 130. An interrupt that passed through code run by
+            # PyRun_* during a (lazy) import leaves CPython's "unhandled KeyboardInterrupt" flag set, and the
+            # interpreter would then kill itself with SIGINT at exit although we handled it (seen: 2 in 8 runs).
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
 
 
