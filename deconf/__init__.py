@@ -19,8 +19,8 @@ __all__ = ["substitute", "Substitution", "compare", "load", "save_model", "__ver
 _LAZY = {
     "substitute": "deconf.substitute",
     "Substitution": "deconf.substitute",
-    "load": "deconf.io",
-    "save_model": "deconf.io",
+    "load": "deconf.substitute",
+    "save_model": "deconf.substitute",
     "compare": "deconf.checks",
 }
 

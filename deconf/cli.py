@@ -165,81 +165,24 @@ STANDARDIZE = arg("--standardize", action="store_true",
 def load_matrix(path: str | Path, var: str | None = None) -> np.ndarray:
     """Read a numeric matrix (n, p) from .npy, .csv (an optional header line) or netCDF; float64.
 
+    The file is read by :func:`deconf.io.read_matrix` and validated as fit data (2-d, numeric, finite).
+
     Raises
     ------
     CLIError
         Missing or unreadable file, unknown format, non-numeric values, wrong shape, NaN or inf.
     """
+    from deconf import io
     from deconf.models.validation import as_data
 
-    import numpy as np
-
-    path = Path(path)
-    if path.is_dir():
-        raise CLIError(f"{path} is a folder, not a data file; give a .npy, .csv or .nc file")
-    if not path.is_file():
-        raise CLIError(f"{path}: no such file")
-    suffix = path.suffix.lower()
     try:
-        if suffix == ".npy":
-            x = np.load(path, allow_pickle=False)
-        elif suffix in (".csv", ".txt"):
-            x = _read_csv(path)
-        elif suffix in (".nc", ".nc4", ".netcdf", ".h5", ".cdf"):
-            x = _read_netcdf(path, var)
-        else:
-            raise CLIError(f"{path}: unknown format {suffix or '(no extension)'}; use .npy, .csv or .nc")
-    except CLIError:
-        raise
-    except Exception as e:  # noqa: BLE001 - any reader failure is the file's fault, reported in one line
-        raise CLIError(f"{path}: cannot read it as {suffix[1:]}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        x = io.read_matrix(path, var)
+    except io.MatrixFileError as e:
+        raise CLIError(str(e)) from None
     try:
-        return as_data(x, path.name).double().numpy()
+        return as_data(x, Path(path).name).double().numpy()
     except (TypeError, ValueError) as e:
         raise CLIError(str(e)) from None
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
-def _read_csv(path: Path) -> Any:
-    """A numeric CSV; the first line is a header only when none of its fields is a number."""
-    import numpy as np
-
-    with open(path, encoding="utf-8", errors="replace") as f:
-        first = f.readline()
-    fields = [t.strip() for t in first.strip().split(",")]
-    numeric = [_is_number(t) for t in fields]
-    if any(numeric) and not all(numeric):
-        bad = [t for t, ok in zip(fields, numeric) if not ok]
-        raise CLIError(
-            f"{path}: line 1 mixes numbers and text ({', '.join(repr(t) for t in bad[:3])}): a typo in the data, or a "
-            "header with numeric names? Fix the line, or make every field of a header a name"
-        )
-    try:
-        return np.loadtxt(path, delimiter=",", skiprows=0 if all(numeric) else 1, ndmin=2, dtype=np.float64)
-    except ValueError as e:
-        raise CLIError(f"{path}: not a numeric CSV ({str(e).splitlines()[0]})") from None
-
-
-def _read_netcdf(path: Path, var: str | None) -> Any:
-    import xarray as xr
-
-    with xr.open_dataset(path) as ds:
-        names = list(ds.data_vars)
-        if var is None:
-            two_d = [v for v in names if ds[v].ndim == 2]
-            if len(two_d) != 1:
-                raise CLIError(f"{path}: pass --var, one of {names}" if names else f"{path}: holds no variables")
-            var = two_d[0]
-        if var not in ds:
-            raise CLIError(f"{path}: no variable {var!r}; it has {names}")
-        return ds[var].values
 
 
 # ---------------------------------------------------------------------------------------------- output
@@ -519,7 +462,7 @@ def _tables(text: str) -> list[str]:
 def _demo(args: argparse.Namespace) -> int:
     import torch
 
-    from deconf.il.demo import run_demo
+    from deconf.il.paper.demo import run_demo
 
     out = _out_dir(args)
     torch.set_num_threads(1)  # the networks are small: one thread is as fast, and immune to a busy second core
@@ -541,8 +484,8 @@ def _demo(args: argparse.Namespace) -> int:
     arg("--no-report", action="store_true", help="skip writing RESULTS.md and figures"),
 )
 def _experiment(args: argparse.Namespace) -> int:
-    from deconf.il.report import write_report
-    from deconf.il.sweep import run_sweep, sweep_cells
+    from deconf.il.paper.report import write_report
+    from deconf.il.paper.sweep import run_sweep, sweep_cells
 
     if args.only is not None and not sweep_cells(args.tables, args.only):
         keys = ", ".join(c.key for c in sweep_cells(args.tables))
@@ -565,7 +508,7 @@ def _experiment(args: argparse.Namespace) -> int:
         help="write RESULTS.md, figure3_mask_learning.png and returns.png into this folder (default: write nothing)"),
 )
 def _report(args: argparse.Namespace) -> int:
-    from deconf.il.report import markdown_tables, open_results, write_report
+    from deconf.il.paper.report import markdown_tables, open_results, write_report
 
     if args.results.is_dir():
         raise CLIError(f"{args.results} is a folder; give the results.nc file")

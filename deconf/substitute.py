@@ -2,6 +2,10 @@
 
 The deconfounder (Wang & Blei 2019) fits a factor model to the multiple causes x and uses the posterior
 mean z = E[Z | x] as a substitute for unobserved confounders; downstream models take [x, z].
+
+This module also creates the saved objects again: :func:`load` (``deconf.load``) and :func:`save_model`
+(``deconf.save_model``) turn models and substitutions into tensors and metadata and back, written and read by
+the format layer :mod:`deconf.io`, which knows no deconf object.
 """
 
 from __future__ import annotations
@@ -97,14 +101,22 @@ class Substitution:
     standardization: Standardization | None = None
     _template: Any = field(default=None, repr=False, compare=False)
 
-    def __post_init__(self) -> None:
-        from deconf.checks.heldout import CheckSummary
+    def __setattr__(self, name: str, value: Any) -> None:
+        # ``check`` always holds one frozen CheckSummary (or None), however it is set: a CheckResult given at
+        # construction or assigned later becomes its summary and is kept whole in ``check_result``
+        if name == "check":
+            value, result = _as_summary(value)
+            if result is not None:
+                if "check_result" in self.__dict__:  # assigned after construction
+                    object.__setattr__(self, "check_result", result)
+                else:  # during __init__, before check_result is set: __post_init__ keeps it
+                    self.__dict__["_given_result"] = result
+        object.__setattr__(self, name, value)
 
-        if hasattr(self.check, "summary"):  # a CheckResult: keep it whole, expose its summary
-            self.check_result = self.check if self.check_result is None else self.check_result
-            self.check = self.check.summary()
-        elif isinstance(self.check, dict):
-            self.check = CheckSummary.from_dict(self.check)
+    def __post_init__(self) -> None:
+        result = self.__dict__.pop("_given_result", None)
+        if result is not None and self.check_result is None:
+            self.check_result = result
 
     @property
     def sequential(self) -> bool:
@@ -156,7 +168,7 @@ class Substitution:
 
     def save(self, path: str | Path) -> Path:
         """Save to a safetensors file (no pickle); :func:`deconf.load` restores it exactly."""
-        tensors, meta = io.model_to_state(self.model)
+        tensors, meta = model_to_state(self.model)
         tensors["obs"] = torch.from_numpy(np.ascontiguousarray(self.obs))
         tensors["z"] = torch.from_numpy(np.ascontiguousarray(self.z_values))
         if self.episode_starts is not None:
@@ -165,11 +177,11 @@ class Substitution:
             tensors["standardize.mean"] = torch.from_numpy(np.ascontiguousarray(self.standardization.mean))
             tensors["standardize.scale"] = torch.from_numpy(np.ascontiguousarray(self.standardization.scale))
         meta["check"] = json.dumps(None if self.check is None else self.check.to_dict())
-        return io.write(path, tensors, {"type": "substitution", **meta})
+        return io.write(path, tensors, meta, type="substitution")
 
     @classmethod
     def _from_state(cls, tensors: dict[str, torch.Tensor], meta: dict[str, str]) -> "Substitution":
-        model = io.model_from_state(tensors, meta)
+        model = model_from_state(tensors, meta)
         if "obs" not in tensors or "z" not in tensors:
             raise ValueError("saved substitution lacks its obs or z tensors")
         obs, z = tensors["obs"].numpy(), tensors["z"].numpy()
@@ -196,6 +208,62 @@ class Substitution:
         return cls(model=model, obs=obs, z_values=z, check=check, episode_starts=starts, standardization=scaling)
 
 
+def _as_summary(check: Any) -> tuple[Any, Any]:
+    """``(summary, result)`` for what may be set as ``Substitution.check``: None, a CheckSummary, its dict, or a
+    CheckResult (then also returned as ``result``); anything else is a ``TypeError``."""
+    from deconf.checks.heldout import CheckResult, CheckSummary
+
+    if check is None or isinstance(check, CheckSummary):
+        return check, None
+    if isinstance(check, CheckResult):
+        return check.summary(), check
+    if isinstance(check, dict):
+        return CheckSummary.from_dict(check), None
+    raise TypeError(f"check must be a CheckSummary, a CheckResult, its dict or None; got {type(check).__name__}")
+
+
+# ---------------------------------------------------------------------------------------------- saving
+def model_to_state(model: FactorModel, prefix: str = "model.") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """A fitted model's tensors and metadata, every key prefixed with ``prefix``."""
+    tensors, meta = model.state()
+    return {prefix + k: v for k, v in tensors.items()}, {prefix + k: v for k, v in meta.items()}
+
+
+def model_from_state(tensors: dict[str, torch.Tensor], meta: dict[str, str], prefix: str = "model.") -> FactorModel:
+    """The model that :func:`model_to_state` described (``ValueError`` for an unknown kind)."""
+    kind = meta.get(prefix + "kind")
+    if kind not in MODELS:
+        raise ValueError(f"saved model kind {kind!r} is unknown; known kinds: {sorted(MODELS)}")
+    sub_t = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+    sub_m = {k[len(prefix):]: v for k, v in meta.items() if k.startswith(prefix)}
+    return MODELS[kind].from_state(sub_t, sub_m)
+
+
+def save_model(model: FactorModel, path: str | Path) -> Path:
+    """Save a fitted factor model (safetensors, no pickle); :func:`deconf.load` restores it exactly."""
+    tensors, meta = model_to_state(model)
+    return io.write(path, tensors, meta, type="model")
+
+
+def load(path: str | Path) -> Any:
+    """Load a :class:`~deconf.Substitution` or a factor model saved by deconf.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ValueError
+        If the file is corrupt, not a deconf file, from an incompatible format version, or holds another
+        object (e.g. a BC policy: :func:`deconf.il.bc.load_policy`).
+    """
+    tensors, meta = io.read(path, type=("model", "substitution"))
+    kind = meta["type"]
+    if kind == "model":
+        return model_from_state(tensors, meta)
+    return Substitution._from_state(tensors, meta)
+
+
+# ---------------------------------------------------------------------------------------------- fitting
 def make_model(model: str | FactorModel, latent_dim: int | None = None, **model_kwargs: Any) -> FactorModel:
     """A factor model from a registry name ("ppca", "vae", "pf", "def"; k = ``latent_dim``, default 1) or an
     instance (used as is; a ``latent_dim`` that differs from the instance's raises ``ValueError``)."""

@@ -187,39 +187,61 @@ class BCPolicy(nn.Module):
         out = self(x, m).numpy()
         return out[0] if single else out
 
-    def save(self, path: str | Path) -> None:
-        """Write weights and hyperparameters to a safetensors file."""
-        from safetensors.torch import save_file
+    def save(self, path: str | Path) -> Path:
+        """Write weights and hyperparameters to a deconf file (:mod:`deconf.io`: safetensors, type
+        ``"bc_policy"``, with a checksum); :func:`load_policy` reads it."""
+        from deconf import io
 
-        meta = {"format": "deconf.bc", "version": "2", "input_dim": str(self.input_dim),
+        meta = {"version": BC_VERSION, "input_dim": str(self.input_dim),
                 "action_dim": str(self.action_dim), "hidden": json.dumps(list(self.hidden)),
                 "graph_conditioned": json.dumps(self.graph_conditioned), "output": self.output,
                 "members": str(self.members), "columns": json.dumps(self.columns),
                 "groups": json.dumps(self.groups)}
-        save_file({k: v.detach().contiguous() for k, v in self.state_dict().items()}, str(path), metadata=meta)
+        return io.write(path, self.state_dict(), meta, type="bc_policy")
+
+
+#: the layout of a policy's tensors: "1" one linear network stored as ``net.*`` without ``action_scale``,
+#: "2" the ``nets.*`` members and ``action_scale``
+BC_VERSION = "2"
 
 
 def load_policy(path: str | Path) -> BCPolicy:
-    """Load a :class:`BCPolicy` written by :meth:`BCPolicy.save` (no unpickling; reads versions 1 and 2)."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
+    """Load a :class:`BCPolicy` written by :meth:`BCPolicy.save` (no unpickling).
 
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
-    if meta.get("format") != "deconf.bc":
-        raise ValueError(f"{path} is not a deconf BC policy file (format={meta.get('format')!r})")
+    Reads deconf files of type ``"bc_policy"`` and the earlier ``format="deconf.bc"`` files (layout versions
+    1 and 2).
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ValueError
+        If the file is corrupt (damaged bytes, a checksum mismatch, broken metadata or tensors that do not fit
+        the stored hyperparameters), not a BC policy, or from an unknown version.
+    """
+    from deconf import io
+
+    tensors, meta = io.read(path, type="bc_policy")
     version = meta.get("version")
     if version not in ("1", "2"):
-        raise ValueError(f"{path}: unsupported deconf BC format version {version!r}")
-    columns, groups = json.loads(meta.get("columns", "null")), json.loads(meta.get("groups", "null"))
-    pol = BCPolicy(int(meta["input_dim"]), int(meta["action_dim"]), tuple(json.loads(meta["hidden"])),
-                   graph_conditioned=json.loads(meta["graph_conditioned"]), output=meta.get("output", "linear"),
-                   members=int(meta.get("members", "1")), columns=columns, groups=groups)
-    state = load_file(str(path))
+        raise ValueError(f"{path}: unsupported deconf BC policy version {version!r}; this deconf reads 1 and 2")
+    try:
+        columns, groups = json.loads(meta.get("columns", "null")), json.loads(meta.get("groups", "null"))
+        pol = BCPolicy(int(meta["input_dim"]), int(meta["action_dim"]), tuple(json.loads(meta["hidden"])),
+                       graph_conditioned=json.loads(meta["graph_conditioned"]), output=meta.get("output", "linear"),
+                       members=int(meta.get("members", "1")), columns=columns, groups=groups)
+    except (KeyError, TypeError, ValueError) as e:  # json.JSONDecodeError is a ValueError
+        raise ValueError(f"{path} is a corrupt BC policy file: invalid metadata ({type(e).__name__}: {e})") from None
+    state = tensors
     if version == "1":  # one linear network stored as "net.*", no action_scale
         state = {(f"nets.0.{k[4:]}" if k.startswith("net.") else k): v for k, v in state.items()}
         state.setdefault("action_scale", torch.ones(pol.action_dim))
-    pol.load_state_dict(state)
+    try:
+        pol.load_state_dict(state)
+    except RuntimeError as e:
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(f"{path} is a corrupt BC policy file: its tensors do not fit its hyperparameters ({first})"
+                         ) from None
     return pol.eval()
 
 

@@ -1,7 +1,9 @@
 """The bundled Hopper-v5 expert: a SAC actor trained once with stable-baselines3.
 
 The shipped file ``assets/hopper_sac_actor.safetensors`` holds only the actor's weights (an MLP
-obs -> 256 -> 256 -> action mean, tanh-squashed), so running the expert needs torch alone.
+obs -> 256 -> 256 -> action mean, tanh-squashed), so running the expert needs torch alone. Actors are saved as
+deconf files of type ``"expert_actor"`` (:mod:`deconf.io`); the shipped file predates that and is read as the
+legacy ``format="deconf.expert"`` (version 1), tensor for tensor as stored.
 
 References
 ----------
@@ -15,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from torch import nn
+
+from deconf import io
 
 EXPERT_PATH = Path(__file__).parent / "assets" / "hopper_sac_actor.safetensors"
 ENV_ID = "Hopper-v5"
@@ -53,10 +56,11 @@ class ExpertActor(nn.Module):
         x = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
         return self(x).numpy()
 
-    def save(self, path: str | Path) -> None:
-        meta = {"format": "deconf.expert", "version": "1", "obs_dim": str(self.obs_dim),
-                "act_dim": str(self.act_dim), "hidden": json.dumps(list(self.hidden))}
-        save_file({k: v.detach().contiguous() for k, v in self.state_dict().items()}, str(path), metadata=meta)
+    def save(self, path: str | Path) -> Path:
+        """Write the weights to a deconf file (type ``"expert_actor"``); :func:`load_expert` reads it."""
+        meta = {"version": "1", "obs_dim": str(self.obs_dim), "act_dim": str(self.act_dim),
+                "hidden": json.dumps(list(self.hidden))}
+        return io.write(path, self.state_dict(), meta, type="expert_actor")
 
 
 def load_expert(path: str | Path = EXPERT_PATH) -> ExpertActor:
@@ -64,24 +68,24 @@ def load_expert(path: str | Path = EXPERT_PATH) -> ExpertActor:
 
     Raises
     ------
-    FileNotFoundError, ValueError
-        If the file is missing, corrupt or not a deconf expert file.
+    FileNotFoundError
+        If the file is missing.
+    ValueError
+        If the file is corrupt (damaged bytes, a checksum mismatch, broken metadata or weights that do not fit
+        it), not an expert actor, or from an unknown version.
     """
-    from safetensors import safe_open
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"expert weights not found at {path}; run `deconf train-expert` to make them")
+    tensors, meta = io.read(path, type="expert_actor")
+    if meta.get("version") != "1":
+        raise ValueError(f"{path}: unsupported deconf expert actor version {meta.get('version')!r}; this deconf reads 1")
     try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-        tensors = load_file(str(path))
-    except Exception as e:  # safetensors raises its own error types for corrupt headers
-        raise ValueError(f"{path} is not a readable safetensors file: {e}") from None
-    if meta.get("format") != "deconf.expert":
-        raise ValueError(f"{path} is not a deconf expert file (metadata format={meta.get('format')!r})")
-    actor = ExpertActor(int(meta["obs_dim"]), int(meta["act_dim"]), tuple(json.loads(meta["hidden"])))
-    actor.load_state_dict(tensors)
+        actor = ExpertActor(int(meta["obs_dim"]), int(meta["act_dim"]), tuple(json.loads(meta["hidden"])))
+        actor.load_state_dict(tensors)
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:  # RuntimeError: load_state_dict's mismatches
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(f"{path} is a corrupt expert actor file: {type(e).__name__}: {first}") from None
     actor.eval()
     return actor
 

@@ -194,6 +194,107 @@ def test_format_version_1_files_still_load(x, tmp_path):
         deconf.load(tmp_path / "v2.safetensors")
 
 
+def _flip_last_tensor_byte(path, out):
+    raw = bytearray(path.read_bytes())
+    raw[-2] ^= 0xFF
+    out.write_bytes(bytes(raw))
+    return out
+
+
+def test_bc_policy_files_use_the_checked_deconf_format(x, tmp_path):
+    from safetensors.torch import save_file
+
+    from deconf import io
+    from deconf.il.bc import BCPolicy, load_policy
+
+    pol = BCPolicy(3, 2, (8,), graph_conditioned=True, output="tanh", members=2, columns=[0, 2])
+    path = pol.save(tmp_path / "bc.safetensors")
+    tensors, meta = io.read(path, type="bc_policy")
+    assert meta["format"] == "deconf" and meta["format_version"] == io.FORMAT_VERSION and meta["checksum"]
+    back = load_policy(path)
+    for (k, v), v2 in zip(pol.state_dict().items(), back.state_dict().values(), strict=True):
+        assert torch.equal(v, v2), k
+    # a file written before BC policies used deconf.io (format "deconf.bc", version 2, no checksum) still loads
+    legacy = {k: v for k, v in meta.items() if k not in ("format", "format_version", "checksum", "type")}
+    save_file(tensors, str(tmp_path / "old.safetensors"), metadata={**legacy, "format": "deconf.bc"})
+    old = load_policy(tmp_path / "old.safetensors")
+    np.testing.assert_array_equal(old.predict(x[:5, :3]), pol.eval().predict(x[:5, :3]))
+
+
+def test_corrupt_foreign_or_future_bc_policy_files_are_value_errors(x, tmp_path):
+    import json
+
+    from safetensors.torch import save_file
+
+    from deconf import io
+    from deconf.il.bc import BCPolicy, load_policy
+
+    path = BCPolicy(3, 2, (8,)).save(tmp_path / "bc.safetensors")
+    tensors, meta = io.read(path)
+    good = path.read_bytes()
+    cases = {"truncated": ("not a readable", good[: len(good) // 2]), "pickle": ("not a readable", b"\x80\x04K\x01.")}
+    for name, (_, data) in cases.items():
+        (tmp_path / name).write_bytes(data)
+    cases["flipped"] = ("corrupt.*checksum", _flip_last_tensor_byte(path, tmp_path / "flipped"))
+    save_file({"w": torch.zeros(3)}, str(tmp_path / "foreign"), metadata={"format": "pt"})
+    cases["foreign"] = ("not a deconf file", None)
+    deconf.substitute(x, latent_dim=1, check=False).save(tmp_path / "substitution")
+    cases["substitution"] = ("'substitution', not a bc_policy", None)
+    io.write(tmp_path / "future", tensors, {**meta, "version": "9"})
+    cases["future"] = ("unsupported deconf BC policy version '9'", None)
+    legacy = {k: v for k, v in meta.items() if k not in ("format", "format_version", "checksum", "type")}
+    save_file(tensors, str(tmp_path / "legacy-future"), metadata={**legacy, "format": "deconf.bc", "version": "3"})
+    cases["legacy-future"] = ("unsupported deconf.bc format version '3'", None)
+    io.write(tmp_path / "bad-meta", tensors, {**meta, "hidden": "[8"})
+    cases["bad-meta"] = ("corrupt BC policy file: invalid metadata", None)
+    io.write(tmp_path / "no-meta", tensors, {k: v for k, v in meta.items() if k != "input_dim"})
+    cases["no-meta"] = ("corrupt BC policy file: invalid metadata", None)
+    io.write(tmp_path / "misfit", tensors, {**meta, "hidden": json.dumps([4])})
+    cases["misfit"] = ("corrupt BC policy file: its tensors do not fit", None)
+    for name, (message, _) in cases.items():
+        with pytest.raises(ValueError, match=message):
+            load_policy(tmp_path / name)
+    with pytest.raises(FileNotFoundError):
+        load_policy(tmp_path / "missing.safetensors")
+    with pytest.raises(ValueError, match="'bc_policy', not a model or substitution"):
+        deconf.load(path)
+
+
+def test_expert_files_use_the_checked_deconf_format(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from deconf import io
+    from deconf.il.bc import BCPolicy
+    from deconf.il.expert import EXPERT_PATH, ExpertActor, load_expert
+
+    shipped = load_file(str(EXPERT_PATH))  # the legacy "deconf.expert" asset loads tensor for tensor
+    state = load_expert().state_dict()
+    assert set(state) == set(shipped) and all(torch.equal(state[k], v) for k, v in shipped.items())
+    actor = ExpertActor(4, 2, (8,))
+    path = actor.save(tmp_path / "actor.safetensors")
+    tensors, meta = io.read(path, type="expert_actor")
+    assert meta["format"] == "deconf" and meta["checksum"]
+    assert all(torch.equal(v, load_expert(path).state_dict()[k]) for k, v in actor.state_dict().items())
+    with pytest.raises(ValueError, match="corrupt.*checksum"):
+        load_expert(_flip_last_tensor_byte(path, tmp_path / "flipped"))
+    (tmp_path / "junk").write_bytes(b"not a file")
+    with pytest.raises(ValueError, match="not a readable"):
+        load_expert(tmp_path / "junk")
+    with pytest.raises(ValueError, match="'bc_policy', not an expert_actor"):
+        load_expert(BCPolicy(3, 2, (8,)).save(tmp_path / "bc"))
+    io.write(tmp_path / "future", tensors, {**meta, "version": "2"})
+    with pytest.raises(ValueError, match="unsupported deconf expert actor version '2'"):
+        load_expert(tmp_path / "future")
+    io.write(tmp_path / "misfit", tensors, {**meta, "hidden": "[16]"})
+    with pytest.raises(ValueError, match="corrupt expert actor file"):
+        load_expert(tmp_path / "misfit")
+    save_file(shipped, str(tmp_path / "legacy-future"), metadata={"format": "deconf.expert", "version": "2"})
+    with pytest.raises(ValueError, match="unsupported deconf.expert format version '2'"):
+        load_expert(tmp_path / "legacy-future")
+    with pytest.raises(FileNotFoundError, match="train-expert"):
+        load_expert(tmp_path / "missing.safetensors")
+
+
 def test_save_onto_a_folder_is_an_error_and_leaves_no_tmp(x, tmp_path):
     sub = deconf.substitute(x, latent_dim=1, check=False)
     (tmp_path / "d").mkdir()
@@ -359,7 +460,7 @@ def test_cli_help_texts_and_defaults():
 
 
 def test_report_without_out_dir_writes_nothing(tmp_path, capsys):
-    from deconf.il.sweep import sweep_cells  # noqa: F401 - the report needs the il package
+    from deconf.il.paper.sweep import sweep_cells  # noqa: F401 - the report needs the il package
 
     res = _tiny_results()
     res.to_netcdf(tmp_path / "results.nc", engine="h5netcdf")
