@@ -32,7 +32,7 @@ def run() -> dict:
     import deconf
     from deconf.il.bc import train_bc
     from deconf.il.demonstrations import generate_demonstrations
-    from deconf.il.envs import make_env
+    from deconf.il.envs import append_z, make_env
     from deconf.il.evaluate import evaluate
     from deconf.il.expert import load_expert
 
@@ -47,7 +47,7 @@ def run() -> dict:
     def rollout(substitution):
         res = evaluate(policy if substitution is not None else policy_plain,
                        lambda: make_env(drop_dims=drop, prev_action=True), 16, seed=10_000,
-                       substitution=substitution, base_dims=range(10))
+                       wrap_vector=append_z(substitution, range(10)))
         return int(res.lengths.sum())
 
     raw, ours, ours_plain = [], [], []

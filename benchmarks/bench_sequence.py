@@ -20,7 +20,7 @@ def run() -> dict:
     import deconf
     from deconf.il.bc import train_bc
     from deconf.il.demonstrations import generate_demonstrations
-    from deconf.il.envs import make_env
+    from deconf.il.envs import append_z, make_env
     from deconf.il.evaluate import evaluate
     from deconf.il.expert import load_expert
 
@@ -40,8 +40,7 @@ def run() -> dict:
     def rollout(name: str | None) -> float:
         t0 = time.perf_counter()
         res = evaluate(plain if name is None else policies[name], lambda: make_env(drop_dims=drop, prev_action=True),
-                       16, seed=10_000, num_envs=8, substitution=None if name is None else subs[name],
-                       base_dims=range(x.shape[1]))
+                       16, seed=10_000, num_envs=8, wrap_vector=append_z(None if name is None else subs[name], range(x.shape[1])))
         return float(res.lengths.sum()) / (time.perf_counter() - t0)
 
     rates: dict[str, list[float]] = {"none": [], **{n: [] for n in subs}}

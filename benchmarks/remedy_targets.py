@@ -35,7 +35,8 @@ def run(setting: str, seeds: list[int], out: Path, episodes: int, rows_wanted: l
     import torch
 
     from deconf.il.demonstrations import generate_demonstrations
-    from deconf.il.experiment import PROFILES, CellConfig, run_cell
+    from deconf.il.paper.cell import run_cell
+    from deconf.il.paper.protocol import PROFILES, CellConfig
     from deconf.il.expert import load_expert
 
     torch.set_num_threads(1)

@@ -2,7 +2,8 @@
 
 Modules: :mod:`~deconf.il.envs` (observation wrappers), :mod:`~deconf.il.expert` (the bundled SAC actor),
 :mod:`~deconf.il.demonstrations` (Minari datasets), :mod:`~deconf.il.bc` (behavioral cloning),
-:mod:`~deconf.il.evaluate`, :mod:`~deconf.il.mask_intervention`, :mod:`~deconf.il.copycat` (a synthetic
-causal-confusion env), :mod:`~deconf.il.experiment` (one cell), :mod:`~deconf.il.sweep` (the tables),
-:mod:`~deconf.il.report` and :mod:`~deconf.il.demo` (the main job).
+:mod:`~deconf.il.evaluate`, :mod:`~deconf.il.mask_intervention`, :mod:`~deconf.il.expert_labels`,
+:mod:`~deconf.il.dagger`, :mod:`~deconf.il.copycat` (a synthetic causal-confusion env), :mod:`~deconf.il.regimes`
+(confusing demonstration regimes), :mod:`~deconf.il.controls` (history and random-projection controls) and
+:mod:`~deconf.il.vector_env`. The study (protocol, cells, sweep, report, demo) is :mod:`deconf.il.paper`.
 """

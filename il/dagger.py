@@ -19,6 +19,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import VectorEnv
 from tqdm.auto import tqdm
 
 from deconf.il.bc import BCPolicy, train_bc
@@ -61,8 +62,7 @@ def dagger(
     expert_labels: int = 2000,
     seed: int = 0,
     train_kwargs: dict[str, Any] | None = None,
-    substitution: Any = None,
-    base_dims: Sequence[int] | None = None,
+    wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None,
     state_fn: Callable[[gym.Env], np.ndarray] = true_state,
     progress: bool = False,
 ) -> DaggerResult:
@@ -87,8 +87,8 @@ def dagger(
         offset by 10**6, away from demonstration seeds).
     train_kwargs : dict, optional
         Passed to :func:`~deconf.il.bc.train_bc` (default ``{"robust": True}``).
-    substitution, base_dims
-        Append z for all sub-envs in one batch, as in :func:`~deconf.il.evaluate.evaluate`.
+    wrap_vector : callable, optional
+        Wraps the vector env (e.g. appends z for all sub-envs in one batch), as in :func:`~deconf.il.evaluate.evaluate`.
     state_fn : callable
         Reads a sub-env's true full observation.
     progress : bool
@@ -107,8 +107,8 @@ def dagger(
     for t in tqdm(range(T), desc="DAgger", disable=not progress, leave=False):
         policy = train_bc(np.concatenate(x), np.concatenate(y), **kw)
         lab = collect_expert_labels(policy, make_env_fn, expert, E, seed=1_000_000 + 1000 * seed + 100 * t,
-                                    max_labels=expert_labels // max(T, 1), substitution=substitution,
-                                    base_dims=base_dims, state_fn=state_fn)
+                                    max_labels=expert_labels // max(T, 1), wrap_vector=wrap_vector,
+                                    state_fn=state_fn)
         x.append(lab.inputs.astype(np.float32))
         y.append(lab.expert_actions.astype(np.float32))
         returns[t], per_round[t] = lab.returns, lab.expert_queries

@@ -277,6 +277,15 @@ class _SpaceOnly(gym.Env):
         self.action_space = spaces.Discrete(1)
 
 
+def append_z(substitution: Substitution | None, base_dims: Sequence[int] | None = None):
+    """A ``wrap_vector`` for :func:`~deconf.il.evaluate.evaluate` and the interventions: ``venv ->
+    VectorSubstituteObservation(venv, substitution, base_dims)`` (z for all sub-envs in one batch); None when
+    ``substitution`` is None."""
+    if substitution is None:
+        return None
+    return lambda venv: VectorSubstituteObservation(venv, substitution, base_dims)
+
+
 def make_env(
     env_id: str = "Hopper-v5",
     drop_dims: Sequence[int] = (),

@@ -18,9 +18,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.vector import VectorEnv
 from scipy import stats
 
-from deconf.il.envs import VectorSubstituteObservation
 from deconf.il.vector_env import LeanVectorEnv
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
@@ -79,8 +79,7 @@ def evaluate(
     *,
     seed: int = 0,
     num_envs: int | None = None,
-    substitution: Any = None,
-    base_dims: Sequence[int] | None = None,
+    wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None,
 ) -> EvalResult:
     """Roll out a policy for ``n_episodes`` episodes and summarize the returns.
 
@@ -97,11 +96,10 @@ def evaluate(
         Episode j starts from ``reset(seed=seed + j)``.
     num_envs : int, optional
         Sub-environments stepped in lock-step; default ``min(n_episodes, 8)``.
-    substitution : Substitution, optional
-        Append z for all sub-envs at once (:class:`~deconf.il.envs.VectorSubstituteObservation`): the same
-        observations as ``make_env(..., substitution=...)`` with one batched ``transform`` per step.
-    base_dims : sequence of int, optional
-        Columns of the sub-env observation the substitution sees (default: all).
+    wrap_vector : callable, optional
+        Wraps the vector env before the rollout, e.g. ``append_z(substitution, base_dims)`` from
+        :mod:`deconf.il.envs` appends z for all sub-envs at once: the same observations as
+        ``make_env(..., substitution=...)`` with one batched ``transform`` per step.
 
     Returns
     -------
@@ -112,8 +110,8 @@ def evaluate(
     act = _as_policy_fn(policy_fn)
     num_envs = min(n_episodes, 8) if num_envs is None else max(1, min(int(num_envs), n_episodes))
     envs = LeanVectorEnv([make_env_fn for _ in range(num_envs)])
-    if substitution is not None:
-        envs = VectorSubstituteObservation(envs, substitution, base_dims)
+    if wrap_vector is not None:
+        envs = wrap_vector(envs)
     returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
     episode = np.arange(num_envs)  # which episode each sub-env runs (>= n_episodes: idle)
     next_episode = num_envs
@@ -141,3 +139,15 @@ def evaluate(
     finally:
         envs.close()
     return EvalResult.from_returns(returns, lengths, seed + np.arange(n_episodes))
+
+
+def heldout_r2(features: np.ndarray, target: np.ndarray, episode_ids: np.ndarray) -> float:
+    """R^2 of a least-squares fit of ``target`` (n, d) on ``features`` (n, f), held out by episode (last 20%)."""
+    cut = np.quantile(np.unique(episode_ids), 0.8)
+    tr, te = episode_ids <= cut, episode_ids > cut
+    if not te.any():
+        tr = te = np.ones_like(tr)
+    a = np.c_[features, np.ones(len(features))]
+    coef, *_ = np.linalg.lstsq(a[tr], target[tr], rcond=None)
+    resid = target[te] - a[te] @ coef
+    return float(1 - (resid**2).sum() / ((target[te] - target[te].mean(0)) ** 2).sum())

@@ -26,8 +26,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.vector import VectorEnv
 
-from deconf.il.envs import VectorSubstituteObservation
 from deconf.il.evaluate import _as_policy_fn
 from deconf.il.vector_env import LeanVectorEnv
 
@@ -85,8 +85,7 @@ def collect_expert_labels(
     *,
     seed: int = 0,
     max_labels: int | None = None,
-    substitution: Any = None,
-    base_dims: Sequence[int] | None = None,
+    wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None,
     state_fn: Callable[[gym.Env], np.ndarray] = true_state,
 ) -> LabeledStates:
     """Run ``n_episodes`` episodes side by side (one sub-env each) and label every visited state.
@@ -106,8 +105,8 @@ def collect_expert_labels(
         Episode e starts from ``reset(seed=seed + e)``.
     max_labels : int, optional
         Stop all episodes once this many states are labeled (the last step may label fewer rows).
-    substitution, base_dims
-        Append z for all sub-envs in one batch, as in :func:`~deconf.il.evaluate.evaluate`.
+    wrap_vector : callable, optional
+        Wraps the vector env (e.g. appends z for all sub-envs in one batch), as in :func:`~deconf.il.evaluate.evaluate`.
     state_fn : callable
         Reads the true full observation of a sub-env (default :func:`true_state`).
 
@@ -119,7 +118,7 @@ def collect_expert_labels(
     budget = np.inf if max_labels is None else int(max_labels)
     E = int(n_episodes)
     base = LeanVectorEnv([make_env_fn for _ in range(E)])
-    envs = base if substitution is None else VectorSubstituteObservation(base, substitution, base_dims)
+    envs = base if wrap_vector is None else wrap_vector(base)
     inputs, states, labels, rows = [], [], [], []
     returns, lengths = np.zeros(E), np.zeros(E, dtype=np.int64)
     active = np.ones(E, dtype=bool)

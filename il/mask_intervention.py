@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import VectorEnv
 from tqdm.auto import tqdm
 
 from deconf.il.bc import Groups, group_masks, validate_groups
@@ -198,6 +199,18 @@ def imitation_losses(policy: object, inputs: np.ndarray, expert_actions: np.ndar
     return out
 
 
+def _input_dim(make_env_fn: Callable[[], gym.Env], wrap_vector: Callable[[VectorEnv], VectorEnv] | None) -> int:
+    """Width of the policy input: the (wrapped) vector env's single observation."""
+    from deconf.il.vector_env import LeanVectorEnv
+
+    envs = LeanVectorEnv([make_env_fn])
+    envs = envs if wrap_vector is None else wrap_vector(envs)
+    try:
+        return int(envs.single_observation_space.shape[0])
+    finally:
+        envs.close()
+
+
 def _mask_dim(policy: object) -> int:
     return int(getattr(policy, "mask_dim", getattr(policy, "input_dim")))
 
@@ -235,8 +248,7 @@ def mask_intervention(
     *,
     seed: int | None = None,
     progress: bool = True,
-    substitution: object = None,
-    base_dims: Sequence[int] | None = None,
+    wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None,
     mode: str | None = None,
     expert: object = None,
     groups: Sequence[Sequence[int]] | None = None,
@@ -255,8 +267,8 @@ def mask_intervention(
         Seeds the graph sampling and the episode reset seeds; ``config.seed`` if None.
     progress : bool
         tqdm bar over iterations.
-    substitution, base_dims
-        Passed to :func:`~deconf.il.evaluate.evaluate` (z appended for all sub-envs in one batch).
+    wrap_vector : callable, optional
+        Passed to :func:`~deconf.il.evaluate.evaluate` (e.g. z appended for all sub-envs in one batch).
     mode : {"policy", "expert"}, optional
         Overrides ``config.mode``.
     expert : policy, optional
@@ -278,9 +290,8 @@ def mask_intervention(
         raise ValueError("mode='expert' needs an expert")
     seed = config.seed if seed is None else seed
     rng = np.random.default_rng(seed)
-    venv = {"substitution": substitution, "base_dims": base_dims}
-    d = (_mask_dim(policy) if hasattr(policy, "input_dim")
-         else int(make_env_fn().observation_space.shape[0]) + int(getattr(substitution, "latent_dim", 0) or 0))
+    venv = {"wrap_vector": wrap_vector}
+    d = _mask_dim(policy) if hasattr(policy, "input_dim") else _input_dim(make_env_fn, wrap_vector)
     if groups is None:
         groups = getattr(policy, "groups", None) or [[i] for i in range(d)]
     groups = validate_groups(groups, d)

@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from deconf.il.experiment import CellConfig, RandomProjection, heldout_r2
+from deconf.il.controls import RandomProjection
+from deconf.il.evaluate import heldout_r2
+from deconf.il.paper.protocol import CellConfig, table_cells
 from deconf.il.expert import EXPERT_PATH
-from deconf.il.report import bootstrap_ci, write_report
-from deconf.il.sweep import cell_path, sweep_cells, table_cells
+from deconf.il.paper.report import bootstrap_ci, write_report
+from deconf.il.paper.sweep import cell_path, sweep_cells
 
 needs_expert = pytest.mark.skipif(not EXPERT_PATH.exists(), reason="bundled expert weights missing")
 SMOKE_ONLY = "drop2-ppca1"  # two configurations (with and without mask learning)
@@ -58,7 +60,7 @@ def test_heldout_r2_and_random_projection():
 
 def _sweep_cmd(out: Path, root: Path, seeds: int = 2) -> list[str]:
     code = (
-        "from deconf.il.sweep import run_sweep; "
+        "from deconf.il.paper.sweep import run_sweep; "
         f"run_sweep(['1'], seeds={seeds}, profile='smoke', out={str(out)!r}, workers=1, only={SMOKE_ONLY!r}, "
         f"root={str(root)!r}, progress=False)"
     )
@@ -98,7 +100,7 @@ def test_sweep_survives_sigkill_and_resumes_without_losing_cells(tmp_path):
 @needs_expert
 def test_ray_executor_matches_local_executor(tmp_path):
     pytest.importorskip("ray")
-    from deconf.il.sweep import run_sweep
+    from deconf.il.paper.sweep import run_sweep
 
     root = tmp_path / "datasets"
     kw = dict(seeds=1, profile="smoke", only="drop2-ppca1-mask", root=str(root), progress=False, echo=lambda s: None)
@@ -113,7 +115,7 @@ def test_ray_executor_matches_local_executor(tmp_path):
 
 @needs_expert
 def test_report_renders_from_results_file_alone(tmp_path):
-    from deconf.il.sweep import run_sweep
+    from deconf.il.paper.sweep import run_sweep
 
     path = run_sweep(["1"], seeds=2, profile="smoke", out=tmp_path / "r", workers=1, only=SMOKE_ONLY,
                      root=str(tmp_path / "datasets"), progress=False, echo=lambda s: None)
@@ -131,8 +133,9 @@ def test_report_renders_from_results_file_alone(tmp_path):
 
 
 def test_assemble_keeps_strings_of_different_widths(tmp_path):
-    from deconf.il.experiment import PROFILES, CellResult
-    from deconf.il.sweep import _write_atomic, assemble, result_to_dataset
+    from deconf.il.paper.cell import CellResult
+    from deconf.il.paper.protocol import PROFILES
+    from deconf.il.paper.sweep import _write_atomic, assemble, result_to_dataset
 
     cells = [CellConfig(deconfounder="expert"), CellConfig((2,), "none", 0, True)]
     results = [CellResult(np.ones(2), np.arange(2), np.zeros(3)),

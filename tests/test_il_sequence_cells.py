@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from deconf.il.demonstrations import generate_demonstrations
-from deconf.il.experiment import PROFILES, CellConfig, run_cell
+from deconf.il.paper.cell import run_cell
+from deconf.il.paper.protocol import PROFILES, CellConfig
 from deconf.il.expert import EXPERT_PATH, load_expert
 
 pytestmark = pytest.mark.skipif(not EXPERT_PATH.exists(), reason="bundled expert weights missing")

@@ -12,7 +12,7 @@ import pytest
 
 import deconf
 from deconf.il.demonstrations import generate_demonstrations
-from deconf.il.experiment import heldout_r2
+from deconf.il.evaluate import heldout_r2
 from deconf.il.expert import EXPERT_PATH, load_expert
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not EXPERT_PATH.exists(), reason="bundled expert weights missing")]

@@ -17,8 +17,10 @@ import numpy as np
 
 from deconf.il.demonstrations import generate_demonstrations
 from deconf.il.evaluate import EvalResult
-from deconf.il.experiment import HOPPER_MODEL_KWARGS, PROFILES, CellConfig, Profile, run_cell
 from deconf.il.expert import load_expert
+from deconf.il.paper.cell import run_cell
+from deconf.il.paper.protocol import PROFILES, CellConfig, Profile
+from deconf.il.paper.report import demo_table, plot_mask_curve, save_figure
 
 #: the substitute of the demo: the exact sequence model (its EM takes seconds; the DMM takes minutes)
 DEMO_MODEL, DEMO_K = "lgssm", 8
@@ -68,7 +70,7 @@ def run_demo(
     echo(f"[2/4] drop state dim {drop} (the paper's '3rd', thigh angle) and append the previous action;"
          f" fit {DEMO_MODEL.upper()} (k={DEMO_K}) on the kept state's episodes and check it")
     x = demos.states(drop)
-    kwargs = {**HOPPER_MODEL_KWARGS[DEMO_MODEL], **prof.model_kwargs.get(DEMO_MODEL, {})}
+    kwargs = prof.model_settings(DEMO_MODEL)
     sub = deconf.substitute(x, DEMO_MODEL, DEMO_K, episode_starts=demos.episode_starts, seed=seed,
                             check_kwargs={"num_samples": max(prof.check_samples, 20)}, **kwargs)
     chk = sub.check
@@ -96,56 +98,11 @@ def run_demo(
             rows.append({**rows[-1], "config": label + ", refit", "mean": ev.mean, "ci_low": ev.ci_low,
                          "ci_high": ev.ci_high})
             echo(f"      {label + ', refit':30s} {ev.mean:8.1f}  [{ev.ci_low:7.1f}, {ev.ci_high:7.1f}]")
-    table = _table(rows, prof, seed)
+    table = demo_table(rows, prof, seed)
     echo("[4/4] results\n" + table)
     (out / "demo_results.md").write_text(table + "\n")
-    png = _plot_curve(curve, out / "mask_learning.png", prof)
+    ax = plot_mask_curve(curve, label=f"{DEMO_MODEL.upper()} z (k={DEMO_K}) + mask, expert query",
+                         eval_episodes=prof.mask.eval_episodes, title="Graph search, Hopper-v5, 3rd dim dropped")
+    png = save_figure(ax, out / "mask_learning.png")
     echo(f"table: {out / 'demo_results.md'}\nmask-learning curve: {png}")
     return {"rows": rows, "check": chk.to_dict(), "png": str(png), "table": table}
-
-
-def _table(rows: list[dict[str, Any]], prof: Profile, seed: int) -> str:
-    lines = [
-        f"Hopper-v5, 3rd state dim dropped, previous action appended (the expert and the oracle see the full state); "
-        f"seed {seed}, {prof.eval_episodes} evaluation episodes per row, mean and 95% t-interval over episodes. "
-        "R2: held-out R2 of the dropped dim from [x, z] (x alone: "
-        f"{next((r['r2_x'] for r in rows if np.isfinite(r['r2_x'])), float('nan')):.2f}).",
-        "",
-        "| configuration | return | 95% interval | R2 | graph (kept inputs) | expert labels |",
-        "|---|---:|---|---:|---|---:|",
-    ]
-    for r in rows:
-        graph = ""
-        if r["mask"]:
-            names = r["inputs"].split(",")
-            kept = [n for n, b in zip(names, r["mask"]) if b == "1"]
-            graph = _groups(kept) or "(none)"
-        r2 = f"{r['r2']:.2f}" if np.isfinite(r["r2"]) else ""
-        q = str(r["queries"]) if r["queries"] else ""
-        lines.append(f"| {r['config']} | {r['mean']:.1f} | [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r2} | {graph} | {q} |")
-    return "\n".join(lines)
-
-
-def _groups(kept: list[str]) -> str:
-    """Kept input names by group: ``x0..x10 (10), a_prev (3), z (8)`` -> ``state, z``."""
-    parts = [("state", "x"), ("previous action", "a_prev"), ("z", "z")]
-    return ", ".join(name for name, prefix in parts if any(k.startswith(prefix) for k in kept))
-
-
-def _plot_curve(curve: np.ndarray | None, path: Path, prof: Profile) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    if curve is not None:
-        ax.plot(np.arange(1, len(curve) + 1), curve, marker="o", label=f"{DEMO_MODEL.upper()} z (k={DEMO_K}) + mask, expert query")
-    ax.set_xlabel("mask-learning iteration")
-    ax.set_ylabel(f"return of current mask ({prof.mask.eval_episodes} ep.)")
-    ax.set_title("Graph search, Hopper-v5, 3rd dim dropped")
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path

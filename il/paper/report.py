@@ -1,4 +1,9 @@
-"""Tables and figures rendered from a results file alone (``deconf report results.nc``)."""
+"""Tables and figures rendered from a results file alone (``deconf report results.nc``).
+
+The plotting functions draw into given axes (or a new :class:`matplotlib.figure.Figure`) and return the axes;
+only :func:`write_report` saves files. Nothing here touches matplotlib's global state (no backend switch, no
+pyplot).
+"""
 
 from __future__ import annotations
 
@@ -8,17 +13,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from deconf.il.sweep import TABLE_DROPS
-
-#: the paper's numbers that the issue quotes (de Haan et al. 2019; one evaluation episode each)
-PAPER = {
-    ("1", "drop2-vae1-mask"): 1540.6,
-    ("2", "drop1-vae1-mask"): 1666.7,
-    ("3", "drop2_3-ppca2-mask"): 1363.8,
-}
-TITLES = {"1": "Table 1: 3rd state dim dropped", "2": "Table 2: 2nd state dim dropped",
-          "3": "Table 3: 3rd and 4th state dims dropped, mask learning"}
-
+from deconf.il.paper.protocol import PAPER, TABLE_DROPS, TITLES
 
 def bootstrap_ci(values: np.ndarray, *, level: float = 0.95, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float]:
     """Percentile bootstrap interval of the mean of ``values`` (s,), resampling seeds."""
@@ -97,16 +92,23 @@ def markdown_tables(res: xr.Dataset) -> str:
     return "\n".join(out)
 
 
-def plot_curves(res: xr.Dataset, path: str | Path) -> Path:
-    """Figure 3: return of the current mask vs mask-learning iteration, one curve per deconfounder."""
-    import matplotlib
+def _report_tables(res: xr.Dataset) -> list[str]:
+    return [t for t in str(res.attrs.get("tables", "1,2,3")).split(",") if t in TABLE_DROPS]
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    tables = [t for t in str(res.attrs.get("tables", "1,2,3")).split(",") if t in TABLE_DROPS]
-    fig, axes = plt.subplots(1, len(tables), figsize=(4.5 * len(tables), 3.4), squeeze=False)
-    for ax, t in zip(axes[0], tables):
+def _new_axes(nrows: int, ncols: int, figsize: tuple[float, float]) -> np.ndarray:
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=figsize).subplots(nrows, ncols, squeeze=False)
+
+
+def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
+    """Figure 3: return of the current mask vs mask-learning iteration, one curve per deconfounder and one
+    panel per table. ``axes``: one per table (default: a new figure); returns them as an array."""
+    tables = _report_tables(res)
+    new = axes is None
+    axes = _new_axes(1, len(tables), (4.5 * len(tables), 3.4))[0] if new else np.atleast_1d(axes).ravel()
+    for ax, t in zip(axes, tables):
         for c in res.config.values:
             if not int(res.mask_learning.sel(config=c)) or t not in str(res.tables.sel(config=c).values).split(","):
                 continue
@@ -122,25 +124,21 @@ def plot_curves(res: xr.Dataset, path: str | Path) -> Path:
         ax.set_xlabel("mask-learning iteration")
         ax.set_ylabel("return of current mask")
         ax.legend(fontsize=7)
-    fig.suptitle("Figure 3: mask intervention on Hopper-v5 (mean +- sd over seeds)", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    if new:
+        fig = axes[0].figure
+        fig.suptitle("Figure 3: mask intervention on Hopper-v5 (mean +- sd over seeds)", fontsize=10)
+        fig.tight_layout()
+    return axes
 
 
-def plot_returns(res: xr.Dataset, path: str | Path) -> Path:
-    """Mean return and bootstrap interval per configuration, one panel per table."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def plot_returns(res: xr.Dataset, axes: Any = None) -> np.ndarray:
+    """Mean return and bootstrap interval per configuration, one panel per table (``axes``: one per table,
+    default a new figure); returns the axes."""
     summ = summarize(res)
-    tables = [t for t in str(res.attrs.get("tables", "1,2,3")).split(",") if t in TABLE_DROPS]
-    fig, axes = plt.subplots(len(tables), 1, figsize=(7, 3 + 0.28 * res.sizes["config"]), squeeze=False)
-    for ax, t in zip(axes[:, 0], tables):
+    tables = _report_tables(res)
+    new = axes is None
+    axes = _new_axes(len(tables), 1, (7, 3 + 0.28 * res.sizes["config"]))[:, 0] if new else np.atleast_1d(axes).ravel()
+    for ax, t in zip(axes, tables):
         rows = [c for c in res.config.values if t in str(summ.tables.sel(config=c).values).split(",")]
         y = np.arange(len(rows))
         m = np.array([float(summ["mean"].sel(config=c)) for c in rows])
@@ -151,10 +149,15 @@ def plot_returns(res: xr.Dataset, path: str | Path) -> Path:
         ax.invert_yaxis()
         ax.set_title(TITLES.get(t, t), fontsize=9)
         ax.set_xlabel("return")
-    fig.tight_layout()
+    if new:
+        axes[0].figure.tight_layout()
+    return axes
+
+
+def save_figure(axes: Any, path: str | Path, *, dpi: int = 120) -> Path:
+    """Save the figure holding ``axes`` to ``path``."""
     path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    np.atleast_1d(axes).ravel()[0].figure.savefig(path, dpi=dpi)
     return path
 
 
@@ -190,7 +193,55 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
     out = Path(out_dir) if out_dir is not None else results.parent
     out.mkdir(parents=True, exist_ok=True)
     md = markdown_tables(res)
-    curves = plot_curves(res, out / "figure3_mask_learning.png")
-    bars = plot_returns(res, out / "returns.png")
+    curves = save_figure(plot_curves(res), out / "figure3_mask_learning.png")
+    bars = save_figure(plot_returns(res), out / "returns.png")
     (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{md}\n\n![Figure 3]({curves.name})\n\n![returns]({bars.name})\n")
     return {"markdown": md, "files": [str(out / "RESULTS.md"), str(curves), str(bars)]}
+
+
+# ---------------------------------------------------------------------------------------------- the demo
+def demo_table(rows: list[dict[str, Any]], prof: Any, seed: int) -> str:
+    """The demo's markdown table: one row per configuration (``rows`` from :func:`~deconf.il.paper.demo.run_demo`)."""
+    lines = [
+        f"Hopper-v5, 3rd state dim dropped, previous action appended (the expert and the oracle see the full state); "
+        f"seed {seed}, {prof.eval_episodes} evaluation episodes per row, mean and 95% t-interval over episodes. "
+        "R2: held-out R2 of the dropped dim from [x, z] (x alone: "
+        f"{next((r['r2_x'] for r in rows if np.isfinite(r['r2_x'])), float('nan')):.2f}).",
+        "",
+        "| configuration | return | 95% interval | R2 | graph (kept inputs) | expert labels |",
+        "|---|---:|---|---:|---|---:|",
+    ]
+    for r in rows:
+        graph = ""
+        if r["mask"]:
+            names = r["inputs"].split(",")
+            kept = [n for n, b in zip(names, r["mask"]) if b == "1"]
+            graph = _groups(kept) or "(none)"
+        r2 = f"{r['r2']:.2f}" if np.isfinite(r["r2"]) else ""
+        q = str(r["queries"]) if r["queries"] else ""
+        lines.append(f"| {r['config']} | {r['mean']:.1f} | [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r2} | {graph} | {q} |")
+    return "\n".join(lines)
+
+
+def _groups(kept: list[str]) -> str:
+    """Kept input names by group: ``x0..x10 (10), a_prev (3), z (8)`` -> ``state, z``."""
+    parts = [("state", "x"), ("previous action", "a_prev"), ("z", "z")]
+    return ", ".join(name for name, prefix in parts if any(k.startswith(prefix) for k in kept))
+
+
+def plot_mask_curve(curve: np.ndarray | None, ax: Any = None, *, label: str = "mask search", eval_episodes: int = 1,
+                    title: str = "Graph search") -> Any:
+    """One mask-learning curve (T,) against the iteration; returns the axes (a new figure's when ``ax`` is None)."""
+    new = ax is None
+    if new:
+        ax = _new_axes(1, 1, (5, 3.2))[0, 0]
+    if curve is not None:
+        ax.plot(np.arange(1, len(curve) + 1), curve, marker="o", label=label)
+    ax.set_xlabel("mask-learning iteration")
+    ax.set_ylabel(f"return of current mask ({eval_episodes} ep.)")
+    ax.set_title(title)
+    if curve is not None:
+        ax.legend(loc="lower right")
+    if new:
+        ax.figure.tight_layout()
+    return ax

@@ -1,13 +1,6 @@
-"""The paper's experiments as a resumable sweep of cells, written to one xarray Dataset.
+"""The paper's experiments as a resumable sweep of cells, written to one xarray Dataset: executors and persistence.
 
-Tables (de Haan et al. 2019, Hopper with the previous action appended):
-
-* Table 1: the 3rd state dim dropped (index 2); mask learning x deconfounder (none, PPCA, VAE, PF, DEF, k=1).
-* Table 2: the 2nd dropped (index 1); the same rows.
-* Table 3: the 3rd and 4th dropped (indices 2, 3); mask learning on; none, PPCA and VAE with k in {1, 2}.
-
-Every table also gets the expert, BC on the full clean observation (oracle), and the random-projection
-control. Each (cell, seed) is written to ``<out>/cells/<key>__seed<s>.nc`` as soon as it finishes
+The tables' rows and every setting come from :mod:`deconf.il.paper.protocol`. Each (cell, seed) is written to ``<out>/cells/<key>__seed<s>.nc`` as soon as it finishes
 (atomically), so an interrupted sweep started again skips what is done and loses nothing.
 """
 
@@ -23,28 +16,8 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import xarray as xr
 
-from deconf.il.experiment import PROFILES, CellConfig, CellResult, Profile, run_cell
-
-TABLE_DROPS = {"1": (2,), "2": (1,), "3": (2, 3)}
-
-
-def table_cells(table: str) -> list[CellConfig]:
-    """The rows of one table (in display order), extras included."""
-    if table not in TABLE_DROPS:
-        raise ValueError(f"unknown table {table!r}; choose from {sorted(TABLE_DROPS)}")
-    drop = TABLE_DROPS[table]
-    cells = [CellConfig(deconfounder="expert"), CellConfig(deconfounder="oracle")]
-    if table in ("1", "2"):
-        for mask in (False, True):
-            cells.append(CellConfig(drop, "none", 0, mask))
-            cells += [CellConfig(drop, m, 1, mask) for m in ("ppca", "vae", "pf", "def")]
-            cells.append(CellConfig(drop, "random", 1, mask))
-    else:
-        cells.append(CellConfig(drop, "none", 0, True))
-        cells += [CellConfig(drop, m, k, True) for m in ("ppca", "vae") for k in (1, 2)]
-        cells += [CellConfig(drop, "random", k, True) for k in (1, 2)]
-    return cells
-
+from deconf.il.paper.cell import CellResult, run_cell
+from deconf.il.paper.protocol import PROFILES, CellConfig, Profile, protocol_record, table_cells
 
 def sweep_cells(tables: Iterable[str], only: str | None = None) -> list[CellConfig]:
     """Unique cells over tables (the expert and oracle run once), optionally filtered by key substrings."""
@@ -243,6 +216,7 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
     res.attrs = {
         "title": "deconf: Hopper-v5 experiments (de Haan et al. 2019, Tables 1-3 and Figure 3)",
         "profile": json.dumps(profile.to_dict(), default=str),
+        "protocol": json.dumps(protocol_record(profile, tables), default=str),
         "tables": ",".join(tables),
         "seeds": seeds,
         "versions": json.dumps(versions),

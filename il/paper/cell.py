@@ -1,0 +1,202 @@
+"""One experiment cell: demonstrations -> (substitute confounder) -> BC (+ mask intervention) -> returns.
+
+A *cell* is one configuration (:class:`~deconf.il.paper.protocol.CellConfig`) trained with one seed under a
+:class:`~deconf.il.paper.protocol.Profile`. Everything the paper's tables and the demo report is computed here,
+so the demo, the experiment sweep and the tests run the same code.
+
+Deconfounder choices
+--------------------
+``"none"``      BC on the confounded input ``[x, prev_action]``.
+``"ppca" | "vae" | "pf" | "def"``  append z = E[Z | x] from that factor model (fitted on the kept state x).
+``"lgssm" | "dmm"``  append the filtered z_t = E[Z_t | x_{1:t}] of a sequence model (fitted on the episodes of
+                the kept state; filtered online in the environment).
+``"random"``    control: append k random projections of the standardized x instead of z.
+``"history"``   control: append lagged frames of the kept state (:class:`~deconf.il.controls.HistoryStack`).
+``"oracle"``    BC on the full clean observation (nothing dropped, no previous action).
+``"expert"``    the bundled expert itself.
+
+References
+----------
+de Haan, Jayaraman & Levine (2019). Causal confusion in imitation learning. NeurIPS.
+Wang & Blei (2019). The blessings of multiple causes. JASA.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from deconf.il.bc import refit_bc, train_bc
+from deconf.il.controls import HistoryStack, RandomProjection
+from deconf.il.dagger import dagger
+from deconf.il.demonstrations import Demonstrations
+from deconf.il.envs import append_z, make_env
+from deconf.il.evaluate import evaluate, heldout_r2
+from deconf.il.mask_intervention import mask_intervention
+from deconf.il.paper.protocol import HOPPER_MODEL_KWARGS, CellConfig, Profile, eval_seed
+
+@dataclass
+class CellResult:
+    """What one (cell, seed) produced. Arrays: returns (e,), curve (T,), mask (d,)."""
+
+    returns: np.ndarray
+    episode_seeds: np.ndarray
+    curve: np.ndarray
+    mask: str = ""
+    input_names: str = ""
+    r2_z: float = float("nan")
+    r2_x: float = float("nan")
+    r2_xz: float = float("nan")
+    pvalue: float = float("nan")
+    calibration: float = float("nan")
+    seconds: float = float("nan")
+    refit_returns: np.ndarray | None = None
+    expert_queries: int = 0
+    episodes_used: int = 0
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+
+def _input_names(kept: tuple[int, ...], prev_action: bool, k: int, act_dim: int) -> list[str]:
+    names = [f"x{d}" for d in kept]
+    names += [f"a_prev{j}" for j in range(act_dim)] if prev_action else []
+    return names + [f"z{j}" for j in range(k)]
+
+
+def run_cell(
+    cell: CellConfig,
+    demos: Demonstrations,
+    profile: Profile,
+    *,
+    seed: int,
+    expert: Any = None,
+    substitution: Any = None,
+    progress: bool = False,
+) -> CellResult:
+    """Train and evaluate one configuration with one seed.
+
+    Parameters
+    ----------
+    cell : CellConfig
+    demos : Demonstrations
+        Expert demonstrations with full clean observations.
+    profile : Profile
+    seed : int
+        Seeds the factor model, BC, mask search and evaluation episodes (evaluation episodes start at
+        ``10_000 * (seed + 1)`` so they never coincide with the demonstrations' reset seeds).
+    expert : policy, optional
+        Needed for ``deconfounder="expert"``.
+    substitution : Substitution, optional
+        An already fitted (and checked) substitution for this cell's factor model, reused instead of refitting.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    ep_seed = eval_seed(seed)
+    steps = {} if profile.max_episode_steps is None else {"max_episode_steps": profile.max_episode_steps}
+    if cell.deconfounder == "expert":
+        res = evaluate(expert, lambda: make_env(**steps), profile.eval_episodes, seed=ep_seed)
+        return CellResult(res.returns, res.seeds, np.full(profile.mask.iterations, np.nan), seconds=time.perf_counter() - t0)
+
+    drop = () if cell.deconfounder == "oracle" else cell.drop_dims
+    prev = cell.prev_action and cell.deconfounder != "oracle"
+    sub, extra = fit_substitute(cell, demos, profile, seed=seed, substitution=substitution)
+    if sub is not None and drop:
+        extra.update(substitute_r2(sub, demos, drop))
+    inputs = demos.inputs(drop, prev_action=prev, substitution=sub)
+    names = _input_names(demos.kept_dims(drop), prev,
+                         getattr(sub, "latent_dim", 0) if sub is not None else 0, demos.actions.shape[1])
+
+    def env_fn():  # z is appended for all sub-envs at once by evaluate (append_z)
+        return make_env(drop_dims=drop, prev_action=prev, **steps)
+
+    wrap = append_z(sub, range(len(demos.kept_dims(drop))))
+    act, trained = _train(cell, profile, inputs, demos.actions, env_fn, wrap, n_state=len(demos.kept_dims(drop)),
+                          n_prev=demos.actions.shape[1] if prev else 0, seed=seed, expert=expert, progress=progress)
+    extra.update(trained)
+    res = evaluate(act, env_fn, profile.eval_episodes, seed=ep_seed, wrap_vector=wrap)
+    return CellResult(res.returns, res.seeds, input_names=",".join(names), seconds=time.perf_counter() - t0, **extra)
+
+
+def fit_substitute(cell: CellConfig, demos: Demonstrations, profile: Profile, *, seed: int,
+                   substitution: Any = None) -> tuple[Any, dict[str, float]]:
+    """The cell's substitute (a checked factor-model substitution, a control, or None) and its check numbers.
+
+    ``substitution``, when given, is reused instead of fitting the cell's factor model.
+    """
+    drop = () if cell.deconfounder == "oracle" else cell.drop_dims
+    x = demos.states(drop)
+    if cell.deconfounder in HOPPER_MODEL_KWARGS:
+        import deconf
+
+        sub = substitution
+        if sub is None:
+            check = profile.check_samples > 0
+            sub = deconf.substitute(
+                x, cell.deconfounder, cell.latent_dim, episode_starts=demos.episode_starts, check=check, seed=seed,
+                check_kwargs={"num_samples": profile.check_samples} if check else None,
+                **profile.model_settings(cell.deconfounder),
+            )
+        if sub.check is None:
+            return sub, {}
+        return sub, {"pvalue": float(sub.check.pvalue), "calibration": float(sub.check.calibration)}
+    if cell.deconfounder == "random":
+        return RandomProjection(x, cell.latent_dim, seed=seed), {}
+    if cell.deconfounder == "history":
+        return HistoryStack(x.shape[1]), {}
+    return None, {}
+
+
+def substitute_r2(sub: Any, demos: Demonstrations, drop: tuple[int, ...]) -> dict[str, float]:
+    """Held-out R^2 with which z, x and [x, z] linearly predict the dropped dims (:func:`heldout_r2`)."""
+    x, z = demos.states(drop), demos.substitute(sub, drop)
+    target = demos.dropped_states(drop)
+    return {"r2_z": heldout_r2(z, target, demos.episode_ids), "r2_x": heldout_r2(x, target, demos.episode_ids),
+            "r2_xz": heldout_r2(np.c_[x, z], target, demos.episode_ids)}
+
+
+def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.ndarray, env_fn: Any, wrap: Any, *,
+           n_state: int, n_prev: int, seed: int, expert: Any, progress: bool) -> tuple[Any, dict[str, Any]]:
+    """Train the cell's policy (BC, DAgger, or a graph-conditioned BC and its mask search); returns the action
+    function and what the training recorded (curve, mask, budgets, refit returns)."""
+    bc = {"epochs": profile.bc_epochs, "seed": seed, "progress": progress, **profile.bc}
+    out: dict[str, Any] = {"curve": np.full(profile.mask.iterations, np.nan), "mask": ""}
+    if cell.dagger:
+        if expert is None:
+            raise ValueError("a DAgger cell needs the expert (expert=)")
+        dag = dagger(expert, env_fn, inputs, actions, iterations=profile.mask.iterations,
+                     episodes_per_iteration=profile.mask.episodes_per_iteration,
+                     expert_labels=profile.mask.expert_labels, seed=seed,
+                     train_kwargs={k: v for k, v in bc.items() if k not in ("seed", "progress")}, wrap_vector=wrap)
+        out.update(expert_queries=int(dag.expert_queries), episodes_used=int(dag.episodes))
+        return dag.policy.predict, out
+    if not cell.mask_learning:
+        return train_bc(inputs, actions, **bc).predict, out
+    groups = _input_groups(n_state, n_prev, inputs.shape[1]) if profile.mask_groups else None
+    policy = train_bc(inputs, actions, graph_conditioned=True, groups=groups, **bc)
+    if cell.mask_mode == "expert" and expert is None:
+        raise ValueError("an expert-query mask search needs the expert (expert=)")
+    search = mask_intervention(policy, env_fn, replace(profile.mask, mode=cell.mask_mode), seed=seed,
+                               progress=progress, expert=expert if cell.mask_mode == "expert" else None,
+                               groups=groups, wrap_vector=wrap)
+    mask = search.mask.astype(np.float32)
+    out.update(curve=np.asarray(search.mode_returns, dtype=np.float64), mask="".join(str(int(b)) for b in search.mask),
+               expert_queries=int(search.expert_queries), episodes_used=int(search.episodes))
+    if profile.refit:
+        refit = refit_bc(inputs, actions, search.mask, **{"robust": False, **bc})
+        out["refit_returns"] = evaluate(refit, env_fn, profile.eval_episodes, seed=eval_seed(seed),
+                                        wrap_vector=wrap).returns
+    return (lambda obs: policy.predict(obs, mask=mask)), out
+
+
+def _input_groups(p: int, a: int, d: int) -> list[list[int]]:
+    """The default graph groups of an input ``[x (p), a_prev (a), z (d - p - a)]``: kept state | previous action | z."""
+    bounds = [0, p, p + a, d]
+    return [list(range(lo, hi)) for lo, hi in zip(bounds, bounds[1:]) if hi > lo]
+
