@@ -1,31 +1,41 @@
-"""The contract every factor model follows (scikit-learn's API shape, Pyro's model/guide pair).
+"""The contract every factor model follows (a scikit-learn estimator and transformer, Pyro's model/guide pair).
 
 A factor model explains data x (n, p) through local latents z (n, k) and global parameters:
 ``z_i ~ p(z)``, ``x_i | z_i ~ p(x | z_i)``. All models expose the same methods, so the predictive
 checks (:mod:`deconf.checks`) and :func:`deconf.substitute` work with any of them.
+
+The models are scikit-learn estimators (``BaseEstimator`` + ``TransformerMixin``): ``__init__`` only stores its
+arguments (validated by :meth:`FactorModel._check_params` when fitting), ``get_params``/``set_params`` come from
+``BaseEstimator``, ``fit(X, y=None, *, mask=None, seed=0)`` ignores ``y``, ``transform`` gives z and ``score``
+the mean log-likelihood, so ``Pipeline``, ``clone``, ``GridSearchCV`` and ``check_estimator`` work with them.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
 import numpy as np
+import sklearn.exceptions
 import torch
+from sklearn.base import BaseEstimator, ClassNamePrefixFeaturesOutMixin, TransformerMixin
 
 from .validation import as_data, as_mask, check_fit_data, check_latent_dim, check_seed
 
 
-class NotFittedError(RuntimeError):
-    """Raised when a model is used before :meth:`FactorModel.fit`."""
+class NotFittedError(sklearn.exceptions.NotFittedError, RuntimeError):
+    """Raised when a model is used before :meth:`FactorModel.fit` (scikit-learn's ``NotFittedError``)."""
 
 
-class FactorModel(ABC):
-    """Base class of the factor models.
+class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator, ABC):
+    """Base class of the factor models: a scikit-learn estimator and transformer.
 
     Subclasses implement ``_fit``, ``_sample_latent``, ``_log_prob_obs``, ``_sample_obs``,
-    ``_posterior_mean``, ``_score_samples``, ``model``, ``guide`` and the state hooks.
+    ``_posterior_mean``, ``_score_samples``, ``model``, ``guide`` and the state hooks, and extend
+    :meth:`_check_params` with their own hyperparameters. ``__init__`` stores its arguments unchanged (the
+    scikit-learn convention); they are validated when fitting or loading.
     Public methods accept array-likes and return float64 numpy arrays.
 
     Shapes: n samples, p features, k latent dimensions, s posterior draws.
@@ -39,19 +49,38 @@ class FactorModel(ABC):
     sequential: ClassVar[bool] = False
 
     def __init__(self, latent_dim: int = 1) -> None:
-        self.latent_dim = check_latent_dim(latent_dim)
+        self.latent_dim = latent_dim
 
     # ------------------------------------------------------------------ hyperparameters
-    def get_params(self) -> dict[str, Any]:
-        """Hyperparameters given to ``__init__`` (JSON-serialisable)."""
-        import inspect
+    def _check_params(self) -> None:
+        """Validate the hyperparameters (raise TypeError/ValueError); run by :meth:`fit` and :meth:`from_state`.
 
+        Subclasses extend it (calling ``super()._check_params()`` first). It never changes an attribute.
+        """
+        check_latent_dim(self.latent_dim)
+
+    def _ordered_params(self) -> dict[str, Any]:
+        """``get_params(deep=False)`` in the order of ``__init__``'s signature (for repr and saved files)."""
+        params = self.get_params(deep=False)
         names = [p for p in inspect.signature(type(self).__init__).parameters if p != "self"]
-        return {n: getattr(self, n) for n in names}
+        return {n: params[n] for n in names}
 
-    def __repr__(self) -> str:
-        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+    def __repr__(self, N_CHAR_MAX: int = 700) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self._ordered_params().items())
         return f"{type(self).__name__}({args})"
+
+    def __sklearn_tags__(self) -> Any:
+        tags = super().__sklearn_tags__()
+        tags.target_tags.required = False  # unsupervised: y is accepted and ignored
+        return tags
+
+    def __sklearn_is_fitted__(self) -> bool:
+        return self.is_fitted
+
+    @property
+    def _n_features_out(self) -> int:
+        """Output width of :meth:`transform` (``get_feature_names_out`` gives ``"<kind>0"``, ...)."""
+        return int(self.latent_dim)
 
     # ------------------------------------------------------------------ fitting
     @property
@@ -63,8 +92,10 @@ class FactorModel(ABC):
             raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call .fit(x) first.")
 
     def _prepare(self, x: Any, mask: Any = None, *, fitting: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Validate (x, mask) and return tensors in the model's dtype."""
-        if not fitting:
+        """Validate (x, mask) and return tensors in the model's dtype (and the hyperparameters when fitting)."""
+        if fitting:
+            self._check_params()
+        else:
             self._check_fitted()
         arr = np.asarray(x) if not isinstance(x, torch.Tensor) else x
         shape = tuple(arr.shape)
@@ -87,12 +118,14 @@ class FactorModel(ABC):
             check_fit_data(t, mask=m)
         return t, m
 
-    def fit(self, x: Any, *, mask: Any = None, seed: int = 0) -> "FactorModel":
-        """Fit the model to ``x``.
+    def fit(self, X: Any, y: Any = None, *, mask: Any = None, seed: int = 0) -> "FactorModel":
+        """Fit the model to ``X``.
 
         Parameters
         ----------
-        x : array-like of shape (n, p)
+        X : array-like of shape (n, p)
+        y : None
+            Ignored (scikit-learn's unsupervised convention).
         mask : bool array-like of shape (n, p), optional
             True where an entry is observed; unobserved entries are ignored (they may be NaN).
         seed : int
@@ -103,7 +136,7 @@ class FactorModel(ABC):
         self
         """
         seed = check_seed(seed)
-        t, m = self._prepare(x, mask, fitting=True)
+        t, m = self._prepare(X, mask, fitting=True)
         self._fit(t, m, seed=seed)
         self.n_features_in_ = int(t.shape[1])
         self._x_train = (t, m)
@@ -119,9 +152,9 @@ class FactorModel(ABC):
         with torch.no_grad():
             return self._posterior_mean(t, m).double().numpy()
 
-    def transform(self, x: Any) -> np.ndarray:
+    def transform(self, X: Any) -> np.ndarray:
         """Alias of :meth:`posterior_mean` (scikit-learn naming): (n, p) -> (n, k)."""
-        return self.posterior_mean(x)
+        return self.posterior_mean(X)
 
     def sample_latent(self, x: Any, num_samples: int, *, mask: Any = None, seed: int = 0) -> np.ndarray:
         """Draws from (an approximation of) p(z | x_obs): (n, p) -> (s, n, k)."""
@@ -179,9 +212,9 @@ class FactorModel(ABC):
         with torch.no_grad():
             return self._score_samples(t, m).double().numpy()
 
-    def score(self, x: Any, *, mask: Any = None) -> float:
-        """Mean per-row log-likelihood."""
-        return float(np.mean(self.score_samples(x, mask=mask)))
+    def score(self, X: Any, y: Any = None, *, mask: Any = None) -> float:
+        """Mean per-row log-likelihood of ``X`` (``y`` is ignored); what ``GridSearchCV`` maximises by default."""
+        return float(np.mean(self.score_samples(X, mask=mask)))
 
     @abstractmethod
     def _posterior_mean(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor: ...
@@ -221,7 +254,7 @@ class FactorModel(ABC):
         self._check_fitted()
         meta = {
             "kind": self.kind,
-            "params": json.dumps(self.get_params()),
+            "params": json.dumps(self._ordered_params(), default=_json_scalar),
             "n_features": str(self.n_features_in_),
         }
         return {k: v.detach().contiguous().clone() for k, v in self._get_state().items()}, meta
@@ -232,13 +265,22 @@ class FactorModel(ABC):
         try:
             params = json.loads(meta["params"])
             n_features = int(meta["n_features"])
-            obj = cls(**params)
+            # JSON has no tuples: the list-valued hyperparameters (layer widths) were tuples
+            obj = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in params.items()})
+            obj._check_params()
         except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
             raise ValueError(f"saved {cls.__name__} has invalid metadata: {e}") from None
         obj._set_state(tensors, n_features)
         obj.n_features_in_ = n_features
         obj._x_train = None
         return obj
+
+
+def _json_scalar(value: Any) -> Any:
+    """numpy scalars (e.g. from a ``GridSearchCV`` grid built with ``np.arange``) as Python numbers."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"hyperparameter value {value!r} is not JSON-serialisable")
 
 
 def expect_shape(tensors: dict[str, torch.Tensor], name: str, shape: tuple[int, ...]) -> torch.Tensor:

@@ -31,13 +31,12 @@ import pyro.distributions as dist
 import torch
 from pyro.infer import ELBO, TraceMeanField_ELBO
 from torch import nn
-from torch.nn.functional import softplus
 
-from .poisson import check_counts, init_encoder_output
+from .nets import MaskedEncoder, column_moments, positive, softplus_inv
 from .svi import SVIFactorModel, lognormal_draws, take
-from .vae import check_widths, mlp
+from .validation import check_counts, check_widths
 
-_SOFTPLUS_INV_01 = math.log(math.expm1(0.1))
+_SOFTPLUS_INV_01 = softplus_inv(0.1)
 
 
 class _DEFNet(nn.Module):
@@ -46,19 +45,19 @@ class _DEFNet(nn.Module):
     def __init__(self, p: int, widths: tuple[int, ...], hidden: tuple[int, ...], likelihood: str) -> None:
         super().__init__()
         self.widths = widths
-        self.encoder = mlp([2 * p, *hidden, 2 * sum(widths)])
+        self.encoder = MaskedEncoder(p, hidden, sum(widths))
         shapes = [(widths[0], p)] + [(widths[l], widths[l - 1]) for l in range(1, len(widths))]
         self.w_loc = nn.ParameterList([nn.Parameter(torch.zeros(s)) for s in shapes])
         self.w_scale_raw = nn.ParameterList([nn.Parameter(torch.full(s, _SOFTPLUS_INV_01)) for s in shapes])
         self.normal = likelihood == "normal"
         if self.normal:
             self.bias = nn.Parameter(torch.zeros(p))
-            self.noise_raw = nn.Parameter(torch.full((p,), math.log(math.expm1(0.5))))
+            self.noise_raw = nn.Parameter(torch.full((p,), softplus_inv(0.5)))
             self.register_buffer("x_mean", torch.zeros(p))
             self.register_buffer("x_scale", torch.ones(p))
 
     def w_scale(self, l: int) -> torch.Tensor:
-        return softplus(self.w_scale_raw[l]) + 1e-4
+        return positive(self.w_scale_raw[l])
 
     def w_mean(self, l: int) -> torch.Tensor:
         """E_q[w_l]: exp(loc + scale^2 / 2), or loc for the normal observation weights."""
@@ -69,15 +68,13 @@ class _DEFNet(nn.Module):
     def encode(self, x: torch.Tensor, mask: torch.Tensor | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(loc, scale) of the log-normal q(z_l | x) for each layer, bottom first."""
         u = (x - self.x_mean) / self.x_scale if self.normal else x.log1p()
-        m = torch.ones_like(u) if mask is None else mask.to(u.dtype)
-        out = self.encoder(torch.cat([u * m, m], -1))
-        loc, raw = out.chunk(2, -1)
-        return list(zip(loc.split(self.widths, -1), (softplus(raw) + 1e-4).split(self.widths, -1)))
+        loc, scale = self.encoder(u, mask)
+        return list(zip(loc.split(self.widths, -1), scale.split(self.widths, -1)))
 
     def obs_dist(self, z0: torch.Tensor, w0: torch.Tensor) -> dist.Distribution:
         if self.normal:
             loc = self.x_mean + self.x_scale * (z0 @ w0 + self.bias)
-            return dist.Normal(loc, self.x_scale * (softplus(self.noise_raw) + 1e-4))
+            return dist.Normal(loc, self.x_scale * positive(self.noise_raw))
         return dist.Poisson(z0 @ w0)
 
 
@@ -141,21 +138,37 @@ class DeepExponentialFamily(SVIFactorModel):
         progress: bool | None = None,
     ) -> None:
         super().__init__(latent_dim)
-        self.layers = check_widths(layers, "layers", allow_empty=True)
-        if likelihood not in ("poisson", "normal"):
-            raise ValueError(f"likelihood must be 'poisson' (counts) or 'normal' (real data); got {likelihood!r}")
+        self.layers = layers
         self.likelihood = likelihood
-        for name, v in (("z_shape", z_shape), ("z_rate", z_rate), ("w_shape", w_shape), ("w_rate", w_rate)):
+        self.z_shape, self.z_rate, self.w_shape, self.w_rate = z_shape, z_rate, w_shape, w_rate
+        self.hidden = hidden
+        self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
+
+    def _check_params(self) -> None:
+        super()._check_params()
+        check_widths(self.layers, "layers", allow_empty=True)
+        if self.likelihood not in ("poisson", "normal"):
+            raise ValueError(f"likelihood must be 'poisson' (counts) or 'normal' (real data); got {self.likelihood!r}")
+        for name in ("z_shape", "z_rate", "w_shape", "w_rate"):
+            v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"{name} must be positive; got {v!r}")
-        self.z_shape, self.z_rate, self.w_shape, self.w_rate = float(z_shape), float(z_rate), float(w_shape), float(w_rate)
-        self.hidden = check_widths(hidden, "hidden", allow_empty=True)
-        self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
+        check_widths(self.hidden, "hidden", allow_empty=True)
+
+    def __sklearn_tags__(self) -> Any:
+        tags = super().__sklearn_tags__()
+        tags.input_tags.positive_only = self.likelihood == "poisson"  # counts (non-negative integers)
+        return tags
 
     @property
     def widths(self) -> tuple[int, ...]:
         """Layer widths bottom to top, (latent_dim, *layers)."""
-        return (self.latent_dim, *self.layers)
+        return (int(self.latent_dim), *self.layers)
+
+    @property
+    def _shapes(self) -> tuple[float, float, float, float]:
+        """(a_z, b_z, a_w, b_w) as floats."""
+        return float(self.z_shape), float(self.z_rate), float(self.w_shape), float(self.w_rate)
 
     # ------------------------------------------------------------------ data
     def _check(self, x: torch.Tensor, mask: torch.Tensor | None) -> None:
@@ -168,7 +181,7 @@ class DeepExponentialFamily(SVIFactorModel):
 
     # ------------------------------------------------------------------ engine hooks
     def _build(self, n_features: int) -> nn.Module:
-        return _DEFNet(n_features, self.widths, self.hidden, self.likelihood)
+        return _DEFNet(n_features, self.widths, tuple(self.hidden), self.likelihood)
 
     def _elbo(self) -> ELBO:
         return TraceMeanField_ELBO(max_plate_nesting=1)
@@ -179,34 +192,32 @@ class DeepExponentialFamily(SVIFactorModel):
 
     def _init_from_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> None:
         net = self.net_
-        m = torch.ones_like(x) if mask is None else mask.to(x.dtype)
-        cnt = m.sum(0).clamp_min(1.0)
-        mean = (x * m).sum(0) / cnt
+        mean, scale = column_moments(x, mask)
         widths = self.widths
+        a_z, b_z, a_w, b_w = self._shapes
         # prior mean of z_0 under the upper layers: E[z_top] = a_z / b_z, E[w] = a_w / b_w per link
-        ez = self.z_shape / self.z_rate
+        ez = a_z / b_z
         for l in range(len(widths) - 1, 0, -1):
-            ez = ez * widths[l] * self.w_shape / self.w_rate
+            ez = ez * widths[l] * a_w / b_w
         with torch.no_grad():
             for l in range(1, len(widths)):
-                net.w_loc[l].copy_(math.log(self.w_shape / self.w_rate) + 0.3 * torch.randn(net.w_loc[l].shape))
+                net.w_loc[l].copy_(math.log(a_w / b_w) + 0.3 * torch.randn(net.w_loc[l].shape))
             if net.normal:
-                var = (((x - mean) * m) ** 2).sum(0) / cnt
                 net.x_mean.copy_(mean)
-                net.x_scale.copy_(var.sqrt().clamp_min(1e-6))
+                net.x_scale.copy_(scale)
                 net.w_loc[0].copy_(0.1 * torch.randn(net.w_loc[0].shape) / ez)
             else:
                 k = widths[0]
                 net.w_loc[0].copy_((mean / (k * ez)).clamp_min(1e-3).log() + 0.3 * torch.randn(k, x.shape[1]))
-        init_encoder_output(net.encoder, 0.0, 0.5)
+        net.encoder.init_output(0.0, 0.5)
         with torch.no_grad():  # start every layer's q(z_l) at its prior mean
             last = net.encoder[-1]
-            off, ez_l = 0, self.z_shape / self.z_rate
+            off, ez_l = 0, a_z / b_z
             locs = []
             for l in range(len(widths) - 1, -1, -1):
                 locs.append((l, math.log(ez_l)))
                 if l > 0:
-                    ez_l = ez_l * widths[l] * self.w_shape / self.w_rate
+                    ez_l = ez_l * widths[l] * a_w / b_w
             for l, v in sorted(locs):
                 last.bias[off : off + widths[l]] = v
                 off += widths[l]
@@ -220,11 +231,10 @@ class DeepExponentialFamily(SVIFactorModel):
         widths = self.widths
         top = len(widths) - 1
         kt = widths[top]
-        z = pyro.sample(
-            self._site("z", top), dist.Gamma(torch.full((kt,), self.z_shape), torch.full((kt,), self.z_rate)).to_event(1)
-        )
+        a_z, b_z, _, _ = self._shapes
+        z = pyro.sample(self._site("z", top), dist.Gamma(torch.full((kt,), a_z), torch.full((kt,), b_z)).to_event(1))
         for l in range(top - 1, -1, -1):
-            z = pyro.sample(self._site("z", l), dist.Gamma(self.z_shape, self.z_shape / (z @ ws[l + 1])).to_event(1))
+            z = pyro.sample(self._site("z", l), dist.Gamma(a_z, a_z / (z @ ws[l + 1])).to_event(1))
         return z
 
     def _prior_z(self, ws: list[torch.Tensor], n: int) -> torch.Tensor:
@@ -241,13 +251,13 @@ class DeepExponentialFamily(SVIFactorModel):
     ) -> torch.Tensor:
         """The sparse gamma DEF of the module docstring; masked entries of ``obs`` are ignored."""
         net = self._net()
-        widths = self.widths
+        _, _, a_w, b_w = self._shapes
         ws = []
         for l, loc in enumerate(net.w_loc):
             if l == 0 and net.normal:
                 prior = dist.Normal(torch.zeros(loc.shape), 1.0)
             else:
-                prior = dist.Gamma(torch.full(loc.shape, self.w_shape), torch.full(loc.shape, self.w_rate))
+                prior = dist.Gamma(torch.full(loc.shape, a_w), torch.full(loc.shape, b_w))
             ws.append(pyro.sample(self._site("w", l), prior.to_event(2)))
         n = obs.shape[0] if obs is not None else (num_rows or 1)
         with pyro.plate("data", n, subsample=subsample):
@@ -311,9 +321,10 @@ class DeepExponentialFamily(SVIFactorModel):
             lp = lp * mask
         logw = logw + lp.sum(-1)
         top = len(zs) - 1
-        logw = logw + dist.Gamma(self.z_shape, self.z_rate).log_prob(zs[top]).sum(-1)
+        a_z, b_z, _, _ = self._shapes
+        logw = logw + dist.Gamma(a_z, b_z).log_prob(zs[top]).sum(-1)
         for l in range(top):
             mean = zs[l + 1] @ net.w_mean(l + 1)
-            logw = logw + dist.Gamma(self.z_shape, self.z_shape / mean).log_prob(zs[l]).sum(-1)
+            logw = logw + dist.Gamma(a_z, a_z / mean).log_prob(zs[l]).sum(-1)
         return logw
 

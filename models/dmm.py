@@ -77,11 +77,11 @@ from pyro.distributions import constraints
 from pyro.distributions.torch_distribution import TorchDistribution
 from pyro.infer import ELBO, Trace_ELBO
 from torch import nn
-from torch.nn.functional import softplus
 
+from .nets import column_moments, loc_scale, masked_input, mlp, positive, softplus_inv
 from .sequence import Episodes, SequenceFactorModel
 from .svi import SVIFactorModel, default_progress, run_svi, take
-from .vae import check_widths, mlp
+from .validation import check_widths
 
 _LOG_2PI = math.log(2 * math.pi)
 
@@ -103,9 +103,9 @@ class _DMMNet(nn.Module):
         self.lin = nn.Linear(k, k)
         self.trans_scale = nn.Linear(k, k)
         self.emitter = mlp([k, *reversed(hidden), p])
-        self.noise_raw = nn.Parameter(torch.full((p,), math.log(math.expm1(0.5))))
+        self.noise_raw = nn.Parameter(torch.full((p,), softplus_inv(0.5)))
         self.z1_loc = nn.Parameter(torch.zeros(k))
-        self.z1_raw = nn.Parameter(torch.full((k,), math.log(math.expm1(1.0))))
+        self.z1_raw = nn.Parameter(torch.full((k,), softplus_inv(1.0)))
         self.register_buffer("x_mean", torch.zeros(p))
         self.register_buffer("x_scale", torch.ones(p))
         with torch.no_grad():
@@ -115,9 +115,7 @@ class _DMMNet(nn.Module):
     # ---------------------------------------------------------------- guide
     def inputs(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """GRU inputs u = [standardised x * m, m]: (..., p) -> (..., 2p)."""
-        u = (x - self.x_mean) / self.x_scale
-        m = torch.ones_like(u) if mask is None else mask.to(u.dtype)
-        return torch.cat([u * m, m], -1)
+        return masked_input((x - self.x_mean) / self.x_scale, mask)
 
     def run(self, x: torch.Tensor, mask: torch.Tensor | None, h0: torch.Tensor | None = None) -> torch.Tensor:
         """GRU states h_t for (b, L, p) inputs from the states h0 (b, H) before them (zeros: episode start): (b, L, H)."""
@@ -126,23 +124,22 @@ class _DMMNet(nn.Module):
 
     def q(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Guide loc and scale of z_t from the GRU state h_t: (..., H) -> (..., k), (..., k)."""
-        loc, raw = self.head(h).chunk(2, -1)
-        return loc, softplus(raw) + 1e-4
+        return loc_scale(self.head(h))
 
     # ---------------------------------------------------------------- model
     def z1(self) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.z1_loc, softplus(self.z1_raw) + 1e-4
+        return self.z1_loc, positive(self.z1_raw)
 
     def transition(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Gated transition: loc and scale of z_t given z_{t-1}: (..., k) -> (..., k), (..., k)."""
         g = torch.sigmoid(self.gate(z))
         prop = self.proposal(z)
         loc = (1 - g) * self.lin(z) + g * prop
-        return loc, softplus(self.trans_scale(torch.relu(prop))) + 1e-4
+        return loc, positive(self.trans_scale(torch.relu(prop)))
 
     def emit(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Emission loc and scale of x_t in the original data scale: (..., k) -> (..., p), (p,)."""
-        return self.x_mean + self.x_scale * self.emitter(z), self.x_scale * (softplus(self.noise_raw) + 1e-4)
+        return self.x_mean + self.x_scale * self.emitter(z), self.x_scale * positive(self.noise_raw)
 
     def overshoot(self, z: torch.Tensor, x: torch.Tensor, m: torch.Tensor | None, depth: int) -> torch.Tensor:
         """Mean over d = 1..depth of sum_t log p(x_{t+d} | mean rollout of z_t by d transitions), per row: (b,).
@@ -364,7 +361,17 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         progress: bool | None = None,
     ) -> None:
         super().__init__(latent_dim)
-        self.hidden = check_widths(hidden, "hidden", allow_empty=True)
+        self.hidden = hidden
+        self.rnn_dim = rnn_dim
+        self.window_len = window_len
+        self.overshoot = overshoot
+        self.warmup = warmup
+        self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
+
+    def _check_params(self) -> None:
+        super()._check_params()
+        check_widths(self.hidden, "hidden", allow_empty=True)
+        rnn_dim, window_len, overshoot, warmup = self.rnn_dim, self.window_len, self.overshoot, self.warmup
         if isinstance(rnn_dim, bool) or not isinstance(rnn_dim, int) or rnn_dim < 1:
             raise ValueError(f"rnn_dim must be a positive integer; got {rnn_dim!r}")
         if window_len is not None and (isinstance(window_len, bool) or not isinstance(window_len, int) or window_len < 2):
@@ -373,15 +380,10 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
             raise ValueError(f"overshoot must be a non-negative integer; got {overshoot!r}")
         if isinstance(warmup, bool) or not isinstance(warmup, (int, float)) or not 0 <= warmup <= 1:
             raise ValueError(f"warmup must be a fraction of max_steps in [0, 1]; got {warmup!r}")
-        self.rnn_dim = int(rnn_dim)
-        self.window_len = window_len
-        self.overshoot = int(overshoot)
-        self.warmup = float(warmup)
-        self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
 
     # ------------------------------------------------------------------ engine hooks
     def _build(self, n_features: int) -> nn.Module:
-        return _DMMNet(n_features, self.latent_dim, self.hidden, self.rnn_dim)
+        return _DMMNet(n_features, self.latent_dim, tuple(self.hidden), self.rnn_dim)
 
     def _elbo(self) -> ELBO:
         return Trace_ELBO()
@@ -392,11 +394,9 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
     def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
         pyro.set_rng_seed(seed)
         self.net_ = net = self._build(int(ep.x.shape[1]))
-        m = torch.ones_like(ep.x) if ep.mask is None else ep.mask.to(ep.x.dtype)
-        cnt = m.sum(0).clamp_min(1.0)
-        mean = (ep.x * m).sum(0) / cnt
+        mean, scale = column_moments(ep.x, ep.mask)
         net.x_mean.copy_(mean)
-        net.x_scale.copy_(((((ep.x - mean) * m) ** 2).sum(0) / cnt).sqrt().clamp_min(1e-6))
+        net.x_scale.copy_(scale)
         lengths = ep.lengths
         t_max = int(lengths.max())
         length = t_max if self.window_len is None else min(int(self.window_len), t_max)
@@ -413,11 +413,11 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         progress = default_progress() if self.progress is None else bool(self.progress)
         net.train()
         common: dict[str, Any] = dict(
-            elbo=self._elbo(), lr=self.lr, tol=self.tol, window=self.window, progress=progress,
+            elbo=self._elbo(), lr=float(self.lr), tol=float(self.tol), window=self.window, progress=progress,
             desc=type(self).__name__, num_rows=n, batch_size=b,
             obs=obs, mask=obs_mask, windows=windows, length=length,
         )  # fmt: skip
-        warm = int(round(self.warmup * self.max_steps)) if self.overshoot else 0
+        warm = int(round(float(self.warmup) * self.max_steps)) if self.overshoot else 0
         losses: list[float] = []
         if warm:  # warm-up: ELBO + decaying overshooting term, no early stop
             sched = _Warmup(self.overshoot, warm)

@@ -497,11 +497,15 @@ class LinearGaussianSSM(SequenceFactorModel):
 
     def __init__(self, latent_dim: int = 1, *, max_iter: int = 300, tol: float = 1e-6, progress: bool | None = None) -> None:
         super().__init__(latent_dim)
-        self.max_iter = int(max_iter)
-        if self.max_iter < 1:
-            raise ValueError(f"max_iter must be at least 1; got {max_iter!r}")
-        self.tol = float(tol)
+        self.max_iter = max_iter
+        self.tol = tol
         self.progress = progress
+
+    def _check_params(self) -> None:
+        super()._check_params()
+        if int(self.max_iter) < 1:
+            raise ValueError(f"max_iter must be at least 1; got {self.max_iter!r}")
+        float(self.tol)  # a number (raises TypeError/ValueError otherwise)
 
     # ------------------------------------------------------------------ fitting
     def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
@@ -509,16 +513,17 @@ class LinearGaussianSSM(SequenceFactorModel):
         th = _initialise(ep, self.latent_dim, seed)
         progress = default_progress() if self.progress is None else bool(self.progress)
         history: list[float] = []
-        with tqdm(total=self.max_iter, desc=type(self).__name__, disable=not progress, leave=False) as bar:
-            for it in range(1, self.max_iter + 1):
+        max_iter, tol = int(self.max_iter), float(self.tol)
+        with tqdm(total=max_iter, desc=type(self).__name__, disable=not progress, leave=False) as bar:
+            for it in range(1, max_iter + 1):
                 f = _filter(th, b)
                 ll = float(_loglik(th, b, f).sum())
                 history.append(ll)
                 bar.update(1)
                 bar.set_postfix(loglik=f"{ll:.6g}")
-                if it > 1 and abs(ll - history[-2]) <= self.tol * abs(ll):
+                if it > 1 and abs(ll - history[-2]) <= tol * abs(ll):
                     break
-                if it == self.max_iter:
+                if it == max_iter:
                     break
                 th = _m_step(th, b, f, _smooth(th, b, f))
         self._theta = th

@@ -29,26 +29,15 @@ import pyro.distributions as dist
 import torch
 from pyro.infer import ELBO
 from torch import nn
-from torch.nn.functional import softplus
 
+from .nets import MaskedEncoder, positive, softplus_inv
 from .svi import CompiledTrace_ELBO, SVIFactorModel, lognormal_draws, take
-from .vae import check_widths, mlp
-from .validation import as_data, as_mask
+from .validation import as_data, as_mask, check_counts, check_widths
 
-_SOFTPLUS_INV_01 = math.log(math.expm1(0.1))
+_SOFTPLUS_INV_01 = softplus_inv(0.1)
 
 
 # ---------------------------------------------------------------------- counts and quantile binning
-def check_counts(x: torch.Tensor, mask: torch.Tensor | None, *, who: str, hint: str) -> None:
-    """Raise ValueError unless the observed entries of ``x`` are non-negative integers."""
-    obs = x if mask is None else x[mask]
-    if bool((obs < 0).any()) or bool((obs != obs.round()).any()):
-        bad = obs[(obs < 0) | (obs != obs.round())]
-        raise ValueError(
-            f"{who} needs non-negative integer counts; got values such as {float(bad[0]):.4g}. {hint}"
-        )
-
-
 def quantile_edges(x: torch.Tensor, mask: torch.Tensor | None, n_bins: int) -> torch.Tensor:
     """Per-feature quantile bin edges at levels 1/B, ..., (B-1)/B of the observed entries: (n, p) -> (p, B - 1)."""
     xs = x if mask is None else torch.where(mask, x, torch.full((), math.nan, dtype=x.dtype))
@@ -127,7 +116,7 @@ class _PFNet(nn.Module):
 
     def __init__(self, p: int, k: int, hidden: tuple[int, ...], n_bins: int | None) -> None:
         super().__init__()
-        self.encoder = mlp([2 * p, *hidden, 2 * k])
+        self.encoder = MaskedEncoder(p, hidden, k)
         self.w_loc = nn.Parameter(torch.zeros(k, p))
         self.w_scale_raw = nn.Parameter(torch.full((k, p), _SOFTPLUS_INV_01))
         if n_bins is not None:
@@ -135,26 +124,14 @@ class _PFNet(nn.Module):
             self.register_buffer("bin_values", torch.zeros(p, n_bins))
 
     def encode(self, counts: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        m = torch.ones_like(counts) if mask is None else mask.to(counts.dtype)
-        loc, raw = self.encoder(torch.cat([counts.log1p() * m, m], -1)).chunk(2, -1)
-        return loc, softplus(raw) + 1e-4
+        return self.encoder(counts.log1p(), mask)
 
     def w_scale(self) -> torch.Tensor:
-        return softplus(self.w_scale_raw) + 1e-4
+        return positive(self.w_scale_raw)
 
     def w_mean(self) -> torch.Tensor:
         """E_q[w] = exp(loc + scale^2 / 2), (k, p)."""
         return (self.w_loc + 0.5 * self.w_scale() ** 2).exp()
-
-
-def init_encoder_output(encoder: nn.Sequential, loc: float, scale: float) -> None:
-    """Start the encoder at q = LogNormal(loc, scale) for every input (zero last weights, set biases)."""
-    last = encoder[-1]
-    k = last.out_features // 2
-    with torch.no_grad():
-        last.weight.mul_(0.1)
-        last.bias[:k] = loc
-        last.bias[k:] = math.log(math.expm1(scale))
 
 
 class PoissonFactorization(SVIFactorModel):
@@ -217,16 +194,34 @@ class PoissonFactorization(SVIFactorModel):
         progress: bool | None = None,
     ) -> None:
         super().__init__(latent_dim)
-        if not (prior_shape > 0 and prior_rate > 0):
-            raise ValueError(f"prior_shape and prior_rate must be positive; got {prior_shape!r}, {prior_rate!r}")
-        if encode not in (None, "quantile"):
-            raise ValueError(f"encode must be None (count data) or 'quantile'; got {encode!r}")
-        self.prior_shape = float(prior_shape)
-        self.prior_rate = float(prior_rate)
+        self.prior_shape = prior_shape
+        self.prior_rate = prior_rate
         self.encode = encode
-        self.n_bins = _check_bins(n_bins)
-        self.hidden = check_widths(hidden, "hidden", allow_empty=True)
+        self.n_bins = n_bins
+        self.hidden = hidden
         self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
+
+    def _check_params(self) -> None:
+        super()._check_params()
+        prior_shape, prior_rate = self.prior_shape, self.prior_rate
+        if not (
+            isinstance(prior_shape, (int, float)) and isinstance(prior_rate, (int, float)) and prior_shape > 0 and prior_rate > 0
+        ):
+            raise ValueError(f"prior_shape and prior_rate must be positive; got {prior_shape!r}, {prior_rate!r}")
+        if self.encode not in (None, "quantile"):
+            raise ValueError(f"encode must be None (count data) or 'quantile'; got {self.encode!r}")
+        _check_bins(self.n_bins)
+        check_widths(self.hidden, "hidden", allow_empty=True)
+
+    def __sklearn_tags__(self) -> Any:
+        tags = super().__sklearn_tags__()
+        tags.input_tags.positive_only = self.encode is None  # counts (non-negative integers) unless binned here
+        return tags
+
+    @property
+    def _prior(self) -> tuple[float, float]:
+        """(a, b) of the Gamma priors as floats."""
+        return float(self.prior_shape), float(self.prior_rate)
 
     # ------------------------------------------------------------------ counts
     def _counts(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -242,7 +237,7 @@ class PoissonFactorization(SVIFactorModel):
 
     # ------------------------------------------------------------------ engine hooks
     def _build(self, n_features: int) -> nn.Module:
-        return _PFNet(n_features, self.latent_dim, self.hidden, self.n_bins if self.encode else None)
+        return _PFNet(n_features, self.latent_dim, tuple(self.hidden), int(self.n_bins) if self.encode else None)
 
     def _elbo(self) -> ELBO:
         return CompiledTrace_ELBO(max_plate_nesting=1)
@@ -256,14 +251,14 @@ class PoissonFactorization(SVIFactorModel):
         net = self.net_
         with torch.no_grad():
             if self.encode == "quantile":
-                net.edges.copy_(quantile_edges(x, mask, self.n_bins))
+                net.edges.copy_(quantile_edges(x, mask, int(self.n_bins)))
                 net.bin_values.copy_(bin_values(x, mask, net.edges))
             counts = self._counts(x, mask)
             m = torch.ones_like(counts) if mask is None else mask.to(counts.dtype)
             rate = (counts * m).sum(0) / m.sum(0).clamp_min(1.0)
             k = self.latent_dim
             net.w_loc.copy_((rate / k).clamp_min(1e-2).log() + 0.3 * torch.randn(k, x.shape[1]))
-        init_encoder_output(net.encoder, 0.0, 0.5)
+        net.encoder.init_output(0.0, 0.5)
 
     def _fit_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         return self._counts(x, mask)
@@ -283,7 +278,7 @@ class PoissonFactorization(SVIFactorModel):
         """
         net = self._net()
         k, p = net.w_loc.shape
-        a, b = self.prior_shape, self.prior_rate
+        a, b = self._prior
         w = pyro.sample("w", dist.Gamma(torch.full((k, p), a), torch.full((k, p), b)).to_event(2))
         n = obs.shape[0] if obs is not None else (num_rows or 1)
         with pyro.plate("data", n, subsample=subsample):
@@ -306,7 +301,7 @@ class PoissonFactorization(SVIFactorModel):
         pyro.sample("w", dist.LogNormal(net.w_loc, net.w_scale()).to_event(2))
         if obs is None:
             k = self.latent_dim
-            a, b = self.prior_shape, self.prior_rate
+            a, b = self._prior
             with pyro.plate("data", num_rows or 1):
                 return pyro.sample("z", dist.Gamma(torch.full((k,), a), torch.full((k,), b)).to_event(1))
         with pyro.plate("data", obs.shape[0], subsample=subsample):
@@ -329,7 +324,7 @@ class PoissonFactorization(SVIFactorModel):
         counts = torch.poisson(z @ self.net_.w_mean(), generator=gen)
         if self.encode != "quantile":
             return counts
-        idx = counts.long().clamp_max(self.n_bins - 1)  # counts above the top bin map to the top bin
+        idx = counts.long().clamp_max(int(self.n_bins) - 1)  # counts above the top bin map to the top bin
         vals = self.net_.bin_values  # (p, B)
         return vals.T.gather(0, idx.reshape(-1, idx.shape[-1])).reshape(idx.shape)
 
@@ -340,5 +335,5 @@ class PoissonFactorization(SVIFactorModel):
         lp = dist.Poisson(z @ self.net_.w_mean()).log_prob(counts)
         if mask is not None:
             lp = lp * mask
-        prior = dist.Gamma(self.prior_shape, self.prior_rate).log_prob(z).sum(-1)
+        prior = dist.Gamma(*self._prior).log_prob(z).sum(-1)
         return lp.sum(-1) + prior - logq

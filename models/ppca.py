@@ -72,17 +72,21 @@ class PPCA(FactorModel):
         self, latent_dim: int = 1, *, ddof: int = 0, solver: str = "auto", init: str = "pca", max_iter: int = 2000, tol: float = 1e-10
     ) -> None:
         super().__init__(latent_dim)
-        if solver not in ("auto", "em"):
-            raise ValueError(f"solver must be 'auto' or 'em'; got {solver!r}")
+        self.ddof = ddof
         self.solver = solver
-        if init not in ("pca", "random"):
-            raise ValueError(f"init must be 'pca' or 'random'; got {init!r}")
         self.init = init
-        if ddof not in (0, 1):
-            raise ValueError(f"ddof must be 0 (maximum likelihood) or 1 (scikit-learn's convention); got {ddof!r}")
-        self.ddof = int(ddof)
-        self.max_iter = int(max_iter)
-        self.tol = float(tol)
+        self.max_iter = max_iter
+        self.tol = tol
+
+    def _check_params(self) -> None:
+        super()._check_params()
+        if self.solver not in ("auto", "em"):
+            raise ValueError(f"solver must be 'auto' or 'em'; got {self.solver!r}")
+        if self.init not in ("pca", "random"):
+            raise ValueError(f"init must be 'pca' or 'random'; got {self.init!r}")
+        if self.ddof not in (0, 1):
+            raise ValueError(f"ddof must be 0 (maximum likelihood) or 1 (scikit-learn's convention); got {self.ddof!r}")
+        int(self.max_iter), float(self.tol)  # numbers (raise TypeError/ValueError otherwise)
 
     # ------------------------------------------------------------------ fitting
     def _fit(self, x: torch.Tensor, mask: torch.Tensor | None, *, seed: int) -> None:
@@ -91,7 +95,7 @@ class PPCA(FactorModel):
             self._fit_closed_form(x)
             self.n_iter_ = 0
         else:
-            if self.ddof != 0:
+            if int(self.ddof) != 0:
                 raise ValueError("EM gives the maximum-likelihood fit; use ddof=0 with missing entries or solver='em'")
             self._fit_em(x, torch.ones(x.shape, dtype=torch.bool) if mask is None else mask, seed=seed)
 
@@ -103,7 +107,7 @@ class PPCA(FactorModel):
         for rows in _chunks(n):  # centre block by block: stable, and no second copy of x
             xc = x[rows] - mu
             cov.addmm_(xc.T, xc)
-        cov /= n - self.ddof
+        cov /= n - int(self.ddof)
         evals, evecs = torch.linalg.eigh(cov)
         evals, evecs = evals.flip(0).clamp_min(0.0), evecs.flip(1)
         # floor: eigenvalues are only accurate to ~p * eps * the largest, so data of rank <= k (or columns on wildly
@@ -131,7 +135,7 @@ class PPCA(FactorModel):
         n_obs = m.sum()
         prev = -math.inf
         eye = torch.eye(k + 1, dtype=x.dtype)
-        for it in range(1, self.max_iter + 1):
+        for it in range(1, int(self.max_iter) + 1):
             ez, cov_z = self._posterior(x, mask)  # (n, k), (n, k, k)
             eu = torch.cat([ez, torch.ones(n, 1, dtype=x.dtype)], 1)  # u = [z; 1]
             euu = eu[:, :, None] * eu[:, None, :]
@@ -143,7 +147,7 @@ class PPCA(FactorModel):
             self._W, self._mu = theta[:, :k], theta[:, k].clone()
             self._s2 = torch.maximum(resid / n_obs, self._s2_floor)
             ll = float(self._score_samples(x, mask).sum())
-            if abs(ll - prev) <= self.tol * abs(ll):
+            if abs(ll - prev) <= float(self.tol) * abs(ll):
                 break
             prev = ll
         self.n_iter_ = it

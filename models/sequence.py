@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .base import FactorModel
-from .validation import check_latent_dim, check_seed, to_numpy
+from .validation import check_seed, to_numpy
 
 
 @runtime_checkable
@@ -147,7 +147,7 @@ class SequenceFactorModel(FactorModel):
     sequential: ClassVar[bool] = True
 
     def __init__(self, latent_dim: int = 1) -> None:
-        self.latent_dim = check_latent_dim(latent_dim)
+        self.latent_dim = latent_dim
 
     # ------------------------------------------------------------------ validation
     def _episodes(self, x: Any, episode_starts: Any, mask: Any, *, fitting: bool = False) -> Episodes:
@@ -157,13 +157,17 @@ class SequenceFactorModel(FactorModel):
         return Episodes(t, m, as_starts(episode_starts, t.shape[0]))
 
     # ------------------------------------------------------------------ public methods
-    def fit(self, x: Any, *, episode_starts: Any = None, mask: Any = None, seed: int = 0) -> "SequenceFactorModel":
+    def fit(  # type: ignore[override]
+        self, X: Any, y: Any = None, *, episode_starts: Any = None, mask: Any = None, seed: int = 0
+    ) -> "SequenceFactorModel":
         """Fit the model to episodes.
 
         Parameters
         ----------
-        x : array-like of shape (N, p), or a list of (T_i, p) arrays
+        X : array-like of shape (N, p), or a list of (T_i, p) arrays
             The rows of all episodes, stacked in time order.
+        y : None
+            Ignored (scikit-learn's unsupervised convention).
         episode_starts : bool array-like of shape (N,), optional
             True on each episode's first row; omitted: ``x`` is one episode.
         mask : bool array-like of shape (N, p), optional
@@ -176,7 +180,7 @@ class SequenceFactorModel(FactorModel):
         self
         """
         seed = check_seed(seed)
-        ep = self._episodes(x, episode_starts, mask, fitting=True)
+        ep = self._episodes(X, episode_starts, mask, fitting=True)
         self._fit(ep, seed=seed)
         self.n_features_in_ = int(ep.x.shape[1])
         self._x_train = ep
@@ -188,9 +192,9 @@ class SequenceFactorModel(FactorModel):
         with torch.no_grad():
             return self._posterior_mean(ep).double().numpy()
 
-    def transform(self, x: Any, *, episode_starts: Any = None) -> np.ndarray:
+    def transform(self, X: Any, *, episode_starts: Any = None) -> np.ndarray:  # type: ignore[override]
         """Alias of :meth:`posterior_mean` (filtered means): (N, p) -> (N, k)."""
-        return self.posterior_mean(x, episode_starts=episode_starts)
+        return self.posterior_mean(X, episode_starts=episode_starts)
 
     def smoothed_mean(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
         """Smoothed means E[z_t | x_{1:T, obs}] (uses the future; for analysis): (N, p) -> (N, k)."""
@@ -213,9 +217,11 @@ class SequenceFactorModel(FactorModel):
         with torch.no_grad():
             return self._score_samples(ep).double().numpy()
 
-    def score(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> float:
-        """Mean per-row log-likelihood (the sequence log-likelihood divided by N)."""
-        return float(np.mean(self.score_samples(x, episode_starts=episode_starts, mask=mask)))
+    def score(  # type: ignore[override]
+        self, X: Any, y: Any = None, *, episode_starts: Any = None, mask: Any = None
+    ) -> float:
+        """Mean per-row log-likelihood (the sequence log-likelihood divided by N; ``y`` is ignored)."""
+        return float(np.mean(self.score_samples(X, episode_starts=episode_starts, mask=mask)))
 
     def sample_posterior_predictive(
         self, num_samples: int, *, x: Any = None, episode_starts: Any = None, mask: Any = None, seed: int = 0

@@ -31,7 +31,7 @@ sampling with the amortized encoder as proposal.
 
 Convergence rule
 ----------------
-The per-step loss (negative ELBO, full-data scale) is averaged over consecutive windows of ``window`` steps.
+(:class:`Convergence`; the minibatches come from :func:`minibatches`.) The per-step loss (negative ELBO, full-data scale) is averaged over consecutive windows of ``window`` steps.
 After each window the relative improvement ``(prev - cur) / |cur|`` of the window means is compared with
 ``tol``; fitting stops after ``patience`` consecutive windows that improve by less than ``tol`` (or after
 ``max_steps``). All per-step losses are kept in ``losses_``.
@@ -43,7 +43,7 @@ import math
 import sys
 import warnings
 from abc import abstractmethod
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import pyro
 import torch
@@ -72,6 +72,59 @@ class CompiledTrace_ELBO(JitTrace_ELBO):
         return loss.detach() + (surrogate - surrogate.detach())
 
 
+class Convergence:
+    """The convergence rule of this module's docstring, decided from the loss history.
+
+    Call :meth:`update` after every step with all per-step losses so far. At the end of each window of
+    ``window`` steps it returns the window's mean loss (None between window ends) and updates
+    :attr:`converged`: True once ``patience`` consecutive windows improved on the previous window's mean by less
+    than ``tol`` relative to the current one, ``(prev - cur) < tol * |cur|``.
+
+    Parameters
+    ----------
+    tol : float
+        Relative improvement of the window means below which a window is stale.
+    window : int
+        Steps per window.
+    patience : int
+        Consecutive stale windows before stopping.
+    """
+
+    def __init__(self, tol: float = 1e-4, window: int = 100, patience: int = 2) -> None:
+        if window < 1 or patience < 1:
+            raise ValueError("max_steps, window and patience must be positive")
+        self.tol, self.window, self.patience = tol, window, patience
+        self.prev = math.inf
+        self.stale = 0
+
+    @property
+    def converged(self) -> bool:
+        return self.stale >= self.patience
+
+    def update(self, losses: list[float]) -> float | None:
+        """The mean loss of the window that ``losses`` just completed (None if it completed none)."""
+        if len(losses) % self.window:
+            return None
+        cur = sum(losses[-self.window :]) / self.window
+        self.stale = self.stale + 1 if (self.prev - cur) < self.tol * abs(cur) else 0
+        self.prev = cur
+        return cur
+
+
+def minibatches(num_rows: int, batch_size: int) -> Iterator[torch.Tensor]:
+    """Minibatch row indices for SVI, without end: each epoch shuffles the rows once (one ``torch.randperm``)
+    and yields consecutive ``batch_size`` slices of it, dropping a short last slice (constant batch size).
+
+    The permutation of an epoch is drawn when its first batch is requested, so the generator consumes torch's
+    global random stream exactly between the SVI steps that need it.
+    """
+    while True:
+        batches = torch.randperm(num_rows).split(batch_size)
+        if len(batches) > 1 and len(batches[-1]) < batch_size:
+            batches = batches[:-1]
+        yield from batches
+
+
 def run_svi(
     model: Callable[..., Any],
     guide: Callable[..., Any],
@@ -88,6 +141,7 @@ def run_svi(
     desc: str = "SVI",
     num_rows: int | None = None,
     batch_size: int | None = None,
+    convergence: Convergence | None = None,
     **model_kwargs: Any,
 ) -> list[float]:
     """Maximise ``elbo`` of ``model``/``guide`` over ``params`` with Adam; return the per-step losses.
@@ -108,17 +162,19 @@ def run_svi(
     lr : float
         Adam learning rate.
     max_steps, tol, window, patience : int, float, int, int
-        The convergence rule of this module's docstring.
+        The step cap and the convergence rule (:class:`Convergence`) of this module's docstring.
     seed : int
         Seeds Pyro, torch, numpy and ``random`` (``pyro.set_rng_seed``) before the first step.
     progress : bool
         Show a tqdm bar with the current (window-mean) ELBO.
     num_rows, batch_size : int, optional
         Minibatch SVI when ``batch_size < num_rows``: the rows are shuffled once per epoch and each step gets
-        the next ``batch_size`` indices (sampling without replacement within an epoch). This is
-        ``pyro.plate(subsample_size=b)`` with the indices drawn here once per epoch rather than by the plate
-        in the guide *and* the model at every step (two ``randperm(n)`` per step, measurable overhead); the
-        plate scales the likelihood by n / b either way.
+        the next ``batch_size`` indices (sampling without replacement within an epoch; :func:`minibatches`).
+        This is ``pyro.plate(subsample_size=b)`` with the indices drawn here once per epoch rather than by the
+        plate in the guide *and* the model at every step (two ``randperm(n)`` per step, measurable overhead);
+        the plate scales the likelihood by n / b either way.
+    convergence : Convergence, optional
+        A stopping rule to use instead of ``Convergence(tol, window, patience)``.
 
     Returns
     -------
@@ -130,15 +186,14 @@ def run_svi(
     Hoffman, M. D., Blei, D. M., Wang, C. & Paisley, J. (2013). Stochastic variational inference. JMLR 14.
     Kingma, D. P. & Ba, J. (2015). Adam: a method for stochastic optimization. ICLR.
     """
-    if max_steps < 1 or window < 1 or patience < 1:
+    if max_steps < 1:
         raise ValueError("max_steps, window and patience must be positive")
+    rule = Convergence(tol, window, patience) if convergence is None else convergence
     pyro.set_rng_seed(seed)
     optim = torch.optim.Adam(module.parameters(), lr=lr)
     losses: list[float] = []
-    prev = math.inf
-    stale = 0
     minibatch = batch_size is not None and num_rows is not None and batch_size < num_rows
-    batches: list[torch.Tensor] = []
+    batches = minibatches(num_rows, batch_size) if minibatch else None  # type: ignore[arg-type]
     # Jit ELBOs compile per distinct *args and freeze **kwargs at the first call: tensors go positionally.
     tensors = {k: v for k, v in model_kwargs.items() if isinstance(v, torch.Tensor)}
     static = {k: v for k, v in model_kwargs.items() if k not in tensors}
@@ -164,32 +219,33 @@ def run_svi(
         warnings.filterwarnings("ignore", r"`torch\.jit\.trace` is deprecated", DeprecationWarning)
         for step in range(1, max_steps + 1):
             args = list(tensors.values())
-            if minibatch:
-                if not batches:
-                    batches = list(torch.randperm(num_rows).split(batch_size))[::-1]
-                    if len(batches) > 1 and len(batches[0]) < batch_size:
-                        batches = batches[1:]  # drop the short last batch (constant batch size)
-                args.append(batches.pop())
-            loss_t = elbo.differentiable_loss(fit_model, fit_guide, *args)
-            loss_t.backward()
-            optim.step()
-            optim.zero_grad(set_to_none=True)
-            loss = loss_t.item()
+            if batches is not None:
+                args.append(next(batches))
+            loss = _svi_step(elbo, fit_model, fit_guide, optim, args)
             if not math.isfinite(loss):
                 raise FloatingPointError(
                     f"{desc}: the ELBO became {loss} at step {step}; lower lr or standardise the data"
                 )
             losses.append(float(loss))
-            if step % window == 0:
-                cur = sum(losses[-window:]) / window
+            cur = rule.update(losses)
+            if cur is not None:
                 bar.set_postfix(elbo=f"{-cur:.4g}", refresh=False)
-                bar.update(window)
-                stale = stale + 1 if (prev - cur) < tol * abs(cur) else 0
-                prev = cur
-                if stale >= patience:
+                bar.update(rule.window)
+                if rule.converged:
                     break
         bar.update(len(losses) - bar.n)
     return losses
+
+
+def _svi_step(
+    elbo: ELBO, model: Callable[..., Any], guide: Callable[..., Any], optim: torch.optim.Optimizer, args: list[Any]
+) -> float:
+    """One Adam step on the ELBO's differentiable loss; returns the loss."""
+    loss_t = elbo.differentiable_loss(model, guide, *args)
+    loss_t.backward()
+    optim.step()
+    optim.zero_grad(set_to_none=True)
+    return loss_t.item()
 
 
 def default_progress() -> bool:
@@ -214,6 +270,16 @@ class SVIFactorModel(FactorModel):
     num_score_samples: int = 64
 
     def _init_svi(self, *, lr: float, batch_size: int | None, max_steps: int, tol: float, progress: bool | None) -> None:
+        """Store the shared SVI hyperparameters (validated by :meth:`_check_params` when fitting)."""
+        self.lr = lr
+        self.batch_size = batch_size
+        self.max_steps = max_steps
+        self.tol = tol
+        self.progress = progress
+
+    def _check_params(self) -> None:
+        super()._check_params()
+        lr, batch_size, max_steps, tol = self.lr, self.batch_size, self.max_steps, self.tol
         if not (isinstance(lr, (int, float)) and lr > 0):
             raise ValueError(f"lr must be a positive number; got {lr!r}")
         if batch_size is not None and (isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1):
@@ -222,11 +288,6 @@ class SVIFactorModel(FactorModel):
             raise ValueError(f"max_steps must be a positive integer; got {max_steps!r}")
         if not (isinstance(tol, (int, float)) and tol >= 0):
             raise ValueError(f"tol must be a non-negative number; got {tol!r}")
-        self.lr = float(lr)
-        self.batch_size = batch_size
-        self.max_steps = int(max_steps)
-        self.tol = float(tol)
-        self.progress = progress
 
     def _net(self) -> torch.nn.Module:
         """The fitted module ``net_`` (a clear error before ``fit``; model/guide use it)."""
@@ -264,7 +325,7 @@ class SVIFactorModel(FactorModel):
         self.net_.train()
         self.losses_ = run_svi(
             self.model, self.guide, self.net_,
-            elbo=self._elbo(), lr=self.lr, max_steps=self.max_steps, tol=self.tol,
+            elbo=self._elbo(), lr=float(self.lr), max_steps=self.max_steps, tol=float(self.tol),
             window=self.window, patience=self.patience, seed=seed, progress=progress,
             desc=type(self).__name__, num_rows=n, batch_size=b, obs=self._fit_data(x, mask), mask=mask,
         )  # fmt: skip

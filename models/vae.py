@@ -13,39 +13,15 @@ Fitted by :func:`deconf.models.svi.run_svi` with the compiled ``Trace_ELBO`` (``
 
 from __future__ import annotations
 
-import math
-from typing import Any
-
 import pyro
 import pyro.distributions as dist
 import torch
 from pyro.infer import ELBO
 from torch import nn
-from torch.nn.functional import softplus
 
+from .nets import MaskedEncoder, column_moments, mlp, positive, softplus_inv
 from .svi import CompiledTrace_ELBO, SVIFactorModel, lognormal_draws, take
-
-
-def mlp(sizes: list[int]) -> nn.Sequential:
-    """Linear layers of the given widths with tanh between them (a single Linear when len(sizes) == 2)."""
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.Tanh())
-    return nn.Sequential(*layers)
-
-
-def check_widths(widths: Any, name: str, *, allow_empty: bool) -> tuple[int, ...]:
-    """A tuple of positive layer widths (lists from saved JSON are accepted)."""
-    if isinstance(widths, (int, bool)) or not hasattr(widths, "__iter__"):
-        raise TypeError(f"{name} must be a tuple of positive integers; got {widths!r}")
-    out = tuple(widths)
-    if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in out):
-        raise ValueError(f"{name} must hold positive integers; got {widths!r}")
-    if not out and not allow_empty:
-        raise ValueError(f"{name} needs at least one width")
-    return out
+from .validation import check_widths
 
 
 class _VAENet(nn.Module):
@@ -53,22 +29,19 @@ class _VAENet(nn.Module):
 
     def __init__(self, p: int, k: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
-        self.encoder = mlp([2 * p, *hidden, 2 * k])
+        self.encoder = MaskedEncoder(p, hidden, k)
         self.decoder = mlp([k, *reversed(hidden), p])
-        self.noise_raw = nn.Parameter(torch.full((p,), math.log(math.expm1(0.5))))
+        self.noise_raw = nn.Parameter(torch.full((p,), softplus_inv(0.5)))
         self.register_buffer("x_mean", torch.zeros(p))
         self.register_buffer("x_scale", torch.ones(p))
         self.zero_k = torch.zeros(k)  # prior location (not state)
 
     def encode(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        u = (x - self.x_mean) / self.x_scale
-        m = torch.ones_like(u) if mask is None else mask.to(u.dtype)
-        loc, raw = self.encoder(torch.cat([u * m, m], -1)).chunk(2, -1)
-        return loc, softplus(raw) + 1e-4
+        return self.encoder((x - self.x_mean) / self.x_scale, mask)
 
     def decode(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc = self.x_mean + self.x_scale * self.decoder(z)
-        return loc, self.x_scale * (softplus(self.noise_raw) + 1e-4)
+        return loc, self.x_scale * positive(self.noise_raw)
 
 
 class VAE(SVIFactorModel):
@@ -125,23 +98,24 @@ class VAE(SVIFactorModel):
         progress: bool | None = None,
     ) -> None:
         super().__init__(latent_dim)
-        self.hidden = check_widths(hidden, "hidden", allow_empty=True)
+        self.hidden = hidden
         self._init_svi(lr=lr, batch_size=batch_size, max_steps=max_steps, tol=tol, progress=progress)
+
+    def _check_params(self) -> None:
+        super()._check_params()
+        check_widths(self.hidden, "hidden", allow_empty=True)
 
     # ------------------------------------------------------------------ engine hooks
     def _build(self, n_features: int) -> nn.Module:
-        return _VAENet(n_features, self.latent_dim, self.hidden)
+        return _VAENet(n_features, self.latent_dim, tuple(self.hidden))
 
     def _elbo(self) -> ELBO:
         return CompiledTrace_ELBO(max_plate_nesting=1)
 
     def _init_from_data(self, x: torch.Tensor, mask: torch.Tensor | None) -> None:
-        m = torch.ones_like(x) if mask is None else mask.to(x.dtype)
-        cnt = m.sum(0).clamp_min(1.0)
-        mean = (x * m).sum(0) / cnt
-        var = (((x - mean) * m) ** 2).sum(0) / cnt
+        mean, scale = column_moments(x, mask)
         self.net_.x_mean.copy_(mean)
-        self.net_.x_scale.copy_(var.sqrt().clamp_min(1e-6))
+        self.net_.x_scale.copy_(scale)
 
     # ------------------------------------------------------------------ Pyro
     def model(

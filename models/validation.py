@@ -185,3 +185,25 @@ def check_fit_data(x: torch.Tensor, name: str = "x", *, mask: torch.Tensor | Non
             UserWarning,
             stacklevel=4,
         )
+
+
+def check_widths(widths: Any, name: str, *, allow_empty: bool) -> tuple[int, ...]:
+    """A tuple of positive layer widths (lists from saved JSON are accepted)."""
+    if isinstance(widths, (int, bool)) or not hasattr(widths, "__iter__"):
+        raise TypeError(f"{name} must be a tuple of positive integers; got {widths!r}")
+    out = tuple(widths)
+    if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in out):
+        raise ValueError(f"{name} must hold positive integers; got {widths!r}")
+    if not out and not allow_empty:
+        raise ValueError(f"{name} needs at least one width")
+    return out
+
+
+def check_counts(x: torch.Tensor, mask: torch.Tensor | None, *, who: str, hint: str) -> None:
+    """Raise ValueError unless the observed entries of ``x`` are non-negative integers."""
+    obs = x if mask is None else x[mask]
+    if bool((obs < 0).any()) or bool((obs != obs.round()).any()):
+        bad = obs[(obs < 0) | (obs != obs.round())]
+        raise ValueError(
+            f"{who} needs non-negative integer counts; got values such as {float(bad[0]):.4g}. {hint}"
+        )

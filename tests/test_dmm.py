@@ -191,12 +191,13 @@ def test_bad_input(fitted, episodes):
         small().fit(xn, episode_starts=starts)
     with pytest.raises(ValueError, match="NaN"):
         fitted.filter(1).step(xn[5:6])
-    with pytest.raises(ValueError):
-        DeepMarkovModel(2, window_len=1)
+    # hyperparameters are validated by fit (scikit-learn's rule: the constructor only stores them)
+    with pytest.raises(ValueError, match="window_len"):
+        DeepMarkovModel(2, window_len=1).fit(x, episode_starts=starts)
     with pytest.raises(ValueError, match="overshoot"):
-        DeepMarkovModel(2, overshoot=-1)
+        DeepMarkovModel(2, overshoot=-1).fit(x, episode_starts=starts)
     with pytest.raises(ValueError, match="warmup"):
-        DeepMarkovModel(2, warmup=1.5)
+        DeepMarkovModel(2, warmup=1.5).fit(x, episode_starts=starts)
 
 
 def test_warmup_is_only_a_schedule(episodes):

@@ -100,8 +100,8 @@ def test_pf_rejects_real_data_and_says_how_to_encode():
         PoissonFactorization(2, max_steps=10, progress=False).fit(np.abs(np.round(x)) * -1 - 1)
     with pytest.raises(ValueError, match="likelihood='normal'"):
         DeepExponentialFamily(2, max_steps=10, progress=False).fit(x)
-    with pytest.raises(ValueError):
-        PoissonFactorization(2, encode="bins")
+    with pytest.raises(ValueError, match="encode"):  # hyperparameters are validated by fit (scikit-learn's rule)
+        PoissonFactorization(2, encode="bins").fit(np.round(np.abs(x)))
 
 
 def test_quantile_counts():

@@ -158,12 +158,14 @@ def test_posterior_predictive_and_latent_samples_are_seeded_and_consistent():
 
 
 def test_bad_hyperparameters_and_unfitted_use():
+    # scikit-learn's convention: the constructor stores its arguments, fit validates them
+    x = np.random.default_rng(0).normal(size=(10, 3))
     with pytest.raises(ValueError, match="latent_dim"):
-        PPCA(0)
+        PPCA(0).fit(x)
     with pytest.raises(TypeError, match="latent_dim"):
-        PPCA(1.5)
+        PPCA(1.5).fit(x)
     with pytest.raises(ValueError, match="ddof"):
-        PPCA(1, ddof=2)
+        PPCA(1, ddof=2).fit(x)
     with pytest.raises(NotFittedError, match="fit"):
         PPCA(1).posterior_mean(np.zeros((3, 3)))
     with pytest.raises(ValueError, match="smaller than the number of features"):
