@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy import stats
@@ -52,7 +52,8 @@ from scipy import stats
 from deconf.models import MODELS, FactorModel
 from deconf.models.validation import as_data, check_seed
 
-__all__ = ["CheckResult", "CheckSummary", "heldout_mask", "predictive_check"]
+__all__ = ["CheckResult", "CheckSummary", "HeldoutLogPredictive", "discrepancy", "heldout_log_predictive",
+           "heldout_mask", "predictive_check"]
 
 
 def import_arviz() -> Any:
@@ -319,6 +320,72 @@ def _logmeanexp(a: np.ndarray, axis: int = 0) -> np.ndarray:
     return (top + np.log(np.exp(a - top).mean(axis, keepdims=True))).squeeze(axis)
 
 
+def discrepancy(model: FactorModel, values: np.ndarray, z_eval: np.ndarray, heldout: np.ndarray) -> np.ndarray:
+    """The test statistic T_i: the expected held-out log-likelihood under the evaluation draws.
+
+    ``T_i(values) = 1/S sum_s sum_{j in H_i} log p(values_ij | z_i^s)`` for every row i with held-out entries.
+
+    Parameters
+    ----------
+    model : FactorModel
+        The model fitted on the observed entries.
+    values : ndarray (n, p)
+        The data, or a replicate (only its held-out entries matter).
+    z_eval : ndarray (S, n, k)
+        The evaluation draws of p(z | observed entries).
+    heldout : ndarray of bool (n, p)
+        True where an entry is held out.
+
+    Returns
+    -------
+    ndarray (m,)
+        T_i for the m rows with held-out entries, in row order.
+    """
+    rows = np.flatnonzero(heldout.any(1))
+    lp = model.log_prob_obs(values, z_eval)[:, rows]  # (S, m, p)
+    return (lp * heldout[rows].astype(np.float64)).sum(-1).mean(0)
+
+
+class HeldoutLogPredictive(NamedTuple):
+    """The held-out log predictive density: per row (m,), per held-out entry, and the latter's standard error."""
+
+    row_loglik: np.ndarray
+    per_entry: float
+    se: float
+
+
+def heldout_log_predictive(log_probs: np.ndarray, heldout: np.ndarray) -> HeldoutLogPredictive:
+    """The log posterior predictive density of each row's held-out entries, and its mean per entry.
+
+    ``l_i = log 1/D sum_d exp(sum_{j in H_i} log p(x_ij | z_i^d))`` over the D posterior draws, reported per
+    held-out entry as ``sum_i l_i / |H|``, with the delta-method standard error of that ratio over rows.
+
+    Parameters
+    ----------
+    log_probs : ndarray (D, n, p)
+        ``log p(x_ij | z_i^d)`` of the data under each posterior draw (given the observed entries).
+    heldout : ndarray of bool (n, p)
+        True where an entry is held out.
+
+    Returns
+    -------
+    HeldoutLogPredictive
+        ``row_loglik`` (m,) for the rows with held-out entries, ``per_entry`` and its ``se`` (NaN for one row).
+    """
+    rows = np.flatnonzero(heldout.any(1))
+    hm = heldout[rows].astype(np.float64)  # (m, p)
+    row_loglik = _logmeanexp((log_probs[:, rows] * hm).sum(-1), 0)  # (m,)
+    counts = hm.sum(1)
+    per_entry = row_loglik.sum() / counts.sum()
+    m = rows.size
+    resid = row_loglik - per_entry * counts
+    scale = float(np.abs(resid).max()) if m > 1 else 0.0  # scaled, so astronomically bad fits do not overflow
+    se = float("nan") if m < 2 else (
+        0.0 if scale == 0 else scale * float(np.sqrt(((resid / scale) ** 2).sum() / (m * (m - 1)))) / counts.mean()
+    )
+    return HeldoutLogPredictive(row_loglik, float(per_entry), se)
+
+
 def predictive_check(
     model: FactorModel | str,
     x: Any,
@@ -394,14 +461,7 @@ def predictive_check(
     x_rep = fm.sample_obs(z_rep, seed=s_obs)  # (R, n, p)
 
     rows = np.flatnonzero(held.any(1))
-    hm = held[rows].astype(np.float64)  # (m, p)
-
-    def stat(values: np.ndarray) -> np.ndarray:
-        """T_i for every row with held-out entries: the held-out entries of ``values`` (n, p) -> (m,)."""
-        lp = fm.log_prob_obs(values, z_eval)[:, rows]  # (S, m, p)
-        return (lp * hm).sum(-1).mean(0)
-
-    observed_stat = stat(xn)
+    observed_stat = discrepancy(fm, xn, z_eval, held)
     replicated_stat = np.empty((num_samples, rows.size))
     iterator = range(num_samples)
     if progress:
@@ -409,24 +469,14 @@ def predictive_check(
 
         iterator = tqdm(iterator, desc=f"check {fm.kind} k={fm.latent_dim}", leave=False, disable=None)
     for r in iterator:
-        replicated_stat[r] = stat(np.where(held, x_rep[r], xn))
+        replicated_stat[r] = discrepancy(fm, np.where(held, x_rep[r], xn), z_eval, held)
 
     row_pvalues = _row_pvalues(observed_stat, replicated_stat, np.random.default_rng(s_ties))
     ks = stats.kstest(row_pvalues, "uniform")
 
-    # held-out log predictive density per row with all S + R draws, then per entry with a ratio standard error
+    # held-out log predictive density with all S + R draws
     lp_rep = fm.log_prob_obs(xn, z_rep)  # (R, n, p)
-    lp_eval = fm.log_prob_obs(xn, z_eval)
-    lp_all = np.concatenate([lp_eval, lp_rep])[:, rows]
-    row_loglik = _logmeanexp((lp_all * hm).sum(-1), 0)  # (m,)
-    counts = hm.sum(1)
-    per_entry = row_loglik.sum() / counts.sum()
-    m = rows.size
-    resid = row_loglik - per_entry * counts
-    scale = float(np.abs(resid).max()) if m > 1 else 0.0  # scaled, so astronomically bad fits do not overflow
-    se = float("nan") if m < 2 else (
-        0.0 if scale == 0 else scale * float(np.sqrt(((resid / scale) ** 2).sum() / (m * (m - 1)))) / counts.mean()
-    )
+    row_loglik, per_entry, se = heldout_log_predictive(np.concatenate([fm.log_prob_obs(xn, z_eval), lp_rep]), held)
 
     hr, hf = np.nonzero(held)
     return CheckResult(

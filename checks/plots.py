@@ -1,6 +1,12 @@
 """Figures of the held-out predictive check and of a model comparison (matplotlib, through ArviZ where it has the plot).
 
-Each function draws into ``ax`` (or new axes) and returns the axes; save with ``ax.figure.savefig(path)``.
+Each function draws into ``ax`` (or ``axes``) and returns the axes; none saves a file or changes matplotlib's
+backend: the caller saves, ``ax.figure.savefig(path)``. ``ax`` may be
+
+- axes of your own (the figure is yours),
+- a :class:`matplotlib.figure.Figure`, e.g. ``Figure()``, in which the function lays out its own axes
+  (no pyplot, so no backend is involved: what a script writing files wants; the command line does this), or
+- None: a new pyplot figure (what a notebook shows).
 """
 
 from __future__ import annotations
@@ -27,6 +33,26 @@ def _quiet() -> Iterator[None]:
         yield
 
 
+def _is_figure(obj: Any) -> bool:
+    from matplotlib.figure import FigureBase
+
+    return isinstance(obj, FigureBase)
+
+
+def _grid(axes: Any, nrows: int, ncols: int, figsize: tuple[float, float]) -> Any:
+    """``axes`` as given; for a Figure or None, a new (nrows, ncols) grid with constrained layout in it."""
+    if axes is None:
+        import matplotlib.pyplot as plt
+
+        _, axes = plt.subplots(nrows, ncols, figsize=figsize, squeeze=False, layout="constrained")
+    elif _is_figure(axes):
+        fig = axes
+        fig.set_size_inches(*figsize)
+        fig.set_layout_engine("constrained")
+        axes = fig.subplots(nrows, ncols, squeeze=False)
+    return axes
+
+
 def _title(result: CheckResult) -> str:
     return (
         f"{result.model.kind} k={result.model.latent_dim}: p-value {result.pvalue:.2f}, "
@@ -44,7 +70,8 @@ def plot_row_pvalues(result: CheckResult, *, ax: Any = None, idata: Any = None) 
     Parameters
     ----------
     result : CheckResult
-    ax : matplotlib Axes, optional
+    ax : matplotlib Axes or Figure, optional
+        Axes to draw into, or a figure to add them to (None: a new pyplot figure).
     idata : arviz.InferenceData, optional
         ``result.to_inference_data()``, if already built.
 
@@ -54,6 +81,8 @@ def plot_row_pvalues(result: CheckResult, *, ax: Any = None, idata: Any = None) 
     """
     az = import_arviz()
     idata = result.to_inference_data() if idata is None else idata
+    if _is_figure(ax):
+        ax = ax.add_subplot()
     with _quiet():
         ax = az.plot_bpv(idata, kind="u_value", var_names=["T"], ax=ax)
     ax = np.ravel(ax)[0]
@@ -85,8 +114,8 @@ def plot_heldout_ppc(
         Panels per row of the grid.
     seed : int
         Seed choosing the replicates shown.
-    axes : array of matplotlib Axes, optional
-        At least as many as features.
+    axes : array of matplotlib Axes, or a Figure, optional
+        At least as many axes as features, or a figure to lay out the grid in (None: a new pyplot figure).
     idata : arviz.InferenceData, optional
         ``result.to_inference_data()``, if already built.
 
@@ -94,8 +123,6 @@ def plot_heldout_ppc(
     -------
     ndarray of matplotlib Axes
     """
-    import matplotlib.pyplot as plt
-
     az = import_arviz()
     idata = result.to_inference_data() if idata is None else idata
     feature_of = idata.observed_data["heldout_feature"].values
@@ -103,10 +130,8 @@ def plot_heldout_ppc(
     feats = [f for f in feats if (feature_of == f).sum() > 1]  # a density needs two points
     if not feats:
         raise ValueError("no feature has at least two held-out entries to plot")
-    if axes is None:
-        nrows = -(-len(feats) // ncols)
-        _, axes = plt.subplots(nrows, min(ncols, len(feats)), figsize=(3 * min(ncols, len(feats)), 2.4 * nrows),
-                               squeeze=False, layout="constrained")
+    nrows, width = -(-len(feats) // ncols), min(ncols, len(feats))
+    axes = _grid(axes, nrows, width, (3 * width, 2.4 * nrows))
     flat = np.ravel(axes)
     num = min(int(num_pp_samples), result.num_samples)
     for ax, f in zip(flat, feats):
@@ -131,16 +156,14 @@ def plot_compare(ds: xr.Dataset, *, axes: Any = None) -> np.ndarray:
     ----------
     ds : xarray.Dataset
         Output of :func:`deconf.checks.compare`.
-    axes : pair of matplotlib Axes, optional
+    axes : pair of matplotlib Axes, or a Figure, optional
+        Two axes to draw into, or a figure to lay them out in (None: a new pyplot figure).
 
     Returns
     -------
     ndarray of 2 matplotlib Axes
     """
-    import matplotlib.pyplot as plt
-
-    if axes is None:
-        _, axes = plt.subplots(1, 2, figsize=(9, 3.2), layout="constrained")
+    axes = _grid(axes, 1, 2, (9, 3.2))
     ax_ll, ax_ks = np.ravel(axes)[:2]
     ks = ds["latent_dim"].values
     for name in ds["model"].values:

@@ -203,18 +203,16 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _figure() -> Any:
+    """A figure outside pyplot, for a file: no backend is selected and no window can open."""
+    from matplotlib.figure import Figure
+
+    return Figure()
+
+
 def _savefig(fig: Any, path: Path) -> Path:
     fig.savefig(path, dpi=120)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
     return path
-
-
-def _figures_backend() -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")  # files only; never open windows
 
 
 def _out_dir(args: argparse.Namespace, attr: str = "out_dir", flag: str = "--out-dir") -> Path:
@@ -384,9 +382,8 @@ def _check(args: argparse.Namespace) -> int:
     else:
         _compact_check(res).to_netcdf(written[0])
     if not args.no_figures:
-        _figures_backend()
-        written.append(_savefig(plot_row_pvalues(res, idata=idata).figure, out / "check_row_pvalues.png"))
-        axes = plot_heldout_ppc(res, idata=idata, seed=args.seed)
+        written.append(_savefig(plot_row_pvalues(res, ax=_figure(), idata=idata).figure, out / "check_row_pvalues.png"))
+        axes = plot_heldout_ppc(res, idata=idata, seed=args.seed, axes=_figure())
         written.append(_savefig(axes.ravel()[0].figure, out / "check_heldout_ppc.png"))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
@@ -436,8 +433,7 @@ def _compare(args: argparse.Namespace) -> int:
     written = [out / "compare.nc"]
     ds.to_netcdf(written[0])
     if not args.no_figures:
-        _figures_backend()
-        written.append(_savefig(plot_compare(ds)[0].figure, out / "compare.png"))
+        written.append(_savefig(plot_compare(ds, axes=_figure())[0].figure, out / "compare.png"))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 

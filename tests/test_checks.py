@@ -240,6 +240,51 @@ def test_plots_save_png(small_check, tmp_path):
     assert (tmp_path / "p.png").stat().st_size > 1000 and (tmp_path / "ppc.png").stat().st_size > 1000
 
 
+def test_plots_draw_into_given_axes_or_a_figure_and_leave_pyplot_alone(small_check, tmp_path):
+    import inspect
+
+    from matplotlib.figure import Figure
+
+    from deconf.checks import plots
+
+    backend, figures = matplotlib.get_backend(), matplotlib.pyplot.get_fignums()
+    fig = Figure()
+    ax = plot_row_pvalues(small_check, ax=fig)
+    assert ax.figure is fig and tuple(fig.get_size_inches()) == (6.4, 4.8)
+    fig = Figure()
+    axes = plot_heldout_ppc(small_check, features=[0, 1, 2], num_pp_samples=10, axes=fig)
+    assert all(a.figure is fig for a in axes.ravel()) and tuple(fig.get_size_inches()) == (9, 2.4)
+    own = Figure().subplots(1, 4)
+    assert np.array_equal(plot_heldout_ppc(small_check, features=[0, 1], num_pp_samples=5, axes=own), own)
+    assert not own[2].get_visible()
+    fig.savefig(tmp_path / "ppc.png")  # a figure outside pyplot saves without a backend
+    assert (tmp_path / "ppc.png").stat().st_size > 1000
+    assert matplotlib.get_backend() == backend and matplotlib.pyplot.get_fignums() == figures
+    source = inspect.getsource(plots)
+    for call in ("savefig(", "matplotlib.use(", "switch_backend(", "plt.show("):
+        assert call not in source.replace("ax.figure.savefig(path)", ""), call
+    for name in plots.__all__:
+        params = inspect.signature(getattr(plots, name)).parameters
+        assert "ax" in params or "axes" in params, name
+
+
+def test_the_statistic_and_the_heldout_likelihood_reproduce_the_check(small_check):
+    from deconf.checks.heldout import discrepancy, heldout_log_predictive
+
+    res, x = small_check, ppca_data(120, 6, 2, seed=0).x
+    s_eval = int(np.random.SeedSequence(0).generate_state(6)[2])
+    z_eval = res.model.sample_latent(torch.as_tensor(x), 20, mask=~res.mask, seed=s_eval)
+    np.testing.assert_array_equal(discrepancy(res.model, x, z_eval, res.mask), res.observed_stat)
+    lp = np.concatenate([res.model.log_prob_obs(x, z_eval), res.model.log_prob_obs(x, res.z)])
+    ll = heldout_log_predictive(lp, res.mask)
+    np.testing.assert_array_equal(ll.row_loglik, res.row_loglik)
+    assert (ll.per_entry, ll.se) == (res.heldout_loglik, res.heldout_loglik_se)
+    # by hand: a constant log-density c per entry gives c per entry exactly, with no spread over rows
+    held = heldout_mask((30, 4), 0.25, seed=1)
+    flat = heldout_log_predictive(np.full((5, 30, 4), -1.5), held)
+    assert flat.per_entry == -1.5 and flat.se == 0.0 and np.allclose(flat.row_loglik, -1.5 * held[held.any(1)].sum(1))
+
+
 # ---------------------------------------------------------------------------------------------- integration
 def test_substitute_attaches_and_saves_the_check(tmp_path):
     x = ppca_data(100, 6, 2, seed=0).x
