@@ -23,7 +23,7 @@ Wang & Blei (2019). The blessings of multiple causes. JASA.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,7 +36,9 @@ from deconf.il.demonstrations import Demonstrations
 from deconf.il.envs import append_z, make_env
 from deconf.il.evaluate import evaluate, heldout_r2
 from deconf.il.mask_intervention import mask_intervention
-from deconf.il.paper.protocol import HOPPER_MODEL_KWARGS, CellConfig, Profile, eval_seed
+from deconf.il.paper.protocol import (
+    HOPPER_MODEL_KWARGS, SEQUENCE_MODELS, STATIC_MODELS, CellConfig, Choices, Profile, eval_seed,
+)
 
 @dataclass
 class CellResult:
@@ -166,13 +168,16 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
     """Train the cell's policy (BC, DAgger, or a graph-conditioned BC and its mask search); returns the action
     function and what the training recorded (curve, mask, budgets, refit returns)."""
     bc = {"epochs": profile.bc_epochs, "seed": seed, "progress": progress, **profile.bc}
-    out: dict[str, Any] = {"curve": np.full(profile.mask.iterations, np.nan), "mask": ""}
+    # curves of every cell have the profile's iteration count (NaN-padded), so cells stack in one results file
+    T = max([profile.mask.iterations] + [profile.mask_settings(m).iterations for m in profile.mask_modes])
+    out: dict[str, Any] = {"curve": np.full(T, np.nan), "mask": ""}
     if cell.dagger:
         if expert is None:
             raise ValueError("a DAgger cell needs the expert (expert=)")
-        dag = dagger(expert, env_fn, inputs, actions, iterations=profile.mask.iterations,
-                     episodes_per_iteration=profile.mask.episodes_per_iteration,
-                     expert_labels=profile.mask.expert_labels, seed=seed,
+        budget = profile.mask_settings("expert")  # DAgger at the expert-query budget
+        dag = dagger(expert, env_fn, inputs, actions, iterations=budget.iterations,
+                     episodes_per_iteration=budget.episodes_per_iteration,
+                     expert_labels=budget.expert_labels, seed=seed,
                      train_kwargs={k: v for k, v in bc.items() if k not in ("seed", "progress")}, wrap_vector=wrap)
         out.update(expert_queries=int(dag.expert_queries), episodes_used=int(dag.episodes))
         return dag.policy.predict, out
@@ -182,14 +187,20 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
     policy = train_bc(inputs, actions, graph_conditioned=True, groups=groups, **bc)
     if cell.mask_mode == "expert" and expert is None:
         raise ValueError("an expert-query mask search needs the expert (expert=)")
-    search = mask_intervention(policy, env_fn, replace(profile.mask, mode=cell.mask_mode), seed=seed,
+    search = mask_intervention(policy, env_fn, profile.mask_settings(cell.mask_mode), seed=seed,
                                progress=progress, expert=expert if cell.mask_mode == "expert" else None,
                                groups=groups, wrap_vector=wrap)
     mask = search.mask.astype(np.float32)
-    out.update(curve=np.asarray(search.mode_returns, dtype=np.float64), mask="".join(str(int(b)) for b in search.mask),
+    curve = np.asarray(search.mode_returns, dtype=np.float64)
+    out["curve"][: len(curve)] = curve
+    out.update(mask="".join(str(int(b)) for b in search.mask),
                expert_queries=int(search.expert_queries), episodes_used=int(search.episodes))
     if profile.refit:
-        refit = refit_bc(inputs, actions, search.mask, **{"robust": False, **bc})
+        if search.mask.any():
+            refit = refit_bc(inputs, actions, search.mask, **{"robust": False, **bc})
+        else:  # a graph that keeps no input: the best such policy is the mean demonstrated action
+            mean_action = actions.mean(0)
+            refit = lambda obs: np.broadcast_to(mean_action, (len(obs), len(mean_action)))  # noqa: E731
         out["refit_returns"] = evaluate(refit, env_fn, profile.eval_episodes, seed=eval_seed(seed),
                                         wrap_vector=wrap).returns
     return (lambda obs: policy.predict(obs, mask=mask)), out
@@ -200,3 +211,34 @@ def _input_groups(p: int, a: int, d: int) -> list[list[int]]:
     bounds = [0, p, p + a, d]
     return [list(range(lo, hi)) for lo, hi in zip(bounds, bounds[1:]) if hi > lo]
 
+
+def choose(drop: tuple[int, ...], demos: Demonstrations, profile: Profile, *, seed: int = 0,
+           progress: bool = False) -> tuple[Choices, Any, Any]:
+    """k per factor model and the best static and sequence model for one dropped-dims setting, chosen by
+    :func:`deconf.compare` (held-out log-likelihood, one-standard-error rule) on the kept state's episodes.
+
+    Returns the :class:`~deconf.il.paper.protocol.Choices` and the two comparison Datasets (static, sequence).
+    """
+    import deconf
+    from deconf.checks import select
+
+    if not profile.compare:
+        raise ValueError(f"profile {profile.name!r} has no compare settings; give the choices explicitly")
+    import xarray as xr
+
+    x = demos.states(drop)
+    grids = profile.compare["latent_dims"]
+    kw = {"seed": seed, "num_samples": int(profile.compare.get("num_samples", 100)), "progress": progress}
+    k, family = {}, []
+    for models, starts in ((STATIC_MODELS, None), (SEQUENCE_MODELS, demos.episode_starts)):
+        # one compare per model (each has its own k grid); one seed, so every fit predicts the same held-out entries
+        per_model = [deconf.compare(x, [m], tuple(grids[m]), episode_starts=starts,
+                                    model_kwargs={m: profile.model_settings(m)}, **kw) for m in models]
+        for m, ds in zip(models, per_model):
+            k[m] = int(ds.attrs["chosen_latent_dim"])
+        merged = xr.concat([ds.drop_vars("chosen") for ds in per_model], dim="model", join="outer",
+                           combine_attrs="drop_conflicts")
+        family.append(select(merged))
+    static, seq = family
+    ch = Choices(k, str(static.attrs["chosen_model"]), str(seq.attrs["chosen_model"]))
+    return ch, static, seq

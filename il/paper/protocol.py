@@ -15,7 +15,7 @@ says exactly how it was made.
 from __future__ import annotations
 
 import inspect
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from collections.abc import Sequence
 from typing import Any
 
@@ -64,6 +64,16 @@ class Profile:
     refit : bool
         After a mask search, also refit a plain BC on exactly the chosen inputs and evaluate it
         (``CellResult.refit_returns``).
+    mask_modes : dict
+        Per-intervention overrides of ``mask`` (e.g. ``{"expert": {"iterations": 4}}``): each mode's search budget.
+        DAgger cells use the expert-query budget.
+    compare : dict
+        How a sweep chooses k (:func:`deconf.compare`, seed 0, on the kept state of each dropped-dims setting):
+        ``latent_dims`` (the k grid per model) and ``num_samples``. Empty: tables need explicit choices.
+    demo_counts : tuple of int
+        Demonstration counts of the demonstrations-count table.
+    few_demos : int
+        Demonstration count of the confusing regime (:data:`deconf.il.regimes.FEW_DEMOS`).
     """
 
     name: str
@@ -77,6 +87,16 @@ class Profile:
     bc: dict[str, Any] = field(default_factory=dict)
     mask_groups: bool = False
     refit: bool = False
+    mask_modes: dict[str, dict[str, Any]] = field(default_factory=dict)
+    compare: dict[str, Any] = field(default_factory=dict)
+    demo_counts: tuple[int, ...] = (5, 10, 25)
+    few_demos: int = 2
+
+    def mask_settings(self, mode: str) -> MaskInterventionConfig:
+        """The mask-intervention settings of one mode ("policy" or "expert")."""
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
+        return replace(self.mask, mode=mode, **self.mask_modes.get(mode, {}))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -95,19 +115,35 @@ class Profile:
         return {**HOPPER_MODEL_KWARGS.get(model, {}), **self.model_kwargs.get(model, {})}
 
 
+#: the paper profile's mask budgets (issue 12's measured remedies): policy execution 8 x 4 = 32 episodes over
+#: the groups kept state | previous action | z; expert query 4 x 4 episodes and at most 2000 expert labels
+PAPER_MASK = MaskInterventionConfig(iterations=8, episodes_per_iteration=4, expert_labels=2000, eval_episodes=0)
+
 PROFILES: dict[str, Profile] = {
     "smoke": Profile(
         "smoke", demo_episodes=3, max_episode_steps=100, bc_epochs=2, eval_episodes=2,
         mask=MaskInterventionConfig(iterations=3, eval_episodes=1), check_samples=20,
         model_kwargs={"vae": {"max_steps": 50}, "pf": {"max_steps": 50}, "def": {"max_steps": 50},
                       "dmm": {"max_steps": 50}, "lgssm": {"max_iter": 20}},
+        bc={"robust": True}, mask_groups=True, refit=True, mask_modes={"expert": {"expert_labels": 100}},
+        compare={"latent_dims": {"ppca": (1, 2), "vae": (1, 2), "pf": (1, 2), "def": (1,), "lgssm": (2,), "dmm": (2,)},
+                 "num_samples": 20},
+        demo_counts=(2, 3), few_demos=2,
     ),
     "demo": Profile(
         "demo", demo_episodes=25, bc_epochs=30, eval_episodes=20, check_samples=50,
         mask=MaskInterventionConfig(iterations=4, episodes_per_iteration=4, expert_labels=2000, eval_episodes=2),
         model_kwargs={"lgssm": {"max_iter": 100}}, bc={"robust": True}, mask_groups=True, refit=True,
     ),
-    "paper": Profile("paper"),
+    # issue 13: robust BC everywhere, grouped mask search with refit, k chosen by compare, 20 episodes per cell
+    "paper": Profile(
+        "paper", demo_episodes=25, bc_epochs=50, eval_episodes=20, check_samples=100, mask=PAPER_MASK,
+        bc={"robust": True}, mask_groups=True, refit=True, mask_modes={"expert": {"iterations": 4}},
+        compare={"latent_dims": {"ppca": (1, 2, 4), "vae": (1, 2, 4), "pf": (1, 2, 4), "def": (1, 2, 4),
+                                 "lgssm": (4, 8, 16), "dmm": (8, 16)}, "num_samples": 100},
+    ),
+    # the first round's protocol (plain BC, per-input mask search over 30 iterations): results/paper/results.nc
+    "paper-v1": Profile("paper-v1"),
 }
 
 
@@ -133,6 +169,8 @@ class CellConfig:
     dagger : bool
         Train by DAgger with the expert-query budget of the profile's mask settings (the upper reference of
         expert query) instead of plain BC.
+    demos : int
+        Demonstration episodes (0: the profile's ``demo_episodes``).
     """
 
     drop_dims: tuple[int, ...] = (2,)
@@ -142,6 +180,7 @@ class CellConfig:
     prev_action: bool = True
     mask_mode: str = "policy"
     dagger: bool = False
+    demos: int = 0
 
     def __post_init__(self) -> None:
         if self.deconfounder not in DECONFOUNDERS:
@@ -152,6 +191,8 @@ class CellConfig:
             raise ValueError("a cell is trained by DAgger or by a mask search, not both")
         if self.deconfounder in (*HOPPER_MODEL_KWARGS, "random") and self.latent_dim < 1:
             raise ValueError(f"deconfounder {self.deconfounder!r} needs latent_dim >= 1")
+        if self.demos < 0:
+            raise ValueError(f"demos must be >= 0 (0: the profile's count); got {self.demos}")
         object.__setattr__(self, "drop_dims", tuple(int(d) for d in self.drop_dims))
 
     @property
@@ -159,19 +200,29 @@ class CellConfig:
         """A short unique name, e.g. ``drop2-ppca1-mask``."""
         if self.deconfounder == "expert":
             return "expert"
+        n = f"-n{self.demos}" if self.demos else ""
         if self.deconfounder == "oracle":
-            return "oracle"
-        drop = "drop" + "_".join(str(d) for d in self.drop_dims)
+            return "oracle" + n
+        drop = "drop" + "_".join(str(d) for d in self.drop_dims) if self.drop_dims else "full"
         dec = self.deconfounder + (str(self.latent_dim) if self.latent_dim else "")
         how = ("-mask" + ("exp" if self.mask_mode == "expert" else "")) if self.mask_learning else ""
         how += "-dagger" if self.dagger else ""
-        return f"{drop}-{dec}{how}{'' if self.prev_action else '-noprev'}"
+        return f"{drop}-{dec}{how}{'' if self.prev_action else '-noprev'}{n}"
+
+    @property
+    def fit_key(self) -> str | None:
+        """Name of the factor-model fit this cell uses (cells with the same fit_key and seed share one), or None."""
+        if self.deconfounder not in HOPPER_MODEL_KWARGS:
+            return None
+        drop = "drop" + "_".join(str(d) for d in self.drop_dims) if self.drop_dims else "full"
+        return f"{drop}-{self.deconfounder}{self.latent_dim}" + (f"-n{self.demos}" if self.demos else "")
 
     @property
     def label(self) -> str:
         """Row label for tables."""
+        n = f", {self.demos} demos" if self.demos else ""
         if self.deconfounder in ("expert", "oracle"):
-            return {"expert": "expert (SAC)", "oracle": "BC, full clean observation (oracle)"}[self.deconfounder]
+            return {"expert": "expert (SAC)", "oracle": "BC, full clean observation (oracle)" + n}[self.deconfounder]
         dec = {"none": "no deconfounder", "random": f"random projections (k={self.latent_dim})",
                "history": "history control (frame stack)"}.get(
             self.deconfounder, f"{self.deconfounder.upper()} (k={self.latent_dim})"
@@ -179,7 +230,8 @@ class CellConfig:
         how = "DAgger" if self.dagger else "no mask"
         if self.mask_learning:
             how = "mask learning" + (" (expert query)" if self.mask_mode == "expert" else "")
-        return f"{dec}, {how}{'' if self.prev_action else ', no previous action'}"
+        state = "" if self.drop_dims else "full state, "
+        return f"{state}{dec}, {how}{'' if self.prev_action else ', no previous action'}{n}"
 
 
 #: which seed drives what (the training seed s of a cell is 0, 1, ...; stored in every results file)
@@ -198,57 +250,135 @@ def eval_seed(seed: int) -> int:
     return 10_000 * (int(seed) + 1)
 
 
+STATIC_MODELS = ("ppca", "vae", "pf", "def")
+SEQUENCE_MODELS = ("lgssm", "dmm")
+
+
 @dataclass(frozen=True)
 class Table:
-    """One table of the paper: its dropped dims, title and the paper's reported numbers (by cell key)."""
+    """One table: its dropped dims (None: several settings), title, the paper's numbers (by cell key) and a
+    one-line question it answers."""
 
-    drop_dims: tuple[int, ...]
+    drop_dims: tuple[int, ...] | None
     title: str
     paper: dict[str, float] = field(default_factory=dict)
+    question: str = ""
 
 
-#: de Haan et al. (2019), Hopper with the previous action appended; the paper's numbers are one evaluation
-#: episode each, as the issue quotes them
+#: Tables 1-3 follow de Haan et al. (2019), Hopper with the previous action appended (the paper's numbers are
+#: one evaluation episode each, as the issue quotes them); 4 and 5 are this project's.
 TABLES: dict[str, Table] = {
-    "1": Table((2,), "Table 1: 3rd state dim dropped", {"drop2-vae1-mask": 1540.6}),
-    "2": Table((1,), "Table 2: 2nd state dim dropped", {"drop1-vae1-mask": 1666.7}),
-    "3": Table((2, 3), "Table 3: 3rd and 4th state dims dropped, mask learning", {"drop2_3-ppca2-mask": 1363.8}),
+    "1": Table((2,), "Table 1: 3rd state dim dropped", {"drop2-vae1-mask": 1540.6},
+               "does z (static or sequence) or mask learning recover BC when the thigh angle is hidden?"),
+    "2": Table((1,), "Table 2: 2nd state dim dropped", {"drop1-vae1-mask": 1666.7},
+               "the same with the torso angle hidden"),
+    "3": Table((2, 3), "Table 3: 3rd and 4th state dims dropped", {"drop2_3-ppca2-mask": 1363.8},
+               "the same with two dims hidden"),
+    "4": Table(None, "Table 4: demonstrations count (previous action appended)", {},
+               "where does the previous action start to confuse BC, and does the remedy hold with few demonstrations?"),
+    "5": Table((), "Table 5: the confusing regime (full state, 2 demonstrations)", {},
+               "does mask learning remove the previous action where it confuses BC?"),
 }
-TABLE_DROPS: dict[str, tuple[int, ...]] = {t: tab.drop_dims for t, tab in TABLES.items()}
+TABLE_DROPS: dict[str, tuple[int, ...]] = {t: tab.drop_dims for t, tab in TABLES.items() if tab.drop_dims}
 TITLES: dict[str, str] = {t: tab.title for t, tab in TABLES.items()}
 PAPER: dict[tuple[str, str], float] = {(t, k): v for t, tab in TABLES.items() for k, v in tab.paper.items()}
 
 
-def table_cells(table: str) -> list[CellConfig]:
-    """The rows of one table (in display order), extras included.
+@dataclass(frozen=True)
+class Choices:
+    """What :func:`deconf.compare` chose for one dropped-dims setting: k per model and the best of each family."""
 
-    Every table has the expert, BC on the full clean observation (oracle) and the random-projection control.
-    Tables 1 and 2: mask learning x deconfounder (none, PPCA, VAE, PF, DEF, k=1). Table 3: mask learning on;
-    none, PPCA and VAE with k in {1, 2}.
+    latent_dim: dict[str, int]
+    best_static: str
+    best_sequence: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Choices":
+        return cls({str(k): int(v) for k, v in d["latent_dim"].items()}, str(d["best_static"]), str(d["best_sequence"]))
+
+
+def tables_dims(tables: Sequence[str]) -> list[tuple[int, ...]]:
+    """The dropped-dims settings whose k choices the tables need (in order, unique)."""
+    need: list[tuple[int, ...]] = []
+    for t in tables:
+        for d in [TABLES[t].drop_dims] if t in ("1", "2", "3") else ([(2,)] if t == "4" else []):
+            if d not in need:
+                need.append(d)
+    return need
+
+
+def _main_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
+    k = ch.latent_dim
+    rows = [CellConfig(deconfounder="expert"), CellConfig(deconfounder="oracle"),
+            CellConfig(drop, "none"), CellConfig(drop, "history")]
+    for m in STATIC_MODELS:
+        rows.append(CellConfig(drop, m, k[m]))
+        if k[m] != 1:
+            rows.append(CellConfig(drop, m, 1))  # k = 1 as in the paper
+    rows += [CellConfig(drop, m, k[m]) for m in SEQUENCE_MODELS]
+    k_seq = k[ch.best_sequence]
+    rows += [CellConfig(drop, "random", 1)] + ([CellConfig(drop, "random", k_seq)] if k_seq != 1 else [])
+    for dec, kk in (("none", 0), (ch.best_static, k[ch.best_static]), (ch.best_sequence, k_seq)):
+        rows += [CellConfig(drop, dec, kk, True, mask_mode=mode) for mode in ("policy", "expert")]
+    rows.append(CellConfig(drop, "none", dagger=True))
+    return rows
+
+
+def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = None,
+                profile: "Profile | None" = None) -> list[CellConfig]:
+    """The rows of one table, in display order.
+
+    Tables 1-3 (one dropped-dims setting each, previous action appended): expert; oracle BC; plain BC; the
+    history control; z from PPCA, VAE, PF and DEF (k chosen by compare, and k=1); z from the LGSSM and DMM (k
+    chosen); random projections (k=1 and the best sequence model's k); mask learning by policy execution and by
+    expert query (each with a refit) on plain BC, the best static and the best sequence z; DAgger at the
+    expert-query budget. Table 4: for each count of ``profile.demo_counts``, plain BC, the remedy (mask learning by
+    expert query) and the oracle, on the full state and with the 3rd dim dropped (there on the best sequence z).
+    Table 5: the confusing regime (``profile.few_demos`` demonstrations, full state).
+
+    ``choices`` maps dropped dims to :class:`Choices` (needed by tables 1-4; :func:`tables_dims` lists them).
     """
     if table not in TABLES:
         raise ValueError(f"unknown table {table!r}; choose from {sorted(TABLES)}")
-    drop = TABLES[table].drop_dims
-    cells = [CellConfig(deconfounder="expert"), CellConfig(deconfounder="oracle")]
-    if table in ("1", "2"):
-        for mask in (False, True):
-            cells.append(CellConfig(drop, "none", 0, mask))
-            cells += [CellConfig(drop, m, 1, mask) for m in ("ppca", "vae", "pf", "def")]
-            cells.append(CellConfig(drop, "random", 1, mask))
-    else:
-        cells.append(CellConfig(drop, "none", 0, True))
-        cells += [CellConfig(drop, m, k, True) for m in ("ppca", "vae") for k in (1, 2)]
-        cells += [CellConfig(drop, "random", k, True) for k in (1, 2)]
-    return cells
+    prof = profile if profile is not None else PROFILES["paper"]
+    need = tables_dims([table])
+    missing = [d for d in need if not choices or d not in choices]
+    if missing:
+        raise ValueError(f"table {table} needs the k choices (deconf.compare) for dropped dims {missing}")
+    if table in ("1", "2", "3"):
+        return _main_rows(TABLES[table].drop_dims, choices[TABLES[table].drop_dims])
+    if table == "4":
+        ch = choices[(2,)]
+        rows = [CellConfig(deconfounder="expert")]
+        for n in prof.demo_counts:
+            d = 0 if n == prof.demo_episodes else n  # the profile's own count shares Table 1's cells
+            rows += [CellConfig((), "none", demos=d), CellConfig((), "none", 0, True, mask_mode="expert", demos=d),
+                     CellConfig((2,), "none", demos=d),
+                     CellConfig((2,), ch.best_sequence, ch.latent_dim[ch.best_sequence], True, mask_mode="expert",
+                                demos=d),
+                     CellConfig(deconfounder="oracle", demos=d)]
+        return rows
+    n = prof.few_demos
+    return [CellConfig(deconfounder="expert"), CellConfig((), "none", demos=n),
+            CellConfig(deconfounder="oracle", demos=n),
+            CellConfig((), "none", 0, True, mask_mode="policy", demos=n),
+            CellConfig((), "none", 0, True, mask_mode="expert", demos=n),
+            CellConfig((), "none", dagger=True, demos=n)]
 
 
-def protocol_record(profile: Profile, tables: Sequence[str] = ()) -> dict[str, Any]:
+def protocol_record(profile: Profile, tables: Sequence[str] = (),
+                    choices: dict[tuple[int, ...], Choices] | None = None) -> dict[str, Any]:
     """Everything a results file needs to say how it was made (JSON-serialisable by ``default=str``)."""
     return {
         "profile": profile.to_dict(),
         "bc": profile.bc_settings(),
         "models": {m: profile.model_settings(m) for m in HOPPER_MODEL_KWARGS},
         "seed_rules": SEED_RULES,
-        "tables": {t: {"drop_dims": list(TABLES[t].drop_dims), "title": TABLES[t].title,
-                       "rows": [c.key for c in table_cells(t)], "paper": TABLES[t].paper} for t in tables},
+        "choices": {",".join(map(str, d)): c.to_dict() for d, c in (choices or {}).items()},
+        "tables": {t: {"drop_dims": TABLES[t].drop_dims, "title": TABLES[t].title, "question": TABLES[t].question,
+                       "rows": [c.key for c in table_cells(t, choices, profile)], "paper": TABLES[t].paper}
+                   for t in tables},
     }

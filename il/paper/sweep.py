@@ -16,20 +16,81 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import xarray as xr
 
-from deconf.il.paper.cell import CellResult, run_cell
-from deconf.il.paper.protocol import PROFILES, CellConfig, Profile, protocol_record, table_cells
+from deconf.il.paper.cell import CellResult, choose, fit_substitute, run_cell
+from deconf.il.paper.protocol import (
+    PROFILES, CellConfig, Choices, Profile, protocol_record, table_cells, tables_dims,
+)
 
-def sweep_cells(tables: Iterable[str], only: str | None = None) -> list[CellConfig]:
+def sweep_cells(tables: Iterable[str], only: str | None = None, *, choices: dict[tuple[int, ...], Choices] | None = None,
+                profile: Profile | None = None) -> list[CellConfig]:
     """Unique cells over tables (the expert and oracle run once), optionally filtered by key substrings."""
     seen: dict[str, CellConfig] = {}
     for t in tables:
-        for c in table_cells(t):
+        for c in table_cells(t, choices, profile):
             seen.setdefault(c.key, c)
     cells = list(seen.values())
     if only is None:
         return cells
     wanted = [w.strip() for w in only.split(",") if w.strip()]
     return [c for c in cells if any(w in c.key for w in wanted)]
+
+
+def planned_cells(tables: Iterable[str], out: str | Path, profile: Profile, only: str | None = None) -> list[CellConfig]:
+    """The cells a sweep into ``out`` would run: with the k choices already in ``out``, else with k = 1 for every
+    model as a placeholder (the real keys carry the k that compare chooses)."""
+    from deconf.il.paper.protocol import HOPPER_MODEL_KWARGS
+
+    dims = tables_dims(tables)
+    choices = load_choices(Path(out), dims)
+    for d in dims:
+        choices.setdefault(d, Choices({m: 1 for m in HOPPER_MODEL_KWARGS}, "ppca", "lgssm"))
+    return sweep_cells(tables, only, choices=choices, profile=profile)
+
+
+def _dims_name(drop: tuple[int, ...]) -> str:
+    return "drop" + "_".join(map(str, drop))
+
+
+def choices_path(out: Path, drop: tuple[int, ...]) -> Path:
+    return out / "choices" / f"{_dims_name(drop)}.json"
+
+
+def fit_path(out: Path, cell: CellConfig, seed: int) -> Path:
+    return out / "fits" / f"{cell.fit_key}__seed{seed}.safetensors"
+
+
+def run_choose(drop: Sequence[int], profile: Profile, out: str, root: str | None) -> str:
+    """Worker entry point: choose k per model for one dropped-dims setting (:func:`~deconf.il.paper.cell.choose`)
+    and write ``choices/<dims>.json`` plus the two comparison Datasets (``.static.nc``, ``.sequence.nc``)."""
+    import json
+    import time
+
+    import torch
+
+    torch.set_num_threads(1)
+    drop = tuple(int(d) for d in drop)
+    t0 = time.perf_counter()
+    demos, _ = _demos(profile, root)
+    ch, static, seq = choose(drop, demos, profile)
+    path = choices_path(Path(out), drop)
+    _write_atomic(static, path.with_suffix(".static.nc"))
+    _write_atomic(seq, path.with_suffix(".sequence.nc"))
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps({**ch.to_dict(), "seconds": time.perf_counter() - t0}, indent=1))
+    os.replace(tmp, path)
+    return f"{_dims_name(drop)}: k {ch.latent_dim}, best static {ch.best_static}, best sequence {ch.best_sequence}"
+
+
+def load_choices(out: Path, dims: Sequence[tuple[int, ...]]) -> dict[tuple[int, ...], Choices]:
+    """The choices written by :func:`run_choose` for these dims (missing ones are left out)."""
+    import json
+
+    got = {}
+    for d in dims:
+        path = choices_path(out, d)
+        if path.exists():
+            got[d] = Choices.from_dict(json.loads(path.read_text()))
+    return got
 
 
 def cell_path(out: Path, cell: CellConfig, seed: int) -> Path:
@@ -62,27 +123,69 @@ def _write_atomic(ds: xr.Dataset, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _demos(profile: Profile, root: str | None):
+def _demos(profile: Profile, root: str | None, n: int = 0):
+    """The demonstrations of ``n`` expert episodes (0: the profile's count; reset seeds 0 .. n-1) and the expert."""
     from deconf.il.demonstrations import generate_demonstrations
     from deconf.il.expert import load_expert
 
     expert = load_expert()
-    demos = generate_demonstrations(expert, profile.demo_episodes, seed=0, root=root, progress=False,
+    demos = generate_demonstrations(expert, n or profile.demo_episodes, seed=0, root=root, progress=False,
                                     max_episode_steps=profile.max_episode_steps)
     return demos, expert
 
 
 def run_one(cell_fields: dict[str, Any], seed: int, profile: Profile, out: str, root: str | None) -> str:
     """Worker entry point: run one (cell, seed) and write its file; returns a one-line summary."""
+    return run_group([cell_fields], seed, profile, out, root)
+
+
+def run_group(cells_fields: Sequence[dict[str, Any]], seed: int, profile: Profile, out: str, root: str | None) -> str:
+    """Worker entry point: run cells that share one factor-model fit (or a single cell) with one seed.
+
+    The fit is loaded from ``fits/<fit_key>__seed<s>.safetensors`` when an earlier run saved it, else fitted
+    (and checked) once and saved, so the mask and no-mask cells of a substitute use the same z and an
+    interrupted sweep never refits. Each cell's file is written as soon as it finishes.
+    """
     import torch
 
+    import deconf
+
     torch.set_num_threads(1)
-    cell = CellConfig(**{**cell_fields, "drop_dims": tuple(cell_fields["drop_dims"])})
-    demos, expert = _demos(profile, root)
-    res = run_cell(cell, demos, profile, seed=seed, expert=expert)
-    path = cell_path(Path(out), cell, seed)
-    _write_atomic(result_to_dataset(cell, seed, res), path)
-    return f"{cell.key} seed {seed}: return {res.mean:.0f} over {len(res.returns)} episodes ({res.seconds:.0f} s)"
+    cells = [CellConfig(**{**f, "drop_dims": tuple(f["drop_dims"])}) for f in cells_fields]
+    demos, expert = _demos(profile, root, cells[0].demos)
+    sub = None
+    lines = []
+    for cell in cells:
+        path = cell_path(Path(out), cell, seed)
+        if path.exists():
+            continue
+        if cell.fit_key is not None and sub is None:
+            fp = fit_path(Path(out), cell, seed)
+            if fp.exists():
+                sub = deconf.load(fp)
+            else:
+                sub, _ = fit_substitute(cell, demos, profile, seed=seed)
+                fp.parent.mkdir(parents=True, exist_ok=True)
+                sub.save(fp)
+        res = run_cell(cell, demos, profile, seed=seed, expert=expert, substitution=sub)
+        _write_atomic(result_to_dataset(cell, seed, res), path)
+        refit = "" if res.refit_returns is None else f", refit {np.mean(res.refit_returns):.0f}"
+        lines.append(f"{cell.key} seed {seed}: return {res.mean:.0f}{refit} over {len(res.returns)} episodes "
+                     f"({res.seconds:.0f} s)")
+    return "\n".join(lines)
+
+
+def plan(cells: Sequence[CellConfig], seeds: int, out: Path) -> list[tuple[list[CellConfig], int]]:
+    """The missing (cells, seed) jobs: cells sharing a fit form one job; seed-major order, so an interrupted
+    sweep has every row for the first seeds rather than every seed for the first rows."""
+    jobs: list[tuple[list[CellConfig], int]] = []
+    for s in range(seeds):
+        groups: dict[str, list[CellConfig]] = {}
+        for c in cells:
+            if not cell_path(out, c, s).exists():
+                groups.setdefault(c.fit_key or c.key, []).append(c)
+        jobs += [(g, s) for g in groups.values()]
+    return jobs
 
 
 def run_sweep(
@@ -103,7 +206,9 @@ def run_sweep(
 
     Parameters
     ----------
-    tables : sequence of "1", "2", "3"
+    tables : sequence of "1" .. "5"
+        Tables of :data:`~deconf.il.paper.protocol.TABLES`; tables 1-4 first choose k by :func:`deconf.compare`
+        per dropped-dims setting (``choices/``, once).
     seeds : int
         Training seeds 0 .. seeds-1 per cell (the paper protocol asks for at least 5).
     profile : "smoke", "demo", "paper" or a Profile
@@ -116,46 +221,65 @@ def run_sweep(
     only : str, optional
         Run only cells whose key contains one of these comma-separated substrings (e.g. "ppca,expert").
     """
-    from tqdm.auto import tqdm
-
     prof = PROFILES[profile] if isinstance(profile, str) else profile
-    out = Path(out)
+    out = Path(out).resolve()  # absolute: Ray workers may start in another folder
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    cells = sweep_cells(tables, only)
-    todo = [(c, s) for c in cells for s in range(seeds) if not cell_path(out, c, s).exists()]
-    done = len(cells) * seeds - len(todo)
-    echo(f"{len(cells)} configurations x {seeds} seeds: {done} cells already done, {len(todo)} to run ({prof.name} profile)")
-    _demos(prof, root)  # generate (or load) the demonstrations once, before the workers read the cache
-    bar = tqdm(total=len(todo), desc="cells", disable=not progress)
-    if executor == "ray":
-        _run_ray(todo, prof, out, root, address, bar, progress)
-    elif executor == "local":
-        workers = workers or os.cpu_count() or 1
-        if workers == 1:
-            for c, s in todo:
-                line = run_one(asdict(c), s, prof, str(out), root)
-                if progress:
-                    bar.write(line)
-                bar.update()
-        else:
-            import multiprocessing as mp
-
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-                futs = [pool.submit(run_one, asdict(c), s, prof, str(out), root) for c, s in todo]
-                for f in as_completed(futs):
-                    line = f.result()
-                    if progress:
-                        bar.write(line)  # one line per finished cell above the overall bar
-                    bar.update()
-    else:
+    if executor not in ("local", "ray"):
         raise ValueError(f"executor must be 'local' or 'ray'; got {executor!r}")
-    bar.close()
-    path = assemble(out, cells, seeds, tables=tables, profile=prof)
+    run = {"executor": executor, "workers": workers, "address": address, "progress": progress}
+    for n in sorted({0, *prof.demo_counts, prof.few_demos} if set(tables) & {"4", "5"} else {0}):
+        _demos(prof, root, n)  # generate (or load) each demonstration set once, before the workers read the cache
+    dims = tables_dims(tables)
+    missing = [d for d in dims if not choices_path(out, d).exists()]
+    if missing:
+        echo(f"choosing k by deconf.compare for dropped dims {missing} ({prof.name} profile)")
+        _execute(run_choose, [(d, prof, str(out), root) for d in missing], desc="compare", echo=echo, **run)
+    choices = load_choices(out, dims)
+    cells = sweep_cells(tables, only, choices=choices, profile=prof)
+    jobs = plan(cells, seeds, out)
+    todo = sum(len(g) for g, _ in jobs)
+    echo(f"{len(cells)} configurations x {seeds} seeds: {len(cells) * seeds - todo} cells already done, {todo} to run "
+         f"in {len(jobs)} jobs ({prof.name} profile)")
+    _execute(run_group, [([asdict(c) for c in g], s, prof, str(out), root) for g, s in jobs], desc="cells",
+             weights=[len(g) for g, _ in jobs], echo=echo, **run)
+    path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices)
     echo(f"results: {path}")
     return path
 
 
-def _run_ray(todo, prof: Profile, out: Path, root: str | None, address: str | None, bar, progress: bool) -> None:
+def _execute(fn: Callable[..., str], args: Sequence[tuple], *, executor: str, workers: int | None,
+             address: str | None, progress: bool, desc: str, echo: Callable[[str], Any],
+             weights: Sequence[int] | None = None) -> None:
+    """Run ``fn(*a)`` for every ``a`` in local processes or on Ray; print each returned line above a tqdm bar."""
+    from tqdm.auto import tqdm
+
+    weights = list(weights) if weights is not None else [1] * len(args)
+    bar = tqdm(total=sum(weights), desc=desc, disable=not progress)
+
+    def done(line: str, w: int) -> None:
+        if progress and line:
+            bar.write(line)  # one line per finished cell above the overall bar
+        bar.update(w)
+
+    try:
+        if executor == "ray":
+            _run_ray(fn, args, weights, address, done)
+        elif (workers or os.cpu_count() or 1) == 1:
+            for a, w in zip(args, weights):
+                done(fn(*a), w)
+        else:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(workers or os.cpu_count(), mp_context=mp.get_context("spawn")) as pool:
+                futs = {pool.submit(fn, *a): w for a, w in zip(args, weights)}
+                for f in as_completed(futs):
+                    done(f.result(), futs[f])
+    finally:
+        bar.close()
+
+
+def _run_ray(fn: Callable[..., str], args: Sequence[tuple], weights: Sequence[int], address: str | None,
+             done: Callable[[str, int], None]) -> None:
     try:
         import ray
     except ImportError:
@@ -166,14 +290,13 @@ def _run_ray(todo, prof: Profile, out: Path, root: str | None, address: str | No
     else:
         ray.init(address=address, log_to_driver=False, ignore_reinit_error=True)
     try:
-        remote = ray.remote(num_cpus=1)(run_one)
-        refs = [remote.remote(asdict(c), s, prof, str(out.resolve()), root) for c, s in todo]
-        while refs:
-            ready, refs = ray.wait(refs, num_returns=1)
-            for line in ray.get(ready):
-                if progress:
-                    bar.write(line)
-            bar.update(len(ready))
+        remote = ray.remote(num_cpus=1)(fn)
+        refs = {remote.remote(*a): w for a, w in zip(args, weights)}
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for r in ready:
+                done(ray.get(r), refs[r])
     finally:
         if started:
             ray.shutdown()
@@ -184,7 +307,8 @@ def _strings_as_objects(ds: xr.Dataset) -> xr.Dataset:
     return ds.assign({n: v.astype(object) for n, v in ds.data_vars.items() if v.dtype.kind == "U"})
 
 
-def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequence[str], profile: Profile) -> Path:
+def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequence[str], profile: Profile,
+             choices: dict[tuple[int, ...], Choices] | None = None) -> Path:
     """Stack the per-cell files into ``results.nc`` with dims (config, seed, episode, iteration)."""
     import importlib.metadata as md
 
@@ -195,7 +319,8 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
         ds = xr.concat(parts, dim="seed", combine_attrs="drop_conflicts")
         per_config.append(ds.assign_coords(seed=np.arange(seeds)))
     res = xr.concat(per_config, dim="config", combine_attrs="drop")
-    in_table = {c.key: ",".join(t for t in tables if c.key in {x.key for x in table_cells(t)}) for c in cells}
+    in_table = {c.key: ",".join(t for t in tables if c.key in {x.key for x in table_cells(t, choices, profile)})
+                for c in cells}
     res = res.assign_coords(
         config=[c.key for c in cells],
         label=("config", [c.label for c in cells]),
@@ -216,7 +341,7 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
     res.attrs = {
         "title": "deconf: Hopper-v5 experiments (de Haan et al. 2019, Tables 1-3 and Figure 3)",
         "profile": json.dumps(profile.to_dict(), default=str),
-        "protocol": json.dumps(protocol_record(profile, tables), default=str),
+        "protocol": json.dumps(protocol_record(profile, tables, choices), default=str),
         "tables": ",".join(tables),
         "seeds": seeds,
         "versions": json.dumps(versions),
