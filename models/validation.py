@@ -14,6 +14,8 @@ def to_numpy(x: Any, name: str = "x") -> np.ndarray:
     """Return ``x`` (numpy, torch, xarray, nested lists) as a numpy array without copying when possible."""
     if isinstance(x, torch.Tensor):
         return x.detach().cpu().numpy()
+    if hasattr(x, "toarray") and hasattr(x, "nnz"):  # scipy.sparse: np.asarray would give a 0-d object array
+        raise TypeError(f"{name} is a sparse matrix; the factor models need dense data, e.g. {name}.toarray().")
     values = getattr(x, "values", None)  # xarray.DataArray, pandas
     if values is not None and not callable(values):
         x = values
