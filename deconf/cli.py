@@ -441,9 +441,9 @@ def _compare(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- imitation learning
 def _tables(text: str) -> list[str]:
     tables = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in tables if t not in ("1", "2", "3")]
+    bad = [t for t in tables if t not in ("1", "2", "3", "4", "5")]
     if bad or not tables:
-        raise argparse.ArgumentTypeError(f"tables are 1, 2 and 3 (e.g. 1,2,3); got {text!r}")
+        raise argparse.ArgumentTypeError(f"tables are 1 to 5 (e.g. 1,2,3,4,5); got {text!r}")
     return tables
 
 
@@ -468,27 +468,32 @@ def _demo(args: argparse.Namespace) -> int:
 
 @command(
     "experiment",
-    "reproduce the paper's Tables 1-3 and Figure 3 (resumable; cells run in parallel processes or on Ray)",
-    arg("--tables", type=_tables, default=["1", "2", "3"], help="comma-separated tables (default: 1,2,3)"),
-    arg("--seeds", type=_positive, default=5, help="training seeds per cell (default: 5)"),
-    arg("--profile", choices=["smoke", "demo", "paper"], default="paper", help="budget (default: paper)"),
+    "the study: Tables 1-5 and the figures (resumable; cells run in parallel processes or on Ray)",
+    arg("--tables", type=_tables, default=["1", "2", "3", "4", "5"], help="comma-separated tables (default: 1,2,3,4,5)"),
+    arg("--seeds", type=_positive, default=10, help="training seeds per cell (default: 10)"),
+    arg("--profile", choices=["smoke", "demo", "paper", "paper-v1"], default="paper",
+        help="budget (default: paper; paper-v1: the first round's protocol)"),
     arg("--out", type=Path, default=Path("results"), help="output folder (default: results)"),
     arg("--workers", type=_positive, default=None, help="local worker processes (default: CPU cores)"),
     arg("--executor", choices=["local", "ray"], default="local", help="local processes or a Ray cluster"),
     arg("--address", default=None, help="Ray cluster address (with --executor ray; default: a local instance)"),
     arg("--only", default=None, help="run only configurations whose key contains this text (e.g. drop2-ppca)"),
     arg("--no-report", action="store_true", help="skip writing RESULTS.md and figures"),
+    arg("--assemble-only", action="store_true",
+        help="run nothing: assemble results.nc (and the report) from the cells finished so far, the rest NaN"),
 )
 def _experiment(args: argparse.Namespace) -> int:
     from deconf.il.paper.report import write_report
-    from deconf.il.paper.sweep import run_sweep, sweep_cells
+    from deconf.il.paper.protocol import PROFILES
+    from deconf.il.paper.sweep import planned_cells, run_sweep
 
-    if args.only is not None and not sweep_cells(args.tables, args.only):
-        keys = ", ".join(c.key for c in sweep_cells(args.tables))
+    prof = PROFILES[args.profile]
+    if args.only is not None and not planned_cells(args.tables, args.out, prof, args.only):
+        keys = ", ".join(c.key for c in planned_cells(args.tables, args.out, prof))
         raise CLIError(f"--only {args.only!r} matches no configuration of tables {','.join(args.tables)}; keys: {keys}")
     _out_dir(args, "out", "--out")
     path = run_sweep(args.tables, seeds=args.seeds, profile=args.profile, out=args.out, workers=args.workers,
-                     executor=args.executor, address=args.address, only=args.only)
+                     executor=args.executor, address=args.address, only=args.only, assemble_only=args.assemble_only)
     if not args.no_report:
         rep = write_report(path)
         print(rep["markdown"])

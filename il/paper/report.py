@@ -27,22 +27,40 @@ def bootstrap_ci(values: np.ndarray, *, level: float = 0.95, n_boot: int = 10_00
     return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
 
 
+def _coord(res: xr.Dataset, name: str, default: Any) -> np.ndarray:
+    """A per-config coordinate, or ``default`` for files written before it existed."""
+    return res[name].values if name in res.coords else np.full(res.sizes["config"], default)
+
+
+def _seed_means(res: xr.Dataset, var: str = "returns") -> xr.DataArray:
+    if var not in res:
+        return res["returns"].mean("episode") * np.nan
+    return res[var].mean("episode", skipna=False)  # a seed with a missing episode is not a seed mean
+
+
 def summarize(res: xr.Dataset) -> xr.Dataset:
-    """Per config: mean return over seeds (each seed averaged over its episodes) and a bootstrap CI."""
-    seed_means = res["returns"].mean("episode")
+    """Per config: mean return over seeds (each seed averaged over its episodes), a bootstrap CI over seeds, the
+    refit's mean and CI, the number of seeds done, and the factor-model and budget numbers (means over seeds)."""
+    seed_means, refit = _seed_means(res), _seed_means(res, "refit_returns")
     lo, hi = zip(*(bootstrap_ci(seed_means.sel(config=c).values) for c in res.config.values))
+    rlo, rhi = zip(*(bootstrap_ci(refit.sel(config=c).values) for c in res.config.values))
+    nan = seed_means.mean("seed") * np.nan
+    extra = {v: res[v].mean("seed") if v in res else nan for v in ("r2_xz", "expert_queries", "episodes_used")}
     return xr.Dataset(
         {
             "mean": seed_means.mean("seed"),
             "ci_low": ("config", np.array(lo)),
             "ci_high": ("config", np.array(hi)),
-            "seed_sd": seed_means.std("seed", ddof=1) if res.sizes["seed"] > 1 else seed_means.mean("seed") * np.nan,
+            "n_seeds": np.isfinite(seed_means).sum("seed"),
+            "seed_sd": seed_means.std("seed", ddof=1) if res.sizes["seed"] > 1 else nan,
+            "refit_mean": refit.mean("seed"),
+            "refit_ci_low": ("config", np.array(rlo)),
+            "refit_ci_high": ("config", np.array(rhi)),
             "pvalue": res["pvalue"].mean("seed"),
             "calibration": res["calibration"].mean("seed"),
             "r2_z": res["r2_z"].mean("seed"),
             "r2_x": res["r2_x"].mean("seed"),
-            # files written before the sequence models have no R^2 of [x, z]
-            "r2_xz": res["r2_xz"].mean("seed") if "r2_xz" in res else res["r2_x"].mean("seed") * np.nan,
+            **extra,  # files written before the sequence models / remedies lack these
         },
         coords={k: res[k] for k in ("label", "tables")},
     )
@@ -56,44 +74,115 @@ def _masks(res: xr.Dataset, config: str) -> str:
     masks = [str(m) for m in res["mask"].sel(config=config).values if str(m)]
     if not masks:
         return ""
-    names = str(res["inputs"].sel(config=config).values[0]).split(",")
+    names = str(next(v for v in res["inputs"].sel(config=config).values if str(v))).split(",")
     vals, counts = np.unique(masks, return_counts=True)
     best = vals[np.argmax(counts)]
-    kept = [n for n, b in zip(names, best) if b == "1"]
-    return f"{', '.join(kept) or '(none)'} ({counts.max()}/{len(masks)})"
+    kept = _groups([n for n, b in zip(names, best) if b == "1"]) if len(names) > 3 else ""
+    return f"{kept or '(none)'} ({counts.max()}/{len(masks)})"
+
+
+def table_rows(res: xr.Dataset, table: str) -> list[str]:
+    """Config keys of one table, in the file's order."""
+    return [str(c) for c in res.config.values if table in str(res.tables.sel(config=c).values).split(",")]
 
 
 def markdown_tables(res: xr.Dataset) -> str:
-    """Markdown for every table in the results file."""
+    """Markdown for every table in the results file, each followed by its paired differences."""
+    from deconf.il.paper.protocol import TABLES
+
     summ = summarize(res)
     n_seeds, n_ep = res.sizes["seed"], res.sizes["episode"]
-    out = [f"Each cell: {n_seeds} training seeds x {n_ep} evaluation episodes; mean over seeds and a 95% "
-           "percentile-bootstrap interval over the seeds' mean returns. p: the factor model's held-out "
-           "predictive-check p-value and KS: the KS distance of its per-row p-values from uniform (means over seeds; "
-           "about 0.02 for a well-specified model). R2: held-out R^2 with which z (or x alone) linearly "
-           "predicts the dropped dims, R2(x,z) that of [x, z]. Mask: the most common learned mask (kept inputs).", ""]
+    out = [f"Each cell: up to {n_seeds} training seeds x {n_ep} evaluation episodes (the seeds column counts those "
+           "done); mean over seeds and a 95% percentile-bootstrap interval over the seeds' mean returns. refit: a plain "
+           "BC refitted on exactly the inputs the mask search kept. p: the factor model's held-out predictive-check "
+           "p-value and KS: the KS distance of its per-row p-values from uniform (means over seeds; about 0.02 for a "
+           "well-specified model). R2(z), R2(x,z): held-out R^2 with which z, and [x, z], linearly predict the "
+           "dropped dims (x alone: R2(x) under each table). Mask: the most common chosen graph (kept input groups). "
+           "Budget: environment episodes (policy execution) or expert labels (expert query, DAgger) per seed.", ""]
     for t in str(res.attrs.get("tables", "1,2,3")).split(","):
-        rows = [c for c in res.config.values if t in str(summ["tables"].sel(config=c).values).split(",")]
+        rows = table_rows(res, t)
         if not rows:
             continue
-        out += [f"### {TITLES.get(t, 'Table ' + t)}", "",
-                "| configuration | return | 95% CI | paper | p | KS | R2(z) | R2(x) | R2(x,z) | mask |",
-                "|---|---:|---|---:|---:|---:|---:|---:|---:|---|"]
+        has_paper = any((t, r) in PAPER for r in rows)
+        q = TABLES[t].question if t in TABLES else ""
+        out += [f"### {TITLES.get(t, 'Table ' + t)}", ""] + ([f"*{q}*", ""] if q else [])
+        out += ["| configuration | return | 95% CI | refit [95% CI] | seeds |" + (" paper |" if has_paper else "")
+                + " p | KS | R2(z) | R2(x,z) | mask | budget |",
+                "|---|---:|---|---|---:|" + ("---:|" if has_paper else "") + "---:|---:|---:|---:|---|---:|"]
         for c in rows:
             s = summ.sel(config=c)
-            paper = PAPER.get((t, str(c)))
+            paper = PAPER.get((t, c))
+            refit = "" if not np.isfinite(float(s.refit_mean)) else (
+                f"{_fmt(float(s.refit_mean))} [{_fmt(float(s.refit_ci_low))}, {_fmt(float(s.refit_ci_high))}]")
+            q_, e_ = float(s.expert_queries), float(s.episodes_used)
+            budget = f"{q_:.0f} labels" if np.isfinite(q_) and q_ > 0 else (f"{e_:.0f} ep." if np.isfinite(e_) and e_ > 0 else "")
             out.append(
                 f"| {s.label.item()} | {_fmt(float(s['mean']))} | [{_fmt(float(s.ci_low))}, {_fmt(float(s.ci_high))}] "
-                f"| {'' if paper is None else paper} | {_fmt(float(s.pvalue), 2)} | {_fmt(float(s.calibration), 2)} "
-                f"| {_fmt(float(s.r2_z), 2)} "
-                f"| {_fmt(float(s.r2_x), 2)} | {_fmt(float(s.r2_xz), 2)} | {_masks(res, c)} |"
+                f"| {refit} | {int(s.n_seeds)} |" + (f" {'' if paper is None else paper} |" if has_paper else "")
+                + f" {_fmt(float(s.pvalue), 2)} | {_fmt(float(s.calibration), 2)} | {_fmt(float(s.r2_z), 2)} "
+                f"| {_fmt(float(s.r2_xz), 2)} | {_masks(res, c)} | {budget} |"
             )
+        r2x = [float(summ.r2_x.sel(config=c)) for c in rows if np.isfinite(float(summ.r2_x.sel(config=c)))]
+        out += ["", f"R2(x), the kept state alone: {np.mean(r2x):.2f}." if r2x else ""]
+        diffs = paired_differences(res, t)
+        if diffs:
+            out += ["", "Paired differences (same training seeds, same evaluation episodes; mean over seeds, 95% "
+                    "bootstrap CI):", "", "| comparison | difference | 95% CI | seeds |", "|---|---:|---|---:|"]
+            out += [f"| {d['comparison']} | {d['mean']:+.1f} | [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}] | {d['n']} |"
+                    for d in diffs]
         out.append("")
     return "\n".join(out)
 
 
+def _attr(res: xr.Dataset, name: str, default: Any) -> dict[str, Any]:
+    return dict(zip(map(str, res.config.values), _coord(res, name, default)))
+
+
+def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
+    """The table's key comparisons as paired differences over seeds (a seed pairs two cells: same seed, same
+    evaluation episodes): every remedy vs plain BC, sequence z vs the history control, z vs the random control at
+    the same k, and (where a mask search ran) its refit vs plain BC."""
+    rows = table_rows(res, table)
+    if not rows:
+        return []
+    dec, k = _attr(res, "deconfounder", ""), _attr(res, "latent_dim", 0)
+    mask, dag = _attr(res, "mask_learning", 0), _attr(res, "dagger", 0)
+    drop, demos = _attr(res, "drop_dims", ""), _attr(res, "demos", 0)
+    prev = _attr(res, "prev_action", 1)
+    means = {r: _seed_means(res).sel(config=r).values for r in rows}
+    refits = {r: _seed_means(res, "refit_returns").sel(config=r).values for r in rows}
+    label = {r: str(res.label.sel(config=r).values) for r in rows}
+    plain = {(drop[r], demos[r]): r for r in rows if dec[r] == "none" and not mask[r] and not dag[r] and prev[r]}
+    hist = {(drop[r], demos[r]): r for r in rows if dec[r] == "history" and not mask[r]}
+    rand = {(drop[r], demos[r], k[r]): r for r in rows if dec[r] == "random" and not mask[r]}
+    out = []
+
+    def add(name: str, a: np.ndarray, b: np.ndarray) -> None:
+        d = a - b
+        d = d[np.isfinite(d)]
+        if len(d):
+            lo, hi = bootstrap_ci(d)
+            out.append({"comparison": name, "mean": float(d.mean()), "ci_low": lo, "ci_high": hi, "n": int(len(d))})
+
+    for r in rows:
+        base = plain.get((drop[r], demos[r]))
+        if dec[r] == "expert" or r == base:
+            continue
+        if base is not None and (mask[r] or dag[r] or dec[r] not in ("none", "random", "oracle")):
+            add(f"{label[r]} - plain BC", means[r], means[base])
+            if mask[r] and np.isfinite(refits[r]).any():
+                add(f"{label[r]}, refit - plain BC", refits[r], means[base])
+        if dec[r] in ("lgssm", "dmm") and not mask[r] and (drop[r], demos[r]) in hist:
+            add(f"{label[r]} - history control", means[r], means[hist[(drop[r], demos[r])]])
+        if dec[r] in ("ppca", "vae", "pf", "def", "lgssm", "dmm") and not mask[r]:
+            ctl = rand.get((drop[r], demos[r], k[r])) or rand.get((drop[r], demos[r], 1))
+            if ctl is not None:
+                add(f"{label[r]} - {label[ctl].split(',')[0]}", means[r], means[ctl])
+    return out
+
+
 def _report_tables(res: xr.Dataset) -> list[str]:
-    return [t for t in str(res.attrs.get("tables", "1,2,3")).split(",") if t in TABLE_DROPS]
+    return [t for t in str(res.attrs.get("tables", "1,2,3")).split(",") if table_rows(res, t)]
 
 
 def _new_axes(nrows: int, ncols: int, figsize: tuple[float, float]) -> np.ndarray:
@@ -103,27 +192,33 @@ def _new_axes(nrows: int, ncols: int, figsize: tuple[float, float]) -> np.ndarra
 
 
 def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
-    """Figure 3: return of the current mask vs mask-learning iteration, one curve per deconfounder and one
-    panel per table. ``axes``: one per table (default: a new figure); returns them as an array."""
-    tables = _report_tables(res)
+    """Figure 3: return of the current mask vs mask-learning iteration, one curve per mask-learning row; panels:
+    one per (table, mode) with mask learning. ``axes``: as many (default: a new figure); returns them."""
+    modes = _attr(res, "mask_mode", "policy")
+    panels = [(t, m) for t in _report_tables(res) for m in ("policy", "expert")
+              if any(int(res.mask_learning.sel(config=c)) and (modes[c] or "policy") == m for c in table_rows(res, t))]
+    panels = panels or [(t, "policy") for t in _report_tables(res)[:1]]
     new = axes is None
-    axes = _new_axes(1, len(tables), (4.5 * len(tables), 3.4))[0] if new else np.atleast_1d(axes).ravel()
-    for ax, t in zip(axes, tables):
-        for c in res.config.values:
-            if not int(res.mask_learning.sel(config=c)) or t not in str(res.tables.sel(config=c).values).split(","):
+    axes = _new_axes(1, len(panels), (4.5 * len(panels), 3.4))[0] if new else np.atleast_1d(axes).ravel()
+    for ax, (t, mode) in zip(axes, panels):
+        for c in table_rows(res, t):
+            if not int(res.mask_learning.sel(config=c)) or (modes[c] or "policy") != mode:
                 continue
             curve = res["curve"].sel(config=c)  # (seed, iteration)
-            if not np.isfinite(curve).any():
+            keep = np.isfinite(curve).any("seed").values
+            if not keep.any():
                 continue
-            it = np.arange(1, curve.sizes["iteration"] + 1)
-            m = curve.mean("seed").values
-            sd = curve.std("seed").values if curve.sizes["seed"] > 1 else np.zeros_like(m)
-            ax.plot(it, m, label=str(res.label.sel(config=c).values).split(",")[0])
+            it = np.arange(1, curve.sizes["iteration"] + 1)[keep]
+            m = curve.mean("seed").values[keep]
+            sd = curve.std("seed").values[keep] if curve.sizes["seed"] > 1 else np.zeros_like(m)
+            ax.plot(it, m, marker=".", label=str(res.label.sel(config=c).values).split(",")[0])
             ax.fill_between(it, m - sd, m + sd, alpha=0.15)
-        ax.set_title(TITLES.get(t, t).split(":")[1].strip() if ":" in TITLES.get(t, "") else t, fontsize=9)
+        title = TITLES.get(t, t).split(":")[1].strip() if ":" in TITLES.get(t, "") else t
+        ax.set_title(f"{title}\n{'policy execution' if mode == 'policy' else 'expert query'}", fontsize=8)
         ax.set_xlabel("mask-learning iteration")
-        ax.set_ylabel("return of current mask")
-        ax.legend(fontsize=7)
+        ax.set_ylabel("return of the current mode graph" if mode == "policy" else "(expert-query score)")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
     if new:
         fig = axes[0].figure
         fig.suptitle("Figure 3: mask intervention on Hopper-v5 (mean +- sd over seeds)", fontsize=10)
@@ -131,27 +226,108 @@ def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
     return axes
 
 
-def plot_returns(res: xr.Dataset, axes: Any = None) -> np.ndarray:
-    """Mean return and bootstrap interval per configuration, one panel per table (``axes``: one per table,
-    default a new figure); returns the axes."""
+def plot_returns(res: xr.Dataset, axes: Any = None, *, table: str | None = None) -> np.ndarray:
+    """Mean return and bootstrap interval per configuration (refits as open markers), one panel per table, or
+    only ``table``; ``axes``: one per panel (default a new figure); returns the axes."""
     summ = summarize(res)
-    tables = _report_tables(res)
+    tables = [table] if table is not None else _report_tables(res)
+    n_rows = max(len(table_rows(res, t)) for t in tables)
     new = axes is None
-    axes = _new_axes(len(tables), 1, (7, 3 + 0.28 * res.sizes["config"]))[:, 0] if new else np.atleast_1d(axes).ravel()
+    axes = _new_axes(len(tables), 1, (7.5, 1.5 + 0.27 * n_rows * len(tables)))[:, 0] if new else np.atleast_1d(axes).ravel()
+    expert = [float(summ["mean"].sel(config="expert"))] if "expert" in res.config.values else []
     for ax, t in zip(axes, tables):
-        rows = [c for c in res.config.values if t in str(summ.tables.sel(config=c).values).split(",")]
+        rows = table_rows(res, t)
         y = np.arange(len(rows))
-        m = np.array([float(summ["mean"].sel(config=c)) for c in rows])
-        lo = np.array([float(summ.ci_low.sel(config=c)) for c in rows])
-        hi = np.array([float(summ.ci_high.sel(config=c)) for c in rows])
-        ax.errorbar(m, y, xerr=[m - lo, hi - m], fmt="o", capsize=3)
-        ax.set_yticks(y, [str(summ.label.sel(config=c).values) for c in rows], fontsize=7)
+        for var, lo_, hi_, fmt, lab in (("mean", "ci_low", "ci_high", "o", "policy"),
+                                        ("refit_mean", "refit_ci_low", "refit_ci_high", "s", "refit on the kept inputs")):
+            m = np.array([float(summ[var].sel(config=c)) for c in rows])
+            if not np.isfinite(m).any():
+                continue
+            lo = np.array([float(summ[lo_].sel(config=c)) for c in rows])
+            hi = np.array([float(summ[hi_].sel(config=c)) for c in rows])
+            off = 0.0 if var == "mean" else 0.25
+            ax.errorbar(m, y + off, xerr=[np.nan_to_num(m - lo), np.nan_to_num(hi - m)], fmt=fmt, capsize=2, ms=4,
+                        mfc="none" if var != "mean" else None, label=lab)
+        if expert:
+            ax.axvline(expert[0], color="0.6", lw=0.8, ls="--")
+        ax.set_yticks(y, [str(summ.label.sel(config=c).values) for c in rows], fontsize=6)
         ax.invert_yaxis()
         ax.set_title(TITLES.get(t, t), fontsize=9)
-        ax.set_xlabel("return")
+        ax.set_xlabel("return (mean over seeds, 95% bootstrap CI; dashed: expert)")
+        ax.legend(fontsize=6, loc="lower left")
     if new:
         axes[0].figure.tight_layout()
     return axes
+
+
+def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
+    """Held-out R^2 of the dropped dims from [x, z] per model (static vs sequence) and dropped-dims setting, with
+    the kept state alone (x) and the history control for reference; returns the axes."""
+    summ = summarize(res)
+    dec, mask, drop = _attr(res, "deconfounder", ""), _attr(res, "mask_learning", 0), _attr(res, "drop_dims", "")
+    k = _attr(res, "latent_dim", 0)
+    order = ["history", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random"]
+    settings = sorted({drop[c] for c in dec if drop[c] and dec[c] in order})
+    new = ax is None
+    if new:
+        ax = _new_axes(1, 1, (7.5, 3.4))[0, 0]
+    width = 0.8 / max(len(order), 1)
+    for i, m in enumerate(order):
+        vals = []
+        for d in settings:
+            cand = [c for c in dec if dec[c] == m and drop[c] == d and not mask[c]]
+            cand.sort(key=lambda c: -k[c])  # the chosen (largest) k of the row set
+            vals.append(float(summ.r2_xz.sel(config=cand[0])) if cand else np.nan)
+        color = "C1" if m in ("lgssm", "dmm") else ("0.5" if m in ("history", "random") else "C0")
+        ax.bar(np.arange(len(settings)) + (i - len(order) / 2) * width, vals, width, color=color, edgecolor="k", lw=0.3)
+        for j, v in enumerate(vals):
+            if np.isfinite(v):
+                ax.text(j + (i - len(order) / 2) * width, v + 0.01, m, rotation=90, fontsize=5, ha="center", va="bottom")
+    for j, d in enumerate(settings):
+        x_only = [float(summ.r2_x.sel(config=c)) for c in dec if drop[c] == d and np.isfinite(float(summ.r2_x.sel(config=c)))]
+        if x_only:
+            ax.hlines(np.mean(x_only), j - 0.45, j + 0.45, color="k", ls=":", lw=1)
+    ax.set_xticks(np.arange(len(settings)), [f"dims {d} dropped" for d in settings])
+    ax.set_ylim(0, 1.12)
+    ax.set_ylabel("held-out R2 of the dropped dims from [x, z]")
+    ax.set_title("Can z recover the hidden dims? blue: static, orange: sequence, grey: controls; dotted: x alone",
+                 fontsize=8)
+    if new:
+        ax.figure.tight_layout()
+    return ax
+
+
+def plot_demo_counts(res: xr.Dataset, ax: Any = None, *, table: str = "4") -> Any:
+    """Return vs number of demonstrations for the rows of the demonstrations-count table; returns the axes."""
+    summ = summarize(res)
+    rows = table_rows(res, table)
+    demos = _attr(res, "demos", 0)
+    new = ax is None
+    if new:
+        ax = _new_axes(1, 1, (6, 3.6))[0, 0]
+    series: dict[str, list[str]] = {}
+    for c in rows:
+        if c == "expert":
+            continue
+        name = str(res.label.sel(config=c).values).split(f", {demos[c]} demos")[0]
+        series.setdefault(name, []).append(c)
+    for name, cs in series.items():
+        cs = sorted(cs, key=lambda c: demos[c])
+        n = np.array([demos[c] for c in cs])
+        m = np.array([float(summ["mean"].sel(config=c)) for c in cs])
+        lo = np.array([float(summ.ci_low.sel(config=c)) for c in cs])
+        hi = np.array([float(summ.ci_high.sel(config=c)) for c in cs])
+        ax.errorbar(n, m, yerr=[np.nan_to_num(m - lo), np.nan_to_num(hi - m)], marker="o", capsize=2, label=name)
+    if "expert" in rows:
+        ax.axhline(float(summ["mean"].sel(config="expert")), color="0.6", ls="--", lw=0.8, label="expert")
+    ax.set_xscale("log")
+    ax.set_xlabel("demonstration episodes")
+    ax.set_ylabel("return (mean over seeds, 95% CI)")
+    ax.set_title(TITLES.get(table, table), fontsize=9)
+    ax.legend(fontsize=6)
+    if new:
+        ax.figure.tight_layout()
+    return ax
 
 
 def save_figure(axes: Any, path: str | Path, *, dpi: int = 120) -> Path:
@@ -193,10 +369,16 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
     out = Path(out_dir) if out_dir is not None else results.parent
     out.mkdir(parents=True, exist_ok=True)
     md = markdown_tables(res)
-    curves = save_figure(plot_curves(res), out / "figure3_mask_learning.png")
-    bars = save_figure(plot_returns(res), out / "returns.png")
-    (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{md}\n\n![Figure 3]({curves.name})\n\n![returns]({bars.name})\n")
-    return {"markdown": md, "files": [str(out / "RESULTS.md"), str(curves), str(bars)]}
+    figs = [("Figure 3: mask learning", save_figure(plot_curves(res), out / "figure3_mask_learning.png"))]
+    for t in _report_tables(res):
+        figs.append((TITLES.get(t, "Table " + t), save_figure(plot_returns(res, table=t), out / f"returns_table{t}.png")))
+    if any(_attr(res, "drop_dims", "").values()) and np.isfinite(summarize(res).r2_xz).any():
+        figs.append(("R2 of the dropped dims", save_figure(plot_r2(res), out / "r2.png")))
+    if "4" in _report_tables(res):
+        figs.append(("demonstrations count", save_figure(plot_demo_counts(res), out / "demo_counts.png")))
+    images = "\n\n".join(f"![{name}]({path.name})" for name, path in figs)
+    (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{md}\n\n{images}\n")
+    return {"markdown": md, "files": [str(out / "RESULTS.md")] + [str(p) for _, p in figs]}
 
 
 # ---------------------------------------------------------------------------------------------- the demo

@@ -201,6 +201,7 @@ def run_sweep(
     root: str | None = None,
     progress: bool = True,
     echo: Callable[[str], Any] = print,
+    assemble_only: bool = False,
 ) -> Path:
     """Run every missing (cell, seed) of the tables, then assemble ``<out>/results.nc``.
 
@@ -220,6 +221,9 @@ def run_sweep(
         "ray" sends the cells to a Ray cluster (``address``; ``pip install deconf[ray]``).
     only : str, optional
         Run only cells whose key contains one of these comma-separated substrings (e.g. "ppca,expert").
+    assemble_only : bool
+        Run nothing: assemble ``results.nc`` from the cells done so far (the others NaN), e.g. to report a
+        sweep that is still running elsewhere.
     """
     prof = PROFILES[profile] if isinstance(profile, str) else profile
     out = Path(out).resolve()  # absolute: Ray workers may start in another folder
@@ -227,6 +231,15 @@ def run_sweep(
     if executor not in ("local", "ray"):
         raise ValueError(f"executor must be 'local' or 'ray'; got {executor!r}")
     run = {"executor": executor, "workers": workers, "address": address, "progress": progress}
+    if assemble_only:
+        dims = tables_dims(tables)
+        choices = load_choices(out, dims)
+        if len(choices) < len(dims):
+            raise FileNotFoundError(f"{out / 'choices'} lacks the k choices of {[d for d in dims if d not in choices]}")
+        cells = sweep_cells(tables, only, choices=choices, profile=prof)
+        path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices, allow_missing=True)
+        echo(f"results (assembled from the finished cells): {path}")
+        return path
     for n in sorted({0, *prof.demo_counts, prof.few_demos} if set(tables) & {"4", "5"} else {0}):
         _demos(prof, root, n)  # generate (or load) each demonstration set once, before the workers read the cache
     dims = tables_dims(tables)
@@ -302,21 +315,50 @@ def _run_ray(fn: Callable[..., str], args: Sequence[tuple], weights: Sequence[in
             ray.shutdown()
 
 
+def _blank(ds: xr.Dataset) -> xr.Dataset:
+    """A cell not run yet: NaN numbers, empty strings, no attributes."""
+    out = {}
+    for n, v in ds.data_vars.items():
+        if v.dtype.kind in "fc":
+            out[n] = xr.full_like(v, np.nan)
+        elif v.dtype.kind in "iu":
+            out[n] = xr.full_like(v, -1)
+        else:
+            out[n] = xr.full_like(v, "", dtype=object)
+    return xr.Dataset(out)
+
+
 def _strings_as_objects(ds: xr.Dataset) -> xr.Dataset:
     """Fixed-width numpy strings would be cut to the first config's width by concat; use Python strings."""
     return ds.assign({n: v.astype(object) for n, v in ds.data_vars.items() if v.dtype.kind == "U"})
 
 
 def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequence[str], profile: Profile,
-             choices: dict[tuple[int, ...], Choices] | None = None) -> Path:
-    """Stack the per-cell files into ``results.nc`` with dims (config, seed, episode, iteration)."""
+             choices: dict[tuple[int, ...], Choices] | None = None, allow_missing: bool = False) -> Path:
+    """Stack the per-cell files into ``results.nc`` with dims (config, seed, episode, iteration).
+
+    ``allow_missing``: cells not run yet become NaN (returns) / "" (strings), and ``attrs["missing_cells"]``
+    counts them, so a partial sweep can be reported; the report counts the seeds each row has.
+    """
     import importlib.metadata as md
 
+    def read(c: CellConfig, s: int) -> xr.Dataset | None:
+        path = cell_path(out, c, s)
+        return _strings_as_objects(xr.open_dataset(path, engine="h5netcdf").load()) if path.exists() else None
+
+    parts = {(c.key, s): read(c, s) for c in cells for s in range(seeds)}
+    missing = [f"{k} seed {s}" for (k, s), ds in parts.items() if ds is None]
+    if missing and not allow_missing:
+        raise FileNotFoundError(f"{len(missing)} cells are not done yet (e.g. {missing[0]}); run the sweep or pass "
+                                "allow_missing=True")
+    template = next((ds for ds in parts.values() if ds is not None), None)
+    if template is None:
+        raise FileNotFoundError(f"no finished cell in {out / 'cells'}")
+    blank = _blank(template)
     per_config = []
     for c in cells:
-        parts = [_strings_as_objects(xr.open_dataset(cell_path(out, c, s), engine="h5netcdf").load())
-                 for s in range(seeds)]
-        ds = xr.concat(parts, dim="seed", combine_attrs="drop_conflicts")
+        ds = xr.concat([parts[(c.key, s)] if parts[(c.key, s)] is not None else blank for s in range(seeds)],
+                       dim="seed", combine_attrs="drop_conflicts")
         per_config.append(ds.assign_coords(seed=np.arange(seeds)))
     res = xr.concat(per_config, dim="config", combine_attrs="drop")
     in_table = {c.key: ",".join(t for t in tables if c.key in {x.key for x in table_cells(t, choices, profile)})
@@ -329,6 +371,10 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
         mask_learning=("config", [int(c.mask_learning) for c in cells]),
         drop_dims=("config", [",".join(map(str, c.drop_dims)) if c.deconfounder not in ("expert", "oracle") else "" for c in cells]),
         tables=("config", [in_table[c.key] for c in cells]),
+        mask_mode=("config", [c.mask_mode if c.mask_learning else "" for c in cells]),
+        dagger=("config", [int(c.dagger) for c in cells]),
+        demos=("config", [c.demos or profile.demo_episodes for c in cells]),
+        prev_action=("config", [int(c.prev_action and c.deconfounder not in ("expert", "oracle")) for c in cells]),
     )
     versions = {}
     for pkg in ("deconf", "torch", "pyro-ppl", "gymnasium", "mujoco", "numpy"):
@@ -344,6 +390,7 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
         "protocol": json.dumps(protocol_record(profile, tables, choices), default=str),
         "tables": ",".join(tables),
         "seeds": seeds,
+        "missing_cells": len(missing),
         "versions": json.dumps(versions),
         "python": sys.version.split()[0],
     }
