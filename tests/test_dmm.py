@@ -1,4 +1,5 @@
-"""DeepMarkovModel: recovery on a known nonlinear state-space model, causality, online filter, save/load, seeds.
+"""DeepMarkovModel: recovery on a known nonlinear state-space model, whole-episode fits, hyperparameters, the warm-up
+(the shared contract, causality and the online filter included: tests/test_models_contract.py).
 
 The recovery test simulates a 2-D latent with a nonlinear (squashed rotation) transition and a tanh-MLP
 emission, and compares the DMM's held-out one-step predictive log-density with the true model's, computed by a
@@ -13,8 +14,7 @@ import pytest
 import torch
 from scipy.special import logsumexp
 
-import deconf
-from deconf.models import MODELS, PPCA, DeepMarkovModel
+from deconf.models import PPCA, DeepMarkovModel
 
 P, K = 6, 2
 TRANS_STD, EMIT_STD = 0.2, 0.1
@@ -83,10 +83,6 @@ def fitted(episodes):
     return DeepMarkovModel(K, max_steps=600, progress=False).fit(episodes[:40], seed=0)
 
 
-def test_registered():
-    assert MODELS["dmm"] is DeepMarkovModel and DeepMarkovModel.sequential
-
-
 def test_recovers_nonlinear_state_space_model(fitted, episodes):
     test = episodes[40:]
     x, starts = stack(test)
@@ -96,81 +92,20 @@ def test_recovers_nonlinear_state_space_model(fitted, episodes):
     assert ours > PPCA(K).fit(np.concatenate(episodes[:40])).score(x) + 1.0  # a static model cannot predict
 
 
-def test_guide_is_causal(fitted, episodes):
+def test_smoothed_mean_is_the_filtered_mean(fitted, episodes):
+    """The guide is a filter: smoothed_mean is posterior_mean on every row (causality, the online filter, saving and
+    seeds are checked by tests/test_models_contract.py)."""
     x, starts = stack(episodes[40:42])
-    z = fitted.posterior_mean(x, episode_starts=starts)
-    x2 = x.copy()
-    x2[15:40] += 5.0  # change the future of episode 0 from t = 15 on
-    z2 = fitted.posterior_mean(x2, episode_starts=starts)
-    np.testing.assert_array_equal(z2[:15], z[:15])
-    np.testing.assert_array_equal(z2[40:], z[40:])  # the other episode is untouched
-    assert not np.allclose(z2[15:40], z[15:40])
-    np.testing.assert_array_equal(fitted.smoothed_mean(x, episode_starts=starts), z)  # the guide is a filter
+    np.testing.assert_array_equal(fitted.smoothed_mean(x, episode_starts=starts), fitted.posterior_mean(x, episode_starts=starts))
 
 
-def test_online_filter_matches_offline(fitted, episodes):
-    a, b, c = episodes[40], episodes[41], episodes[42]
-    x, starts = stack([a, b, c])
-    z = fitted.posterior_mean(x, episode_starts=starts)
-    za, zb, zc = z[:40], z[40:80], z[80:]
-    f = fitted.filter(2)
-    assert f.num_envs == 2
-    f.reset()
-    for t in range(10):  # env 0 runs alone for 10 steps, env 1 waits
-        out = f.step(np.stack([a[t], np.full(P, np.nan)]), env_mask=np.array([True, False]))
-        np.testing.assert_allclose(out[0], za[t], atol=1e-5)
-    f.reset(np.array([False, True]))
-    for t in range(10, 40):  # now both run, at different positions of their episodes
-        out = f.step(np.stack([a[t], b[t - 10]]))
-        assert out.shape == (2, K) and out.dtype == np.float64
-        np.testing.assert_allclose(out, np.stack([za[t], zb[t - 10]]), atol=1e-5)
-    f.reset(np.array([True, False]))  # env 0 starts episode c, env 1 continues b
-    for t in range(10):
-        out = f.step(np.stack([c[t], b[30 + t]]))
-        np.testing.assert_allclose(out, np.stack([zc[t], zb[30 + t]]), atol=1e-5)
-
-
-def test_save_load_exact(fitted, episodes, tmp_path):
-    x, starts = stack(episodes[40:43])
-    path = deconf.save_model(fitted, tmp_path / "dmm.safetensors")
-    m2 = deconf.load(path)
-    assert isinstance(m2, DeepMarkovModel) and m2.get_params() == fitted.get_params()
-    np.testing.assert_array_equal(m2.posterior_mean(x, episode_starts=starts), fitted.posterior_mean(x, episode_starts=starts))
-    np.testing.assert_array_equal(m2.score_samples(x, episode_starts=starts), fitted.score_samples(x, episode_starts=starts))
-    z = fitted.sample_latent(x, 2, episode_starts=starts, seed=3)
-    np.testing.assert_array_equal(m2.log_prob_obs(x, z), fitted.log_prob_obs(x, z))
-    np.testing.assert_array_equal(m2.sample_obs(z, seed=1), fitted.sample_obs(z, seed=1))
-
-
-def test_seed_reproducible_and_no_param_store_leak(episodes):
-    store = pyro.get_param_store()
-    store.clear()
-    x, starts = stack(episodes[:12])
-    a = small().fit(x, episode_starts=starts, seed=1)
-    b = small().fit(x, episode_starts=starts, seed=1)
-    c = small().fit(x, episode_starts=starts, seed=2)
-    assert a.losses_ == b.losses_
-    np.testing.assert_array_equal(a.posterior_mean(x, episode_starts=starts), b.posterior_mean(x, episode_starts=starts))
-    assert a.losses_ != c.losses_
-    assert len(store) == 0
-
-
-def test_shapes_masks_and_pyro_sites(episodes):
-    xs = [episodes[0][:25], episodes[1][:13]]  # unequal lengths (padding), one mask
+def test_whole_episode_fit_and_pyro_sites_on_padded_batches(episodes):
+    xs = [episodes[0][:25], episodes[1][:13]]  # unequal lengths (padding), one mask, no windows
     x, starts = stack(xs)
     mask = np.random.default_rng(0).random(x.shape) > 0.2
     mask[:, 0] = True
     m = small(window_len=None).fit(x, episode_starts=starts, mask=mask, seed=0)
-    n = x.shape[0]
-    assert m.posterior_mean(x, episode_starts=starts, mask=mask).shape == (n, K)
-    assert m.sample_latent(x, 3, episode_starts=starts).shape == (3, n, K)
-    lp = m.log_prob_obs(x, m.sample_latent(x, 3, episode_starts=starts))
-    assert lp.shape == (3, n, P) and np.isfinite(lp).all()
     assert np.isfinite(m.score_samples(x, episode_starts=starts, mask=mask)).all()
-    assert m.sample_posterior_predictive(2).shape == (2, n, P)
-    # held-out entries do not change the filtered means
-    x2 = np.where(mask, x, 123.0)
-    np.testing.assert_array_equal(m.posterior_mean(x2, episode_starts=starts, mask=mask), m.posterior_mean(x, episode_starts=starts, mask=mask))
     out = pyro.infer.Predictive(m.model, guide=m.guide, num_samples=2)(num_rows=3, num_steps=5)
     assert out["z"].shape == (2, 3, 5, K) and out["obs"].shape == (2, 3, 5, P)
     tr = pyro.poutine.trace(m.guide).get_trace(torch.as_tensor(np.stack([xs[0][:13], xs[1]]), dtype=torch.float32))

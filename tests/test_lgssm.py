@@ -346,20 +346,7 @@ def test_online_filter_equals_offline_posterior_mean():
     np.testing.assert_allclose(f.cov[0], model.posterior_cov(episodes[1][1], episode_starts=None)[0], rtol=1e-12)
 
 
-def test_online_filter_rejects_bad_input():
-    model, _ = random_ssm(2, 3, seed=12)
-    f = model.filter(2)
-    with pytest.raises(ValueError, match="shape"):
-        f.step(np.zeros((3, 3)))
-    with pytest.raises(ValueError, match="NaN"):
-        f.step(np.array([[0.0, np.nan, 1.0], [0.0, 0.0, 0.0]]))
-    with pytest.raises(ValueError, match="env_mask"):
-        f.reset(np.ones(3, dtype=bool))
-    with pytest.raises(ValueError, match="num_envs"):
-        model.filter(0)
-
-
-# ---------------------------------------------------------------------- contract
+# ---------------------------------------------------------------------- contract (the rest: tests/test_models_contract.py)
 
 
 def test_registered_and_k_may_exceed_p():
@@ -373,48 +360,20 @@ def test_registered_and_k_may_exceed_p():
 def test_save_load_round_trip(tmp_path, recovery):
     fit = recovery["fit"]
     xt, st, _ = recovery["test"]
-    path = deconf.save_model(fit, tmp_path / "lgssm.safetensors")
-    back = deconf.load(path)
-    assert isinstance(back, LinearGaussianSSM) and back.get_params() == fit.get_params()
-    for name in ("A_", "C_", "d_", "r_", "Q_", "m0_", "V0_", "loglik_"):
+    back = deconf.load(deconf.save_model(fit, tmp_path / "lgssm.safetensors"))
+    for name in ("A_", "C_", "d_", "r_", "Q_", "m0_", "V0_", "loglik_"):  # the means, scores and filter: the checker
         np.testing.assert_array_equal(getattr(back, name), getattr(fit, name))
     assert back.n_iter_ == fit.n_iter_
-    for method in ("posterior_mean", "score_samples", "smoothed_mean", "posterior_cov"):
+    for method in ("posterior_cov", "smoothed_cov"):
         np.testing.assert_array_equal(getattr(back, method)(xt, episode_starts=st), getattr(fit, method)(xt, episode_starts=st))
-    f1, f2 = fit.filter(1), back.filter(1)
-    np.testing.assert_array_equal(f1.step(xt[:1]), f2.step(xt[:1]))
 
 
 def test_load_rejects_inconsistent_state():
     model, _ = random_ssm(2, 3, seed=14)
     tensors, meta = model.state()
     bad = dict(tensors, Q_=-tensors["Q_"])
-    with pytest.raises(ValueError, match="Q_"):
+    with pytest.raises(ValueError, match="Q_"):  # wrong shapes and missing tensors: the checker
         LinearGaussianSSM.from_state(bad, meta)
-    with pytest.raises(ValueError, match="C_"):
-        LinearGaussianSSM.from_state(dict(tensors, C_=tensors["C_"][:2]), meta)
-
-
-def test_bad_input_raises_clear_errors():
-    x, s, _ = simulate(oscillator_params(), [30, 20], seed=15)
-    m = LinearGaussianSSM(2, max_iter=3, progress=False)
-    with pytest.raises(ValueError, match=r"episode_starts must have shape \(50,\)"):
-        m.fit(x, episode_starts=s[:-1])
-    one = s.copy()
-    one[29] = True  # row 29 alone: an episode of length 1
-    with pytest.raises(ValueError, match="length 1"):
-        m.fit(x, episode_starts=one)
-    bad = x.copy()
-    bad[3, 1] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
-        m.fit(bad, episode_starts=s)
-    m.fit(x, episode_starts=s)
-    with pytest.raises(ValueError, match="NaN"):
-        m.posterior_mean(bad, episode_starts=s)
-    with pytest.raises(ValueError, match="features"):
-        m.posterior_mean(x[:, :3], episode_starts=s)
-    with pytest.raises(deconf.models.NotFittedError):
-        LinearGaussianSSM(2).posterior_mean(x)
 
 
 def test_seed_reproducibility():

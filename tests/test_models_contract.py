@@ -29,12 +29,14 @@ CASES = {
 
 
 def data(kind: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
-    """(x, episode_starts): 120 rows of 6 columns, or 4 episodes of 25 rows of 4 columns."""
+    """(x, episode_starts): 120 rows of 6 columns, or 100 rows of 4 columns in episodes of 25, 25, 10, 15, 25 rows."""
     if kind == "counts":
         return poisson_factor_data(N, P, K, seed=seed, shape=1.0, rate=1.0).x, None
     if kind == "episodes":
         ep = lgssm_data(4, 25, 4, K, seed=seed)
-        return ep.x, ep.episode_starts
+        starts = ep.episode_starts.copy()
+        starts[60] = True  # unequal lengths: the sequence models pad
+        return ep.x, starts
     return ppca_data(N, P, K, seed=seed).x, None
 
 

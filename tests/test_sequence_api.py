@@ -7,28 +7,13 @@ import pytest
 
 import deconf
 from deconf.checks import predictive_check
+from deconf.testing import lgssm_data
 
 
 def simulate_lgssm(num_episodes: int, length: int, p: int = 6, k: int = 2, *, seed: int = 0):
-    """Episodes of a stable linear-Gaussian state-space model with known parameters; rows (N, p), starts (N,)."""
-    rng = np.random.default_rng(seed)
-    angles = np.linspace(0.15, 0.4, (k + 1) // 2)
-    a = np.zeros((k, k))
-    for i, th in enumerate(angles):  # damped rotations: a latent that must be tracked over time
-        blk = 0.97 * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-        s = slice(2 * i, min(2 * i + 2, k))
-        a[s, s] = blk[: s.stop - s.start, : s.stop - s.start]
-    c = rng.normal(size=(p, k))
-    r = rng.uniform(0.2, 0.5, size=p)
-    rows, starts = [], []
-    for _ in range(num_episodes):
-        z = rng.normal(size=k)
-        for t in range(length):
-            if t:
-                z = a @ z + 0.3 * rng.normal(size=k)
-            rows.append(c @ z + 1.0 + np.sqrt(r) * rng.normal(size=p))
-            starts.append(t == 0)
-    return np.asarray(rows), np.asarray(starts)
+    """Rows (N, p) and starts (N,) of :func:`deconf.testing.lgssm_data`."""
+    ep = lgssm_data(num_episodes, length, p, k, seed=seed)
+    return ep.x, ep.episode_starts
 
 
 @pytest.fixture(scope="module")
@@ -99,17 +84,6 @@ def test_compare_ranks_static_and_sequence_models_together():
     ll = table["heldout_loglik"].sel(latent_dim=2)
     assert float(ll.sel(model="lgssm")) > float(ll.sel(model="ppca"))  # the past predicts the held-out entries
     assert table.attrs["chosen_model"] == "lgssm" and table.attrs["chosen_latent_dim"] == 2
-
-
-@pytest.mark.parametrize("name", ["lgssm", "dmm"])
-def test_sequence_models_reject_unfittable_data_and_bad_seeds(name):
-    model = deconf.models.MODELS[name](1)
-    with pytest.raises(ValueError, match="no variation"):
-        model.fit(np.ones((20, 3)))
-    with pytest.raises(ValueError, match="magnitude"):
-        model.fit(np.r_[np.random.default_rng(0).normal(size=(19, 3)), [[1e300, 0, 0]]])
-    with pytest.raises(TypeError, match="seed"):
-        model.fit(np.random.default_rng(0).normal(size=(20, 3)), seed=1.5)
 
 
 def test_compare_skips_static_fits_wider_than_the_data_but_not_sequence_ones():
