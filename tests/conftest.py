@@ -1,4 +1,5 @@
-"""Shared test settings: one torch thread (the suite runs beside other jobs on 2 cores), Pyro validation on."""
+"""Shared test settings (one torch thread: the suite runs beside other jobs on 2 cores; Pyro validation on) and the
+fixtures several modules use."""
 
 from __future__ import annotations
 
@@ -19,3 +20,26 @@ def _one_thread_and_validation():
     pyro.enable_validation(True)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def copycat_demos(tmp_path_factory):
+    """20 copycat demonstrations (reset seeds 0..19), generated once per module into a temporary Minari root."""
+    from deconf.il.copycat import ENV_ID, CopycatExpert
+    from deconf.il.demonstrations import generate_demonstrations
+
+    return generate_demonstrations(CopycatExpert(), 20, seed=0, env_id=ENV_ID, dataset_id="test/copycat-v0",
+                                   root=tmp_path_factory.mktemp("minari"), progress=False)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def hopper_actor():
+    """The bundled Hopper expert, or (without its weights) a seeded stand-in: the plumbing tests need a
+    deterministic policy only."""
+    from deconf.il.expert import EXPERT_PATH, ExpertActor, load_expert
+
+    if EXPERT_PATH.exists():
+        return load_expert()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        return ExpertActor(11, 3).eval()

@@ -7,21 +7,12 @@ import sys
 
 import numpy as np
 import pytest
-import torch
 import xarray as xr
 
 import deconf
 from deconf.checks.heldout import import_arviz
 from deconf.cli import COMMANDS, build_parser, main
 from deconf.testing import ppca_data
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

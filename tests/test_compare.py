@@ -4,20 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 import xarray as xr
 
 from deconf.checks import compare, plot_compare, select
 from deconf.models import MODELS, PPCA
 from deconf.testing import nonlinear_data, ppca_data
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _table(ll, se, calp, models=("a", "b"), dims=(1, 2, 3)):

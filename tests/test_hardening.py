@@ -27,14 +27,6 @@ from deconf.models import PPCA, VAE
 from deconf.testing import ppca_data
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def x():
     return ppca_data(150, 6, 2, seed=0).x

@@ -9,14 +9,6 @@ import torch
 from deconf.il.bc import BCPolicy, load_policy, refit_bc, train_bc
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def data():
     rng = np.random.default_rng(0)

@@ -7,8 +7,7 @@ import pytest
 import torch
 
 from deconf.il.bc import train_bc
-from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
-from deconf.il.demonstrations import generate_demonstrations
+from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS
 from deconf.il.envs import make_env
 from deconf.il.evaluate import evaluate
 from deconf.il.mask_intervention import MaskInterventionConfig, fit_energy, mask_intervention
@@ -18,39 +17,25 @@ EPOCHS = 30
 EVAL_SEED = 10_000  # demonstrations use reset seeds 0..19
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    return generate_demonstrations(CopycatExpert(), 20, seed=0, env_id=ENV_ID, dataset_id="test/copycat-v0",
-                                   root=tmp_path_factory.mktemp("minari"), progress=False)
-
-
 def _env(prev_action: bool):
     return lambda: make_env(ENV_ID, drop_dims=LEAK_DROP_DIMS, prev_action=prev_action)
 
 
-def test_previous_action_leaks_on_demonstrations(demos):
-    a, prev = demos.actions[:, 0], demos.prev_actions[:, 0]
-    keep = ~demos.episode_starts
+def test_previous_action_leaks_on_demonstrations(copycat_demos):
+    a, prev = copycat_demos.actions[:, 0], copycat_demos.prev_actions[:, 0]
+    keep = ~copycat_demos.episode_starts
     assert np.corrcoef(a[keep], prev[keep])[0, 1] > 0.9
-    assert demos.episode_returns.mean() > 180
+    assert copycat_demos.episode_returns.mean() > 180
 
 
-def test_bc_with_previous_action_is_confused(demos):
-    clean_x = demos.inputs(LEAK_DROP_DIMS)
-    conf_x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)
+def test_bc_with_previous_action_is_confused(copycat_demos):
+    clean_x = copycat_demos.inputs(LEAK_DROP_DIMS)
+    conf_x = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True)
     clean, conf = [], []
     for s in SEEDS:
-        pol = train_bc(clean_x, demos.actions, epochs=EPOCHS, seed=s, progress=False)
+        pol = train_bc(clean_x, copycat_demos.actions, epochs=EPOCHS, seed=s, progress=False)
         clean.append(evaluate(pol, _env(False), 8, seed=EVAL_SEED).mean)
-        pol = train_bc(conf_x, demos.actions, epochs=EPOCHS, seed=s, progress=False)
+        pol = train_bc(conf_x, copycat_demos.actions, epochs=EPOCHS, seed=s, progress=False)
         conf.append(evaluate(pol, _env(True), 8, seed=EVAL_SEED).mean)
     # the confounded policy fits the demonstrations better but drives worse, for every seed
     assert min(clean) > 80, clean
@@ -59,9 +44,9 @@ def test_bc_with_previous_action_is_confused(demos):
 
 
 @pytest.mark.parametrize("seed", SEEDS)
-def test_mask_intervention_drops_the_leaking_input(demos, seed):
-    x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)  # columns: [sensor, prev_action]
-    pol = train_bc(x, demos.actions, epochs=EPOCHS, seed=seed, graph_conditioned=True, progress=False)
+def test_mask_intervention_drops_the_leaking_input(copycat_demos, seed):
+    x = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True)  # columns: [sensor, prev_action]
+    pol = train_bc(x, copycat_demos.actions, epochs=EPOCHS, seed=seed, graph_conditioned=True, progress=False)
     cfg = MaskInterventionConfig(iterations=15, eval_episodes=4)
     res = mask_intervention(pol, _env(True), cfg, seed=seed, progress=False)
     np.testing.assert_array_equal(res.mask, [1, 0])
@@ -71,11 +56,11 @@ def test_mask_intervention_drops_the_leaking_input(demos, seed):
     assert res.weights[0] > 0 > res.weights[1]
 
 
-def test_same_seed_same_numbers(demos):
-    x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)
-    p1 = train_bc(x[:1000], demos.actions[:1000], epochs=2, seed=7, graph_conditioned=True, progress=False)
-    p2 = train_bc(x[:1000], demos.actions[:1000], epochs=2, seed=7, graph_conditioned=True, progress=False)
-    p3 = train_bc(x[:1000], demos.actions[:1000], epochs=2, seed=8, graph_conditioned=True, progress=False)
+def test_same_seed_same_numbers(copycat_demos):
+    x = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True)
+    p1 = train_bc(x[:1000], copycat_demos.actions[:1000], epochs=2, seed=7, graph_conditioned=True, progress=False)
+    p2 = train_bc(x[:1000], copycat_demos.actions[:1000], epochs=2, seed=7, graph_conditioned=True, progress=False)
+    p3 = train_bc(x[:1000], copycat_demos.actions[:1000], epochs=2, seed=8, graph_conditioned=True, progress=False)
     for (k, v1), v2 in zip(p1.state_dict().items(), p2.state_dict().values(), strict=True):
         assert torch.equal(v1, v2), k
     assert not torch.equal(p1.net[0].weight, p3.net[0].weight)

@@ -11,7 +11,7 @@ from deconf.il.bc import train_bc
 from deconf.il.demonstrations import Demonstrations, generate_demonstrations, load_demonstrations
 from deconf.il.envs import make_env
 from deconf.il.evaluate import evaluate
-from deconf.il.expert import EXPERT_PATH, ExpertActor, load_expert
+from deconf.il.expert import EXPERT_PATH, load_expert
 from deconf.il.mask_intervention import MaskInterventionConfig, mask_intervention
 
 STEPS = 40  # short episodes for the smoke tests
@@ -28,22 +28,13 @@ class LinearSub:
 
 
 @pytest.fixture(scope="module")
-def actor() -> ExpertActor:
-    if EXPERT_PATH.exists():
-        return load_expert()
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        return ExpertActor(11, 3).eval()  # stand-in: the plumbing tests need a deterministic policy only
-
-
-@pytest.fixture(scope="module")
 def root(tmp_path_factory):
     return tmp_path_factory.mktemp("minari")
 
 
 @pytest.fixture(scope="module")
-def demos(actor, root) -> Demonstrations:
-    return generate_demonstrations(actor, 2, seed=3, root=root, max_episode_steps=STEPS, progress=False)
+def demos(hopper_actor, root) -> Demonstrations:
+    return generate_demonstrations(hopper_actor, 2, seed=3, root=root, max_episode_steps=STEPS, progress=False)
 
 
 @pytest.mark.skipif(not EXPERT_PATH.exists(), reason=f"expert weights not shipped yet ({EXPERT_PATH} missing)")
@@ -53,7 +44,7 @@ def test_bundled_expert_hops():
     assert res.mean > 2500, res
 
 
-def test_demonstrations_shapes_and_seeds(demos, actor):
+def test_demonstrations_shapes_and_seeds(demos, hopper_actor):
     n = len(demos)
     assert demos.observations.shape == (n, 11) and demos.actions.shape == (n, 3) and demos.rewards.shape == (n,)
     assert demos.n_episodes == 2 and demos.episode_seeds.tolist() == [3, 4]
@@ -64,16 +55,16 @@ def test_demonstrations_shapes_and_seeds(demos, actor):
     env = make_env()
     obs0, _ = env.reset(seed=3)
     np.testing.assert_allclose(demos.observations[0], obs0)
-    np.testing.assert_allclose(demos.actions[0], actor.predict(obs0[None])[0], rtol=1e-6)
+    np.testing.assert_allclose(demos.actions[0], hopper_actor.predict(obs0[None])[0], rtol=1e-6)
 
 
-def test_demonstrations_are_cached_and_reload(demos, actor, root, monkeypatch):
+def test_demonstrations_are_cached_and_reload(demos, hopper_actor, root, monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("regenerated instead of loading the cache")
 
     monkeypatch.setattr(demonstrations, "_rollout", boom)
-    again = generate_demonstrations(actor, 2, seed=3, root=root, max_episode_steps=STEPS, progress=False)
-    cid = demonstrations.cached_dataset_id("deconf/hopper-expert-v0", n_episodes=2, seed=3, policy=actor,
+    again = generate_demonstrations(hopper_actor, 2, seed=3, root=root, max_episode_steps=STEPS, progress=False)
+    cid = demonstrations.cached_dataset_id("deconf/hopper-expert-v0", n_episodes=2, seed=3, policy=hopper_actor,
                                            max_episode_steps=STEPS)
     by_path = load_demonstrations(root / cid)
     by_id = load_demonstrations(cid, root=root)
@@ -81,7 +72,7 @@ def test_demonstrations_are_cached_and_reload(demos, actor, root, monkeypatch):
         for field in ("observations", "actions", "rewards", "episode_ids", "episode_seeds"):
             np.testing.assert_array_equal(getattr(other, field), getattr(demos, field))
     with pytest.raises(AssertionError, match="regenerated"):  # another seed is another dataset
-        generate_demonstrations(actor, 2, seed=4, root=root, max_episode_steps=STEPS, progress=False)
+        generate_demonstrations(hopper_actor, 2, seed=4, root=root, max_episode_steps=STEPS, progress=False)
     with pytest.raises(FileNotFoundError):
         load_demonstrations("deconf/nothing-here-v0", root=root)
 

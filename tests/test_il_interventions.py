@@ -8,12 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from deconf.il.bc import train_bc
 from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
 from deconf.il.dagger import dagger
-from deconf.il.demonstrations import generate_demonstrations
 from deconf.il.envs import make_env
 from deconf.il.evaluate import evaluate
 from deconf.il.expert_labels import collect_expert_labels, true_state
@@ -25,24 +23,10 @@ EXPERT_CFG = MaskInterventionConfig(iterations=4, episodes_per_iteration=4, expe
 POLICY_CFG = MaskInterventionConfig(iterations=6, episodes_per_iteration=5)  # 30 episodes
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    return generate_demonstrations(CopycatExpert(), 20, seed=0, env_id=ENV_ID, dataset_id="test/copycat-v0",
-                                   root=tmp_path_factory.mktemp("minari"), progress=False)
-
-
-@pytest.fixture(scope="module")
-def policies(demos):
-    x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)
-    return [train_bc(x, demos.actions, epochs=20, hidden=(64, 64), seed=s, graph_conditioned=True, progress=False)
+def policies(copycat_demos):
+    x = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True)
+    return [train_bc(x, copycat_demos.actions, epochs=20, hidden=(64, 64), seed=s, graph_conditioned=True, progress=False)
             for s in SEEDS]
 
 
@@ -86,18 +70,18 @@ def test_expert_labels_read_the_true_state_within_budget():
     np.testing.assert_array_equal(env.step(a)[0], env2.step(a)[0])
 
 
-def test_groups_search_and_map_back(policies, demos):
+def test_groups_search_and_map_back(policies, copycat_demos):
     pol = policies[0]
     res = mask_intervention(pol, _env, MaskInterventionConfig(iterations=2, episodes_per_iteration=2,
                                                               expert_labels=200),
                             mode="expert", expert=CopycatExpert(), groups=[[0, 1]], seed=0, progress=False)
     assert res.groups == ((0, 1),) and res.graphs.shape == (2, 1) and res.sampled_masks.shape == (2, 2, 2)
     assert res.mask.tolist() in ([0, 0], [1, 1]) and res.expert_queries <= 200
-    x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)[:300]
+    x = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True)[:300]
     graphs = np.array([[0, 0], [0, 1], [1, 0], [1, 1]])
-    losses = imitation_losses(pol, x, demos.actions[:300], graphs, ((0,), (1,)))
+    losses = imitation_losses(pol, x, copycat_demos.actions[:300], graphs, ((0,), (1,)))
     for g, loss in zip(graphs, losses, strict=True):
-        assert loss == pytest.approx(np.mean((pol.predict(x, mask=g.astype(np.float32)) - demos.actions[:300]) ** 2),
+        assert loss == pytest.approx(np.mean((pol.predict(x, mask=g.astype(np.float32)) - copycat_demos.actions[:300]) ** 2),
                                      rel=1e-5)
 
 
@@ -111,12 +95,12 @@ def test_expert_query_same_seed_same_numbers(policies):
         mask_intervention(policies[1], _env, mode="expert", progress=False)  # no expert
 
 
-def test_dagger_beats_confused_bc_within_budget(demos):
-    x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)
+def test_dagger_beats_confused_bc_within_budget(copycat_demos):
+    x = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True)
     kw = {"epochs": 20, "hidden": (64, 64), "members": 1}
-    res = dagger(CopycatExpert(), _env, x, demos.actions, iterations=2, episodes_per_iteration=4,
+    res = dagger(CopycatExpert(), _env, x, copycat_demos.actions, iterations=2, episodes_per_iteration=4,
                  expert_labels=1000, seed=0, train_kwargs=kw)
     assert res.expert_queries <= 1000 and res.episodes == 8 and res.returns.shape == (2, 4)
-    bc = train_bc(x, demos.actions, seed=0, progress=False, robust=True, **kw)
+    bc = train_bc(x, copycat_demos.actions, seed=0, progress=False, robust=True, **kw)
     ours, base = evaluate(res.policy, _env, 6, seed=10_000).mean, evaluate(bc, _env, 6, seed=10_000).mean
     assert ours > 150 > 60 > base, (ours, base)

@@ -9,25 +9,13 @@ nats/row of exact PPCA; PF matched factor correlations 0.86-0.93, held-out Poiss
 from __future__ import annotations
 
 import numpy as np
-import pyro
 import pytest
-import torch
 from scipy.optimize import linear_sum_assignment
 from scipy.special import logsumexp
 from scipy.stats import poisson, spearmanr
 
 from deconf.models import PPCA, VAE, DeepExponentialFamily, PoissonFactorization, quantile_counts
 from deconf.testing import nonlinear_data, poisson_factor_data, ppca_data
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread_pyro_validation():
-    """Small tensors: one thread is much faster on a shared machine; Pyro's validation is on in tests."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    pyro.enable_validation(True)
-    yield
-    torch.set_num_threads(threads)
 
 
 def matched_corr(z_hat: np.ndarray, z_true: np.ndarray) -> np.ndarray:
