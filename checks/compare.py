@@ -20,7 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 import xarray as xr
 
-from deconf.models import MODELS, FactorModel
+from deconf.models import MODELS, FactorModel, make
 from deconf.models.validation import as_data, check_latent_dim, check_seed
 
 from .heldout import predictive_check
@@ -49,12 +49,6 @@ def _model_name(model: str | FactorModel) -> str:
     if isinstance(model, str) and model.lower() in MODELS:
         return model.lower()
     raise ValueError(f"models must be names in {sorted(MODELS)} or FactorModel instances; got {model!r}")
-
-
-def _build(model: str | FactorModel, latent_dim: int, kwargs: dict[str, Any]) -> FactorModel:
-    if isinstance(model, FactorModel):
-        return type(model)(**{**model.get_params(), "latent_dim": latent_dim})
-    return MODELS[model.lower()](latent_dim, **kwargs)
 
 
 def compare(
@@ -89,7 +83,8 @@ def compare(
     alpha : float
         Level at which a fit's calibration is rejected.
     model_kwargs : dict, optional
-        Hyperparameters per model name, e.g. ``{"vae": {"hidden": 64}}``.
+        Hyperparameters per model name, e.g. ``{"vae": {"hidden": (64,)}}``; they also apply to an instance of
+        that kind (each fit is :func:`deconf.models.make` of the model with ``latent_dim`` and these).
     progress : bool
         Show a progress bar over the fits.
     episode_starts : bool array-like of shape (n,), optional
@@ -147,7 +142,7 @@ def compare(
         if dims[j] >= p and names[i] not in sequential:  # a static model needs k < p; a state may be wider
             skipped.append(f"{names[i]} k={dims[j]}")
             continue
-        fm = _build(models[i], dims[j], kwargs.get(names[i], {}))
+        fm = make(models[i], latent_dim=dims[j], **kwargs.get(names[i], {}))
         if progress:
             iterator.set_postfix_str(f"{names[i]} k={dims[j]}")
         res = predictive_check(

@@ -49,7 +49,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy import stats
 
-from deconf.models import MODELS, FactorModel
+from deconf.models import FactorModel, make
 from deconf.models.validation import as_data, check_seed
 
 __all__ = ["CheckResult", "CheckSummary", "HeldoutLogPredictive", "discrepancy", "heldout_log_predictive",
@@ -289,18 +289,6 @@ class CheckResult:
         return idata
 
 
-def _make_model(model: FactorModel | str, latent_dim: int | None) -> FactorModel:
-    """A fresh, unfitted model with ``model``'s hyperparameters (the caller's instance is never refitted)."""
-    if isinstance(model, FactorModel):
-        params = model.get_params()
-        if latent_dim is not None:
-            params["latent_dim"] = latent_dim
-        return type(model)(**params)
-    if isinstance(model, str) and model.lower() in MODELS:
-        return MODELS[model.lower()](1 if latent_dim is None else latent_dim)
-    raise ValueError(f"model must be one of {sorted(MODELS)} or a FactorModel instance; got {model!r}")
-
-
 def _row_pvalues(observed: np.ndarray, replicated: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Randomized rank of T_obs among the replicates, ``(L + U (E + 1)) / (R + 1)``: (m,), (R, m) -> (m,).
 
@@ -438,7 +426,8 @@ def predictive_check(
     for name, v in (("num_samples", num_samples), ("num_eval", num_eval)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{name} must be a positive integer; got {v!r}")
-    fm = _make_model(model, latent_dim)
+    # a fresh, unfitted model with ``model``'s hyperparameters (the caller's instance is never refitted)
+    fm = make(model, **({} if latent_dim is None else {"latent_dim": latent_dim}))
     xt = as_data(x, "x", dtype=fm.dtype)
     xn = xt.double().numpy()
     n, p = xn.shape

@@ -365,10 +365,11 @@ def _compact_check(res: Any) -> Any:
 )
 def _check(args: argparse.Namespace) -> int:
     from deconf.checks import plot_heldout_ppc, plot_row_pvalues, predictive_check
-    from deconf.substitute import make_model
+    from deconf.models import make
 
     out = _out_dir(args)
-    model = make_model(args.model, args.latent_dim, **_model_kwargs(args.model, args.model_arg))
+    k = 1 if args.latent_dim is None else args.latent_dim
+    model = make(args.model, latent_dim=k, **_model_kwargs(args.model, args.model_arg))
     x = _load_x(args)
     res = predictive_check(
         model, x, heldout_frac=args.heldout_frac, num_samples=args.num_samples, seed=args.seed, progress=True,

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from deconf import io
-from deconf.models import MODELS, FactorModel
+from deconf.models import MODELS, FactorModel, make
 from deconf.models.validation import as_data, check_fit_data, check_seed, to_numpy
 
 
@@ -264,9 +264,10 @@ def load(path: str | Path) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------- fitting
-def make_model(model: str | FactorModel, latent_dim: int | None = None, **model_kwargs: Any) -> FactorModel:
-    """A factor model from a registry name ("ppca", "vae", "pf", "def"; k = ``latent_dim``, default 1) or an
-    instance (used as is; a ``latent_dim`` that differs from the instance's raises ``ValueError``)."""
+def _model_for(model: str | FactorModel, latent_dim: int | None, model_kwargs: dict[str, Any]) -> FactorModel:
+    """The unfitted model :func:`substitute` fits, built by :func:`deconf.models.make`: a registry name with
+    ``latent_dim`` (default 1) and ``model_kwargs``, or a clone of an instance (its own k; a ``latent_dim`` that
+    differs raises ``ValueError``, and ``model_kwargs`` are refused: configure the instance instead)."""
     if isinstance(model, FactorModel):
         if model_kwargs:
             raise TypeError("model_kwargs are only used with a model name; configure the instance instead")
@@ -275,10 +276,10 @@ def make_model(model: str | FactorModel, latent_dim: int | None = None, **model_
                 f"latent_dim={latent_dim!r} conflicts with the model instance's latent_dim={model.latent_dim}; "
                 "omit latent_dim or build the instance with it"
             )
-        return model
-    if not isinstance(model, str) or model.lower() not in MODELS:
+        return make(model)
+    if not isinstance(model, str):
         raise ValueError(f"model must be one of {sorted(MODELS)} or a FactorModel instance; got {model!r}")
-    return MODELS[model.lower()](1 if latent_dim is None else latent_dim, **model_kwargs)
+    return make(model, latent_dim=1 if latent_dim is None else latent_dim, **model_kwargs)
 
 
 def substitute(
@@ -302,7 +303,8 @@ def substitute(
     model : str or FactorModel
         Static: "ppca" (exact), "vae", "pf" (Poisson factorization), "def" (deep exponential family).
         Sequence: "lgssm" (linear-Gaussian state space, exact Kalman filter), "dmm" (deep Markov model).
-        Or an instance.
+        Or an instance, used as a template: a clone of it (:func:`sklearn.base.clone`) is fitted and returned as
+        ``Substitution.model``, the instance itself is left unfitted.
     latent_dim : int, optional
         k, the number of substitute confounders (1 <= k < p); default 1 for a model name, the instance's own k
         for an instance (a different value raises ``ValueError``).
@@ -339,7 +341,7 @@ def substitute(
         raise TypeError(f"standardize must be True or False; got {standardize!r}")
     rows, episode_starts = stack_episodes(obs, episode_starts, "obs")
     x = as_data(rows, "obs")  # validates before anything is fitted
-    fm = make_model(model, latent_dim, **model_kwargs)
+    fm = _model_for(model, latent_dim, model_kwargs)
     scaling = Standardization.fit(x.numpy()) if standardize else None
     x_fit = x if scaling is None else torch.from_numpy(scaling.apply(x))
     with warnings.catch_warnings():  # only the errors here; the fit itself warns about degenerate shapes

@@ -19,7 +19,7 @@ MODELS: dict[str, type[FactorModel]] = {m.kind: m for m in (PPCA, VAE, PoissonFa
 
 
 def make(model: str | FactorModel, **params: Any) -> FactorModel:
-    """A new, unfitted factor model: the one factory of the package.
+    """A new, unfitted factor model with validated hyperparameters: the one factory of the package.
 
     Parameters
     ----------
@@ -33,14 +33,17 @@ def make(model: str | FactorModel, **params: Any) -> FactorModel:
     Returns
     -------
     FactorModel
+        Its hyperparameters are checked here (:meth:`FactorModel._check_params`), so a bad value fails before
+        any data is touched; the constructors themselves only store their arguments (scikit-learn's rule).
 
     Raises
     ------
     ValueError
-        For an unknown model name, or (from ``set_params``) a hyperparameter the instance does not have.
+        For an unknown model name, a hyperparameter the instance does not have (from ``set_params``), or a bad
+        hyperparameter value.
     TypeError
-        For anything that is neither a name nor a :class:`FactorModel`, or (from the constructor) an unknown
-        hyperparameter for a name.
+        For anything that is neither a name nor a :class:`FactorModel`, an unknown hyperparameter for a name
+        (from the constructor), or a hyperparameter of the wrong type.
 
     Examples
     --------
@@ -50,13 +53,18 @@ def make(model: str | FactorModel, **params: Any) -> FactorModel:
     1
     """
     if isinstance(model, FactorModel):
-        return clone(model).set_params(**params)
-    if isinstance(model, str):
+        fm = clone(model).set_params(**params)
+    elif isinstance(model, str):
         cls = MODELS.get(model.lower())
         if cls is None:
             raise ValueError(f"model must be one of {sorted(MODELS)} or a FactorModel instance; got {model!r}")
-        return cls(**params)
-    raise TypeError(f"model must be a name in {sorted(MODELS)} or a FactorModel instance; got {type(model).__name__} {model!r}")
+        fm = cls(**params)
+    else:
+        raise TypeError(
+            f"model must be a name in {sorted(MODELS)} or a FactorModel instance; got {type(model).__name__} {model!r}"
+        )
+    fm._check_params()
+    return fm
 
 
 __all__ = [

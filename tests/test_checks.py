@@ -109,10 +109,7 @@ class _PoissonOracle(PPCA):
 
     def __init__(self, rate=None, latent_dim: int = 1) -> None:
         super().__init__(latent_dim)
-        self.rate = rate
-
-    def get_params(self):
-        return {"rate": self.rate, "latent_dim": self.latent_dim}
+        self.rate = rate  # get_params (scikit-learn's BaseEstimator) reads rate and latent_dim from the signature
 
     def _fit(self, x, mask, *, seed):
         self._rate = torch.as_tensor(self.rate, dtype=self.dtype)

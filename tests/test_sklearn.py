@@ -60,6 +60,11 @@ def test_make_builds_from_a_name_and_clones_an_instance():
         make("ppca", no_such_parameter=1)  # the constructor's own error
     with pytest.raises(ValueError, match="no_such_parameter"):
         make(PPCA(), no_such_parameter=1)  # set_params' error
+    # unlike the constructors (scikit-learn's rule), the factory validates at once: errors before any data
+    with pytest.raises(ValueError, match="lr must be a positive number"):
+        make("vae", lr=-1.0)
+    with pytest.raises(ValueError, match="latent_dim must be at least 1"):
+        make(PPCA(2), latent_dim=0)
 
 
 # ---------------------------------------------------------------------------------------------- estimator API
