@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -15,30 +16,53 @@ import xarray as xr
 
 from deconf.il.controls import RandomProjection
 from deconf.il.evaluate import heldout_r2
-from deconf.il.paper.protocol import CellConfig, table_cells
+from deconf.il.paper.protocol import PROFILES, CellConfig, Choices, protocol_record, table_cells
 from deconf.il.expert import EXPERT_PATH
 from deconf.il.paper.report import bootstrap_ci, write_report
 from deconf.il.paper.sweep import cell_path, sweep_cells
 
 needs_expert = pytest.mark.skipif(not EXPERT_PATH.exists(), reason="bundled expert weights missing")
-SMOKE_ONLY = "drop2-ppca1"  # two configurations (with and without mask learning)
+SMOKE_ONLY = "drop2-none-mask"  # two configurations (mask learning by policy execution and by expert query)
 
 
-def test_tables_have_the_papers_rows_and_the_extras():
-    t1 = {c.key for c in table_cells("1")}
-    for key in ("expert", "oracle", "drop2-none", "drop2-none-mask", "drop2-vae1-mask", "drop2-ppca1",
-                "drop2-pf1-mask", "drop2-def1", "drop2-random1", "drop2-random1-mask"):
-        assert key in t1
-    assert "drop1-vae1-mask" in {c.key for c in table_cells("2")}
-    t3 = [c for c in table_cells("3") if c.deconfounder not in ("expert", "oracle")]
-    assert all(c.mask_learning and c.drop_dims == (2, 3) for c in t3)
-    assert {"drop2_3-ppca2-mask", "drop2_3-vae1-mask", "drop2_3-none-mask", "drop2_3-random2-mask"} <= {c.key for c in t3}
-    keys = [c.key for c in sweep_cells(["1", "2", "3"])]
-    assert len(keys) == len(set(keys)) and keys.count("expert") == 1
+CHOICES = {d: Choices({"ppca": 2, "vae": 1, "pf": 4, "def": 1, "lgssm": 8, "dmm": 16}, "ppca", "lgssm")
+           for d in [(2,), (1,), (2, 3)]}
+
+
+def test_tables_have_the_v2_rows():
+    t1 = [c.key for c in table_cells("1", CHOICES)]
+    for key in ("expert", "oracle", "drop2-none", "drop2-history", "drop2-ppca2", "drop2-ppca1", "drop2-vae1",
+                "drop2-pf4", "drop2-pf1", "drop2-def1", "drop2-lgssm8", "drop2-dmm16", "drop2-random1", "drop2-random8",
+                "drop2-none-mask", "drop2-none-maskexp", "drop2-ppca2-mask", "drop2-ppca2-maskexp", "drop2-lgssm8-mask",
+                "drop2-lgssm8-maskexp", "drop2-none-dagger"):
+        assert key in t1, key
+    assert len(t1) == len(set(t1)) == 21  # k=1 rows only where compare chose k > 1 (vae, def: chosen k is 1)
+    assert {c.drop_dims for c in table_cells("3", CHOICES) if c.deconfounder not in ("expert", "oracle")} == {(2, 3)}
+    t4 = [c.key for c in table_cells("4", CHOICES)]
+    assert {"full-none-n5", "full-none-maskexp-n10", "drop2-lgssm8-maskexp-n5", "oracle-n10", "drop2-none", "oracle"} <= set(t4)
+    assert [c.key for c in table_cells("5")] == ["expert", "full-none-n2", "oracle-n2", "full-none-mask-n2",
+                                                 "full-none-maskexp-n2", "full-none-dagger-n2"]
+    keys = [c.key for c in sweep_cells(["1", "2", "3", "4", "5"], choices=CHOICES)]
+    assert len(keys) == len(set(keys)) and keys.count("expert") == 1 and keys.count("drop2-none") == 1
     with pytest.raises(ValueError, match="unknown table"):
-        table_cells("4")
+        table_cells("6")
+    with pytest.raises(ValueError, match="needs the k choices"):
+        table_cells("1")
     with pytest.raises(ValueError, match="latent_dim"):
         CellConfig(deconfounder="ppca", latent_dim=0)
+    # cells sharing a factor-model fit say so; the k=1 rows fit their own
+    assert CellConfig((2,), "ppca", 2, True).fit_key == CellConfig((2,), "ppca", 2).fit_key == "drop2-ppca2"
+    assert CellConfig((2,), "none").fit_key is None and CellConfig((2,), "lgssm", 8, demos=5).fit_key == "drop2-lgssm8-n5"
+
+
+def test_protocol_record_resolves_every_bc_setting():
+    rec = protocol_record(PROFILES["paper"], ["1"], CHOICES)
+    assert rec["bc"]["robust"] is True and rec["bc"]["members"] == 3 and rec["bc"]["output"] == "tanh"
+    assert rec["bc"]["epochs"] == PROFILES["paper"].bc_epochs
+    assert rec["choices"]["2"]["best_sequence"] == "lgssm" and "drop2-lgssm8-maskexp" in rec["tables"]["1"]["rows"]
+    assert PROFILES["paper"].mask_settings("expert").iterations == 4
+    assert PROFILES["paper"].mask_settings("policy").iterations == 8
+    assert PROFILES["paper-v1"].mask_settings("expert").iterations == PROFILES["paper-v1"].mask.iterations
 
 
 def test_bootstrap_interval_covers_the_mean_about_95_percent():
@@ -103,7 +127,7 @@ def test_ray_executor_matches_local_executor(tmp_path):
     from deconf.il.paper.sweep import run_sweep
 
     root = tmp_path / "datasets"
-    kw = dict(seeds=1, profile="smoke", only="drop2-ppca1-mask", root=str(root), progress=False, echo=lambda s: None)
+    kw = dict(seeds=1, profile="smoke", only="drop2-none-maskexp", root=str(root), progress=False, echo=lambda s: None)
     local = run_sweep(["1"], out=tmp_path / "local", workers=1, **kw)
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     remote = run_sweep(["1"], out=tmp_path / "ray", executor="ray", **kw)
@@ -122,19 +146,18 @@ def test_report_renders_from_results_file_alone(tmp_path):
     res = xr.open_dataset(path, engine="h5netcdf")
     assert set(res["returns"].dims) == {"config", "seed", "episode"}
     assert res["curve"].dims == ("config", "seed", "iteration")
-    assert "versions" in res.attrs and "profile" in res.attrs
+    assert "versions" in res.attrs and "profile" in res.attrs and "protocol" in res.attrs
     report_dir = tmp_path / "report"
     out = write_report(path, report_dir)
     md = (report_dir / "RESULTS.md").read_text()
-    assert "PPCA (k=1), mask learning" in md and "Table 1" in md
+    assert "no deconfounder, mask learning (expert query)" in md and "Table 1" in md and "refit" in md
     for f in out["files"]:
         assert Path(f).stat().st_size > 0
-    assert cell_path(tmp_path / "r", table_cells("1")[0], 0).name == "expert__seed0.nc"
+    assert cell_path(tmp_path / "r", table_cells("5")[0], 0).name == "expert__seed0.nc"
 
 
 def test_assemble_keeps_strings_of_different_widths(tmp_path):
     from deconf.il.paper.cell import CellResult
-    from deconf.il.paper.protocol import PROFILES
     from deconf.il.paper.sweep import _write_atomic, assemble, result_to_dataset
 
     cells = [CellConfig(deconfounder="expert"), CellConfig((2,), "none", 0, True)]
@@ -142,6 +165,50 @@ def test_assemble_keeps_strings_of_different_widths(tmp_path):
                CellResult(np.ones(2), np.arange(2), np.zeros(3), mask="1101", input_names="x0,x1,x3,a_prev0")]
     for c, r in zip(cells, results):
         _write_atomic(result_to_dataset(c, 0, r), cell_path(tmp_path, c, 0))
-    res = xr.open_dataset(assemble(tmp_path, cells, 1, tables=["1"], profile=PROFILES["smoke"]), engine="h5netcdf")
+    res = xr.open_dataset(assemble(tmp_path, cells, 1, tables=["1"], profile=PROFILES["smoke"], choices=CHOICES),
+                          engine="h5netcdf")
     assert str(res["mask"].sel(config="drop2-none-mask").values[0]) == "1101"
     assert str(res["inputs"].sel(config="drop2-none-mask").values[0]) == "x0,x1,x3,a_prev0"
+
+
+def test_assemble_reports_a_partial_sweep_with_missing_cells_as_nan(tmp_path):
+    from deconf.il.paper.cell import CellResult
+    from deconf.il.paper.report import markdown_tables, summarize
+    from deconf.il.paper.sweep import _write_atomic, assemble, result_to_dataset
+
+    cells = [CellConfig(deconfounder="expert"), CellConfig((2,), "none")]
+    for s_ in (0, 1):
+        _write_atomic(result_to_dataset(cells[0], s_, CellResult(np.full(2, 10.0 + s_), np.arange(2), np.zeros(3))),
+                      cell_path(tmp_path, cells[0], s_))
+    _write_atomic(result_to_dataset(cells[1], 0, CellResult(np.full(2, 5.0), np.arange(2), np.zeros(3))),
+                  cell_path(tmp_path, cells[1], 0))
+    with pytest.raises(FileNotFoundError, match="not done yet"):
+        assemble(tmp_path, cells, 2, tables=["1"], profile=PROFILES["smoke"], choices=CHOICES)
+    res = xr.open_dataset(assemble(tmp_path, cells, 2, tables=["1"], profile=PROFILES["smoke"], choices=CHOICES,
+                                   allow_missing=True), engine="h5netcdf").load()
+    assert res.attrs["missing_cells"] == 1
+    summ = summarize(res)
+    assert float(summ["mean"].sel(config="drop2-none")) == 5.0 and int(summ.n_seeds.sel(config="drop2-none")) == 1
+    assert float(summ["mean"].sel(config="expert")) == 10.5 and int(summ.n_seeds.sel(config="expert")) == 2
+    assert "| 1 |" in markdown_tables(res)
+
+
+@needs_expert
+@pytest.mark.slow
+@pytest.mark.parametrize("key", ["drop2-none", "drop1-random1"])
+def test_first_rounds_committed_cells_reproduce_bit_for_bit(key, tmp_path):
+    """Two cells of results/paper/results.nc (the paper-v1 protocol) rerun from this checkout give the same
+    returns to the last bit (the redesign of issue 11 preserved behaviour)."""
+    from deconf.il.paper.sweep import run_one
+
+    committed = Path(__file__).resolve().parents[1] / "results" / "paper" / "results.nc"
+    ref = xr.open_dataset(committed, engine="h5netcdf").load()
+    cell = next(c for c in sweep_cells_v1() if c.key == key)
+    run_one(asdict(cell), 0, PROFILES["paper-v1"], str(tmp_path), None)
+    new = xr.open_dataset(cell_path(tmp_path, cell, 0), engine="h5netcdf").load()
+    np.testing.assert_array_equal(new["returns"].values, ref["returns"].sel(config=key, seed=0).values)
+    np.testing.assert_array_equal(new["episode_seed"].values, ref["episode_seed"].sel(config=key, seed=0).values)
+
+
+def sweep_cells_v1() -> list[CellConfig]:
+    return [CellConfig((2,), "none"), CellConfig((1,), "random", 1)]
