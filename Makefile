@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.deconf-installed
 
-.PHONY: demo test bench experiment smoke clean install
+.PHONY: demo test bench experiment notebooks smoke clean install
 
 install: $(STAMP)
 
@@ -28,7 +28,10 @@ bench: $(STAMP)
 	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/run.py
 
 experiment: $(STAMP)
-	$(BIN)/deconf experiment --tables 1,2,3 --seeds 5 --profile paper --out results
+	$(BIN)/deconf experiment --tables 1,2,3,4,5 --seeds 10 --profile paper --out results/v2
+
+notebooks: $(STAMP)
+	$(BIN)/python notebooks/execute.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
