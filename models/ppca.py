@@ -308,7 +308,10 @@ class PPCA(FactorModel):
     def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
         p, k = n_features, self.latent_dim
         self._mu = expect_shape(tensors, "mean_", (p,)).to(self.dtype).clone()
-        self._W = expect_shape(tensors, "W_", (p, k)).to(self.dtype).clone()
+        w = expect_shape(tensors, "W_", (p, k)).to(self.dtype)
+        # every fit leaves a one-column W with strides (1, p) (a column of a matrix); the BLAS rounds the matmuls
+        # by the layout (1 ulp), so the loaded copy gets the same layout and reproduces the fit's numbers exactly
+        self._W = torch.empty_strided((p, 1), (1, p), dtype=self.dtype).copy_(w) if k == 1 else w.clone()
         s2 = expect_shape(tensors, "noise_variance_", (1,)).to(self.dtype).clone()[0]
         if not bool(s2 > 0):
             raise ValueError("saved noise_variance_ must be positive")
