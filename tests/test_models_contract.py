@@ -90,15 +90,16 @@ def test_substitute_with_every_model(name):
 # ---------------------------------------------------------------------------------------------- the checker itself
 def test_checker_takes_a_factory_a_class_or_an_instance():
     x, _ = data("real")
-    check_factor_model(PPCA, x, checks=["init", "fit_returns_self", "shapes_and_dtypes"])  # PPCA() has latent_dim 1
+    check_factor_model(PPCA, x)  # PPCA() has latent_dim 1
     check_factor_model(PPCA(2), x, checks=["init", "shapes_and_dtypes", "save_load_round_trip"])
     check_factor_model(PPCA(2).fit(x), x, checks=["init", "fit_returns_self"])  # a fitted instance is copied unfitted
 
 
-@pytest.mark.xfail(reason="found by the checker: PPCA(1) keeps W_ with strides (1, p), a loaded copy (1, 1), and the "
-                   "matmuls then round differently (1 ulp); the fix belongs in models/ppca.py", strict=False)
 def test_ppca_with_one_factor_round_trips_exactly():
-    check_factor_model(PPCA(1), data("real")[0], checks=["save_load_round_trip"])
+    # found by the checker: a loaded PPCA(1) held W_ in another memory layout than the fit, and its matmuls rounded
+    # 1 ulp differently; loading now restores the fit's layout
+    PPCA(1).fit(data("real")[0])  # the full checker, not a subset
+    check_factor_model(PPCA(1), data("real")[0])
 
 
 def test_checker_rejects_unknown_checks_and_unusable_arguments():
