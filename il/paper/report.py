@@ -134,6 +134,46 @@ def markdown_tables(res: xr.Dataset) -> str:
     return "\n".join(out)
 
 
+def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = None) -> str:
+    """Where the time goes: wall seconds per cell (mean over the seeds done) by kind of row, and the total.
+
+    Cells sharing a factor-model fit count it once (in the first cell that fitted it); ``choices_seconds``: the
+    one-off compare runs per dropped-dims setting (``choices/*.json``)."""
+    sec = res["seconds"]
+    dec, mask, dag = _attr(res, "deconfounder", ""), _attr(res, "mask_learning", 0), _attr(res, "dagger", 0)
+    modes = _attr(res, "mask_mode", "policy")
+
+    def kind(c: str) -> str:
+        if dag[c]:
+            return "DAgger"
+        refit = "refit_returns" in res and bool(np.isfinite(res["refit_returns"].sel(config=c)).any())
+        m = (f"mask learning ({'expert query' if modes[c] == 'expert' else 'policy execution'})"
+             + (" + refit" if refit else "")) if mask[c] else ""
+        d = {"none": "plain BC", "expert": "expert", "oracle": "oracle BC", "history": "history control",
+             "random": "random control"}.get(dec[c], f"{dec[c].upper()} z")
+        return f"{d}, {m}" if m else d
+
+    groups: dict[str, list[str]] = {}
+    for c in map(str, res.config.values):
+        groups.setdefault(kind(c), []).append(c)
+    done = int(np.isfinite(sec).sum())
+    total = float(np.nansum(sec.values))
+    out = [f"{done} cells done, {total / 3600:.1f} h of worker time in all (wall seconds of each cell, two workers "
+           "sharing 2 cores); mean per cell by kind:", "", "| kind | configurations | cells done | s per cell | share |",
+           "|---|---:|---:|---:|---:|"]
+    rows = []
+    for k, cs in groups.items():
+        v = sec.sel(config=cs).values
+        rows.append((k, len(cs), int(np.isfinite(v).sum()), float(np.nanmean(v)) if np.isfinite(v).any() else np.nan,
+                     float(np.nansum(v))))
+    for k, n, d, m, tot in sorted(rows, key=lambda r: -r[4]):
+        out.append(f"| {k} | {n} | {d} | {_fmt(m, 0)} | {100 * tot / total if total else 0:.0f}% |")
+    if choices_seconds:
+        out += ["", "k chosen by compare (once per dropped-dims setting): "
+                + ", ".join(f"{k} {v / 60:.0f} min" for k, v in choices_seconds.items()) + "."]
+    return "\n".join(out)
+
+
 def _attr(res: xr.Dataset, name: str, default: Any) -> dict[str, Any]:
     return dict(zip(map(str, res.config.values), _coord(res, name, default)))
 
@@ -377,7 +417,12 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
     if "4" in _report_tables(res):
         figs.append(("demonstrations count", save_figure(plot_demo_counts(res), out / "demo_counts.png")))
     images = "\n\n".join(f"![{name}]({path.name})" for name, path in figs)
-    (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{md}\n\n{images}\n")
+    import json
+
+    choices = {f.stem: json.loads(f.read_text()).get("seconds", np.nan)
+               for f in sorted((results.parent / "choices").glob("*.json"))}
+    cost = markdown_cost(res, choices) if "seconds" in res else ""
+    (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{md}\n\n## Cost\n\n{cost}\n\n{images}\n")
     return {"markdown": md, "files": [str(out / "RESULTS.md")] + [str(p) for _, p in figs]}
 
 
