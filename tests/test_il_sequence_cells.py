@@ -45,7 +45,7 @@ def test_remedy_cells_run_with_groups_refit_and_budgets(cell, smoke_demos):
     from dataclasses import replace
 
     prof = replace(PROFILES["smoke"], bc={"robust": True}, mask_groups=True, refit=True,
-                   mask=replace(PROFILES["smoke"].mask, episodes_per_iteration=2, expert_labels=60))
+                   mask=replace(PROFILES["smoke"].mask, episodes_per_iteration=2, expert_labels=60), mask_modes={})
     res = run_cell(cell, smoke_demos, prof, seed=0, expert=load_expert())
     assert np.isfinite(res.returns).all() and 0 < res.expert_queries <= 60
     if cell.mask_learning:
