@@ -29,7 +29,7 @@ def execute(path: Path, timeout: int = 3600) -> float:
 
 def main(argv: list[str]) -> None:
     os.environ.pop("DECONF_SMOKE", None)  # the full data
-    os.environ.setdefault("MPLBACKEND", "Agg")
+    os.environ.pop("MPLBACKEND", None)  # the kernel's inline backend, so figures are stored in the notebook
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     paths = [HERE / a for a in argv] if argv else sorted(HERE.glob("*.ipynb"))
     for p in paths:
