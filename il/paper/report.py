@@ -38,12 +38,29 @@ def _seed_means(res: xr.Dataset, var: str = "returns") -> xr.DataArray:
     return res[var].mean("episode", skipna=False)  # a seed with a missing episode is not a seed mean
 
 
+def _interval(seed_means: xr.DataArray, episodes: xr.DataArray | None, config: str) -> tuple[float, float]:
+    """95% bootstrap interval over seeds; for a row with a single seed done, a t interval over its episodes
+    (a partial sweep; the table marks it)."""
+    v = seed_means.sel(config=config).values
+    if np.isfinite(v).sum() != 1 or episodes is None:
+        return bootstrap_ci(v)
+    from scipy import stats
+
+    e = episodes.sel(config=config).values[np.isfinite(v)][0]
+    e = e[np.isfinite(e)]
+    if len(e) < 2:
+        return (float("nan"),) * 2
+    h = float(stats.t.ppf(0.975, len(e) - 1) * e.std(ddof=1) / np.sqrt(len(e)))
+    return float(e.mean() - h), float(e.mean() + h)
+
+
 def summarize(res: xr.Dataset) -> xr.Dataset:
     """Per config: mean return over seeds (each seed averaged over its episodes), a bootstrap CI over seeds, the
     refit's mean and CI, the number of seeds done, and the factor-model and budget numbers (means over seeds)."""
     seed_means, refit = _seed_means(res), _seed_means(res, "refit_returns")
-    lo, hi = zip(*(bootstrap_ci(seed_means.sel(config=c).values) for c in res.config.values))
-    rlo, rhi = zip(*(bootstrap_ci(refit.sel(config=c).values) for c in res.config.values))
+    lo, hi = zip(*(_interval(seed_means, res["returns"], c) for c in res.config.values))
+    rlo, rhi = zip(*(_interval(refit, res["refit_returns"] if "refit_returns" in res else None, c)
+                     for c in res.config.values))
     nan = seed_means.mean("seed") * np.nan
     extra = {v: res[v].mean("seed") if v in res else nan for v in ("r2_xz", "expert_queries", "episodes_used")}
     return xr.Dataset(
@@ -93,7 +110,9 @@ def markdown_tables(res: xr.Dataset) -> str:
     summ = summarize(res)
     n_seeds, n_ep = res.sizes["seed"], res.sizes["episode"]
     out = [f"Each cell: up to {n_seeds} training seeds x {n_ep} evaluation episodes (the seeds column counts those "
-           "done); mean over seeds and a 95% percentile-bootstrap interval over the seeds' mean returns. refit: a plain "
+           "done); mean over seeds and a 95% percentile-bootstrap interval over the seeds' mean returns (a row with "
+           "one seed done: a t interval over its episodes, which says nothing about the spread across training "
+           "seeds). refit: a plain "
            "BC refitted on exactly the inputs the mask search kept. p: the factor model's held-out predictive-check "
            "p-value and KS: the KS distance of its per-row p-values from uniform (means over seeds; about 0.02 for a "
            "well-specified model). R2(z), R2(x,z): held-out R^2 with which z, and [x, z], linearly predict the "
@@ -116,6 +135,9 @@ def markdown_tables(res: xr.Dataset) -> str:
                 f"{_fmt(float(s.refit_mean))} [{_fmt(float(s.refit_ci_low))}, {_fmt(float(s.refit_ci_high))}]")
             q_, e_ = float(s.expert_queries), float(s.episodes_used)
             budget = f"{q_:.0f} labels" if np.isfinite(q_) and q_ > 0 else (f"{e_:.0f} ep." if np.isfinite(e_) and e_ > 0 else "")
+            if int(s.n_seeds) == 0:
+                out.append(f"| {s.label.item()} | not run yet |  |  | 0 |" + (" |" if has_paper else "") + " | | | | | |")
+                continue
             out.append(
                 f"| {s.label.item()} | {_fmt(float(s['mean']))} | [{_fmt(float(s.ci_low))}, {_fmt(float(s.ci_high))}] "
                 f"| {refit} | {int(s.n_seeds)} |" + (f" {'' if paper is None else paper} |" if has_paper else "")
@@ -128,8 +150,9 @@ def markdown_tables(res: xr.Dataset) -> str:
         if diffs:
             out += ["", "Paired differences (same training seeds, same evaluation episodes; mean over seeds, 95% "
                     "bootstrap CI):", "", "| comparison | difference | 95% CI | seeds |", "|---|---:|---|---:|"]
-            out += [f"| {d['comparison']} | {d['mean']:+.1f} | [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}] | {d['n']} |"
-                    for d in diffs]
+            out += [f"| {d['comparison']} | {d['mean']:+.1f} | "
+                    + (f"[{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]" if d["n"] > 1 else "(one seed: no interval)")
+                    + f" | {d['n']} |" for d in diffs]
         out.append("")
     return "\n".join(out)
 

@@ -232,10 +232,13 @@ def run_sweep(
         raise ValueError(f"executor must be 'local' or 'ray'; got {executor!r}")
     run = {"executor": executor, "workers": workers, "address": address, "progress": progress}
     if assemble_only:
-        dims = tables_dims(tables)
-        choices = load_choices(out, dims)
-        if len(choices) < len(dims):
-            raise FileNotFoundError(f"{out / 'choices'} lacks the k choices of {[d for d in dims if d not in choices]}")
+        choices = load_choices(out, tables_dims(tables))
+        ready = [t for t in tables if all(d in choices for d in tables_dims([t]))]
+        if len(ready) < len(tables):
+            echo(f"tables {', '.join(t for t in tables if t not in ready)} left out: their k choices are not made yet")
+        if not ready:
+            raise FileNotFoundError(f"{out / 'choices'} holds no k choices for tables {', '.join(tables)}")
+        tables = ready
         cells = sweep_cells(tables, only, choices=choices, profile=prof)
         path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices, allow_missing=True)
         echo(f"results (assembled from the finished cells): {path}")
