@@ -216,16 +216,15 @@ def sweep_cells_v1() -> list[CellConfig]:
 
 @needs_expert
 @pytest.mark.slow
-@pytest.mark.parametrize("key", ["drop2-none", "full-none-n2"])
+@pytest.mark.parametrize("key", ["drop2-none", "drop2-random1"])
 def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path):
     """`deconf experiment --profile paper` reproduces the committed results: two of its cells (seed 0), rerun from
     this checkout, give the committed returns to the last bit."""
-    from deconf.il.paper.protocol import table_cells as cells_of
     from deconf.il.paper.sweep import run_one
 
     committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "cells" / f"{key}__seed0.nc"
     ref = xr.open_dataset(committed, engine="h5netcdf").load()
-    cell = next(c for t in ("4", "5") for c in cells_of(t, CHOICES, PROFILES["paper"]) if c.key == key)
+    cell = next(c for c in table_cells("1", CHOICES, PROFILES["paper"]) if c.key == key)
     run_one(asdict(cell), 0, PROFILES["paper"], str(tmp_path), None)
     new = xr.open_dataset(cell_path(tmp_path, cell, 0), engine="h5netcdf").load()
     np.testing.assert_array_equal(new["returns"].values, ref["returns"].values)
