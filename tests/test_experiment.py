@@ -229,3 +229,10 @@ def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path):
     new = xr.open_dataset(cell_path(tmp_path, cell, 0), engine="h5netcdf").load()
     np.testing.assert_array_equal(new["returns"].values, ref["returns"].values)
     np.testing.assert_array_equal(new["episode_seed"].values, ref["episode_seed"].values)
+
+
+def test_a_profile_without_compare_settings_cannot_choose_k(tmp_path):
+    from deconf.il.paper.sweep import run_sweep
+
+    with pytest.raises(ValueError, match="no compare settings"):
+        run_sweep(["1"], seeds=1, profile="paper-v1", out=tmp_path, progress=False, echo=lambda s: None)

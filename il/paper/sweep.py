@@ -243,10 +243,13 @@ def run_sweep(
         path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices, allow_missing=True)
         echo(f"results (assembled from the finished cells): {path}")
         return path
-    for n in sorted({0, *prof.demo_counts, prof.few_demos} if set(tables) & {"4", "5"} else {0}):
-        _demos(prof, root, n)  # generate (or load) each demonstration set once, before the workers read the cache
     dims = tables_dims(tables)
     missing = [d for d in dims if not choices_path(out, d).exists()]
+    if missing and not prof.compare:
+        raise ValueError(f"profile {prof.name!r} has no compare settings, so it cannot choose k for tables "
+                         f"{', '.join(t for t in tables if tables_dims([t]))}; run them with the paper or smoke profile")
+    for n in sorted({0, *prof.demo_counts, prof.few_demos} if set(tables) & {"4", "5"} else {0}):
+        _demos(prof, root, n)  # generate (or load) each demonstration set once, before the workers read the cache
     if missing:
         echo(f"choosing k by deconf.compare for dropped dims {missing} ({prof.name} profile)")
         _execute(run_choose, [(d, prof, str(out), root) for d in missing], desc="compare", echo=echo, **run)
