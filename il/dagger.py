@@ -13,7 +13,7 @@ Online Learning" (DAgger, with beta = 0: the learner always drives).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 

@@ -11,9 +11,8 @@ with a ``seed`` outside the demonstration seeds to avoid re-using their initial 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import gymnasium as gym
 import numpy as np

@@ -19,9 +19,8 @@ de Haan, Jayaraman & Levine 2019, "Causal Confusion in Imitation Learning", Sec.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import gymnasium as gym
 import numpy as np

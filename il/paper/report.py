@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from deconf.il.paper.protocol import PAPER, TABLE_DROPS, TITLES
+from deconf.il.paper.protocol import PAPER, TITLES
 
 def bootstrap_ci(values: np.ndarray, *, level: float = 0.95, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float]:
     """Percentile bootstrap interval of the mean of ``values`` (s,), resampling seeds."""
