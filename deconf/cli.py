@@ -566,9 +566,42 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _in_import_callback(frame: Any) -> bool:
+    """Whether ``frame`` runs inside importlib's module-lock weakref callback, where an exception cannot
+    propagate: CPython prints it as "Exception ignored in ..." with a traceback and drops the interrupt."""
+    while frame is not None:
+        code = frame.f_code
+        if code.co_name == "cb" and "importlib" in code.co_filename:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    """SIGINT (and its re-delivery by SIGALRM): raise KeyboardInterrupt, unless it arrived inside importlib's
+    callback; then deliver it again 10 ms later, outside it."""
+    import signal
+
+    if _in_import_callback(frame):
+        signal.setitimer(signal.ITIMER_REAL, 0.01)
+        return
+    raise KeyboardInterrupt
+
+
+def _install_interrupt_handler() -> None:
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread() and hasattr(signal, "setitimer"):
+        signal.signal(signal.SIGINT, _interrupt)
+        signal.signal(signal.SIGALRM, _interrupt)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``deconf`` with ``argv`` (``sys.argv[1:]`` by default); returns the exit code."""
     args = None
+    if argv is None:  # run as the program (not called from Python code, whose handlers stay as they are)
+        _install_interrupt_handler()
     try:
         args = build_parser().parse_args(argv)
         return int(args.run(args))

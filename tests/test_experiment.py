@@ -222,13 +222,38 @@ def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path):
     this checkout, give the committed returns to the last bit."""
     from deconf.il.paper.sweep import run_one
 
-    committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "cells" / f"{key}__seed0.nc"
-    ref = xr.open_dataset(committed, engine="h5netcdf").load()
+    committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "results.nc"
+    ref = xr.open_dataset(committed, engine="h5netcdf").load().sel(config=key, seed=0)
     cell = next(c for c in table_cells("1", CHOICES, PROFILES["paper"]) if c.key == key)
     run_one(asdict(cell), 0, PROFILES["paper"], str(tmp_path), None)
     new = xr.open_dataset(cell_path(tmp_path, cell, 0), engine="h5netcdf").load()
     np.testing.assert_array_equal(new["returns"].values, ref["returns"].values)
     np.testing.assert_array_equal(new["episode_seed"].values, ref["episode_seed"].values)
+
+
+def test_a_sweep_resumes_from_the_results_file_alone(tmp_path):
+    """A clean checkout has results.nc but no cell files: the sweep restores the finished cells from it (the
+    file assembled from them is identical) and runs only what is missing."""
+    import shutil
+
+    from deconf.il.paper.sweep import restore_cells, run_sweep
+
+    kw = dict(profile="smoke", workers=1, only=SMOKE_ONLY, root=str(tmp_path / "datasets"), progress=False)
+    first = run_sweep(["1"], seeds=1, out=tmp_path / "a", echo=lambda s: None, **kw)
+    clean = tmp_path / "b"
+    clean.mkdir()
+    shutil.copy(first, clean / "results.nc")
+    shutil.copytree(tmp_path / "a" / "choices", clean / "choices")
+    lines: list[str] = []
+    second = run_sweep(["1"], seeds=2, out=clean, echo=lines.append, **kw)
+    assert any("2 finished cells restored" in line for line in lines), lines
+    assert any("2 cells already done, 2 to run" in line for line in lines), lines
+    old = xr.open_dataset(first, engine="h5netcdf").load()
+    new = xr.open_dataset(second, engine="h5netcdf").load()
+    xr.testing.assert_identical(new.drop_attrs().sel(seed=[0]), old.drop_attrs())
+    assert np.isfinite(new["returns"].sel(seed=1)).all()
+    with pytest.raises(ValueError, match="written by the 'smoke' profile"):
+        restore_cells(clean, [], PROFILES["paper"])
 
 
 def test_a_profile_without_compare_settings_cannot_choose_k(tmp_path):

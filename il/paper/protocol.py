@@ -116,8 +116,10 @@ class Profile:
 
 
 #: the paper profile's mask budgets (issue 12's measured remedies): policy execution 8 x 4 = 32 episodes over
-#: the groups kept state | previous action | z; expert query 4 x 4 episodes and at most 2000 expert labels
-PAPER_MASK = MaskInterventionConfig(iterations=8, episodes_per_iteration=4, expert_labels=2000, eval_episodes=0)
+#: the groups kept state | previous action | z; expert query 4 x 4 episodes and at most 2000 expert labels.
+#: Figure 3's curve: the current mode graph's return over 5 fixed-seed episodes at each iteration (a graph is
+#: evaluated once and cached, so this costs 5 episodes per distinct graph, at most 8 for the three groups)
+PAPER_MASK = MaskInterventionConfig(iterations=8, episodes_per_iteration=4, expert_labels=2000, eval_episodes=5)
 
 PROFILES: dict[str, Profile] = {
     "smoke": Profile(

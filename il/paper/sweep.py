@@ -6,6 +6,7 @@ The tables' rows and every setting come from :mod:`deconf.il.paper.protocol`. Ea
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -62,7 +63,6 @@ def fit_path(out: Path, cell: CellConfig, seed: int) -> Path:
 def run_choose(drop: Sequence[int], profile: Profile, out: str, root: str | None) -> str:
     """Worker entry point: choose k per model for one dropped-dims setting (:func:`~deconf.il.paper.cell.choose`)
     and write ``choices/<dims>.json`` plus the two comparison Datasets (``.static.nc``, ``.sequence.nc``)."""
-    import json
     import time
 
     import torch
@@ -83,8 +83,6 @@ def run_choose(drop: Sequence[int], profile: Profile, out: str, root: str | None
 
 def load_choices(out: Path, dims: Sequence[tuple[int, ...]]) -> dict[tuple[int, ...], Choices]:
     """The choices written by :func:`run_choose` for these dims (missing ones are left out)."""
-    import json
-
     got = {}
     for d in dims:
         path = choices_path(out, d)
@@ -175,6 +173,39 @@ def run_group(cells_fields: Sequence[dict[str, Any]], seed: int, profile: Profil
     return "\n".join(lines)
 
 
+def restore_cells(out: Path, cells: Sequence[CellConfig], profile: Profile) -> int:
+    """Write the cells that ``<out>/results.nc`` holds but ``<out>/cells/`` does not, so a sweep resumes from
+    the committed results file alone (a clean checkout has no cell files). Returns the number written.
+
+    Only a results file of the same profile (by name) is used. The restored files hold exactly what the cell
+    files held, so the results file assembled from them is the same.
+    """
+    path = out / "results.nc"
+    if not path.exists():
+        return 0
+    with xr.open_dataset(path, engine="h5netcdf") as f:
+        res = f.load()
+    stored = json.loads(res.attrs.get("profile", "{}")).get("name")
+    if stored != profile.name:
+        raise ValueError(f"{path} was written by the {stored!r} profile, not {profile.name!r}; use another --out")
+    have = set(res["config"].values.tolist())
+    coords = [n for n in res.coords if n not in ("config", "seed")]
+    written = 0
+    for cell in cells:
+        if cell.key not in have:
+            continue
+        for s in res["seed"].values.tolist():
+            target = cell_path(out, cell, s)
+            ds = res.sel(config=cell.key, seed=s).drop_vars(["config", "seed", *coords])
+            if target.exists() or np.isnan(ds["returns"].values).all():
+                continue
+            ds = ds.assign({n: v.astype(str) for n, v in ds.data_vars.items() if v.dtype.kind == "O"})
+            ds.attrs = {"key": cell.key, "seed": s, **{k: str(v) for k, v in asdict(cell).items()}}
+            _write_atomic(ds, target)
+            written += 1
+    return written
+
+
 def plan(cells: Sequence[CellConfig], seeds: int, out: Path) -> list[tuple[list[CellConfig], int]]:
     """The missing (cells, seed) jobs: cells sharing a fit form one job; seed-major order, so an interrupted
     sweep has every row for the first seeds rather than every seed for the first rows."""
@@ -240,6 +271,7 @@ def run_sweep(
             raise FileNotFoundError(f"{out / 'choices'} holds no k choices for tables {', '.join(tables)}")
         tables = ready
         cells = sweep_cells(tables, only, choices=choices, profile=prof)
+        restore_cells(out, cells, prof)
         path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices, allow_missing=True)
         echo(f"results (assembled from the finished cells): {path}")
         return path
@@ -255,6 +287,9 @@ def run_sweep(
         _execute(run_choose, [(d, prof, str(out), root) for d in missing], desc="compare", echo=echo, **run)
     choices = load_choices(out, dims)
     cells = sweep_cells(tables, only, choices=choices, profile=prof)
+    restored = restore_cells(out, cells, prof)
+    if restored:
+        echo(f"{restored} finished cells restored from {out / 'results.nc'}")
     jobs = plan(cells, seeds, out)
     todo = sum(len(g) for g, _ in jobs)
     echo(f"{len(cells)} configurations x {seeds} seeds: {len(cells) * seeds - todo} cells already done, {todo} to run "
@@ -388,8 +423,6 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
             versions[pkg] = md.version(pkg)
         except md.PackageNotFoundError:
             pass
-    import json
-
     res.attrs = {
         "title": "deconf: Hopper-v5 experiments (de Haan et al. 2019, Tables 1-3 and Figure 3)",
         "profile": json.dumps(profile.to_dict(), default=str),
