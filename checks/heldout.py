@@ -32,6 +32,9 @@ Uniform(0, 1), and its p-value.
 The held-out log-likelihood is the log posterior predictive density of each row's held-out entries given its
 observed ones, estimated with all S + R draws, ``l_i = log 1/(S+R) sum_s exp(sum_{j in H_i} log p(x_ij | z_i^s))``,
 reported per held-out entry, ``sum_i l_i / |H|``, with the delta-method standard error of that ratio over rows.
+A model that can integrate z out exactly gives ``l_i`` itself (``heldout_log_density``; the LGSSM): the Monte
+Carlo average is biased low, and useless when p(x | z) is far narrower than the predictive (a fitted observation
+variance near zero, as EM gives the LGSSM on Hopper: -1.5 nats per entry by 120 draws, +0.67 exactly).
 
 References
 ----------
@@ -362,10 +365,13 @@ def heldout_log_predictive(log_probs: np.ndarray, heldout: np.ndarray) -> Heldou
     """
     rows = np.flatnonzero(heldout.any(1))
     hm = heldout[rows].astype(np.float64)  # (m, p)
-    row_loglik = _logmeanexp((log_probs[:, rows] * hm).sum(-1), 0)  # (m,)
-    counts = hm.sum(1)
+    return _per_entry(_logmeanexp((log_probs[:, rows] * hm).sum(-1), 0), hm.sum(1))
+
+
+def _per_entry(row_loglik: np.ndarray, counts: np.ndarray) -> HeldoutLogPredictive:
+    """Per-row held-out log densities (m,) with their held-out counts (m,) -> the per-entry mean and its SE."""
     per_entry = row_loglik.sum() / counts.sum()
-    m = rows.size
+    m = row_loglik.size
     resid = row_loglik - per_entry * counts
     scale = float(np.abs(resid).max()) if m > 1 else 0.0  # scaled, so astronomically bad fits do not overflow
     se = float("nan") if m < 2 else (
@@ -463,9 +469,14 @@ def predictive_check(
     row_pvalues = _row_pvalues(observed_stat, replicated_stat, np.random.default_rng(s_ties))
     ks = stats.kstest(row_pvalues, "uniform")
 
-    # held-out log predictive density with all S + R draws
+    # held-out log predictive density: exact where the model integrates z out (LGSSM), else with all S + R draws
     lp_rep = fm.log_prob_obs(xn, z_rep)  # (R, n, p)
-    row_loglik, per_entry, se = heldout_log_predictive(np.concatenate([fm.log_prob_obs(xn, z_eval), lp_rep]), held)
+    exact = getattr(fm, "heldout_log_density", None)
+    if exact is not None:
+        row_loglik, per_entry, se = _per_entry(exact(xn, held, **seq), held[rows].sum(1).astype(np.float64))
+    else:
+        row_loglik, per_entry, se = heldout_log_predictive(np.concatenate([fm.log_prob_obs(xn, z_eval), lp_rep]),
+                                                           held)
 
     hr, hf = np.nonzero(held)
     return CheckResult(

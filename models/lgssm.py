@@ -595,6 +595,33 @@ class LinearGaussianSSM(SequenceFactorModel):
         b, f = self._run(ep)
         return b.rows(_loglik(self._theta, b, f))
 
+    def heldout_log_density(self, x: Any, heldout: Any, *, episode_starts: Any = None) -> np.ndarray:
+        """Exact ``log p(x_{t,H} | x_{1:t-1, obs}, x_{t,O})`` of each row's held-out entries H given the observed
+        entries of the past and of the row: (N, p), bool (N, p) -> (m,) for the m rows with held-out entries.
+
+        The filtering posterior N(m_t, P_t) integrates out analytically: x_{t,H} ~ N(C_H m_t + d_H,
+        C_H P_t C_H' + diag(r_H)). The held-out check uses this instead of its Monte Carlo average over z draws,
+        which collapses when a fitted observation variance r_j is tiny (p(x | z) far narrower than the predictive).
+        """
+        self._check_fitted()
+        held = np.asarray(heldout, dtype=bool)
+        xn = np.asarray(x, dtype=np.float64)
+        if held.shape != xn.shape:
+            raise ValueError(f"heldout must have the shape of x {xn.shape}; got {held.shape}")
+        rows = np.flatnonzero(held.any(1))
+        mean = torch.as_tensor(self.posterior_mean(xn, episode_starts=episode_starts, mask=~held)[rows])
+        cov = torch.as_tensor(self.posterior_cov(xn, episode_starts=episode_starts, mask=~held)[rows])
+        th = self._theta
+        h = torch.as_tensor(held[rows])
+        e = torch.where(h, torch.as_tensor(xn[rows]) - mean @ th.C.T - th.d, 0.0)  # (m, p)
+        s = th.C @ cov @ th.C.T + torch.diag(th.r)  # (m, p, p)
+        both = h[:, :, None] & h[:, None, :]
+        eye = torch.eye(s.shape[-1], dtype=s.dtype).expand_as(s)
+        chol = torch.linalg.cholesky(torch.where(both, s, eye))  # observed entries: an identity block, density 1
+        quad = torch.linalg.solve_triangular(chol, e[..., None], upper=False)[..., 0].square().sum(-1)
+        logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+        return (-0.5 * (quad + logdet + h.sum(-1).to(s.dtype) * np.log(2 * np.pi))).numpy()
+
     # ------------------------------------------------------------------ emission p(x_t | z_t)
     def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         th = self._theta

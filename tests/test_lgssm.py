@@ -308,6 +308,68 @@ def test_sample_latent_draws_from_the_filtering_marginals():
     np.testing.assert_array_equal(draws, model.sample_latent(x, 40_000, episode_starts=s, seed=0))
 
 
+# ---------------------------------------------------------------------- exact held-out predictive
+
+
+def test_heldout_log_density_matches_textbook_predictive():
+    """log p(x_{t,H} | past, x_{t,O}) against the textbook filter on the observed entries and scipy's Gaussian."""
+    from scipy import stats
+
+    from deconf.checks.heldout import heldout_mask
+
+    model, prm = random_ssm(3, 5, seed=4)
+    x, starts, _ = stacked([30, 25], 5, seed=5)
+    held = heldout_mask(x.shape, 0.3, seed=6)
+    got = model.heldout_log_density(x, held, episode_starts=starts)
+    want = []
+    for lo, hi in ((0, 30), (30, 55)):
+        mean, cov, _ = textbook_kalman(x[lo:hi], ~held[lo:hi], prm)
+        for t in range(hi - lo):
+            h = held[lo + t]
+            if h.any():
+                c = prm["c"][h]
+                want.append(stats.multivariate_normal(c @ mean[t] + prm["d"][h],
+                                                      c @ cov[t] @ c.T + np.diag(prm["r"][h])).logpdf(x[lo + t, h]))
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+
+
+@pytest.mark.parametrize("tiny_noise", [False, True])
+def test_heldout_loglik_is_exact_where_monte_carlo_collapses(tiny_noise):
+    """The Monte Carlo average over z draws agrees with the exact density when p(x | z) is broad, and falls far
+    below it when one observation variance is tiny (the LGSSM's EM fit on Hopper); the check reports the exact one."""
+    from deconf.checks import predictive_check
+    from deconf.checks.heldout import heldout_log_predictive, heldout_mask
+    from deconf.testing import lgssm_data
+
+    data = lgssm_data(8, 40, p=4, k=2, seed=8)
+    r = data.params["r"].copy()
+    if tiny_noise:
+        r[0] = 1e-8
+    model = ssm(data.params["A"], data.params["C"], np.ones(4), r, 0.09 * np.eye(2), np.zeros(2), np.eye(2))
+    held = heldout_mask(data.x.shape, 0.2, seed=9)
+    starts = data.episode_starts
+    exact = model.heldout_log_density(data.x, held, episode_starts=starts)
+    z = model.sample_latent(data.x, 4000, mask=~held, seed=10, episode_starts=starts)
+    mc = heldout_log_predictive(model.log_prob_obs(data.x, z), held)
+    per_entry = exact.sum() / held.sum()
+    if tiny_noise:
+        assert mc.per_entry < per_entry - 5.0, (mc.per_entry, per_entry)
+    else:
+        assert abs(mc.per_entry - per_entry) < 0.01, (mc.per_entry, per_entry)
+    res = predictive_check(LinearGaussianSSM(2, max_iter=30), data.x, num_samples=20, seed=0,
+                                         episode_starts=starts)
+    fitted = res.model.heldout_log_density(data.x, res.mask, episode_starts=starts)
+    np.testing.assert_allclose(res.row_loglik, fitted, rtol=1e-12)
+    assert res.heldout_loglik == pytest.approx(fitted.sum() / res.mask.sum(), rel=1e-12)
+
+
+def test_heldout_log_density_rejects_a_mask_of_the_wrong_shape():
+    model, _ = random_ssm(2, 4, seed=7)
+    x, starts, _ = stacked([10], 4, seed=1)
+    with pytest.raises(ValueError, match="heldout must have the shape"):
+        model.heldout_log_density(x, np.zeros((10, 3), bool), episode_starts=starts)
+
+
 # ---------------------------------------------------------------------- online filter
 
 
