@@ -218,8 +218,10 @@ class _Warmup:
 class DMMFilter:
     """The DMM's :class:`~deconf.models.sequence.OnlineFilter`: one GRU state per environment.
 
-    ``step`` runs the same ``nn.GRU`` and head as :meth:`DeepMarkovModel.posterior_mean` on a length-1 sequence
-    from each env's stored state, so its numbers are those of the offline filter (tested).
+    ``step`` computes the guide's GRU cell and head (the equations of ``torch.nn.GRUCell``) in numpy on the
+    fitted weights, with the input standardisation folded into the first product: a vector env calls it once
+    per step, and at 8 envs numpy is about 4x faster than torch's per-call dispatch. Its numbers are
+    :meth:`DeepMarkovModel.posterior_mean`'s to float rounding (tested).
 
     Parameters
     ----------
@@ -231,57 +233,69 @@ class DMMFilter:
     def __init__(self, net: _DMMNet, num_envs: int = 1) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer; got {num_envs!r}")
-        self.net = net
         self.num_envs = int(num_envs)
-        self.h = torch.zeros(self.num_envs, net.rnn.hidden_size, dtype=net.x_mean.dtype)
-        self.z = net.z1()[0].detach().expand(self.num_envs, -1).clone()
-        # the per-step fast path: the same GRU cell and head as ``net.run``/``net.q`` on detached weights,
-        # without nn.Module dispatch (a vector env calls this once per step)
         rnn = net.rnn
-        self._cell = tuple(getattr(rnn, f"{n}_l0").detach() for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
-        self._head = (net.head.weight.detach(), net.head.bias.detach())
-        self._k = self.z.shape[1]
-        self._ones = torch.ones(self.num_envs, net.x_mean.shape[0], dtype=self.h.dtype)
+        w_ih, w_hh, b_ih, b_hh = (getattr(rnn, f"{n}_l0").detach().numpy() for n in
+                                  ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+        mean, scale = net.x_mean.numpy(), net.x_scale.numpy()
+        p = mean.shape[0]
+        self._p, self._hidden = p, rnn.hidden_size
+        # the GRU input is [(x - mean) / scale, observed indicators (all 1 online)]
+        self._w_x = np.ascontiguousarray(w_ih[:, :p].T / scale[:, None])  # (p, 3H)
+        self._b_x = b_ih + w_ih[:, p:].sum(1) - (mean / scale) @ w_ih[:, :p].T  # (3H,)
+        self._w_h, self._b_h = np.ascontiguousarray(w_hh.T), b_hh  # (H, 3H), (3H,)
+        self._k = int(net.z1_loc.shape[0])
+        self._w_z = np.ascontiguousarray(net.head.weight.detach().numpy()[: self._k].T)  # (H, k): the loc half
+        self._b_z = net.head.bias.detach().numpy()[: self._k].copy()
+        self._dtype = w_ih.dtype
+        self._z1 = net.z1()[0].detach().numpy().astype(np.float64)
+        self.h = np.zeros((self.num_envs, self._hidden), dtype=self._dtype)
+        self.z = np.tile(self._z1, (self.num_envs, 1))
 
-    def _env_mask(self, env_mask: Any) -> torch.Tensor:
+    def _env_mask(self, env_mask: Any) -> np.ndarray:
         if env_mask is None:
-            return torch.ones(self.num_envs, dtype=torch.bool)
+            return np.ones(self.num_envs, dtype=bool)
         m = np.asarray(env_mask)
         if m.shape != (self.num_envs,):
             raise ValueError(f"env_mask must have shape ({self.num_envs},); got {m.shape}")
-        return torch.as_tensor(m.astype(bool))
+        return m.astype(bool)
+
+    def _cell(self, x: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """One GRU step (PyTorch's gate order r, z, n): x (b, p), h (b, H) -> h' (b, H)."""
+        H = self._hidden
+        gi = x.astype(self._dtype) @ self._w_x + self._b_x
+        gh = h @ self._w_h + self._b_h
+        rz = 1.0 / (1.0 + np.exp(-(gi[:, : 2 * H] + gh[:, : 2 * H])))
+        n = np.tanh(gi[:, 2 * H :] + rz[:, :H] * gh[:, 2 * H :])
+        return n + rz[:, H:] * (h - n)
 
     def reset(self, env_mask: np.ndarray | None = None) -> None:
         """Start new episodes where ``env_mask`` (num_envs,) is True (all when omitted); their mean is the prior's."""
         m = self._env_mask(env_mask)
         self.h[m] = 0.0
-        self.z[m] = self.net.z1()[0].detach()
+        self.z[m] = self._z1
 
     def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
         """Advance the envs where ``env_mask`` is True with observations ``x`` (num_envs, p); return z (num_envs, k).
 
         Envs outside ``env_mask`` keep their state and return their current mean (their rows of ``x`` are ignored).
         """
-        p = self.net.x_mean.shape[0]
-        xt = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=self.h.dtype)
-        if tuple(xt.shape) != (self.num_envs, p):
-            raise ValueError(f"x must have shape ({self.num_envs}, {p}); got {tuple(xt.shape)}")
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != (self.num_envs, self._p):
+            raise ValueError(f"x must have shape ({self.num_envs}, {self._p}); got {x.shape}")
         if env_mask is None:  # every env advances: no masked copies
-            if not bool(torch.isfinite(xt.sum())):
+            if not np.isfinite(x.sum()):
                 raise ValueError("x contains NaN or inf in an advanced env")
-            with torch.no_grad():  # (not inference_mode: reset and masked steps update h and z in place)
-                u = torch.cat([(xt - self.net.x_mean) / self.net.x_scale, self._ones], 1)
-                self.h = torch.gru_cell(u, self.h, *self._cell)
-                self.z = torch.nn.functional.linear(self.h, *self._head)[:, : self._k]
-            return self.z.double().numpy()
+            self.h = self._cell(x, self.h)
+            self.z = (self.h @ self._w_z + self._b_z).astype(np.float64)
+            return self.z.copy()
         m = self._env_mask(env_mask)
-        if not bool(torch.isfinite(xt[m]).all()):
+        if not np.isfinite(x[m]).all():
             raise ValueError("x contains NaN or inf in an advanced env")
-        with torch.no_grad():
-            h = self.net.run(xt[m][:, None], None, self.h[m])[:, 0]
-            self.h[m] = h
-            self.z[m] = self.net.q(h)[0]
-        return self.z.double().numpy()
+        if m.any():
+            self.h[m] = self._cell(x[m], self.h[m])
+            self.z[m] = self.h[m] @ self._w_z + self._b_z
+        return self.z.copy()
 
 
 class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
