@@ -12,6 +12,7 @@ With missing entries the same formulas hold with W and x restricted to each row'
 from __future__ import annotations
 
 import math
+import weakref
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,9 @@ from .validation import as_data
 _LOG_2PI = math.log(2 * math.pi)
 #: smallest noise variance, relative to the largest eigenvalue of the sample covariance
 _S2_FLOOR = 1e-12
+
+#: id(W) -> (weakref to W, mu, sigma^2, projection) of :meth:`PPCA._projection`; an entry dies with its W
+_PROJECTIONS: dict[int, tuple] = {}
 
 
 class PPCA(FactorModel):
@@ -190,16 +194,30 @@ class PPCA(FactorModel):
         k = w.shape[1]
         eye = torch.eye(k, dtype=w.dtype)
         if mask is None:
-            minv = torch.linalg.inv(w.T @ w + s2 * eye)
-            a = w @ minv  # (p, k)
+            a, offset, cov = self._projection()
             # one BLAS call with the offset folded in: measured faster than blocked mm + subtract (1 or 2 threads)
-            return torch.addmm(-(mu @ a), x, a), s2 * minv
+            return torch.addmm(offset, x, a), cov
         m = mask.to(w.dtype)
         mi = torch.einsum("np,pk,pl->nkl", m, w, w) + s2 * eye
         rhs = ((x - mu) * m) @ w  # (n, k)
         chol = torch.linalg.cholesky(mi)
         mean = torch.cholesky_solve(rhs[:, :, None], chol)[:, :, 0]
         return mean, s2 * torch.cholesky_inverse(chol)
+
+    def _projection(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """W M^{-1} (p, k), -mu W M^{-1} (k,) and sigma^2 M^{-1} (k, k), cached for the current parameters (a
+        vector env transforms a few rows per step, where recomputing M^{-1} cost more than the product)."""
+        w, mu, s2 = self._W, self._mu, self._s2
+        cached = _PROJECTIONS.get(id(w))  # keyed by the W tensor, so the estimator's __dict__ is untouched
+        if cached is not None and cached[0]() is w and cached[1] is mu and cached[2] is s2:
+            return cached[3]
+        minv = torch.linalg.inv(w.T @ w + s2 * torch.eye(w.shape[1], dtype=w.dtype))
+        a = w @ minv
+        out = (a, -(mu @ a), s2 * minv)
+        if id(w) not in _PROJECTIONS:
+            weakref.finalize(w, _PROJECTIONS.pop, id(w), None)
+        _PROJECTIONS[id(w)] = (weakref.ref(w), mu, s2, out)
+        return out
 
     def posterior_cov(self, x: Any = None, *, mask: Any = None) -> np.ndarray:
         """Exact posterior covariance sigma^2 M^{-1}: (k, k) without a mask, (n, k, k) with one."""
