@@ -151,6 +151,8 @@ def test_report_renders_from_results_file_alone(tmp_path):
     out = write_report(path, report_dir)
     md = (report_dir / "RESULTS.md").read_text()
     assert "no deconfounder, mask learning (expert query)" in md and "Table 1" in md and "refit" in md
+    summary = md.split("## Summary", 1)[1].split("## The tables", 1)[0]  # Tables 1-3 side by side, by role
+    assert "| plain BC | " in summary and "| mask, expert query: conditioned / refit | " in summary
     for f in out["files"]:
         assert Path(f).stat().st_size > 0
     assert cell_path(tmp_path / "r", table_cells("5")[0], 0).name == "expert__seed0.nc"

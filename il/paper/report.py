@@ -157,6 +157,67 @@ def markdown_tables(res: xr.Dataset) -> str:
     return "\n".join(out)
 
 
+def markdown_summary(res: xr.Dataset) -> str:
+    """Tables 1-3 side by side, one line per role (plain BC, each z at its chosen k, the controls, mask learning
+    on plain / best static / best sequence z, DAgger): mean over seeds [95% CI] and the seeds done; mask rows give
+    the conditioned policy and its refit. The README's summary table."""
+    import json
+
+    from deconf.il.paper.protocol import STATIC_MODELS, SEQUENCE_MODELS, TABLES, Choices
+
+    record = json.loads(res.attrs.get("protocol", "{}"))
+    choices = {tuple(int(d) for d in k.split(",")): Choices.from_dict(v) for k, v in record.get("choices", {}).items()}
+    tables = [t for t in ("1", "2", "3") if TABLES[t].drop_dims in choices and table_rows(res, t)]
+    if not tables:
+        return ""
+    summ = summarize(res)
+    have = set(str(c) for c in res.config.values)
+
+    def cell(key: str, refit: bool = False) -> str:
+        if key not in have:
+            return ""
+        s = summ.sel(config=key)
+        if int(s.n_seeds) == 0:
+            return "not run"
+        out = f"{float(s['mean']):.0f} [{float(s.ci_low):.0f}, {float(s.ci_high):.0f}]"
+        if refit and np.isfinite(float(s.refit_mean)):
+            out += f" / {float(s.refit_mean):.0f} [{float(s.refit_ci_low):.0f}, {float(s.refit_ci_high):.0f}]"
+        return out + f" ({int(s.n_seeds)})"
+
+    def drop(t: str) -> str:
+        return "drop" + "_".join(map(str, TABLES[t].drop_dims))
+
+    names = {"ppca": "PPCA", "vae": "VAE", "pf": "PF", "def": "DEF", "lgssm": "LGSSM", "dmm": "DMM"}
+    roles: list[tuple[str, Any, bool]] = [("expert", lambda t: "expert", False),
+                                          ("oracle BC (full clean state)", lambda t: "oracle", False),
+                                          ("plain BC", lambda t: f"{drop(t)}-none", False),
+                                          ("history control", lambda t: f"{drop(t)}-history", False)]
+    for m in (*STATIC_MODELS, *SEQUENCE_MODELS):
+        roles.append((f"{names[m]} z (chosen k)",
+                      lambda t, m=m: f"{drop(t)}-{m}{choices[TABLES[t].drop_dims].latent_dim[m]}", False))
+    roles.append(("random projection (k=1)", lambda t: f"{drop(t)}-random1", False))
+    for which in ("none", "best_static", "best_sequence"):
+        for mode, suffix in (("policy execution", "mask"), ("expert query", "maskexp")):
+            def key(t: str, which: str = which, suffix: str = suffix) -> str:
+                ch = choices[TABLES[t].drop_dims]
+                if which == "none":
+                    return f"{drop(t)}-none-{suffix}"
+                m = getattr(ch, which)
+                return f"{drop(t)}-{m}{ch.latent_dim[m]}-{suffix}"
+            what = {"none": "mask", "best_static": "best static z + mask", "best_sequence": "best sequence z + mask"}
+            roles.append((f"{what[which]}, {mode}: conditioned / refit", key, True))
+    roles.append(("DAgger (expert-query budget)", lambda t: f"{drop(t)}-none-dagger", False))
+    head = [TITLES.get(t, "Table " + t).split(": ", 1)[-1] for t in tables]
+    out = ["| row | " + " | ".join(head) + " |", "|---|" + "---:|" * len(tables)]
+    for name, key, refit in roles:
+        out.append(f"| {name} | " + " | ".join(cell(key(t), refit) for t in tables) + " |")
+    best = {t: (lambda ch: f"{names[ch.best_static]} k={ch.latent_dim[ch.best_static]}, "
+                           f"{names[ch.best_sequence]} k={ch.latent_dim[ch.best_sequence]}")(choices[TABLES[t].drop_dims])
+            for t in tables}
+    out.append("| (best static, best sequence model) | " + " | ".join(best[t] for t in tables) + " |")
+    return "\n".join(out)
+
+
 def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = None) -> str:
     """Where the time goes: wall seconds per cell (mean over the seeds done) by kind of row, and the total.
 
@@ -445,7 +506,12 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
     choices = {f.stem: json.loads(f.read_text()).get("seconds", np.nan)
                for f in sorted((results.parent / "choices").glob("*.json"))}
     cost = markdown_cost(res, choices) if "seconds" in res else ""
-    (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{md}\n\n## Cost\n\n{cost}\n\n{images}\n")
+    summary = markdown_summary(res)
+    if summary:
+        summary = ("## Summary: Tables 1-3 side by side\n\nMean return over seeds [95% bootstrap CI] (seeds done); "
+                   "mask rows: the graph-conditioned policy at its chosen graph / the plain BC refitted on the chosen "
+                   f"inputs.\n\n{summary}\n\n## The tables\n\n")
+    (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{summary}{md}\n\n## Cost\n\n{cost}\n\n{images}\n")
     return {"markdown": md, "files": [str(out / "RESULTS.md")] + [str(p) for _, p in figs]}
 
 
