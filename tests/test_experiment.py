@@ -122,6 +122,36 @@ def test_sweep_survives_sigkill_and_resumes_without_losing_cells(tmp_path):
 
 
 @needs_expert
+def test_workers_end_when_the_sweep_is_killed(tmp_path):
+    """SIGKILL of the sweep alone (not its process group, e.g. ``kill PID`` or a job scheduler) also ends its
+    worker processes: no orphan keeps running cells beside a resumed sweep."""
+    code = (
+        "from deconf.il.paper.sweep import run_sweep; "
+        f"run_sweep(['1'], seeds=3, profile='smoke', out={str(tmp_path / 'out')!r}, workers=2, only={SMOKE_ONLY!r}, "
+        f"root={str(tmp_path / 'datasets')!r}, progress=False)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((tmp_path / "out" / "cells").glob("*.nc")):
+        time.sleep(0.05)
+    assert proc.poll() is None, "the sweep ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 30
+    alive = True
+    while alive and time.time() < deadline:
+        try:
+            os.killpg(proc.pid, 0)  # any process left in the sweep's group?
+            time.sleep(0.2)
+        except ProcessLookupError:
+            alive = False
+    if alive:
+        os.killpg(proc.pid, signal.SIGKILL)
+    assert not alive, "worker processes outlived the killed sweep"
+
+
+@needs_expert
 def test_ray_executor_matches_local_executor(tmp_path):
     pytest.importorskip("ray")
     from deconf.il.paper.sweep import run_sweep

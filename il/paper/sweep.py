@@ -301,6 +301,20 @@ def run_sweep(
     return path
 
 
+def _exit_with_parent(parent: int, interval: float = 1.0) -> None:
+    """Worker initializer: end this worker when the sweep that started it is gone (killed by SIGKILL or SIGTERM,
+    which the pool cannot forward), instead of running its cells on as an orphan beside a resumed sweep."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _execute(fn: Callable[..., str], args: Sequence[tuple], *, executor: str, workers: int | None,
              address: str | None, progress: bool, desc: str, echo: Callable[[str], Any],
              weights: Sequence[int] | None = None) -> None:
@@ -324,7 +338,8 @@ def _execute(fn: Callable[..., str], args: Sequence[tuple], *, executor: str, wo
         else:
             import multiprocessing as mp
 
-            with ProcessPoolExecutor(workers or os.cpu_count(), mp_context=mp.get_context("spawn")) as pool:
+            with ProcessPoolExecutor(workers or os.cpu_count(), mp_context=mp.get_context("spawn"),
+                                     initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
                 futs = {pool.submit(fn, *a): w for a, w in zip(args, weights)}
                 for f in as_completed(futs):
                     done(f.result(), futs[f])
