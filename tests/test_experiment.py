@@ -203,6 +203,25 @@ def test_assemble_keeps_strings_of_different_widths(tmp_path):
     assert str(res["inputs"].sel(config="drop2-none-mask").values[0]) == "x0,x1,x3,a_prev0"
 
 
+def test_assemble_stacks_cells_written_before_a_variable_existed(tmp_path):
+    """A cell file from before fit_seconds was recorded stacks with newer ones (NaN there), and the cost report
+    counts the fit once, in the cell that made it."""
+    from deconf.il.paper.cell import CellResult
+    from deconf.il.paper.report import markdown_cost
+    from deconf.il.paper.sweep import _write_atomic, assemble, result_to_dataset
+
+    cells = [CellConfig((2,), "ppca", 2), CellConfig((2,), "ppca", 2, True)]
+    r = CellResult(np.ones(2), np.arange(2), np.zeros(3), seconds=10.0)
+    _write_atomic(result_to_dataset(cells[0], 0, r).drop_vars("fit_seconds"), cell_path(tmp_path, cells[0], 0))
+    _write_atomic(result_to_dataset(cells[0], 1, r, fit_seconds=30.0), cell_path(tmp_path, cells[0], 1))
+    for s in (0, 1):
+        _write_atomic(result_to_dataset(cells[1], s, r), cell_path(tmp_path, cells[1], s))
+    res = xr.open_dataset(assemble(tmp_path, cells, 2, tables=["1"], profile=PROFILES["smoke"], choices=CHOICES),
+                          engine="h5netcdf").load()
+    np.testing.assert_array_equal(res["fit_seconds"].values, [[np.nan, 30.0], [0.0, 0.0]])
+    assert "| PPCA z | 1 | 2 | 10 | 1 | 30 |" in markdown_cost(res)
+
+
 def test_assemble_reports_a_partial_sweep_with_missing_cells_as_nan(tmp_path):
     from deconf.il.paper.cell import CellResult
     from deconf.il.paper.report import markdown_tables, summarize

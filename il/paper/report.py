@@ -221,9 +221,11 @@ def markdown_summary(res: xr.Dataset) -> str:
 def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = None) -> str:
     """Where the time goes: wall seconds per cell (mean over the seeds done) by kind of row, and the total.
 
-    Cells sharing a factor-model fit count it once (in the first cell that fitted it); ``choices_seconds``: the
-    one-off compare runs per dropped-dims setting (``choices/*.json``)."""
+    A cell's seconds are its training and evaluation; the factor-model fit is counted once, in the cell that
+    made it (``fit_seconds``; NaN in cells written before it was recorded). ``choices_seconds``: the one-off
+    compare runs per dropped-dims setting (``choices/*.json``)."""
     sec = res["seconds"]
+    fit = res["fit_seconds"] if "fit_seconds" in res else sec * np.nan
     dec, mask, dag = _attr(res, "deconfounder", ""), _attr(res, "mask_learning", 0), _attr(res, "dagger", 0)
     modes = _attr(res, "mask_mode", "policy")
 
@@ -241,17 +243,20 @@ def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = No
     for c in map(str, res.config.values):
         groups.setdefault(kind(c), []).append(c)
     done = int(np.isfinite(sec).sum())
-    total = float(np.nansum(sec.values))
+    total = float(np.nansum(sec.values)) + float(np.nansum(fit.values))
     out = [f"{done} cells done, {total / 3600:.1f} h of worker time in all (wall seconds of each cell, two workers "
-           "sharing 2 cores); mean per cell by kind:", "", "| kind | configurations | cells done | s per cell | share |",
-           "|---|---:|---:|---:|---:|"]
+           "sharing 2 cores); mean per cell by kind, and the factor-model fits (mean per fit made, over the cells "
+           "that recorded it):", "", "| kind | configurations | cells done | s per cell | fits | s per fit | share |",
+           "|---|---:|---:|---:|---:|---:|---:|"]
     rows = []
     for k, cs in groups.items():
-        v = sec.sel(config=cs).values
+        v, f = sec.sel(config=cs).values, fit.sel(config=cs).values
+        made = f[np.isfinite(f) & (f > 0)]
         rows.append((k, len(cs), int(np.isfinite(v).sum()), float(np.nanmean(v)) if np.isfinite(v).any() else np.nan,
-                     float(np.nansum(v))))
-    for k, n, d, m, tot in sorted(rows, key=lambda r: -r[4]):
-        out.append(f"| {k} | {n} | {d} | {_fmt(m, 0)} | {100 * tot / total if total else 0:.0f}% |")
+                     len(made), float(made.mean()) if len(made) else np.nan, float(np.nansum(v)) + float(made.sum())))
+    for k, n, d, m, nf, mf, tot in sorted(rows, key=lambda r: -r[-1]):
+        out.append(f"| {k} | {n} | {d} | {_fmt(m, 0)} | {nf or ''} | {_fmt(mf, 0)} | "
+                   f"{100 * tot / total if total else 0:.0f}% |")
     if choices_seconds:
         out += ["", "k chosen by compare (once per dropped-dims setting): "
                 + ", ".join(f"{k} {v / 60:.0f} min" for k, v in choices_seconds.items()) + "."]

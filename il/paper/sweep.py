@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
@@ -63,8 +64,6 @@ def fit_path(out: Path, cell: CellConfig, seed: int) -> Path:
 def run_choose(drop: Sequence[int], profile: Profile, out: str, root: str | None) -> str:
     """Worker entry point: choose k per model for one dropped-dims setting (:func:`~deconf.il.paper.cell.choose`)
     and write ``choices/<dims>.json`` plus the two comparison Datasets (``.static.nc``, ``.sequence.nc``)."""
-    import time
-
     import torch
 
     torch.set_num_threads(1)
@@ -95,8 +94,9 @@ def cell_path(out: Path, cell: CellConfig, seed: int) -> Path:
     return out / "cells" / f"{cell.key}__seed{seed}.nc"
 
 
-def result_to_dataset(cell: CellConfig, seed: int, res: CellResult) -> xr.Dataset:
-    """One (cell, seed) as a small Dataset with dims (episode,) and (iteration,)."""
+def result_to_dataset(cell: CellConfig, seed: int, res: CellResult, fit_seconds: float = 0.0) -> xr.Dataset:
+    """One (cell, seed) as a small Dataset with dims (episode,) and (iteration,); ``fit_seconds``: the factor-model
+    fit this cell paid for (0 when it used a fit made or saved before)."""
     scalars = {n: getattr(res, n) for n in ("r2_z", "r2_x", "r2_xz", "pvalue", "calibration", "seconds",
                                             "expert_queries", "episodes_used")}
     refit = np.full(len(res.returns), np.nan) if res.refit_returns is None else res.refit_returns
@@ -107,6 +107,7 @@ def result_to_dataset(cell: CellConfig, seed: int, res: CellResult) -> xr.Datase
             "episode_seed": ("episode", np.asarray(res.episode_seeds, dtype=np.int64)),
             "curve": ("iteration", np.asarray(res.curve, dtype=np.float64)),
             **{n: ((), float(v)) for n, v in scalars.items()},
+            "fit_seconds": ((), float(fit_seconds)),
             "mask": ((), res.mask),
             "inputs": ((), res.input_names),
         },
@@ -157,16 +158,19 @@ def run_group(cells_fields: Sequence[dict[str, Any]], seed: int, profile: Profil
         path = cell_path(Path(out), cell, seed)
         if path.exists():
             continue
+        fit_seconds = 0.0
         if cell.fit_key is not None and sub is None:
             fp = fit_path(Path(out), cell, seed)
             if fp.exists():
                 sub = deconf.load(fp)
             else:
+                t0 = time.perf_counter()
                 sub, _ = fit_substitute(cell, demos, profile, seed=seed)
+                fit_seconds = time.perf_counter() - t0
                 fp.parent.mkdir(parents=True, exist_ok=True)
                 sub.save(fp)
         res = run_cell(cell, demos, profile, seed=seed, expert=expert, substitution=sub)
-        _write_atomic(result_to_dataset(cell, seed, res), path)
+        _write_atomic(result_to_dataset(cell, seed, res, fit_seconds), path)
         refit = "" if res.refit_returns is None else f", refit {np.mean(res.refit_returns):.0f}"
         lines.append(f"{cell.key} seed {seed}: return {res.mean:.0f}{refit} over {len(res.returns)} episodes "
                      f"({res.seconds:.0f} s)")
@@ -305,7 +309,6 @@ def _exit_with_parent(parent: int, interval: float = 1.0) -> None:
     """Worker initializer: end this worker when the sweep that started it is gone (killed by SIGKILL or SIGTERM,
     which the pool cannot forward), instead of running its cells on as an orphan beside a resumed sweep."""
     import threading
-    import time
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -407,10 +410,14 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
     if missing and not allow_missing:
         raise FileNotFoundError(f"{len(missing)} cells are not done yet (e.g. {missing[0]}); run the sweep or pass "
                                 "allow_missing=True")
-    template = next((ds for ds in parts.values() if ds is not None), None)
-    if template is None:
+    done = [ds for ds in parts.values() if ds is not None]
+    if not done:
         raise FileNotFoundError(f"no finished cell in {out / 'cells'}")
-    blank = _blank(template)
+    # cells written before a variable existed (e.g. fit_seconds) get it as NaN, so every cell stacks
+    template = xr.merge([_blank(ds) for ds in done], compat="override", combine_attrs="drop")
+    parts = {key: None if ds is None else ds.assign({n: template[n] for n in template.data_vars if n not in ds})
+             for key, ds in parts.items()}
+    blank = template
     per_config = []
     for c in cells:
         ds = xr.concat([parts[(c.key, s)] if parts[(c.key, s)] is not None else blank for s in range(seeds)],
