@@ -270,7 +270,8 @@ def _attr(res: xr.Dataset, name: str, default: Any) -> dict[str, Any]:
 def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
     """The table's key comparisons as paired differences over seeds (a seed pairs two cells: same seed, same
     evaluation episodes): every remedy vs plain BC, sequence z vs the history control, z vs the random control at
-    the same k, and (where a mask search ran) its refit vs plain BC."""
+    the same k, and (where a mask search ran) its refit vs plain BC and the graph-conditioned policy vs the refit
+    (a plain BC on the same chosen inputs: what training on random masks costs or buys)."""
     rows = table_rows(res, table)
     if not rows:
         return []
@@ -301,6 +302,8 @@ def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
             add(f"{label[r]} - plain BC", means[r], means[base])
             if mask[r] and np.isfinite(refits[r]).any():
                 add(f"{label[r]}, refit - plain BC", refits[r], means[base])
+        if mask[r] and np.isfinite(refits[r]).any():  # the conditioned policy against a plain BC at its graph
+            add(f"{label[r]}: conditioned - refit", means[r], refits[r])
         if dec[r] in ("lgssm", "dmm") and not mask[r] and (drop[r], demos[r]) in hist:
             add(f"{label[r]} - history control", means[r], means[hist[(drop[r], demos[r])]])
         if dec[r] in ("ppca", "vae", "pf", "def", "lgssm", "dmm") and not mask[r]:
