@@ -14,7 +14,7 @@ def test_demo_smoke_prints_table_and_writes_png(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
     assert main(["demo", "--profile", "smoke", "-o", str(tmp_path / "demo")]) == 0
     out = capsys.readouterr().out
-    for row in ("| expert |", "| oracle BC (full state) |", "| BC |", "| BC + z |", "| BC + z + graph (expert query) |",
+    for row in ("| expert |", "| oracle BC (full state) |", "| BC |", "| BC + z |", "| graph-conditioned BC + graph (expert query) |",
                 "predictive check: p-value"):
         assert row in out
     assert (tmp_path / "demo" / "mask_learning.png").stat().st_size > 1000

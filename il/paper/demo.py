@@ -2,10 +2,11 @@
 
 bundled expert -> demonstrations (cached Minari dataset) -> drop the 3rd state dim, append the previous
 action -> fit a linear-Gaussian state-space model on the kept state's episodes (z_t = E[Z_t | x_{1:t}], filtered
-online in the environment) -> robust BC without and with z, and the strongest combination measured: a
-graph-conditioned BC over the groups kept state | previous action | z whose graph is chosen by expert query
-(de Haan et al. 2019) -> a table of returns (mean and 95% interval over evaluation episodes) next to the expert
-and the oracle (BC on the full clean observation), and a PNG of the mask-learning curve.
+online in the environment; k=16, the experiments' compare choice) -> robust BC without and with z, and the strongest
+combination the experiments measured (results/v2): a graph-conditioned BC over the groups kept state | previous
+action, trained on random group masks, whose graph is chosen by expert query (de Haan et al. 2019), with a plain BC
+refitted on the chosen inputs -> a table of returns (mean and 95% interval over evaluation episodes) next to the
+expert and the oracle (BC on the full clean observation), and a PNG of the mask-learning curve.
 """
 
 from __future__ import annotations
@@ -22,16 +23,16 @@ from deconf.il.paper.cell import run_cell
 from deconf.il.paper.protocol import PROFILES, CellConfig, Profile
 from deconf.il.paper.report import demo_table, plot_mask_curve, save_figure
 
-#: the substitute of the demo: the exact sequence model (its EM takes seconds; the DMM takes minutes)
-DEMO_MODEL, DEMO_K = "lgssm", 8
+#: the substitute of the demo: the exact sequence model at the k its held-out likelihood chose (compare, results/v2)
+DEMO_MODEL, DEMO_K = "lgssm", 16
 DEMO_CELLS = (
     CellConfig(deconfounder="expert"),
     CellConfig(deconfounder="oracle"),
     CellConfig(drop_dims=(2,), deconfounder="none"),
     CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K),
-    CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K, mask_learning=True, mask_mode="expert"),
+    CellConfig(drop_dims=(2,), deconfounder="none", mask_learning=True, mask_mode="expert"),
 )
-DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "BC + z + graph (expert query)")
+DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "graph-conditioned BC + graph (expert query)")
 
 
 def run_demo(
@@ -79,7 +80,8 @@ def run_demo(
     if chk.calibration_pvalue < 0.05:
         echo(f"      calibration rejected at 0.05: the linear model misses structure of Hopper's (nonlinear)"
              " dynamics; z_t still carries part of the dropped dim (R2 below)")
-    echo("[3/4] robust BC (tanh output, AdamW, 3-member ensemble) with and without z, and the graph search")
+    echo("[3/4] robust BC (tanh output, AdamW, 3-member ensemble) with and without z, and the graph search over"
+         " kept state | previous action")
     rows = []
     curve = None
     for cell, label in zip(DEMO_CELLS, DEMO_LABELS):
@@ -101,7 +103,7 @@ def run_demo(
     table = demo_table(rows, prof, seed)
     echo("[4/4] results\n" + table)
     (out / "demo_results.md").write_text(table + "\n")
-    ax = plot_mask_curve(curve, label=f"{DEMO_MODEL.upper()} z (k={DEMO_K}) + mask, expert query",
+    ax = plot_mask_curve(curve, label="graph-conditioned BC, expert query",
                          eval_episodes=prof.mask.eval_episodes, title="Graph search, Hopper-v5, 3rd dim dropped")
     png = save_figure(ax, out / "mask_learning.png")
     echo(f"table: {out / 'demo_results.md'}\nmask-learning curve: {png}")
