@@ -2,7 +2,7 @@
 
 bundled expert -> demonstrations (cached Minari dataset) -> drop the 3rd state dim, append the previous
 action -> fit a linear-Gaussian state-space model on the kept state's episodes (z_t = E[Z_t | x_{1:t}], filtered
-online in the environment; k=16, the experiments' compare choice) -> robust BC without and with z, and the strongest
+online in the environment; k=8) -> robust BC without and with z, and the strongest
 combination the experiments measured (results/v2): a graph-conditioned BC over the groups kept state | previous
 action, trained on random group masks, whose graph is chosen by expert query (de Haan et al. 2019), with a plain BC
 refitted on the chosen inputs -> a table of returns (mean and 95% interval over evaluation episodes) next to the
@@ -23,8 +23,9 @@ from deconf.il.paper.cell import run_cell
 from deconf.il.paper.protocol import PROFILES, CellConfig, Profile
 from deconf.il.paper.report import demo_table, plot_mask_curve, save_figure
 
-#: the substitute of the demo: the exact sequence model at the k its held-out likelihood chose (compare, results/v2)
-DEMO_MODEL, DEMO_K = "lgssm", 16
+#: the substitute of the demo: the exact sequence model. The experiments' compare chose k=16, but its held-out
+#: check (EM with missing entries) takes minutes at k=16, so the 3-minute demo uses k=8
+DEMO_MODEL, DEMO_K = "lgssm", 8
 DEMO_CELLS = (
     CellConfig(deconfounder="expert"),
     CellConfig(deconfounder="oracle"),

@@ -348,7 +348,7 @@ def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
         title = TITLES.get(t, t).split(":")[1].strip() if ":" in TITLES.get(t, "") else t
         ax.set_title(f"{title}\n{'policy execution' if mode == 'policy' else 'expert query'}", fontsize=8)
         ax.set_xlabel("mask-learning iteration")
-        ax.set_ylabel("return of the current mode graph" if mode == "policy" else "(expert-query score)")
+        ax.set_ylabel("return of the current mode graph")  # both modes: the mask search's own evaluations
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=6)
     if new:
