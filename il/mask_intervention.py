@@ -9,8 +9,12 @@ columns on or off together. Both modes of de Haan et al. 2019 (Sec. 4.2) keep a 
 (one vector sub-env per episode, each with its own sampled ``G``), records their returns ``R``, and
 refits ``w`` by ridge regression of the returns on ``G`` over all (G, R) pairs so far (both centered, i.e.
 an unpenalized intercept; returns optionally standardized so ``tau`` is in units of their standard
-deviation). The graph is the mode ``G_k = [w_k > 0]``. Budget: ``iterations * episodes_per_iteration``
-episodes.
+deviation). The graph is the mode ``G_k = [w_k > 0]``, or with ``parsimony = c > 0`` the *sparse* mode
+``G_k = [w_k > c * sd_k]``: the ridge fit is the posterior mean of a Bayesian linear regression (prior
+``w ~ N(0, s^2 / alpha)``), ``sd_k`` its posterior standard deviation, and a group is kept only when the
+returns say it helps (with ``c = 1``, posterior probability about 0.84 that ``w_k > 0``); a group the returns
+cannot tell apart is dropped rather than kept on a coin flip (causal minimality). Budget:
+``iterations * episodes_per_iteration`` episodes.
 
 **Expert query** (``mode="expert"``): each iteration rolls out E episodes under sampled graphs, and the
 expert labels every visited state (from the env's true state, :mod:`deconf.il.expert_labels`; the label
@@ -75,6 +79,9 @@ class MaskInterventionConfig:
         Expert query scores all ``2^K`` graphs exactly when ``K <= exact_max_groups``.
     score_graphs : int
         Otherwise, graphs sampled (from the current distribution) and scored per iteration.
+    parsimony : float
+        Policy execution: keep group k only when ``w_k`` exceeds this many posterior standard deviations
+        (:func:`energy_posterior_sd`); 0 is de Haan et al.'s mode ``[w_k > 0]``.
     """
 
     iterations: int = 30
@@ -89,6 +96,14 @@ class MaskInterventionConfig:
     expert_labels: int = 2000
     exact_max_groups: int = 6
     score_graphs: int = 64
+    parsimony: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.tau, (int, float)) and np.isfinite(self.tau) and self.tau > 0):
+            raise ValueError(f"tau must be a positive number; got {self.tau!r}")
+        if not (isinstance(self.parsimony, (int, float)) and np.isfinite(self.parsimony) and self.parsimony >= 0):
+            raise ValueError(f"parsimony must be a finite number >= 0 (posterior standard deviations); "
+                             f"got {self.parsimony!r}")
 
 
 @dataclass(frozen=True)
@@ -166,6 +181,38 @@ def fit_energy(masks: np.ndarray, returns: np.ndarray, *, ridge_alpha: float = 1
         rc = rc / rc.std()
     d = g.shape[1]
     return np.linalg.solve(gc.T @ gc + ridge_alpha * np.eye(d), gc.T @ rc)
+
+
+def energy_posterior_sd(masks: np.ndarray, returns: np.ndarray, weights: np.ndarray, *,
+                        ridge_alpha: float = 1.0, standardize: bool = True) -> np.ndarray:
+    """Posterior standard deviations of :func:`fit_energy`'s weights under the Bayesian reading of the ridge.
+
+    With centered (and scaled) ``Gc``, ``Rc`` and noise variance ``s^2`` estimated from the residuals
+    (``n - d - 1`` degrees of freedom), ``w | data ~ N(w_ridge, s^2 (Gc^T Gc + alpha I)^{-1})``.
+
+    Parameters
+    ----------
+    masks : array-like of shape (n, d)
+    returns : array-like of shape (n,)
+    weights : array-like of shape (d,)
+        :func:`fit_energy` of the same data and settings.
+
+    Returns
+    -------
+    numpy.ndarray of shape (d,)
+        ``inf`` where there are too few rows (n <= d + 1) to estimate ``s^2``.
+    """
+    g = np.asarray(masks, dtype=np.float64)
+    r = np.asarray(returns, dtype=np.float64)
+    gc, rc = g - g.mean(0), r - r.mean()
+    if standardize and rc.std() > 0:
+        rc = rc / rc.std()
+    n, d = g.shape
+    if n <= d + 1:
+        return np.full(d, np.inf)
+    res = rc - gc @ np.asarray(weights, dtype=np.float64)
+    s2 = float(res @ res) / (n - d - 1)
+    return np.sqrt(s2 * np.diag(np.linalg.inv(gc.T @ gc + ridge_alpha * np.eye(d))))
 
 
 def imitation_losses(policy: object, inputs: np.ndarray, expert_actions: np.ndarray, graphs: np.ndarray,
@@ -328,9 +375,14 @@ def mask_intervention(
             # one sub-env per episode, so env e always runs episode e with mask g[e] and seed s + e
             res = evaluate(act, make_env_fn, E, seed=s, num_envs=E, **venv)
             sampled[t], returns[t], seeds[t] = cols, res.returns, res.seeds
-            w = fit_energy(sampled_groups[: t + 1].reshape(-1, K), returns[: t + 1].reshape(-1),
-                           ridge_alpha=config.ridge_alpha, standardize=config.standardize_returns)
-            g_mode = (w > 0).astype(np.int64)
+            g_seen, r_seen = sampled_groups[: t + 1].reshape(-1, K), returns[: t + 1].reshape(-1)
+            w = fit_energy(g_seen, r_seen, ridge_alpha=config.ridge_alpha, standardize=config.standardize_returns)
+            if config.parsimony > 0:
+                sd = energy_posterior_sd(g_seen, r_seen, w, ridge_alpha=config.ridge_alpha,
+                                         standardize=config.standardize_returns)
+                g_mode = (w > config.parsimony * sd).astype(np.int64)
+            else:
+                g_mode = (w > 0).astype(np.int64)
         else:
             from deconf.il.expert_labels import collect_expert_labels, true_state
 

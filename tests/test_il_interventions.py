@@ -104,3 +104,62 @@ def test_dagger_beats_confused_bc_within_budget(copycat_demos):
     bc = train_bc(x, copycat_demos.actions, seed=0, progress=False, robust=True, **kw)
     ours, base = evaluate(res.policy, _env, 6, seed=10_000).mean, evaluate(bc, _env, 6, seed=10_000).mean
     assert ours > 150 > 60 > base, (ours, base)
+
+
+class _IgnoresColumn1:
+    """A graph-conditioned stub that acts on the sensor column only: the previous action cannot change a return."""
+
+    input_dim = 2
+
+    def predict(self, obs: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        m = np.ones((1, 2)) if mask is None else np.broadcast_to(mask, obs.shape)
+        return (-CopycatExpert().plant_gain * obs[:, :1] * m[:, :1]).astype(np.float32)
+
+
+def test_parsimony_drops_a_group_the_returns_cannot_tell_apart():
+    """With parsimony = 1, a column that cannot change the return is dropped in >= 8/10 seeds (the plain mode
+    keeps it on a coin flip) and the sensor is always kept; the budget is the same."""
+    sparse = MaskInterventionConfig(iterations=6, episodes_per_iteration=5, parsimony=1.0)
+    chosen = [mask_intervention(_IgnoresColumn1(), _env, sparse, seed=s, progress=False).mask.tolist() for s in SEEDS]
+    assert all(m[0] == 1 for m in chosen), chosen
+    assert sum(m == RIGHT for m in chosen) >= 8, chosen
+
+
+def test_policy_execution_with_parsimony_still_finds_the_graph(policies):
+    cfg = MaskInterventionConfig(iterations=6, episodes_per_iteration=5, parsimony=1.0)
+    hits = [mask_intervention(pol, _env, cfg, seed=s, progress=False).mask.tolist() == RIGHT
+            for s, pol in zip(SEEDS, policies, strict=True)]
+    assert sum(hits) >= 8, hits
+
+
+def test_energy_posterior_sd_is_the_ols_standard_error_without_penalty():
+    """alpha -> 0: the posterior sd is the classical OLS standard error (scipy's linregress for one input; the
+    uncentered design with an intercept column for three)."""
+    from scipy import stats
+
+    from deconf.il.mask_intervention import energy_posterior_sd, fit_energy
+
+    rng = np.random.default_rng(3)
+    g = rng.integers(0, 2, size=(60, 1)).astype(float)
+    r = 5 + 2 * g[:, 0] + rng.normal(0, 1, 60)
+    w = fit_energy(g, r, ridge_alpha=1e-12, standardize=False)
+    ref = stats.linregress(g[:, 0], r)
+    np.testing.assert_allclose(w, [ref.slope], rtol=1e-9)
+    np.testing.assert_allclose(energy_posterior_sd(g, r, w, ridge_alpha=1e-12, standardize=False), [ref.stderr],
+                               rtol=1e-6)
+    g3 = rng.integers(0, 2, size=(80, 3)).astype(float)
+    r3 = g3 @ [1.0, -2.0, 0.0] + rng.normal(0, 0.5, 80)
+    w3 = fit_energy(g3, r3, ridge_alpha=1e-12, standardize=False)
+    x = np.c_[np.ones(80), g3]
+    beta, *_ = np.linalg.lstsq(x, r3, rcond=None)
+    s2 = np.sum((r3 - x @ beta) ** 2) / (80 - 4)
+    np.testing.assert_allclose(w3, beta[1:], rtol=1e-8)
+    np.testing.assert_allclose(energy_posterior_sd(g3, r3, w3, ridge_alpha=1e-12, standardize=False),
+                               np.sqrt(s2 * np.diag(np.linalg.inv(x.T @ x)))[1:], rtol=1e-6)
+    assert np.isinf(energy_posterior_sd(g3[:4], r3[:4], w3)).all()  # n <= d + 1: no noise estimate
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_bad_parsimony_is_refused(bad):
+    with pytest.raises(ValueError, match="parsimony"):
+        MaskInterventionConfig(parsimony=bad)

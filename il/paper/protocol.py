@@ -119,7 +119,12 @@ class Profile:
 #: the groups kept state | previous action | z; expert query 4 x 4 episodes and at most 2000 expert labels.
 #: Figure 3's curve: the current mode graph's return over 5 fixed-seed episodes at each iteration (a graph is
 #: evaluated once and cached, so this costs 5 episodes per distinct graph, at most 8 for the three groups)
-PAPER_MASK = MaskInterventionConfig(iterations=8, episodes_per_iteration=4, expert_labels=2000, eval_episodes=5)
+#: Policy execution keeps a group only when its energy weight exceeds one posterior standard deviation
+#: (``parsimony=1``): on seeds 0-1 the plain mode [w > 0] kept the previous action in the confusing regime, whose
+#: graph-conditioned policy is not harmed by it (3120 with it), so the search had no signal and kept it on a coin
+#: flip, and the refit with it was confused (2008). Every policy-execution cell is run with this rule.
+PAPER_MASK = MaskInterventionConfig(iterations=8, episodes_per_iteration=4, expert_labels=2000, eval_episodes=5,
+                                    parsimony=1.0)
 
 PROFILES: dict[str, Profile] = {
     "smoke": Profile(
