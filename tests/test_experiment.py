@@ -31,12 +31,12 @@ CHOICES = {d: Choices({"ppca": 2, "vae": 1, "pf": 4, "def": 1, "lgssm": 8, "dmm"
 
 def test_tables_have_the_v2_rows():
     t1 = [c.key for c in table_cells("1", CHOICES)]
-    for key in ("expert", "oracle", "drop2-none", "drop2-history", "drop2-ppca2", "drop2-ppca1", "drop2-vae1",
+    for key in ("expert", "oracle", "drop2-none", "drop2-none-noprev", "drop2-history", "drop2-ppca2", "drop2-ppca1", "drop2-vae1",
                 "drop2-pf4", "drop2-pf1", "drop2-def1", "drop2-lgssm8", "drop2-dmm16", "drop2-random1", "drop2-random8",
                 "drop2-none-mask", "drop2-none-maskexp", "drop2-ppca2-mask", "drop2-ppca2-maskexp", "drop2-lgssm8-mask",
                 "drop2-lgssm8-maskexp", "drop2-none-dagger"):
         assert key in t1, key
-    assert len(t1) == len(set(t1)) == 21  # k=1 rows only where compare chose k > 1 (vae, def: chosen k is 1)
+    assert len(t1) == len(set(t1)) == 22  # k=1 rows only where compare chose k > 1 (vae, def: chosen k is 1)
     assert {c.drop_dims for c in table_cells("3", CHOICES) if c.deconfounder not in ("expert", "oracle")} == {(2, 3)}
     t4 = [c.key for c in table_cells("4", CHOICES)]
     assert {"full-none-n5", "full-none-maskexp-n10", "drop2-lgssm8-maskexp-n5", "oracle-n10", "drop2-none", "oracle"} <= set(t4)

@@ -31,7 +31,9 @@ HOPPER_MODEL_KWARGS: dict[str, dict[str, Any]] = {
     "pf": {"encode": "quantile"},
     "def": {"likelihood": "normal"},
     "lgssm": {},
-    "dmm": {},
+    # the warm-up fraction the v2 sweep started with; the library's default is now 1.0 (better recovery,
+    # models/dmm.py), kept here so every seed of results/v2 is fitted alike
+    "dmm": {"warmup": 0.5},
 }
 
 
@@ -320,7 +322,7 @@ def tables_dims(tables: Sequence[str]) -> list[tuple[int, ...]]:
 def _main_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
     k = ch.latent_dim
     rows = [CellConfig(deconfounder="expert"), CellConfig(deconfounder="oracle"),
-            CellConfig(drop, "none"), CellConfig(drop, "history")]
+            CellConfig(drop, "none"), CellConfig(drop, "none", prev_action=False), CellConfig(drop, "history")]
     for m in STATIC_MODELS:
         rows.append(CellConfig(drop, m, k[m]))
         if k[m] != 1:
@@ -338,8 +340,8 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
                 profile: "Profile | None" = None) -> list[CellConfig]:
     """The rows of one table, in display order.
 
-    Tables 1-3 (one dropped-dims setting each, previous action appended): expert; oracle BC; plain BC; the
-    history control; z from PPCA, VAE, PF and DEF (k chosen by compare, and k=1); z from the LGSSM and DMM (k
+    Tables 1-3 (one dropped-dims setting each, previous action appended): expert; oracle BC; plain BC; plain BC
+    without the previous action (what a mask search that drops it should match); the history control; z from PPCA, VAE, PF and DEF (k chosen by compare, and k=1); z from the LGSSM and DMM (k
     chosen); random projections (k=1 and the best sequence model's k); mask learning by policy execution and by
     expert query (each with a refit) on plain BC, the best static and the best sequence z; DAgger at the
     expert-query budget. Table 4: for each count of ``profile.demo_counts``, plain BC, the remedy (mask learning by

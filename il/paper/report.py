@@ -191,6 +191,8 @@ def markdown_summary(res: xr.Dataset) -> str:
     roles: list[tuple[str, Any, bool]] = [("expert", lambda t: "expert", False),
                                           ("oracle BC (full clean state)", lambda t: "oracle", False),
                                           ("plain BC", lambda t: f"{drop(t)}-none", False),
+                                          ("plain BC without the previous action", lambda t: f"{drop(t)}-none-noprev",
+                                           False),
                                           ("history control", lambda t: f"{drop(t)}-history", False)]
     for m in (*STATIC_MODELS, *SEQUENCE_MODELS):
         roles.append((f"{names[m]} z (chosen k)",
@@ -283,6 +285,7 @@ def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
     refits = {r: _seed_means(res, "refit_returns").sel(config=r).values for r in rows}
     label = {r: str(res.label.sel(config=r).values) for r in rows}
     plain = {(drop[r], demos[r]): r for r in rows if dec[r] == "none" and not mask[r] and not dag[r] and prev[r]}
+    noprev = {(drop[r], demos[r]): r for r in rows if dec[r] == "none" and not mask[r] and not dag[r] and not prev[r]}
     hist = {(drop[r], demos[r]): r for r in rows if dec[r] == "history" and not mask[r]}
     rand = {(drop[r], demos[r], k[r]): r for r in rows if dec[r] == "random" and not mask[r]}
     out = []
@@ -296,12 +299,17 @@ def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
 
     for r in rows:
         base = plain.get((drop[r], demos[r]))
+        nop = noprev.get((drop[r], demos[r]))
+        if r == base and nop is not None:  # what the previous action costs plain BC
+            add(f"{label[nop]} - plain BC", means[nop], means[base])
         if dec[r] == "expert" or r == base:
             continue
         if base is not None and (mask[r] or dag[r] or dec[r] not in ("none", "random", "oracle")):
             add(f"{label[r]} - plain BC", means[r], means[base])
             if mask[r] and np.isfinite(refits[r]).any():
                 add(f"{label[r]}, refit - plain BC", refits[r], means[base])
+        if nop is not None and mask[r] and np.isfinite(refits[r]).any():
+            add(f"{label[r]}, refit - plain BC without the previous action", refits[r], means[nop])
         if mask[r] and np.isfinite(refits[r]).any():  # the conditioned policy against a plain BC at its graph
             add(f"{label[r]}: conditioned - refit", means[r], refits[r])
         if dec[r] in ("lgssm", "dmm") and not mask[r] and (drop[r], demos[r]) in hist:
