@@ -56,9 +56,11 @@ fresh :func:`run_svi` call, so Adam restarts and the convergence rule applies th
 and guide are the plain ones above. ``overshoot=0`` fits the ELBO from the first step. Measured on Hopper
 (``benchmarks/hopper_recovery.py``, 25 episodes, k = 16, 1000 steps, ~2 min CPU): R^2 of [x_t, z_t] for the 3rd
 dim 0.87 (ELBO only, seed 0) -> 0.92 / 0.88 (warm-up over half the steps, seeds 0 / 1); for the 2nd dim
-0.90 -> 0.88 / 0.88. Annealing over *all* the steps (``warmup=1``, the default; no ELBO-only phase, so no early
-stop) gives 0.924 / 0.903 (3rd) and 0.898 / 0.913 (2nd) at the same cost; D = 25 with it gave 0.900 (2nd,
-seed 0) at 1.8x the cost.
+0.90 -> 0.88 / 0.88. Annealing over *all* the steps (``warmup=1``: no ELBO-only phase, so no early stop) gives
+0.924 / 0.903 (3rd) and 0.898 / 0.913 (2nd) at the same cost, and 0.908 / 0.916 (2nd) with ``max_steps=2000``;
+D = 25 with it gave 0.900 (2nd, seed 0) at 1.8x the cost. It is not the default because it costs likelihood: on
+the synthetic sequences of ``tests/test_dmm.py`` the held-out score falls from 0.29 to 0.92 nats/row below the
+true model's, so ``compare`` would rank it lower; recovery and likelihood pull apart here.
 
 Sites: ``"z"`` (b, L, k) with event shape (L, k) under ``plate("data")`` over episodes (or windows);
 ``"obs"`` (b, L, p) with event shape (L, p); ``"z_prev"`` (b, k), z_{s-1} before each window, in both model and
@@ -372,7 +374,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         max_steps: int = 1000,
         tol: float = 1e-4,
         overshoot: int = 10,
-        warmup: float = 1.0,
+        warmup: float = 0.5,
         progress: bool | None = None,
     ) -> None:
         super().__init__(latent_dim)

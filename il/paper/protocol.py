@@ -31,9 +31,7 @@ HOPPER_MODEL_KWARGS: dict[str, dict[str, Any]] = {
     "pf": {"encode": "quantile"},
     "def": {"likelihood": "normal"},
     "lgssm": {},
-    # the warm-up fraction the v2 sweep started with; the library's default is now 1.0 (better recovery,
-    # models/dmm.py), kept here so every seed of results/v2 is fitted alike
-    "dmm": {"warmup": 0.5},
+    "dmm": {},
 }
 
 
