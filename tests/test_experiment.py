@@ -312,3 +312,28 @@ def test_a_profile_without_compare_settings_cannot_choose_k(tmp_path):
 
     with pytest.raises(ValueError, match="no compare settings"):
         run_sweep(["1"], seeds=1, profile="paper-v1", out=tmp_path, progress=False, echo=lambda s: None)
+
+
+def test_paired_differences_compare_mask_refits_with_bc_without_the_previous_action(tmp_path):
+    """The mask rows' refit is compared with plain BC without the previous action (what dropping it should
+    match), and that row with plain BC (what the previous action costs); the summary shows the row."""
+    from deconf.il.paper.cell import CellResult
+    from deconf.il.paper.report import markdown_summary, paired_differences
+    from deconf.il.paper.sweep import _write_atomic, assemble, result_to_dataset
+
+    plain, noprev = CellConfig((2,), "none"), CellConfig((2,), "none", prev_action=False)
+    mask = CellConfig((2,), "none", 0, True)
+    returns = {plain.key: [5.0, 7.0], noprev.key: [9.0, 8.0], mask.key: [6.0, 6.0]}
+    for c in (plain, noprev, mask):
+        for s in (0, 1):
+            r = CellResult(np.full(2, returns[c.key][s]), np.arange(2), np.zeros(3),
+                           refit_returns=np.full(2, 10.0 + s) if c is mask else None)
+            _write_atomic(result_to_dataset(c, s, r), cell_path(tmp_path, c, s))
+    res = xr.open_dataset(assemble(tmp_path, [plain, noprev, mask], 2, tables=["1"], profile=PROFILES["smoke"],
+                                   choices=CHOICES), engine="h5netcdf").load()
+    diffs = {d["comparison"]: d["mean"] for d in paired_differences(res, "1")}
+    label = lambda c: str(res.label.sel(config=c.key).values)  # noqa: E731
+    assert diffs[f"{label(noprev)} - plain BC"] == pytest.approx(2.5)  # (4 + 1) / 2
+    assert diffs[f"{label(mask)}, refit - plain BC without the previous action"] == pytest.approx(2.0)  # (1 + 3) / 2
+    assert diffs[f"{label(mask)}, refit - plain BC"] == pytest.approx(4.5)  # (5 + 4) / 2
+    assert "| plain BC without the previous action | 8 [" in markdown_summary(res)

@@ -2,7 +2,8 @@
 
 Held-out (by episode, the last 5 of 25) R² of a linear readout of a dropped dim from [x_t, z_t]; z_t filtered. The
 full table (both models, k in {4, 8, 16}, both drops, seeds) is ``benchmarks/hopper_recovery.py``'s; the README
-quotes it. These tests pin the models' defaults to what was measured there.
+quotes it. These tests pin what was measured there (the LGSSM's defaults; the DMM in the setting that meets the
+issue's 0.9 for the 2nd dim).
 """
 
 from __future__ import annotations
@@ -39,7 +40,9 @@ def test_lgssm_filtered_z_adds_what_x_lacks(demos, drop):
     assert abs(r2_static - r2_x) < 1e-6  # z = E[z | x_t] is linear in x_t
 
 
-def test_dmm_recovers_the_dropped_thigh_angle(demos):
-    """The issue's floor, 0.9, with the 3rd dim dropped (measured 0.923 at k=16, seed 0)."""
-    r2_x, r2_xz = _r2(demos, (2,), "dmm", 16, progress=False)
-    assert r2_x < 0.65 and r2_xz >= 0.9, (r2_x, r2_xz)
+def test_dmm_with_the_long_warmup_recovers_the_dropped_torso_angle(demos):
+    """The issue's floor, 0.9, with the 2nd dim dropped, the harder one: the DMM annealed over all 2000 steps
+    (``warmup=1``) measured 0.908 / 0.916 at k=16, seeds 0 / 1 (the defaults: 0.880 / 0.882); the same setting gives
+    0.928 for the 3rd dim (seed 0), the defaults 0.923 (``benchmarks/hopper_recovery.py``)."""
+    r2_x, r2_xz = _r2(demos, (1,), "dmm", 16, progress=False, warmup=1.0, max_steps=2000)
+    assert r2_x < 0.8 and r2_xz >= 0.9, (r2_x, r2_xz)
