@@ -57,8 +57,8 @@ and guide are the plain ones above. ``overshoot=0`` fits the ELBO from the first
 (``benchmarks/hopper_recovery.py``, 25 episodes, k = 16, 1000 steps, ~2 min CPU): R^2 of [x_t, z_t] for the 3rd
 dim 0.87 (ELBO only, seed 0) -> 0.92 / 0.88 (warm-up over half the steps, seeds 0 / 1); for the 2nd dim
 0.90 -> 0.88 / 0.88. Annealing over *all* the steps (``warmup=1``: no ELBO-only phase, so no early stop) gives
-0.924 / 0.903 (3rd) and 0.898 / 0.913 (2nd) at the same cost, and 0.908 / 0.916 (2nd) with ``max_steps=2000``;
-D = 25 with it gave 0.900 (2nd, seed 0) at 1.8x the cost. It is not the default because it costs likelihood: on
+0.924 / 0.903 (3rd) and 0.898 / 0.913 (2nd) at the same cost, and 0.928 / 0.901 (3rd), 0.908 / 0.916 (2nd) with
+``max_steps=2000`` (twice the cost); D = 25 with ``warmup=1`` gave 0.900 (2nd, seed 0) at 1.8x the cost. It is not the default because it costs likelihood: on
 the synthetic sequences of ``tests/test_dmm.py`` the held-out score falls from 0.29 to 0.92 nats/row below the
 true model's, so ``compare`` would rank it lower; recovery and likelihood pull apart here.
 
