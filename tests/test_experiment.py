@@ -337,3 +337,23 @@ def test_paired_differences_compare_mask_refits_with_bc_without_the_previous_act
     assert diffs[f"{label(mask)}, refit - plain BC without the previous action"] == pytest.approx(2.0)  # (1 + 3) / 2
     assert diffs[f"{label(mask)}, refit - plain BC"] == pytest.approx(4.5)  # (5 + 4) / 2
     assert "| plain BC without the previous action | 8 [" in markdown_summary(res)
+
+
+@needs_expert
+def test_check_seeds_skip_the_check_and_change_nothing_else(tmp_path):
+    """A seed at or above ``check_seeds`` skips the held-out check: the same z (so the same cell), no check numbers."""
+    from dataclasses import replace
+
+    from deconf.il.paper.cell import fit_substitute
+    from deconf.il.paper.sweep import _demos
+
+    prof = PROFILES["smoke"]
+    demos, _ = _demos(prof, str(tmp_path / "datasets"))
+    cell = CellConfig((2,), "ppca", 2)
+    checked, nums = fit_substitute(cell, demos, replace(prof, check_seeds=None), seed=1)
+    skipped, none = fit_substitute(cell, demos, replace(prof, check_seeds=1), seed=1)
+    assert set(nums) == {"pvalue", "calibration"} and none == {} and skipped.check is None
+    np.testing.assert_array_equal(checked.z, skipped.z)
+    _, below = fit_substitute(cell, demos, replace(prof, check_seeds=2), seed=1)
+    assert set(below) == {"pvalue", "calibration"}
+    assert PROFILES["paper"].check_seeds == 3

@@ -139,7 +139,7 @@ def fit_substitute(cell: CellConfig, demos: Demonstrations, profile: Profile, *,
 
         sub = substitution
         if sub is None:
-            check = profile.check_samples > 0
+            check = profile.check_samples > 0 and (profile.check_seeds is None or seed < profile.check_seeds)
             sub = deconf.substitute(
                 x, cell.deconfounder, cell.latent_dim, episode_starts=demos.episode_starts, check=check, seed=seed,
                 check_kwargs={"num_samples": profile.check_samples} if check else None,

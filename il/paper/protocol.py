@@ -54,6 +54,10 @@ class Profile:
         Mask-intervention settings (iterations, tau, ...).
     check_samples : int
         Posterior-predictive draws in the factor model's held-out check (0: skip the check).
+    check_seeds : int or None
+        Run the held-out check only for training seeds below this (None: every seed). The check is a diagnostic
+        of the model at its k on the demonstrations (its p-value and calibration columns); z, and so every
+        return, is the same with or without it, so later seeds can skip its cost.
     model_kwargs : dict
         Extra hyperparameters per factor model (e.g. fewer SVI steps in the smoke profile).
     bc : dict
@@ -83,6 +87,7 @@ class Profile:
     eval_episodes: int = 20
     mask: MaskInterventionConfig = field(default_factory=lambda: MaskInterventionConfig(iterations=30, eval_episodes=3))
     check_samples: int = 100
+    check_seeds: int | None = None
     model_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
     bc: dict[str, Any] = field(default_factory=dict)
     mask_groups: bool = False
@@ -144,7 +149,7 @@ PROFILES: dict[str, Profile] = {
     ),
     # issue 13: robust BC everywhere, grouped mask search with refit, k chosen by compare, 20 episodes per cell
     "paper": Profile(
-        "paper", demo_episodes=25, bc_epochs=50, eval_episodes=20, check_samples=100, mask=PAPER_MASK,
+        "paper", demo_episodes=25, bc_epochs=50, eval_episodes=20, check_samples=100, check_seeds=3, mask=PAPER_MASK,
         bc={"robust": True}, mask_groups=True, refit=True, mask_modes={"expert": {"iterations": 4}},
         compare={"latent_dims": {"ppca": (1, 2, 4), "vae": (1, 2, 4), "pf": (1, 2, 4), "def": (1, 2, 4),
                                  "lgssm": (4, 8, 16), "dmm": (8, 16)}, "num_samples": 100},
