@@ -118,6 +118,8 @@ def collect_expert_labels(
     E = int(n_episodes)
     base = LeanVectorEnv([make_env_fn for _ in range(E)])
     envs = base if wrap_vector is None else wrap_vector(base)
+    # true_state reads the unwrapped env: resolve the wrapper chains once, not per step and sub-env
+    sources = [e.unwrapped for e in base.envs] if state_fn is true_state else base.envs
     inputs, states, labels, rows = [], [], [], []
     returns, lengths = np.zeros(E), np.zeros(E, dtype=np.int64)
     active = np.ones(E, dtype=bool)
@@ -127,7 +129,7 @@ def collect_expert_labels(
         with torch.inference_mode():
             while active.any() and n < budget:
                 idx = np.flatnonzero(active)[: int(min(budget - n, active.sum()))]
-                s = np.stack([state_fn(base.envs[i]) for i in idx])
+                s = np.stack([state_fn(sources[i]) for i in idx])
                 inputs.append(np.asarray(obs)[idx].copy())
                 states.append(s)
                 labels.append(np.asarray(label(s)).reshape(len(idx), -1))
