@@ -244,10 +244,33 @@ def test_assemble_reports_a_partial_sweep_with_missing_cells_as_nan(tmp_path):
     assert "| 1 |" in markdown_tables(res)
 
 
+@pytest.fixture(scope="module")
+def same_numerics_as_the_committed_cells():
+    """Skip a bit-for-bit test on a machine whose float kernels differ from the one that wrote the committed cells.
+
+    The fingerprint is the bundled expert's own returns on the first 8 evaluation episodes of the committed v2
+    expert cell, run as the cell runs them (8 sub-envs in lock-step: the batch size changes the rounding), with
+    no training in between: on the machine that wrote the cells they reproduce to the last bit; on another CPU
+    (seen: an AMD EPYC host, where they differ by up to 11) plain BC's training diverges from the first differing
+    rounding, so no cell can match there and the test says why instead of failing.
+    """
+    from deconf.il.envs import make_env
+    from deconf.il.evaluate import evaluate
+    from deconf.il.expert import load_expert
+
+    committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "results.nc"
+    ref = xr.open_dataset(committed, engine="h5netcdf").load().sel(config="expert", seed=0)
+    got = evaluate(load_expert(), lambda: make_env(), 8, seed=int(ref["episode_seed"].values[0]), num_envs=8).returns
+    want = ref["returns"].values[:8]
+    if not np.array_equal(got, want):
+        pytest.skip("this machine's float kernels differ from the one that wrote the committed cells: the expert's "
+                    f"returns on the reference episodes differ by up to {np.abs(got - want).max():.3g}")
+
+
 @needs_expert
 @pytest.mark.slow
 @pytest.mark.parametrize("key", ["drop2-none", "drop1-random1"])
-def test_first_rounds_committed_cells_reproduce_bit_for_bit(key, tmp_path):
+def test_first_rounds_committed_cells_reproduce_bit_for_bit(key, tmp_path, same_numerics_as_the_committed_cells):
     """Two cells of results/paper/results.nc (the paper-v1 protocol) rerun from this checkout give the same
     returns to the last bit (the redesign of issue 11 preserved behaviour)."""
     from deconf.il.paper.sweep import run_one
@@ -268,7 +291,7 @@ def sweep_cells_v1() -> list[CellConfig]:
 @needs_expert
 @pytest.mark.slow
 @pytest.mark.parametrize("key", ["drop2-none", "drop2-random1"])
-def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path):
+def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path, same_numerics_as_the_committed_cells):
     """`deconf experiment --profile paper` reproduces the committed results: two of its cells (seed 0), rerun from
     this checkout, give the committed returns to the last bit."""
     from deconf.il.paper.sweep import run_one
