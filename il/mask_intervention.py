@@ -174,13 +174,19 @@ def fit_energy(masks: np.ndarray, returns: np.ndarray, *, ridge_alpha: float = 1
         ``w = (Gc^T Gc + alpha I)^{-1} Gc^T Rc`` with centered ``Gc``, ``Rc`` (``Rc`` also scaled to
         unit std if ``standardize`` and the std is positive).
     """
+    gc, rc = _centered(masks, returns, standardize)
+    d = gc.shape[1]
+    return np.linalg.solve(gc.T @ gc + ridge_alpha * np.eye(d), gc.T @ rc)
+
+
+def _centered(masks: np.ndarray, returns: np.ndarray, standardize: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Centered masks (n, d) and centered (optionally unit-std) returns (n,) of the energy fit."""
     g = np.asarray(masks, dtype=np.float64)
     r = np.asarray(returns, dtype=np.float64)
     gc, rc = g - g.mean(0), r - r.mean()
     if standardize and rc.std() > 0:
         rc = rc / rc.std()
-    d = g.shape[1]
-    return np.linalg.solve(gc.T @ gc + ridge_alpha * np.eye(d), gc.T @ rc)
+    return gc, rc
 
 
 def energy_posterior_sd(masks: np.ndarray, returns: np.ndarray, weights: np.ndarray, *,
@@ -202,12 +208,8 @@ def energy_posterior_sd(masks: np.ndarray, returns: np.ndarray, weights: np.ndar
     numpy.ndarray of shape (d,)
         ``inf`` where there are too few rows (n <= d + 1) to estimate ``s^2``.
     """
-    g = np.asarray(masks, dtype=np.float64)
-    r = np.asarray(returns, dtype=np.float64)
-    gc, rc = g - g.mean(0), r - r.mean()
-    if standardize and rc.std() > 0:
-        rc = rc / rc.std()
-    n, d = g.shape
+    gc, rc = _centered(masks, returns, standardize)
+    n, d = gc.shape
     if n <= d + 1:
         return np.full(d, np.inf)
     res = rc - gc @ np.asarray(weights, dtype=np.float64)
