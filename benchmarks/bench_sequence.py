@@ -45,21 +45,21 @@ def run() -> dict:
 
     lengths: dict[str, np.ndarray] = {}
 
-    def rollout(name: str | None) -> float:
+    def rollout(name: str) -> float:
         t0 = time.perf_counter()
         res = evaluate(act, lambda: make_env(drop_dims=drop, prev_action=True), 16, seed=10_000, num_envs=8,
-                       wrap_vector=append_z(None if name is None else subs[name], range(x.shape[1])))
-        lengths[str(name)] = res.lengths
+                       wrap_vector=append_z(subs.get(name), range(x.shape[1])))
+        lengths[name] = res.lengths
         return float(res.lengths.sum()) / (time.perf_counter() - t0)
 
     rates: dict[str, list[float]] = {"none": [], **{n: [] for n in subs}}
     for _ in range(5):  # interleaved repeats
         for name in rates:
-            rates[name].append(rollout(None if name == "none" else name))
+            rates[name].append(rollout(name))
     med = {k: float(np.median(v)) for k, v in rates.items()}
     for name in subs:  # same policy, same seeds: the episodes must be the same ones
-        if not np.array_equal(lengths[name], lengths["None"]):
-            raise RuntimeError(f"the {name} arm ran different episodes: {lengths[name]} vs {lengths['None']}")
+        if not np.array_equal(lengths[name], lengths["none"]):
+            raise RuntimeError(f"the {name} arm ran different episodes: {lengths[name]} vs {lengths['none']}")
     return {
         f"online_filter_{name}_rollout_overhead": {
             "ratio": med["none"] / med[name], "target": 1.1, "better": "lower",
