@@ -25,6 +25,15 @@ minimizer; otherwise ``score_graphs`` sampled graphs per iteration are scored an
 of ``-L`` on ``G`` (its mode is the graph). In both cases ``w`` (the ridge fit over the scored graphs)
 drives the sampling. Budget: expert labels and episodes, both recorded.
 
+**Refit and guard** (``refit=``, ``guard_episodes > 0``): the search scores graphs through the
+graph-conditioned policy, which may not need an input that a plain policy on that graph does (with a state
+dim hidden, the previous action carries it). Given ``refit`` (a per-input mask -> a plain policy on exactly
+those inputs), the result holds the refit at the chosen graph; with the guard, the refit at the search's
+graph is compared with the refit on *all* inputs by the same intervention (policy: mean return of
+``guard_episodes`` paired episodes; expert: imitation loss on the ``guard_labels`` states each refit visits,
+labeled by the expert), and the better one is the final graph (:func:`guard_choice`). Its episodes and labels
+count in the budget.
+
 References
 ----------
 de Haan, Jayaraman & Levine 2019, "Causal Confusion in Imitation Learning", Sec. 4.2.
@@ -82,6 +91,10 @@ class MaskInterventionConfig:
     parsimony : float
         Policy execution: keep group k only when ``w_k`` exceeds this many posterior standard deviations
         (:func:`energy_posterior_sd`); 0 is de Haan et al.'s mode ``[w_k > 0]``.
+    guard_episodes : int
+        With ``refit`` given and > 0: episodes per candidate of the guard (:func:`guard_choice`; 0: no guard).
+    guard_labels : int
+        Expert mode: expert labels per candidate of the guard (``guard_episodes`` episodes side by side).
     """
 
     iterations: int = 30
@@ -97,6 +110,8 @@ class MaskInterventionConfig:
     exact_max_groups: int = 6
     score_graphs: int = 64
     parsimony: float = 0.0
+    guard_episodes: int = 0
+    guard_labels: int = 1000
 
     def __post_init__(self) -> None:
         if not (isinstance(self.tau, (int, float)) and np.isfinite(self.tau) and self.tau > 0):
@@ -104,6 +119,10 @@ class MaskInterventionConfig:
         if not (isinstance(self.parsimony, (int, float)) and np.isfinite(self.parsimony) and self.parsimony >= 0):
             raise ValueError(f"parsimony must be a finite number >= 0 (posterior standard deviations); "
                              f"got {self.parsimony!r}")
+        for name in ("guard_episodes", "guard_labels"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"{name} must be an integer >= 0; got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -140,6 +159,13 @@ class MaskResult:
         Expert labels spent (0 in policy mode).
     graphs, graph_losses : numpy.ndarray of shape (m, K) and (m,)
         Expert mode: the scored graphs and their final imitation losses (all ``2^K`` when exact).
+    refit_mask : numpy.ndarray of shape (d,) or None
+        With ``refit``: the graph of the final refit policy (``mask``, or all inputs when the guard chose them).
+    refit_policy : callable or None
+        With ``refit``: the plain policy refitted at ``refit_mask``.
+    guard_scores : numpy.ndarray of shape (2,) or None
+        When the guard ran: its score of [refit at ``mask``, refit on all inputs] (mean return, or imitation
+        loss in expert mode).
     """
 
     mask: np.ndarray
@@ -157,6 +183,78 @@ class MaskResult:
     expert_queries: int = 0
     graphs: np.ndarray | None = None
     graph_losses: np.ndarray | None = None
+    refit_mask: np.ndarray | None = None
+    refit_policy: object = None
+    guard_scores: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class GuardResult:
+    """What :func:`guard_choice` measured for m candidate policies.
+
+    Attributes
+    ----------
+    best : int
+        Index of the chosen candidate (highest mean return, or lowest imitation loss in expert mode).
+    scores : numpy.ndarray of shape (m,)
+    episodes : int
+        Episodes rolled out (``m * episodes``).
+    expert_queries : int
+        Expert labels spent (0 in policy mode).
+    """
+
+    best: int
+    scores: np.ndarray
+    episodes: int
+    expert_queries: int
+
+
+def guard_choice(candidates: Sequence[Callable[[np.ndarray], np.ndarray]], make_env_fn: Callable[[], gym.Env],
+                 *, mode: str = "policy", episodes: int = 8, expert_labels: int = 1000, seed: int = 0,
+                 expert: object = None, wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None,
+                 state_fn: Callable[[gym.Env], np.ndarray] | None = None) -> GuardResult:
+    """Choose among plain policies by the intervention itself, every candidate on the same episodes.
+
+    Policy mode: the mean return over ``episodes`` episodes (reset seeds ``seed .. seed + episodes - 1``).
+    Expert mode: each candidate is rolled out on those episodes until ``expert_labels`` of its states are
+    labeled by the expert, and scored by its imitation loss ``mean ||pi(x) - a_expert||^2`` on them (the
+    on-policy loss: where a copycat drifts, it is wrong). Ties go to the earlier candidate.
+
+    Parameters
+    ----------
+    candidates : sequence of callables, obs (n, d) -> actions (n, a)
+    make_env_fn : callable
+        Builds one environment whose observations are the policies' inputs (before ``wrap_vector``).
+
+    Returns
+    -------
+    GuardResult
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode == "expert" and expert is None:
+        raise ValueError("mode='expert' needs an expert")
+    if not candidates:
+        raise ValueError("guard_choice needs at least one candidate")
+    if episodes < 1 or (mode == "expert" and expert_labels < 1):
+        raise ValueError(f"the guard needs episodes >= 1 (and expert_labels >= 1 in expert mode); "
+                         f"got {episodes}, {expert_labels}")
+    scores = np.empty(len(candidates))
+    queries = 0
+    for i, act in enumerate(candidates):
+        if mode == "policy":
+            scores[i] = evaluate(act, make_env_fn, episodes, seed=seed, num_envs=episodes,
+                                 wrap_vector=wrap_vector).mean
+        else:
+            from deconf.il.expert_labels import collect_expert_labels, true_state
+
+            lab = collect_expert_labels(act, make_env_fn, expert, episodes, seed=seed, max_labels=expert_labels,
+                                        state_fn=state_fn or true_state, wrap_vector=wrap_vector)
+            queries += lab.expert_queries
+            pred = np.asarray(act(lab.inputs), dtype=np.float64)
+            scores[i] = float(((pred - lab.expert_actions) ** 2).mean())
+    best = int(np.argmax(scores) if mode == "policy" else np.argmin(scores))
+    return GuardResult(best, scores, len(candidates) * episodes, queries)
 
 
 def fit_energy(masks: np.ndarray, returns: np.ndarray, *, ridge_alpha: float = 1.0,
@@ -302,6 +400,7 @@ def mask_intervention(
     expert: object = None,
     groups: Sequence[Sequence[int]] | None = None,
     state_fn: Callable[[gym.Env], np.ndarray] | None = None,
+    refit: Callable[[np.ndarray], Callable[[np.ndarray], np.ndarray]] | None = None,
 ) -> MaskResult:
     """Learn which policy inputs to use by policy execution or expert query (see module doc).
 
@@ -327,6 +426,10 @@ def mask_intervention(
     state_fn : callable, optional
         Expert mode: reads a sub-env's true full observation (default
         :func:`~deconf.il.expert_labels.true_state`).
+    refit : callable, optional
+        Per-input mask (d,) -> a plain policy (obs -> actions) on exactly those inputs; the result then holds
+        the refit at the final graph, and with ``config.guard_episodes > 0`` the guard chooses between the
+        refit at the search's graph and the refit on all inputs (module doc).
 
     Returns
     -------
@@ -413,10 +516,25 @@ def mask_intervention(
                                            config.eval_episodes, seed=config.eval_seed, **venv).mean
             mode_returns[t] = eval_cache[key]
         bar.set_postfix(mode="".join(map(str, g_mode)))
-    return MaskResult(mask=modes[-1].copy() if T else np.zeros(d, dtype=np.int64), weights=w,
+    mask = modes[-1].copy() if T else np.zeros(d, dtype=np.int64)
+    episodes, refit_mask, refit_policy, guard_scores = T * E, None, None, None
+    if refit is not None:
+        refit_mask, refit_policy = mask, refit(mask)
+        full = np.ones(d, dtype=np.int64)
+        if config.guard_episodes > 0 and not np.array_equal(mask, full):
+            candidates = [refit_policy, refit(full)]
+            guard = guard_choice(candidates, make_env_fn, mode=mode, episodes=config.guard_episodes,
+                                 expert_labels=config.guard_labels,
+                                 seed=int(rng.integers(2**31 - 1 - config.guard_episodes)),
+                                 expert=expert, wrap_vector=wrap_vector, state_fn=state_fn)
+            refit_policy, guard_scores = candidates[guard.best], guard.scores
+            refit_mask = full if guard.best == 1 else mask
+            episodes, queries = episodes + guard.episodes, queries + guard.expert_queries
+    return MaskResult(mask=mask, weights=w,
                       sampled_masks=sampled, returns=returns, episode_seeds=seeds, mode_masks=modes,
                       weights_history=w_hist, mode_returns=mode_returns, mode=mode, groups=groups,
-                      group_mask=g_mode.copy(), episodes=T * E, expert_queries=queries,
+                      group_mask=g_mode.copy(), episodes=episodes, expert_queries=queries,
                       graphs=scored if mode == "expert" else None,
-                      graph_losses=losses if mode == "expert" else None)
+                      graph_losses=losses if mode == "expert" else None,
+                      refit_mask=refit_mask, refit_policy=refit_policy, guard_scores=guard_scores)
 

@@ -48,6 +48,7 @@ class CellResult:
     episode_seeds: np.ndarray
     curve: np.ndarray
     mask: str = ""
+    refit_mask: str = ""
     input_names: str = ""
     r2_z: float = float("nan")
     r2_x: float = float("nan")
@@ -174,10 +175,11 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
     if cell.dagger:
         if expert is None:
             raise ValueError("a DAgger cell needs the expert (expert=)")
-        budget = profile.mask_settings("expert")  # DAgger at the expert-query budget
+        budget = profile.mask_settings("expert")  # DAgger at the expert-query budget (the guard's labels too)
+        guard_labels = 2 * budget.guard_labels if budget.guard_episodes > 0 and profile.refit else 0
         dag = dagger(expert, env_fn, inputs, actions, iterations=budget.iterations,
                      episodes_per_iteration=budget.episodes_per_iteration,
-                     expert_labels=budget.expert_labels, seed=seed,
+                     expert_labels=budget.expert_labels + guard_labels, seed=seed,
                      train_kwargs={k: v for k, v in bc.items() if k not in ("seed", "progress")}, wrap_vector=wrap)
         out.update(expert_queries=int(dag.expert_queries), episodes_used=int(dag.episodes))
         return dag.policy.predict, out
@@ -187,21 +189,24 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
     policy = train_bc(inputs, actions, graph_conditioned=True, groups=groups, **bc)
     if cell.mask_mode == "expert" and expert is None:
         raise ValueError("an expert-query mask search needs the expert (expert=)")
+
+    def refit(graph: np.ndarray) -> Any:
+        if graph.any():
+            return refit_bc(inputs, actions, graph, **{"robust": False, **bc}).predict
+        mean_action = actions.mean(0)  # a graph that keeps no input: the best such policy is the mean action
+        return lambda obs: np.broadcast_to(mean_action, (len(obs), len(mean_action)))
+
     search = mask_intervention(policy, env_fn, profile.mask_settings(cell.mask_mode), seed=seed,
                                progress=progress, expert=expert if cell.mask_mode == "expert" else None,
-                               groups=groups, wrap_vector=wrap)
+                               groups=groups, wrap_vector=wrap, refit=refit if profile.refit else None)
     mask = search.mask.astype(np.float32)
     curve = np.asarray(search.mode_returns, dtype=np.float64)
     out["curve"][: len(curve)] = curve
     out.update(mask="".join(str(int(b)) for b in search.mask),
                expert_queries=int(search.expert_queries), episodes_used=int(search.episodes))
     if profile.refit:
-        if search.mask.any():
-            refit = refit_bc(inputs, actions, search.mask, **{"robust": False, **bc})
-        else:  # a graph that keeps no input: the best such policy is the mean demonstrated action
-            mean_action = actions.mean(0)
-            refit = lambda obs: np.broadcast_to(mean_action, (len(obs), len(mean_action)))  # noqa: E731
-        out["refit_returns"] = evaluate(refit, env_fn, profile.eval_episodes, seed=eval_seed(seed),
+        out["refit_mask"] = "".join(str(int(b)) for b in search.refit_mask)
+        out["refit_returns"] = evaluate(search.refit_policy, env_fn, profile.eval_episodes, seed=eval_seed(seed),
                                         wrap_vector=wrap).returns
     return (lambda obs: policy.predict(obs, mask=mask)), out
 

@@ -128,13 +128,19 @@ class Profile:
 #: (``parsimony=1``): on seeds 0-1 the plain mode [w > 0] kept the previous action in the confusing regime, whose
 #: graph-conditioned policy is not harmed by it (3120 with it), so the search had no signal and kept it on a coin
 #: flip, and the refit with it was confused (2008). Every policy-execution cell is run with this rule.
+#: The guard (issue 12's "never worse than plain BC"): the refit at the search's graph is compared with the refit on
+#: all inputs, by 8 paired episodes (policy execution; 32 + 16 episodes in all) or by the imitation loss on 1000
+#: expert-labeled states each refit visits (expert query, 2 episodes; 2000 + 2000 labels, and DAgger gets 4000).
+#: With the 3rd dim hidden the previous action carries it, and both searches dropped it through the
+#: graph-conditioned policy, which barely uses it; the refit without it lost 301 (policy) / 74 (expert) to plain BC.
 PAPER_MASK = MaskInterventionConfig(iterations=8, episodes_per_iteration=4, expert_labels=2000, eval_episodes=5,
-                                    parsimony=1.0)
+                                    parsimony=1.0, guard_episodes=8)
 
 PROFILES: dict[str, Profile] = {
     "smoke": Profile(
         "smoke", demo_episodes=3, max_episode_steps=100, bc_epochs=2, eval_episodes=2,
-        mask=MaskInterventionConfig(iterations=3, eval_episodes=1), check_samples=20,
+        mask=MaskInterventionConfig(iterations=3, eval_episodes=1, guard_episodes=1, guard_labels=50),
+        check_samples=20,
         model_kwargs={"vae": {"max_steps": 50}, "pf": {"max_steps": 50}, "def": {"max_steps": 50},
                       "dmm": {"max_steps": 50}, "lgssm": {"max_iter": 20}},
         bc={"robust": True}, mask_groups=True, refit=True, mask_modes={"expert": {"expert_labels": 100}},
@@ -150,7 +156,8 @@ PROFILES: dict[str, Profile] = {
     # issue 13: robust BC everywhere, grouped mask search with refit, k chosen by compare, 20 episodes per cell
     "paper": Profile(
         "paper", demo_episodes=25, bc_epochs=50, eval_episodes=20, check_samples=100, check_seeds=3, mask=PAPER_MASK,
-        bc={"robust": True}, mask_groups=True, refit=True, mask_modes={"expert": {"iterations": 4}},
+        bc={"robust": True}, mask_groups=True, refit=True,
+        mask_modes={"expert": {"iterations": 4, "guard_episodes": 2, "guard_labels": 1000}},
         compare={"latent_dims": {"ppca": (1, 2, 4), "vae": (1, 2, 4), "pf": (1, 2, 4), "def": (1, 2, 4),
                                  "lgssm": (4, 8, 16), "dmm": (8, 16)}, "num_samples": 100},
     ),

@@ -109,6 +109,7 @@ def result_to_dataset(cell: CellConfig, seed: int, res: CellResult, fit_seconds:
             **{n: ((), float(v)) for n, v in scalars.items()},
             "fit_seconds": ((), float(fit_seconds)),
             "mask": ((), res.mask),
+            "refit_mask": ((), res.refit_mask),
             "inputs": ((), res.input_names),
         },
         attrs={"key": cell.key, "seed": seed, **{k: str(v) for k, v in asdict(cell).items()}},
