@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 SETTINGS = {"few": 2, "plain": 25}
-#: budgets: policy execution 8 x 4 = 32 episodes; expert query 4 x 4 episodes and at most 2000 labels
+#: budgets: policy execution 8 x 4 = 32 episodes; expert query 4 x 4 episodes and at most 2000 labels; plus the
+#: paper profile's guard (policy: 2 x 8 episodes; expert: 2 x 1000 labels), which the rows inherit from it
 MASK = {"iterations": 8, "episodes_per_iteration": 4, "eval_episodes": 0, "expert_labels": 2000}
 EXPERT_MASK = {"iterations": 4, "episodes_per_iteration": 4}
 
@@ -62,7 +63,7 @@ def run(setting: str, seeds: list[int], out: Path, episodes: int, rows_wanted: l
                 res = run_cell(cell, demos, prof, seed=seed, expert=expert)
                 rec = {"setting": setting, "seed": seed, "row": name, "returns": res.returns.tolist(),
                        "refit_returns": None if res.refit_returns is None else res.refit_returns.tolist(),
-                       "mask": res.mask, "inputs": res.input_names, "expert_queries": res.expert_queries,
+                       "mask": res.mask, "refit_mask": res.refit_mask, "inputs": res.input_names, "expert_queries": res.expert_queries,
                        "episodes_used": res.episodes_used, "seconds": time.perf_counter() - t0}
                 f.write(json.dumps(rec) + "\n")
                 f.flush()
@@ -88,22 +89,27 @@ def summarize(path: Path) -> str:
         seeds = [s for s in seeds if all((row, s) in get for row in ("bc_prev", "bc_noprev", "mask_policy"))]
         n_ep = len(get[("bc_prev", seeds[0])]["returns"]) if seeds else 0
         out += [f"### {setting}: {SETTINGS[setting]} demonstrations, {len(seeds)} training seeds x {n_ep} episodes", "",
-                "| row | mean [95% t CI over seeds] | min seed | previous action dropped | paired diff vs BC without prev. [95% CI] |",
-                "|---|---|---:|---:|---|"]
+                "| row | mean [95% t CI over seeds] | min seed | previous action dropped | paired diff vs BC without prev. [95% CI] | paired diff vs BC with it [95% CI] |",
+                "|---|---|---:|---:|---|---|"]
         noprev = np.array([mean("bc_noprev", s) for s in seeds])
         prev = np.array([mean("bc_prev", s) for s in seeds])
         table = [("BC with the previous action", prev, None), ("BC without it", noprev, None)]
         for mode in ("policy", "expert"):
             row = f"mask_{mode}"
             dropped = sum(get[(row, s)]["mask"][-3:] == "000" for s in seeds)
+            # the refit's graph (after the guard, when the run recorded it; else the search's)
+            refit_dropped = sum(get[(row, s)].get("refit_mask", get[(row, s)]["mask"])[-3:] == "000" for s in seeds)
             table.append((f"mask learning ({mode}), conditioned policy", np.array([mean(row, s) for s in seeds]), dropped))
-            table.append((f"mask learning ({mode}), refit", np.array([mean(row, s, "refit_returns") for s in seeds]), dropped))
+            table.append((f"mask learning ({mode}), refit", np.array([mean(row, s, "refit_returns") for s in seeds]),
+                          refit_dropped))
         for label, v, dropped in table:
             lo, hi = _ci(v)
             dlo, dhi = _ci(v - noprev)
+            plo, phi = _ci(v - prev)
             d = "" if dropped is None else f"{dropped}/{len(seeds)}"
             out.append(f"| {label} | {v.mean():.0f} [{lo:.0f}, {hi:.0f}] | {v.min():.0f} | {d} | "
-                       f"{(v - noprev).mean():+.0f} [{dlo:+.0f}, {dhi:+.0f}] |")
+                       f"{(v - noprev).mean():+.0f} [{dlo:+.0f}, {dhi:+.0f}] | "
+                       f"{(v - prev).mean():+.0f} [{plo:+.0f}, {phi:+.0f}] |")
         q = [get[("mask_expert", s)]["expert_queries"] for s in seeds]
         e = [get[("mask_policy", s)]["episodes_used"] for s in seeds]
         out += ["", f"Budgets: policy execution {min(e)}-{max(e)} episodes; expert query {min(q)}-{max(q)} expert labels.", ""]

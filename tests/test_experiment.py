@@ -177,6 +177,10 @@ def test_report_renders_from_results_file_alone(tmp_path):
     assert set(res["returns"].dims) == {"config", "seed", "episode"}
     assert res["curve"].dims == ("config", "seed", "iteration")
     assert "versions" in res.attrs and "profile" in res.attrs and "protocol" in res.attrs
+    masked = res["mask_learning"].values == 1
+    for m, rm in zip(res["mask"].values[masked].ravel(), res["refit_mask"].values[masked].ravel(), strict=True):
+        assert rm in (m, "1" * len(m)), (m, rm)  # the guard keeps the search's graph or all inputs
+    assert all(v == "" for v in res["refit_mask"].values[~masked].ravel())
     report_dir = tmp_path / "report"
     out = write_report(path, report_dir)
     md = (report_dir / "RESULTS.md").read_text()

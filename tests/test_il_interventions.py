@@ -6,16 +6,20 @@ in >= 9/10 training seeds with <= 2,000 expert labels; policy execution in >= 8/
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from deconf.il.bc import train_bc
+from deconf.il.bc import refit_bc, train_bc
 from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
 from deconf.il.dagger import dagger
 from deconf.il.envs import make_env
 from deconf.il.evaluate import evaluate
 from deconf.il.expert_labels import collect_expert_labels, true_state
-from deconf.il.mask_intervention import MaskInterventionConfig, imitation_losses, mask_intervention
+from deconf.il.mask_intervention import (
+    MODES, MaskInterventionConfig, guard_choice, imitation_losses, mask_intervention,
+)
 
 SEEDS = range(10)
 RIGHT = [1, 0]  # columns: [sensor, previous action]
@@ -163,3 +167,88 @@ def test_energy_posterior_sd_is_the_ols_standard_error_without_penalty():
 def test_bad_parsimony_is_refused(bad):
     with pytest.raises(ValueError, match="parsimony"):
         MaskInterventionConfig(parsimony=bad)
+
+
+def _refit_on(copycat_demos, seed: int):
+    x = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True)
+    return lambda m: refit_bc(x, copycat_demos.actions, m, robust=False, epochs=20, hidden=(64, 64), seed=seed,
+                              progress=False).predict
+
+
+GUARD = {"guard_episodes": 4, "guard_labels": 400}
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_guard_keeps_the_right_graph_and_counts_its_budget(policies, copycat_demos, mode):
+    """On the copycat env the refit on all inputs is confused, so the guard keeps the search's graph as often as
+    the search finds it (the targets above); its episodes and labels are added to the budget."""
+    cfg = replace(EXPERT_CFG if mode == "expert" else POLICY_CFG, **GUARD)
+    hits = []
+    for s, pol in zip(SEEDS, policies, strict=True):
+        res = mask_intervention(pol, _env, cfg, mode=mode, expert=CopycatExpert(), seed=s, progress=False,
+                                refit=_refit_on(copycat_demos, s))
+        search = cfg.iterations * cfg.episodes_per_iteration
+        if res.mask.tolist() == [1, 1]:
+            assert res.guard_scores is None and res.episodes == search  # nothing to compare with
+        else:
+            assert res.guard_scores.shape == (2,) and res.episodes == search + 2 * cfg.guard_episodes
+        assert res.expert_queries <= (cfg.expert_labels + 2 * cfg.guard_labels if mode == "expert" else 0)
+        assert res.refit_mask.tolist() in (res.mask.tolist(), [1, 1]) and callable(res.refit_policy)
+        hits.append(res.refit_mask.tolist() == RIGHT)
+    assert sum(hits) >= (9 if mode == "expert" else 8), hits
+
+
+class _GoodOnlyWithEverything:
+    """Refits for the stub search: only the refit on all inputs acts (the expert's law on the sensor); any other
+    graph's refit outputs zero, which the unstable plant punishes."""
+
+    def __call__(self, mask: np.ndarray):
+        gain = CopycatExpert().plant_gain if np.all(mask == 1) else 0.0
+        return lambda obs: (-gain * np.asarray(obs)[:, :1]).astype(np.float32)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_guard_overrules_a_search_whose_refit_is_worse_than_all_inputs(mode):
+    """The search on a stub whose previous-action column cannot change anything drops it (parsimony; the
+    expert query's loss cannot tell it apart either, so it may go either way); when the refit at that graph is
+    worse than the refit on all inputs, the guard returns all inputs, by returns or by the on-policy loss."""
+    cfg = MaskInterventionConfig(iterations=6, episodes_per_iteration=5, parsimony=1.0, expert_labels=600, **GUARD)
+    overruled = 0
+    for s in range(5):
+        res = mask_intervention(_IgnoresColumn1(), _env, cfg, mode=mode, expert=CopycatExpert(), seed=s,
+                                progress=False, refit=_GoodOnlyWithEverything())
+        assert res.refit_mask.tolist() == [1, 1]
+        if res.guard_scores is not None:
+            better = res.guard_scores[1] > res.guard_scores[0] if mode == "policy" else \
+                res.guard_scores[1] < res.guard_scores[0]
+            assert better, res.guard_scores
+            overruled += 1
+    assert overruled >= 1  # the stub search did leave all inputs in at least one seed's graph
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_guard_choice_scores_candidates_on_the_same_episodes(copycat_demos, mode):
+    """guard_choice prefers the refit on the sensor alone to the confused refit on [sensor, previous action],
+    whichever comes first, and is deterministic for a seed."""
+    fit = _refit_on(copycat_demos, 0)
+    confused, sensor = fit(np.array([1, 1])), fit(np.array([1, 0]))
+    kw = {"mode": mode, "episodes": 4, "expert_labels": 400, "expert": CopycatExpert()}
+    a = guard_choice([confused, sensor], _env, seed=7, **kw)
+    b = guard_choice([sensor, confused], _env, seed=7, **kw)
+    assert (a.best, b.best) == (1, 0)
+    np.testing.assert_array_equal(a.scores, b.scores[::-1])
+    assert a.episodes == 8  # episodes that fall end early, so they spend fewer labels
+    assert (400 < a.expert_queries <= 800) if mode == "expert" else a.expert_queries == 0
+
+
+def test_guard_settings_and_inputs_are_checked():
+    for bad in ({"guard_episodes": -1}, {"guard_labels": 1.5}, {"guard_episodes": True}):
+        with pytest.raises(ValueError, match="guard"):
+            MaskInterventionConfig(**bad)
+    act = lambda o: np.zeros((len(o), 1), dtype=np.float32)  # noqa: E731
+    with pytest.raises(ValueError, match="expert"):
+        guard_choice([act], _env, mode="expert")
+    with pytest.raises(ValueError, match="candidate"):
+        guard_choice([], _env)
+    with pytest.raises(ValueError, match="episodes"):
+        guard_choice([act], _env, episodes=0)

@@ -87,8 +87,10 @@ def _fmt(v: float, nd: int = 1) -> str:
     return "" if not np.isfinite(v) else f"{v:.{nd}f}"
 
 
-def _masks(res: xr.Dataset, config: str) -> str:
-    masks = [str(m) for m in res["mask"].sel(config=config).values if str(m)]
+def _masks(res: xr.Dataset, config: str, var: str = "mask") -> str:
+    if var not in res:
+        return ""
+    masks = [str(m) for m in res[var].sel(config=config).values if str(m)]
     if not masks:
         return ""
     names = str(next(v for v in res["inputs"].sel(config=config).values if str(v))).split(",")
@@ -116,7 +118,9 @@ def markdown_tables(res: xr.Dataset) -> str:
            "BC refitted on exactly the inputs the mask search kept. p: the factor model's held-out predictive-check "
            "p-value and KS: the KS distance of its per-row p-values from uniform (means over seeds; about 0.02 for a "
            "well-specified model). R2(z), R2(x,z): held-out R^2 with which z, and [x, z], linearly predict the "
-           "dropped dims (x alone: R2(x) under each table). Mask: the most common chosen graph (kept input groups). "
+           "dropped dims (x alone: R2(x) under each table). Mask: the most common chosen graph (kept input groups); "
+           "refit graph: the graph of the refit, after the guard compared the refit at the search's graph with the "
+           "refit on all inputs. "
            "Budget: environment episodes (policy execution) or expert labels (expert query, DAgger) per seed.", ""]
     for t in str(res.attrs.get("tables", "1,2,3")).split(","):
         rows = table_rows(res, t)
@@ -126,8 +130,8 @@ def markdown_tables(res: xr.Dataset) -> str:
         q = TABLES[t].question if t in TABLES else ""
         out += [f"### {TITLES.get(t, 'Table ' + t)}", ""] + ([f"*{q}*", ""] if q else [])
         out += ["| configuration | return | 95% CI | refit [95% CI] | seeds |" + (" paper |" if has_paper else "")
-                + " p | KS | R2(z) | R2(x,z) | mask | budget |",
-                "|---|---:|---|---|---:|" + ("---:|" if has_paper else "") + "---:|---:|---:|---:|---|---:|"]
+                + " p | KS | R2(z) | R2(x,z) | mask | refit graph | budget |",
+                "|---|---:|---|---|---:|" + ("---:|" if has_paper else "") + "---:|---:|---:|---:|---|---|---:|"]
         for c in rows:
             s = summ.sel(config=c)
             paper = PAPER.get((t, c))
@@ -136,13 +140,13 @@ def markdown_tables(res: xr.Dataset) -> str:
             q_, e_ = float(s.expert_queries), float(s.episodes_used)
             budget = f"{q_:.0f} labels" if np.isfinite(q_) and q_ > 0 else (f"{e_:.0f} ep." if np.isfinite(e_) and e_ > 0 else "")
             if int(s.n_seeds) == 0:
-                out.append(f"| {s.label.item()} | not run yet |  |  | 0 |" + (" |" if has_paper else "") + " | | | | | |")
+                out.append(f"| {s.label.item()} | not run yet |  |  | 0 |" + (" |" if has_paper else "") + " | | | | | | |")
                 continue
             out.append(
                 f"| {s.label.item()} | {_fmt(float(s['mean']))} | [{_fmt(float(s.ci_low))}, {_fmt(float(s.ci_high))}] "
                 f"| {refit} | {int(s.n_seeds)} |" + (f" {'' if paper is None else paper} |" if has_paper else "")
                 + f" {_fmt(float(s.pvalue), 2)} | {_fmt(float(s.calibration), 2)} | {_fmt(float(s.r2_z), 2)} "
-                f"| {_fmt(float(s.r2_xz), 2)} | {_masks(res, c)} | {budget} |"
+                f"| {_fmt(float(s.r2_xz), 2)} | {_masks(res, c)} | {_masks(res, c, 'refit_mask')} | {budget} |"
             )
         r2x = [float(summ.r2_x.sel(config=c)) for c in rows if np.isfinite(float(summ.r2_x.sel(config=c)))]
         out += ["", f"R2(x), the kept state alone: {np.mean(r2x):.2f}." if r2x else ""]
