@@ -252,3 +252,16 @@ def test_guard_settings_and_inputs_are_checked():
         guard_choice([], _env)
     with pytest.raises(ValueError, match="episodes"):
         guard_choice([act], _env, episodes=0)
+
+
+def test_the_refit_on_all_inputs_is_plain_bc_bit_for_bit(copycat_demos):
+    """When the guard falls back to all inputs, the final policy *is* plain BC of the same seed (the cells' "plain
+    BC" row), whatever the mask search did to torch's global random state before."""
+    import torch
+
+    x = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True)
+    kw = {"epochs": 3, "hidden": (32,), "seed": 2, "progress": False, "robust": True}
+    plain = train_bc(x, copycat_demos.actions, **kw)
+    torch.randn(1000)  # as a graph-conditioned training would leave it
+    refit = refit_bc(x, copycat_demos.actions, np.ones(x.shape[1]), **kw)
+    np.testing.assert_array_equal(plain.predict(x), refit.predict(x))
