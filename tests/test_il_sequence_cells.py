@@ -47,7 +47,11 @@ def test_remedy_cells_run_with_groups_refit_and_budgets(cell, smoke_demos):
     prof = replace(PROFILES["smoke"], bc={"robust": True}, mask_groups=True, refit=True,
                    mask=replace(PROFILES["smoke"].mask, episodes_per_iteration=2, expert_labels=60), mask_modes={})
     res = run_cell(cell, smoke_demos, prof, seed=0, expert=load_expert())
-    assert np.isfinite(res.returns).all() and 0 < res.expert_queries <= 60
+    # the search's 60 labels plus the guard's two candidates (DAgger gets the same total)
+    budget = 60 + 2 * prof.mask.guard_labels
+    assert prof.mask.guard_episodes > 0 and np.isfinite(res.returns).all() and 0 < res.expert_queries <= budget
+    if cell.dagger:
+        assert res.expert_queries > 60  # the guard's labels are DAgger's too
     if cell.mask_learning:
         assert res.refit_returns is not None and np.isfinite(res.refit_returns).all()
         assert len(res.mask) == 10 + 3 + 2 and res.mask in {m * 10 + n * 3 + o * 2 for m in "01" for n in "01" for o in "01"}

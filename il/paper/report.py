@@ -115,7 +115,8 @@ def markdown_tables(res: xr.Dataset) -> str:
            "done); mean over seeds and a 95% percentile-bootstrap interval over the seeds' mean returns (a row with "
            "one seed done: a t interval over its episodes, which says nothing about the spread across training "
            "seeds). refit: a plain "
-           "BC refitted on exactly the inputs the mask search kept. p: the factor model's held-out predictive-check "
+           "BC refitted on exactly the inputs of the refit graph (the search's, or all inputs where the guard chose "
+           "them). p: the factor model's held-out predictive-check "
            "p-value and KS: the KS distance of its per-row p-values from uniform (means over seeds; about 0.02 for a "
            "well-specified model). R2(z), R2(x,z): held-out R^2 with which z, and [x, z], linearly predict the "
            "dropped dims (x alone: R2(x) under each table). Mask: the most common chosen graph (kept input groups); "
@@ -529,8 +530,8 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
     summary = markdown_summary(res)
     if summary:
         summary = ("## Summary: Tables 1-3 side by side\n\nMean return over seeds [95% bootstrap CI] (seeds done); "
-                   "mask rows: the graph-conditioned policy at its chosen graph / the plain BC refitted on the chosen "
-                   f"inputs.\n\n{summary}\n\n## The tables\n\n")
+                   "mask rows: the graph-conditioned policy at its chosen graph / the plain BC refitted on the "
+                   f"refit graph's inputs.\n\n{summary}\n\n## The tables\n\n")
     (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{summary}{md}\n\n## Cost\n\n{cost}\n\n{images}\n")
     return {"markdown": md, "files": [str(out / "RESULTS.md")] + [str(p) for _, p in figs]}
 
