@@ -479,6 +479,7 @@ def _demo(args: argparse.Namespace) -> int:
     arg("--executor", choices=["local", "ray"], default="local", help="local processes or a Ray cluster"),
     arg("--address", default=None, help="Ray cluster address (with --executor ray; default: a local instance)"),
     arg("--only", default=None, help="run only configurations whose key contains this text (e.g. drop2-ppca)"),
+    arg("--skip", default=None, help="leave out configurations whose key contains this text (e.g. dagger,noprev)"),
     arg("--no-report", action="store_true", help="skip writing RESULTS.md and figures"),
     arg("--assemble-only", action="store_true",
         help="run nothing: assemble results.nc (and the report) from the cells finished so far, the rest NaN"),
@@ -489,12 +490,15 @@ def _experiment(args: argparse.Namespace) -> int:
     from deconf.il.paper.sweep import planned_cells, run_sweep
 
     prof = PROFILES[args.profile]
-    if args.only is not None and not planned_cells(args.tables, args.out, prof, args.only):
+    if (args.only is not None or args.skip is not None) and not planned_cells(args.tables, args.out, prof, args.only,
+                                                                              args.skip):
         keys = ", ".join(c.key for c in planned_cells(args.tables, args.out, prof))
-        raise CLIError(f"--only {args.only!r} matches no configuration of tables {','.join(args.tables)}; keys: {keys}")
+        raise CLIError(f"--only {args.only!r} / --skip {args.skip!r} leave no configuration of tables "
+                       f"{','.join(args.tables)}; keys: {keys}")
     _out_dir(args, "out", "--out")
     path = run_sweep(args.tables, seeds=args.seeds, profile=args.profile, out=args.out, workers=args.workers,
-                     executor=args.executor, address=args.address, only=args.only, assemble_only=args.assemble_only)
+                     executor=args.executor, address=args.address, only=args.only, skip=args.skip,
+                     assemble_only=args.assemble_only)
     if not args.no_report:
         rep = write_report(path)
         print(rep["markdown"])

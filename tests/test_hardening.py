@@ -310,7 +310,11 @@ def test_report_on_a_file_that_is_not_results(x, tmp_path, capsys):
 
 def test_experiment_only_nonexistent_fails_before_any_file(tmp_path, capsys):
     rc, _, err = cli(["experiment", "--only", "nonexistent", "--profile", "smoke", "--out", tmp_path / "out"], capsys)
-    assert_one_line_error(rc, err, "--only", "matches no configuration", "drop2-ppca1")
+    assert_one_line_error(rc, err, "--only", "leave no configuration", "drop2-ppca1")
+    assert not (tmp_path / "out").exists()
+    rc, _, err = cli(["experiment", "--only", "drop2-none", "--skip", "drop2", "--profile", "smoke",
+                      "--out", tmp_path / "out"], capsys)
+    assert_one_line_error(rc, err, "--skip", "leave no configuration")
     assert not (tmp_path / "out").exists()
 
 

@@ -23,13 +23,16 @@ Wang & Blei (2019). The blessings of multiple causes. JASA.
 
 from __future__ import annotations
 
+import hashlib
+import json
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from deconf.il.bc import refit_bc, train_bc
+from deconf.il.bc import train_bc
 from deconf.il.controls import HistoryStack, RandomProjection
 from deconf.il.dagger import dagger
 from deconf.il.demonstrations import Demonstrations
@@ -184,15 +187,15 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
         out.update(expert_queries=int(dag.expert_queries), episodes_used=int(dag.episodes))
         return dag.policy.predict, out
     if not cell.mask_learning:
-        return train_bc(inputs, actions, **bc).predict, out
+        return shared_bc(inputs, actions, **bc).predict, out
     groups = _input_groups(n_state, n_prev, inputs.shape[1]) if profile.mask_groups else None
-    policy = train_bc(inputs, actions, graph_conditioned=True, groups=groups, **bc)
+    policy = shared_bc(inputs, actions, graph_conditioned=True, groups=groups, **bc)
     if cell.mask_mode == "expert" and expert is None:
         raise ValueError("an expert-query mask search needs the expert (expert=)")
 
     def refit(graph: np.ndarray) -> Any:
-        if graph.any():
-            return refit_bc(inputs, actions, graph, **{"robust": False, **bc}).predict
+        if graph.any():  # refit_bc's plain BC on the kept columns (through the memo: all columns = plain BC)
+            return shared_bc(inputs, actions, columns=np.flatnonzero(graph).tolist(), **{"robust": False, **bc}).predict
         mean_action = actions.mean(0)  # a graph that keeps no input: the best such policy is the mean action
         return lambda obs: np.broadcast_to(mean_action, (len(obs), len(mean_action)))
 
@@ -209,6 +212,47 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
         out["refit_returns"] = evaluate(search.refit_policy, env_fn, profile.eval_episodes, seed=eval_seed(seed),
                                         wrap_vector=wrap).returns
     return (lambda obs: policy.predict(obs, mask=mask)), out
+
+
+#: trained policies of this process, by :func:`_bc_key` (most recent last)
+_BC_MEMO: OrderedDict[str, Any] = OrderedDict()
+BC_MEMO_SIZE = 6
+
+
+def _bc_key(inputs: np.ndarray, actions: np.ndarray, kwargs: dict[str, Any]) -> str:
+    """A digest of everything :func:`train_bc` reads (the data's bytes, shapes and dtypes, the settings)."""
+    h = hashlib.sha256()
+
+    def digest(a: Any) -> str:
+        a = np.ascontiguousarray(a)
+        return hashlib.sha256(repr((a.shape, a.dtype.str)).encode() + a.tobytes()).hexdigest()
+
+    h.update(digest(inputs).encode() + digest(actions).encode())
+    kw = {k: v for k, v in kwargs.items() if k != "progress"}
+    if kw.get("columns") is not None and list(kw["columns"]) == list(range(np.shape(inputs)[1])):
+        kw["columns"] = None  # a refit on all columns is plain BC bit for bit (tested)
+    h.update(json.dumps(kw, sort_keys=True, default=lambda o: digest(o) if isinstance(o, np.ndarray) else repr(o))
+             .encode())
+    return h.hexdigest()
+
+
+def shared_bc(inputs: np.ndarray, actions: np.ndarray, **kwargs: Any) -> Any:
+    """:func:`~deconf.il.bc.train_bc`, memoized in this process.
+
+    ``train_bc`` is a pure function of its arguments (it seeds its own generators and leaves the global RNG
+    alone), so cells of one seed that train the same network share one fit: plain BC, the guard's refit on all
+    inputs (in both mask modes), and the graph-conditioned policy of both mask modes. The policies are returned
+    in eval mode and only ever read. Keeps the last :data:`BC_MEMO_SIZE` policies.
+    """
+    key = _bc_key(inputs, actions, kwargs)
+    if key in _BC_MEMO:
+        _BC_MEMO.move_to_end(key)
+        return _BC_MEMO[key]
+    policy = train_bc(inputs, actions, **kwargs)
+    _BC_MEMO[key] = policy
+    while len(_BC_MEMO) > BC_MEMO_SIZE:
+        _BC_MEMO.popitem(last=False)
+    return policy
 
 
 def _input_groups(p: int, a: int, d: int) -> list[list[int]]:

@@ -6,6 +6,7 @@ The tables' rows and every setting come from :mod:`deconf.il.paper.protocol`. Ea
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -23,21 +24,29 @@ from deconf.il.paper.protocol import (
     PROFILES, CellConfig, Choices, Profile, protocol_record, table_cells, tables_dims,
 )
 
+def _substrings(text: str | None) -> list[str]:
+    return [w.strip() for w in (text or "").split(",") if w.strip()]
+
+
 def sweep_cells(tables: Iterable[str], only: str | None = None, *, choices: dict[tuple[int, ...], Choices] | None = None,
-                profile: Profile | None = None) -> list[CellConfig]:
-    """Unique cells over tables (the expert and oracle run once), optionally filtered by key substrings."""
+                profile: Profile | None = None, skip: str | None = None) -> list[CellConfig]:
+    """Unique cells over tables (the expert and oracle run once), optionally filtered by key substrings: ``only``
+    keeps the cells whose key contains one of its comma-separated substrings, ``skip`` then drops those whose key
+    contains one of its own."""
     seen: dict[str, CellConfig] = {}
     for t in tables:
         for c in table_cells(t, choices, profile):
             seen.setdefault(c.key, c)
     cells = list(seen.values())
-    if only is None:
-        return cells
-    wanted = [w.strip() for w in only.split(",") if w.strip()]
-    return [c for c in cells if any(w in c.key for w in wanted)]
+    if only is not None:
+        cells = [c for c in cells if any(w in c.key for w in _substrings(only))]
+    if skip is not None:
+        cells = [c for c in cells if not any(w in c.key for w in _substrings(skip))]
+    return cells
 
 
-def planned_cells(tables: Iterable[str], out: str | Path, profile: Profile, only: str | None = None) -> list[CellConfig]:
+def planned_cells(tables: Iterable[str], out: str | Path, profile: Profile, only: str | None = None,
+                  skip: str | None = None) -> list[CellConfig]:
     """The cells a sweep into ``out`` would run: with the k choices already in ``out``, else with k = 1 for every
     model as a placeholder (the real keys carry the k that compare chooses)."""
     from deconf.il.paper.protocol import HOPPER_MODEL_KWARGS
@@ -46,7 +55,39 @@ def planned_cells(tables: Iterable[str], out: str | Path, profile: Profile, only
     choices = load_choices(Path(out), dims)
     for d in dims:
         choices.setdefault(d, Choices({m: 1 for m in HOPPER_MODEL_KWARGS}, "ppca", "lgssm"))
-    return sweep_cells(tables, only, choices=choices, profile=profile)
+    return sweep_cells(tables, only, choices=choices, profile=profile, skip=skip)
+
+
+@functools.cache
+def host_id() -> str:
+    """What a cell's numbers depend on beyond its configuration: the CPU model, the numerical libraries and the
+    expert's weights (e.g. ``"AMD EPYC; x86_64; torch 2.13.0+cpu; mujoco 3.3.7; expert 1a2b3c4d5e6f"``).
+
+    Training and simulation are deterministic on one machine but not across CPU models (vectorized kernels
+    round differently, and Hopper's rollouts amplify the last bits), so paired comparisons pair cells of one host.
+    """
+    import hashlib
+    import importlib.metadata as md
+    import platform
+
+    from deconf.il.expert import EXPERT_PATH
+
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    libs = []
+    for pkg in ("torch", "mujoco"):
+        try:
+            libs.append(f"{pkg} {md.version(pkg)}")
+        except md.PackageNotFoundError:
+            pass
+    expert = hashlib.sha256(EXPERT_PATH.read_bytes()).hexdigest()[:12] if EXPERT_PATH.exists() else "none"
+    return "; ".join([cpu, platform.machine(), *libs, f"expert {expert}"])
 
 
 def _dims_name(drop: tuple[int, ...]) -> str:
@@ -96,7 +137,8 @@ def cell_path(out: Path, cell: CellConfig, seed: int) -> Path:
 
 def result_to_dataset(cell: CellConfig, seed: int, res: CellResult, fit_seconds: float = 0.0) -> xr.Dataset:
     """One (cell, seed) as a small Dataset with dims (episode,) and (iteration,); ``fit_seconds``: the factor-model
-    fit this cell paid for (0 when it used a fit made or saved before)."""
+    fit this cell paid for (0 when it used a fit made or saved before); ``host``: :func:`host_id` of the machine
+    that ran it (cells written before it was recorded have "")."""
     scalars = {n: getattr(res, n) for n in ("r2_z", "r2_x", "r2_xz", "pvalue", "calibration", "seconds",
                                             "expert_queries", "episodes_used")}
     refit = np.full(len(res.returns), np.nan) if res.refit_returns is None else res.refit_returns
@@ -111,6 +153,7 @@ def result_to_dataset(cell: CellConfig, seed: int, res: CellResult, fit_seconds:
             "mask": ((), res.mask),
             "refit_mask": ((), res.refit_mask),
             "inputs": ((), res.input_names),
+            "host": ((), host_id()),
         },
         attrs={"key": cell.key, "seed": seed, **{k: str(v) for k, v in asdict(cell).items()}},
     )
@@ -212,14 +255,18 @@ def restore_cells(out: Path, cells: Sequence[CellConfig], profile: Profile) -> i
 
 
 def plan(cells: Sequence[CellConfig], seeds: int, out: Path) -> list[tuple[list[CellConfig], int]]:
-    """The missing (cells, seed) jobs: cells sharing a fit form one job; seed-major order, so an interrupted
-    sweep has every row for the first seeds rather than every seed for the first rows."""
+    """The missing (cells, seed) jobs: cells sharing a fit, or the same inputs (plain BC and its mask-learning and
+    DAgger cells, which share BC fits through :func:`~deconf.il.paper.cell.shared_bc`), form one job; seed-major
+    order, so an interrupted sweep has every row for the first seeds rather than every seed for the first rows."""
+    from dataclasses import replace
+
     jobs: list[tuple[list[CellConfig], int]] = []
     for s in range(seeds):
         groups: dict[str, list[CellConfig]] = {}
         for c in cells:
             if not cell_path(out, c, s).exists():
-                groups.setdefault(c.fit_key or c.key, []).append(c)
+                share = c.fit_key or replace(c, mask_learning=False, dagger=False, mask_mode="policy").key
+                groups.setdefault(share, []).append(c)
         jobs += [(g, s) for g in groups.values()]
     return jobs
 
@@ -234,6 +281,7 @@ def run_sweep(
     executor: str = "local",
     address: str | None = None,
     only: str | None = None,
+    skip: str | None = None,
     root: str | None = None,
     progress: bool = True,
     echo: Callable[[str], Any] = print,
@@ -257,6 +305,8 @@ def run_sweep(
         "ray" sends the cells to a Ray cluster (``address``; ``pip install deconf[ray]``).
     only : str, optional
         Run only cells whose key contains one of these comma-separated substrings (e.g. "ppca,expert").
+    skip : str, optional
+        Leave out cells whose key contains one of these comma-separated substrings (e.g. "dagger,noprev").
     assemble_only : bool
         Run nothing: assemble ``results.nc`` from the cells done so far (the others NaN), e.g. to report a
         sweep that is still running elsewhere.
@@ -275,7 +325,7 @@ def run_sweep(
         if not ready:
             raise FileNotFoundError(f"{out / 'choices'} holds no k choices for tables {', '.join(tables)}")
         tables = ready
-        cells = sweep_cells(tables, only, choices=choices, profile=prof)
+        cells = sweep_cells(tables, only, choices=choices, profile=prof, skip=skip)
         restore_cells(out, cells, prof)
         path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices, allow_missing=True)
         echo(f"results (assembled from the finished cells): {path}")
@@ -291,7 +341,7 @@ def run_sweep(
         echo(f"choosing k by deconf.compare for dropped dims {missing} ({prof.name} profile)")
         _execute(run_choose, [(d, prof, str(out), root) for d in missing], desc="compare", echo=echo, **run)
     choices = load_choices(out, dims)
-    cells = sweep_cells(tables, only, choices=choices, profile=prof)
+    cells = sweep_cells(tables, only, choices=choices, profile=prof, skip=skip)
     restored = restore_cells(out, cells, prof)
     if restored:
         echo(f"{restored} finished cells restored from {out / 'results.nc'}")
