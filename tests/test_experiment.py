@@ -384,3 +384,96 @@ def test_check_seeds_skip_the_check_and_change_nothing_else(tmp_path):
     _, below = fit_substitute(cell, demos, replace(prof, check_seeds=2), seed=1)
     assert set(below) == {"pvalue", "calibration"}
     assert PROFILES["paper"].check_seeds == 3
+
+
+def test_paired_differences_pair_only_cells_of_one_host(tmp_path):
+    """A seed whose two cells ran on different hosts is left out of a paired difference (and counted), cells
+    from before the host was recorded ("") pair only with each other, and every new cell records this host."""
+    from deconf.il.paper.cell import CellResult
+    from deconf.il.paper.report import markdown_tables, paired_differences
+    from deconf.il.paper.sweep import _write_atomic, assemble, host_id, result_to_dataset
+
+    plain, mask = CellConfig((2,), "none"), CellConfig((2,), "none", 0, True)
+    hosts = {plain.key: ["A", "A", "", "B"], mask.key: ["A", "B", "", "A"]}
+    for c in (plain, mask):
+        for s in range(4):
+            r = CellResult(np.full(2, 100.0 * (s + 1) + (5.0 if c is mask else 0.0)), np.arange(2), np.zeros(3),
+                           refit_returns=np.full(2, 1.0) if c is mask else None)
+            ds = result_to_dataset(c, s, r)
+            assert ds["host"].item() == host_id()
+            _write_atomic(ds.assign(host=((), hosts[c.key][s])), cell_path(tmp_path, c, s))
+    res = xr.open_dataset(assemble(tmp_path, [plain, mask], 4, tables=["1"], profile=PROFILES["smoke"],
+                                   choices=CHOICES), engine="h5netcdf").load()
+    label = str(res.label.sel(config=mask.key).values)
+    d = {x["comparison"]: x for x in paired_differences(res, "1")}[f"{label} - plain BC"]
+    assert (d["n"], d["other_host"], d["mean"]) == (2, 2, pytest.approx(5.0))  # seeds 0 (A, A) and 2 ("", "")
+    assert "(2 left out: other host)" in markdown_tables(res)
+
+
+def test_host_id_names_the_cpu_the_libraries_and_the_expert():
+    from deconf.il.paper.sweep import host_id
+
+    parts = host_id().split("; ")
+    assert parts[0] and any(p.startswith("torch ") for p in parts) and parts[-1].startswith("expert ")
+
+
+def test_plan_puts_cells_that_share_inputs_or_a_fit_in_one_job(tmp_path):
+    """Plain BC with its mask and DAgger cells (same inputs) share a job, so their BC fits are shared; a factor
+    model's cells share one; other inputs do not join them; seed-major order."""
+    from deconf.il.paper.sweep import plan
+
+    cells = [CellConfig((2,), "none"), CellConfig((2,), "none", 0, True),
+             CellConfig((2,), "none", 0, True, mask_mode="expert"), CellConfig((2,), "none", dagger=True),
+             CellConfig((2,), "none", prev_action=False), CellConfig((1,), "none"),
+             CellConfig((2,), "ppca", 2), CellConfig((2,), "ppca", 2, True)]
+    jobs = plan(cells, 2, tmp_path)
+    assert [s for _, s in jobs] == [0] * 4 + [1] * 4
+    assert [[c.key for c in g] for g, _ in jobs[:4]] == [
+        ["drop2-none", "drop2-none-mask", "drop2-none-maskexp", "drop2-none-dagger"], ["drop2-none-noprev"],
+        ["drop1-none"], ["drop2-ppca2", "drop2-ppca2-mask"]]
+
+
+def test_shared_bc_is_train_bc_bit_for_bit_and_keys_on_everything_it_reads():
+    """The memo returns the very policy ``train_bc`` would train: same predictions bit for bit as a fresh fit,
+    one fit for equal arguments (a refit on all columns is plain BC), new fits when data or settings differ."""
+    from deconf.il.bc import train_bc
+    from deconf.il.paper import cell as cellmod
+
+    cellmod._BC_MEMO.clear()
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(200, 4)), rng.normal(size=(200, 2))
+    kw = {"epochs": 2, "seed": 3, "robust": True, "progress": False}
+    p = cellmod.shared_bc(x, y, **kw)
+    np.testing.assert_array_equal(p.predict(x), train_bc(x, y, **kw).predict(x))
+    assert cellmod.shared_bc(x, y, **{**kw, "progress": True}) is p
+    assert cellmod.shared_bc(x, y, columns=[0, 1, 2, 3], **kw) is p
+    others = [cellmod.shared_bc(x, y, **{**kw, "seed": 4}), cellmod.shared_bc(x, y, columns=[0, 2], **kw),
+              cellmod.shared_bc(x + 1e-9, y, **kw), cellmod.shared_bc(x, y, graph_conditioned=True, **kw)]
+    assert all(o is not p for o in others) and len({id(o) for o in others}) == 4
+    cellmod._BC_MEMO.clear()
+
+
+@needs_expert
+def test_a_mask_cell_is_the_same_with_a_warm_or_cold_bc_memo(tmp_path):
+    """Sharing BC fits changes no number: the mask cells run after plain BC (memo warm) equal the same cells run
+    alone (memo cleared), returns and refits bit for bit."""
+    from deconf.il.paper import cell as cellmod
+    from deconf.il.paper.cell import run_cell
+    from deconf.il.paper.sweep import _demos
+
+    prof = PROFILES["smoke"]
+    demos, expert = _demos(prof, str(tmp_path / "datasets"))
+    plain = CellConfig((2,), "none")
+    masks = [CellConfig((2,), "none", 0, True), CellConfig((2,), "none", 0, True, mask_mode="expert")]
+    cellmod._BC_MEMO.clear()
+    warm = [run_cell(c, demos, prof, seed=1, expert=expert) for c in [plain, *masks]]
+    assert len(cellmod._BC_MEMO) < 3 + 2 * 2  # plain, conditioned and refits: the shared ones trained once
+    cold = []
+    for c in masks:
+        cellmod._BC_MEMO.clear()
+        cold.append(run_cell(c, demos, prof, seed=1, expert=expert))
+    for w, c in zip(warm[1:], cold):
+        np.testing.assert_array_equal(w.returns, c.returns)
+        np.testing.assert_array_equal(w.refit_returns, c.refit_returns)
+        assert (w.mask, w.refit_mask) == (c.mask, c.refit_mask)
+    cellmod._BC_MEMO.clear()

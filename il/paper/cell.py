@@ -229,8 +229,8 @@ def _bc_key(inputs: np.ndarray, actions: np.ndarray, kwargs: dict[str, Any]) -> 
 
     h.update(digest(inputs).encode() + digest(actions).encode())
     kw = {k: v for k, v in kwargs.items() if k != "progress"}
-    if kw.get("columns") is not None and list(kw["columns"]) == list(range(np.shape(inputs)[1])):
-        kw["columns"] = None  # a refit on all columns is plain BC bit for bit (tested)
+    if "columns" in kw and (kw["columns"] is None or list(kw["columns"]) == list(range(np.shape(inputs)[1]))):
+        del kw["columns"]  # a refit on all columns is plain BC bit for bit (tested)
     h.update(json.dumps(kw, sort_keys=True, default=lambda o: digest(o) if isinstance(o, np.ndarray) else repr(o))
              .encode())
     return h.hexdigest()

@@ -153,11 +153,12 @@ def markdown_tables(res: xr.Dataset) -> str:
         out += ["", f"R2(x), the kept state alone: {np.mean(r2x):.2f}." if r2x else ""]
         diffs = paired_differences(res, t)
         if diffs:
-            out += ["", "Paired differences (same training seeds, same evaluation episodes; mean over seeds, 95% "
-                    "bootstrap CI):", "", "| comparison | difference | 95% CI | seeds |", "|---|---:|---|---:|"]
+            out += ["", "Paired differences (same training seeds, same evaluation episodes, same host; mean over "
+                    "seeds, 95% bootstrap CI):", "", "| comparison | difference | 95% CI | seeds |", "|---|---:|---|---:|"]
             out += [f"| {d['comparison']} | {d['mean']:+.1f} | "
                     + (f"[{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]" if d["n"] > 1 else "(one seed: no interval)")
-                    + f" | {d['n']} |" for d in diffs]
+                    + f" | {d['n']}" + (f" ({d['other_host']} left out: other host)" if d["other_host"] else "")
+                    + " |" for d in diffs]
         out.append("")
     return "\n".join(out)
 
@@ -278,7 +279,11 @@ def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
     """The table's key comparisons as paired differences over seeds (a seed pairs two cells: same seed, same
     evaluation episodes): every remedy vs plain BC, sequence z vs the history control, z vs the random control at
     the same k, and (where a mask search ran) its refit vs plain BC and the graph-conditioned policy vs the refit
-    (a plain BC on the same chosen inputs: what training on random masks costs or buys)."""
+    (a plain BC on the same chosen inputs: what training on random masks costs or buys).
+
+    A seed pairs only cells of one host (``host``, :func:`~deconf.il.paper.sweep.host_id`; cells from before it
+    was recorded count as one unknown host): the numbers are not bit-stable across CPU models. ``other_host``
+    counts the seeds left out for that reason."""
     rows = table_rows(res, table)
     if not rows:
         return []
@@ -293,36 +298,42 @@ def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
     noprev = {(drop[r], demos[r]): r for r in rows if dec[r] == "none" and not mask[r] and not dag[r] and not prev[r]}
     hist = {(drop[r], demos[r]): r for r in rows if dec[r] == "history" and not mask[r]}
     rand = {(drop[r], demos[r], k[r]): r for r in rows if dec[r] == "random" and not mask[r]}
+    hosts = {r: (res["host"].sel(config=r).values.astype(str) if "host" in res else np.full(res.sizes["seed"], ""))
+             for r in rows}
     out = []
 
-    def add(name: str, a: np.ndarray, b: np.ndarray) -> None:
+    def add(name: str, a: np.ndarray, b: np.ndarray, rows: tuple[str, str]) -> None:
         d = a - b
-        d = d[np.isfinite(d)]
+        both = np.isfinite(d)
+        same = both & (hosts[rows[0]] == hosts[rows[1]])
+        d = d[same]
         if len(d):
             lo, hi = bootstrap_ci(d)
-            out.append({"comparison": name, "mean": float(d.mean()), "ci_low": lo, "ci_high": hi, "n": int(len(d))})
+            out.append({"comparison": name, "mean": float(d.mean()), "ci_low": lo, "ci_high": hi, "n": int(len(d)),
+                        "other_host": int(both.sum() - same.sum())})
 
     for r in rows:
         base = plain.get((drop[r], demos[r]))
         nop = noprev.get((drop[r], demos[r]))
         if r == base and nop is not None:  # what the previous action costs plain BC
-            add(f"{label[nop]} - plain BC", means[nop], means[base])
+            add(f"{label[nop]} - plain BC", means[nop], means[base], (nop, base))
         if dec[r] == "expert" or r == base:
             continue
         if base is not None and (mask[r] or dag[r] or dec[r] not in ("none", "random", "oracle")):
-            add(f"{label[r]} - plain BC", means[r], means[base])
+            add(f"{label[r]} - plain BC", means[r], means[base], (r, base))
             if mask[r] and np.isfinite(refits[r]).any():
-                add(f"{label[r]}, refit - plain BC", refits[r], means[base])
+                add(f"{label[r]}, refit - plain BC", refits[r], means[base], (r, base))
         if nop is not None and mask[r] and np.isfinite(refits[r]).any():
-            add(f"{label[r]}, refit - plain BC without the previous action", refits[r], means[nop])
+            add(f"{label[r]}, refit - plain BC without the previous action", refits[r], means[nop], (r, nop))
         if mask[r] and np.isfinite(refits[r]).any():  # the conditioned policy against a plain BC at its graph
-            add(f"{label[r]}: conditioned - refit", means[r], refits[r])
+            add(f"{label[r]}: conditioned - refit", means[r], refits[r], (r, r))
         if dec[r] in ("lgssm", "dmm") and not mask[r] and (drop[r], demos[r]) in hist:
-            add(f"{label[r]} - history control", means[r], means[hist[(drop[r], demos[r])]])
+            h = hist[(drop[r], demos[r])]
+            add(f"{label[r]} - history control", means[r], means[h], (r, h))
         if dec[r] in ("ppca", "vae", "pf", "def", "lgssm", "dmm") and not mask[r]:
             ctl = rand.get((drop[r], demos[r], k[r])) or rand.get((drop[r], demos[r], 1))
             if ctl is not None:
-                add(f"{label[r]} - {label[ctl].split(',')[0]}", means[r], means[ctl])
+                add(f"{label[r]} - {label[ctl].split(',')[0]}", means[r], means[ctl], (r, ctl))
     return out
 
 
