@@ -294,15 +294,22 @@ def sweep_cells_v1() -> list[CellConfig]:
 
 @needs_expert
 @pytest.mark.slow
-@pytest.mark.parametrize("key", ["drop2-none", "drop2-random1"])
-def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path, same_numerics_as_the_committed_cells):
+@pytest.mark.parametrize("key", ["drop2-none", "drop1-none"])
+def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path, request):
     """`deconf experiment --profile paper` reproduces the committed results: two of its cells (seed 0), rerun from
-    this checkout, give the committed returns to the last bit."""
-    from deconf.il.paper.sweep import run_one
+    this checkout, give the committed returns to the last bit, on a host like the one that wrote them (the cell's
+    ``host``; for a cell from before the host was recorded, the expert fingerprint above)."""
+    from deconf.il.paper.sweep import host_id, run_one
 
     committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "results.nc"
     ref = xr.open_dataset(committed, engine="h5netcdf").load().sel(config=key, seed=0)
-    cell = next(c for c in table_cells("1", CHOICES, PROFILES["paper"]) if c.key == key)
+    written_on = str(ref["host"].values) if "host" in ref else ""
+    if not written_on:
+        request.getfixturevalue("same_numerics_as_the_committed_cells")
+    elif written_on != host_id():
+        pytest.skip(f"the committed cell was written on {written_on!r}; this host is {host_id()!r}, whose float "
+                    "kernels may round differently")
+    cell = next(c for c in sweep_cells(["1", "2", "3"], choices=CHOICES, profile=PROFILES["paper"]) if c.key == key)
     run_one(asdict(cell), 0, PROFILES["paper"], str(tmp_path), None)
     new = xr.open_dataset(cell_path(tmp_path, cell, 0), engine="h5netcdf").load()
     np.testing.assert_array_equal(new["returns"].values, ref["returns"].values)
@@ -408,6 +415,10 @@ def test_paired_differences_pair_only_cells_of_one_host(tmp_path):
     d = {x["comparison"]: x for x in paired_differences(res, "1")}[f"{label} - plain BC"]
     assert (d["n"], d["other_host"], d["mean"]) == (2, 2, pytest.approx(5.0))  # seeds 0 (A, A) and 2 ("", "")
     assert "(2 left out: other host)" in markdown_tables(res)
+    res["host"].loc[{"config": mask.key}] = "C"  # no seed on one host: the comparison stays, with n = 0
+    d = {x["comparison"]: x for x in paired_differences(res, "1")}[f"{label} - plain BC"]
+    assert (d["n"], d["other_host"]) == (0, 4) and np.isnan(d["mean"])
+    assert "(no seed pairs cells of one host) | 0 (4 left out: other host) |" in markdown_tables(res)
 
 
 def test_host_id_names_the_cpu_the_libraries_and_the_expert():
@@ -418,8 +429,8 @@ def test_host_id_names_the_cpu_the_libraries_and_the_expert():
 
 
 def test_plan_puts_cells_that_share_inputs_or_a_fit_in_one_job(tmp_path):
-    """Plain BC with its mask and DAgger cells (same inputs) share a job, so their BC fits are shared; a factor
-    model's cells share one; other inputs do not join them; seed-major order."""
+    """Plain BC with its mask cells (same inputs) share a job, so their BC fits are shared; a factor model's cells
+    share one; DAgger (nothing to share) and other inputs run apart; seed-major order."""
     from deconf.il.paper.sweep import plan
 
     cells = [CellConfig((2,), "none"), CellConfig((2,), "none", 0, True),
@@ -427,15 +438,17 @@ def test_plan_puts_cells_that_share_inputs_or_a_fit_in_one_job(tmp_path):
              CellConfig((2,), "none", prev_action=False), CellConfig((1,), "none"),
              CellConfig((2,), "ppca", 2), CellConfig((2,), "ppca", 2, True)]
     jobs = plan(cells, 2, tmp_path)
-    assert [s for _, s in jobs] == [0] * 4 + [1] * 4
-    assert [[c.key for c in g] for g, _ in jobs[:4]] == [
-        ["drop2-none", "drop2-none-mask", "drop2-none-maskexp", "drop2-none-dagger"], ["drop2-none-noprev"],
+    assert [s for _, s in jobs] == [0] * 5 + [1] * 5
+    assert [[c.key for c in g] for g, _ in jobs[:5]] == [
+        ["drop2-none", "drop2-none-mask", "drop2-none-maskexp"], ["drop2-none-dagger"], ["drop2-none-noprev"],
         ["drop1-none"], ["drop2-ppca2", "drop2-ppca2-mask"]]
 
 
 def test_shared_bc_is_train_bc_bit_for_bit_and_keys_on_everything_it_reads():
     """The memo returns the very policy ``train_bc`` would train: same predictions bit for bit as a fresh fit,
     one fit for equal arguments (a refit on all columns is plain BC), new fits when data or settings differ."""
+    import torch
+
     from deconf.il.bc import train_bc
     from deconf.il.paper import cell as cellmod
 
@@ -450,6 +463,15 @@ def test_shared_bc_is_train_bc_bit_for_bit_and_keys_on_everything_it_reads():
     others = [cellmod.shared_bc(x, y, **{**kw, "seed": 4}), cellmod.shared_bc(x, y, columns=[0, 2], **kw),
               cellmod.shared_bc(x + 1e-9, y, **kw), cellmod.shared_bc(x, y, graph_conditioned=True, **kw)]
     assert all(o is not p for o in others) and len({id(o) for o in others}) == 4
+    assert cellmod.shared_bc(x, y, **{**kw, "seed": np.int64(3)}) is p  # defaults and numpy scalars normalized
+    plain_kw = {"epochs": 2, "seed": 3, "progress": False}
+    assert cellmod.shared_bc(x, y, **plain_kw) is cellmod.shared_bc(x, y, robust=False, **plain_kw)
+    # array-valued settings are keyed by their bytes (a tensor's repr would elide the middle of a long one)
+    ids = torch.zeros(2000)
+    changed = ids.clone()
+    changed[1000] = 1.0
+    assert cellmod._bc_key(x, y, {"episode_ids": ids}) != cellmod._bc_key(x, y, {"episode_ids": changed})
+    assert cellmod._bc_key(x, y, {"episode_ids": np.array([object()] * 200)}) is None  # not plain data: no memo
     cellmod._BC_MEMO.clear()
 
 
@@ -475,5 +497,29 @@ def test_a_mask_cell_is_the_same_with_a_warm_or_cold_bc_memo(tmp_path):
     for w, c in zip(warm[1:], cold):
         np.testing.assert_array_equal(w.returns, c.returns)
         np.testing.assert_array_equal(w.refit_returns, c.refit_returns)
-        assert (w.mask, w.refit_mask) == (c.mask, c.refit_mask)
+        np.testing.assert_array_equal(w.curve, c.curve)
+        assert (w.mask, w.refit_mask, w.expert_queries, w.episodes_used) == (
+            c.mask, c.refit_mask, c.expert_queries, c.episodes_used)
     cellmod._BC_MEMO.clear()
+
+
+def test_skip_leaves_out_keys_after_only():
+    cells = sweep_cells(["1"], "drop2-none", choices=CHOICES, profile=PROFILES["paper"], skip="dagger,noprev")
+    assert [c.key for c in cells] == ["drop2-none", "drop2-none-mask", "drop2-none-maskexp"]
+    assert not sweep_cells(["1"], "drop2-none", choices=CHOICES, skip="drop2")
+    every = sweep_cells(["1"], choices=CHOICES)
+    assert [c.key for c in sweep_cells(["1"], choices=CHOICES, skip="mask")] == [c.key for c in every
+                                                                                 if "mask" not in c.key]
+
+
+@needs_expert
+def test_a_filtered_sweep_keeps_the_other_rows_of_the_results_file(tmp_path):
+    """``only`` / ``skip`` choose what runs, not what the results file keeps: rows from an earlier run stay."""
+    from deconf.il.paper.sweep import run_sweep
+
+    kw = dict(profile="smoke", workers=1, root=str(tmp_path / "datasets"), progress=False, echo=lambda s: None)
+    first = xr.open_dataset(run_sweep(["1"], seeds=1, out=tmp_path, only=SMOKE_ONLY, **kw), engine="h5netcdf").load()
+    again = xr.open_dataset(run_sweep(["1"], seeds=1, out=tmp_path, only="drop2-none-mask", skip="maskexp", **kw),
+                            engine="h5netcdf").load()
+    assert list(again.config.values) == list(first.config.values) == ["drop2-none-mask", "drop2-none-maskexp"]
+    np.testing.assert_array_equal(again["returns"].values, first["returns"].values)

@@ -219,21 +219,40 @@ _BC_MEMO: OrderedDict[str, Any] = OrderedDict()
 BC_MEMO_SIZE = 6
 
 
-def _bc_key(inputs: np.ndarray, actions: np.ndarray, kwargs: dict[str, Any]) -> str:
-    """A digest of everything :func:`train_bc` reads (the data's bytes, shapes and dtypes, the settings)."""
-    h = hashlib.sha256()
+def _bc_key(inputs: Any, actions: Any, kwargs: dict[str, Any]) -> str | None:
+    """A digest of everything :func:`train_bc` reads: the data (bytes, shapes, dtypes), every setting with the
+    defaults filled in, and torch's thread count and default dtype. None when a setting is not plain data
+    (then the fit is not shared)."""
+    import inspect
 
     def digest(a: Any) -> str:
-        a = np.ascontiguousarray(a)
+        a = np.ascontiguousarray(a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else a)
+        if a.dtype.kind not in "biuf":
+            raise TypeError(f"cannot key an array of dtype {a.dtype}")
         return hashlib.sha256(repr((a.shape, a.dtype.str)).encode() + a.tobytes()).hexdigest()
 
-    h.update(digest(inputs).encode() + digest(actions).encode())
-    kw = {k: v for k, v in kwargs.items() if k != "progress"}
-    if "columns" in kw and (kw["columns"] is None or list(kw["columns"]) == list(range(np.shape(inputs)[1]))):
-        del kw["columns"]  # a refit on all columns is plain BC bit for bit (tested)
-    h.update(json.dumps(kw, sort_keys=True, default=lambda o: digest(o) if isinstance(o, np.ndarray) else repr(o))
-             .encode())
-    return h.hexdigest()
+    def plain(o: Any) -> Any:
+        if isinstance(o, (np.ndarray, torch.Tensor)):
+            return digest(o)
+        if isinstance(o, np.generic):
+            return o.item()
+        raise TypeError(f"cannot key a {type(o).__name__}")
+
+    try:
+        bound = inspect.signature(train_bc).bind(inputs, actions, **kwargs)
+    except TypeError:
+        return None  # train_bc will raise its own error
+    bound.apply_defaults()
+    kw = {k: v for k, v in bound.arguments.items() if k not in ("inputs", "actions", "progress")}
+    cols = kw.get("columns")
+    if cols is not None and list(np.asarray(cols).tolist()) == list(range(np.shape(inputs)[1])):
+        kw["columns"] = None  # a refit on all columns is plain BC bit for bit (tested)
+    try:
+        text = json.dumps([digest(np.asarray(inputs)), digest(np.asarray(actions)), kw, torch.get_num_threads(),
+                           str(torch.get_default_dtype())], sort_keys=True, default=plain)
+    except (TypeError, ValueError):
+        return None
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def shared_bc(inputs: np.ndarray, actions: np.ndarray, **kwargs: Any) -> Any:
@@ -245,6 +264,8 @@ def shared_bc(inputs: np.ndarray, actions: np.ndarray, **kwargs: Any) -> Any:
     in eval mode and only ever read. Keeps the last :data:`BC_MEMO_SIZE` policies.
     """
     key = _bc_key(inputs, actions, kwargs)
+    if key is None:
+        return train_bc(inputs, actions, **kwargs)
     if key in _BC_MEMO:
         _BC_MEMO.move_to_end(key)
         return _BC_MEMO[key]

@@ -5,7 +5,8 @@ action -> fit a linear-Gaussian state-space model on the kept state's episodes (
 online in the environment; k=8) -> robust BC without and with z, and the strongest combination the experiments
 measured with the 3rd dim dropped (results/v2, two seeds so far): a graph-conditioned BC over the groups kept
 state | previous action, trained on random group masks, whose graph is chosen by expert query (de Haan et al. 2019), with a plain BC
-refitted on the chosen inputs -> a table of returns (mean and 95% interval over evaluation episodes) next to the
+refitted on the chosen inputs and the guard (the refit is kept only if its imitation loss on 1000 expert-labeled
+states it visits beats the refit on all inputs, i.e. plain BC) -> a table of returns (mean and 95% interval over evaluation episodes) next to the
 expert and the oracle (BC on the full clean observation), and a PNG of the mask-learning curve.
 """
 
@@ -34,6 +35,7 @@ DEMO_CELLS = (
     CellConfig(drop_dims=(2,), deconfounder="none", mask_learning=True, mask_mode="expert"),
 )
 DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "graph-conditioned BC + graph (expert query)")
+REFIT_LABEL = "refit at the guarded graph"
 
 
 def run_demo(
@@ -98,9 +100,9 @@ def run_demo(
         echo(f"      {label:30s} {ev.mean:8.1f}  [{ev.ci_low:7.1f}, {ev.ci_high:7.1f}]  ({res.seconds:.0f} s)")
         if res.refit_returns is not None:  # a plain robust BC on exactly the chosen inputs
             ev = EvalResult.from_returns(res.refit_returns, np.zeros(len(res.refit_returns)), res.episode_seeds)
-            rows.append({**rows[-1], "config": label + ", refit", "mean": ev.mean, "ci_low": ev.ci_low,
-                         "ci_high": ev.ci_high})
-            echo(f"      {label + ', refit':30s} {ev.mean:8.1f}  [{ev.ci_low:7.1f}, {ev.ci_high:7.1f}]")
+            rows.append({**rows[-1], "config": REFIT_LABEL, "mean": ev.mean, "ci_low": ev.ci_low,
+                         "ci_high": ev.ci_high, "mask": res.refit_mask})
+            echo(f"      {REFIT_LABEL:30s} {ev.mean:8.1f}  [{ev.ci_low:7.1f}, {ev.ci_high:7.1f}]")
     table = demo_table(rows, prof, seed)
     echo("[4/4] results\n" + table)
     (out / "demo_results.md").write_text(table + "\n")

@@ -155,8 +155,9 @@ def markdown_tables(res: xr.Dataset) -> str:
         if diffs:
             out += ["", "Paired differences (same training seeds, same evaluation episodes, same host; mean over "
                     "seeds, 95% bootstrap CI):", "", "| comparison | difference | 95% CI | seeds |", "|---|---:|---|---:|"]
-            out += [f"| {d['comparison']} | {d['mean']:+.1f} | "
-                    + (f"[{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]" if d["n"] > 1 else "(one seed: no interval)")
+            out += [f"| {d['comparison']} | " + (f"{d['mean']:+.1f}" if d["n"] else "n/a") + " | "
+                    + (f"[{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]" if d["n"] > 1
+                       else "(one seed: no interval)" if d["n"] == 1 else "(no seed pairs cells of one host)")
                     + f" | {d['n']}" + (f" ({d['other_host']} left out: other host)" if d["other_host"] else "")
                     + " |" for d in diffs]
         out.append("")
@@ -230,7 +231,10 @@ def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = No
     """Where the time goes: wall seconds per cell (mean over the seeds done) by kind of row, and the total.
 
     A cell's seconds are its training and evaluation; the factor-model fit is counted once, in the cell that
-    made it (``fit_seconds``; NaN in cells written before it was recorded). ``choices_seconds``: the one-off
+    made it (``fit_seconds``; NaN in cells written before it was recorded). BC fits shared by the cells of one
+    job (plain BC, the guard's refit on all inputs, the graph-conditioned policy of both mask modes) are counted in
+    the first cell that trained them, so with shared fits a mask cell's seconds are its search, refit and
+    evaluation, and the sum over cells stays the worker time. ``choices_seconds``: the one-off
     compare runs per dropped-dims setting (``choices/*.json``)."""
     sec = res["seconds"]
     fit = res["fit_seconds"] if "fit_seconds" in res else sec * np.nan
@@ -307,10 +311,10 @@ def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
         both = np.isfinite(d)
         same = both & (hosts[rows[0]] == hosts[rows[1]])
         d = d[same]
-        if len(d):
-            lo, hi = bootstrap_ci(d)
-            out.append({"comparison": name, "mean": float(d.mean()), "ci_low": lo, "ci_high": hi, "n": int(len(d)),
-                        "other_host": int(both.sum() - same.sum())})
+        if both.any():  # a comparison whose every seed pairs two hosts is still listed (n = 0)
+            lo, hi = bootstrap_ci(d) if len(d) else (float("nan"), float("nan"))
+            out.append({"comparison": name, "mean": float(d.mean()) if len(d) else float("nan"), "ci_low": lo,
+                        "ci_high": hi, "n": int(len(d)), "other_host": int(both.sum() - same.sum())})
 
     for r in rows:
         base = plain.get((drop[r], demos[r]))

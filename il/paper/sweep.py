@@ -61,7 +61,8 @@ def planned_cells(tables: Iterable[str], out: str | Path, profile: Profile, only
 @functools.cache
 def host_id() -> str:
     """What a cell's numbers depend on beyond its configuration: the CPU model, the numerical libraries and the
-    expert's weights (e.g. ``"AMD EPYC; x86_64; torch 2.13.0+cpu; mujoco 3.3.7; expert 1a2b3c4d5e6f"``).
+    expert's weights (e.g. ``"AMD EPYC; x86_64; flags 3f9a0c1d; numpy 2.2.6; torch 2.13.0+cpu; mujoco 3.3.7;
+    expert 1a2b3c4d5e6f"``; flags: a digest of the CPU's feature flags, which name the vector extensions).
 
     Training and simulation are deterministic on one machine but not across CPU models (vectorized kernels
     round differently, and Hopper's rollouts amplify the last bits), so paired comparisons pair cells of one host.
@@ -72,16 +73,18 @@ def host_id() -> str:
 
     from deconf.il.expert import EXPERT_PATH
 
-    cpu = platform.processor() or "unknown CPU"
+    cpu, flags = platform.processor() or "unknown CPU", ""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+            name, _, value = line.partition(":")
+            if name.strip().lower() == "model name" and cpu == (platform.processor() or "unknown CPU"):
+                cpu = value.strip()
+            elif name.strip().lower() == "flags" and not flags:  # the vector extensions the kernels may use
+                flags = hashlib.sha256(" ".join(sorted(value.split())).encode()).hexdigest()[:8]
     except OSError:
         pass
-    libs = []
-    for pkg in ("torch", "mujoco"):
+    libs = [f"flags {flags}"] if flags else []
+    for pkg in ("numpy", "torch", "mujoco"):
         try:
             libs.append(f"{pkg} {md.version(pkg)}")
         except md.PackageNotFoundError:
@@ -255,8 +258,8 @@ def restore_cells(out: Path, cells: Sequence[CellConfig], profile: Profile) -> i
 
 
 def plan(cells: Sequence[CellConfig], seeds: int, out: Path) -> list[tuple[list[CellConfig], int]]:
-    """The missing (cells, seed) jobs: cells sharing a fit, or the same inputs (plain BC and its mask-learning and
-    DAgger cells, which share BC fits through :func:`~deconf.il.paper.cell.shared_bc`), form one job; seed-major
+    """The missing (cells, seed) jobs: cells sharing a fit, or the same inputs (plain BC and its mask-learning
+    cells, which share BC fits through :func:`~deconf.il.paper.cell.shared_bc`), form one job; seed-major
     order, so an interrupted sweep has every row for the first seeds rather than every seed for the first rows."""
     from dataclasses import replace
 
@@ -265,7 +268,8 @@ def plan(cells: Sequence[CellConfig], seeds: int, out: Path) -> list[tuple[list[
         groups: dict[str, list[CellConfig]] = {}
         for c in cells:
             if not cell_path(out, c, s).exists():
-                share = c.fit_key or replace(c, mask_learning=False, dagger=False, mask_mode="policy").key
+                # DAgger trains on aggregated data (no fit to share): its own job, for parallelism
+                share = c.fit_key or (c.key if c.dagger else replace(c, mask_learning=False, mask_mode="policy").key)
                 groups.setdefault(share, []).append(c)
         jobs += [(g, s) for g in groups.values()]
     return jobs
@@ -325,8 +329,9 @@ def run_sweep(
         if not ready:
             raise FileNotFoundError(f"{out / 'choices'} holds no k choices for tables {', '.join(tables)}")
         tables = ready
-        cells = sweep_cells(tables, only, choices=choices, profile=prof, skip=skip)
-        restore_cells(out, cells, prof)
+        every = sweep_cells(tables, choices=choices, profile=prof)
+        restore_cells(out, every, prof)
+        cells = _rows_to_keep(out, every, sweep_cells(tables, only, choices=choices, profile=prof, skip=skip), seeds)
         path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices, allow_missing=True)
         echo(f"results (assembled from the finished cells): {path}")
         return path
@@ -342,7 +347,8 @@ def run_sweep(
         _execute(run_choose, [(d, prof, str(out), root) for d in missing], desc="compare", echo=echo, **run)
     choices = load_choices(out, dims)
     cells = sweep_cells(tables, only, choices=choices, profile=prof, skip=skip)
-    restored = restore_cells(out, cells, prof)
+    every = sweep_cells(tables, choices=choices, profile=prof)
+    restored = restore_cells(out, every, prof)  # all of them: a filtered run must not drop rows from results.nc
     if restored:
         echo(f"{restored} finished cells restored from {out / 'results.nc'}")
     jobs = plan(cells, seeds, out)
@@ -351,9 +357,17 @@ def run_sweep(
          f"in {len(jobs)} jobs ({prof.name} profile)")
     _execute(run_group, [([asdict(c) for c in g], s, prof, str(out), root) for g, s in jobs], desc="cells",
              weights=[len(g) for g, _ in jobs], echo=echo, **run)
-    path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices)
+    rows = _rows_to_keep(out, every, cells, seeds)
+    path = assemble(out, rows, seeds, tables=tables, profile=prof, choices=choices, allow_missing=len(rows) > len(cells))
     echo(f"results: {path}")
     return path
+
+
+def _rows_to_keep(out: Path, every: Sequence[CellConfig], chosen: Sequence[CellConfig], seeds: int) -> list[CellConfig]:
+    """The rows of a results file: the chosen ones and every other row with a finished cell, so a run filtered by
+    ``only`` / ``skip`` never drops rows that ``results.nc`` (restored into ``cells/``) or an earlier run holds."""
+    keys = {c.key for c in chosen}
+    return [c for c in every if c.key in keys or any(cell_path(out, c, s).exists() for s in range(seeds))]
 
 
 def _exit_with_parent(parent: int, interval: float = 1.0) -> None:
