@@ -452,7 +452,7 @@ def _tables(text: str) -> list[str]:
     "demo",
     "the main job: Hopper-v5 expert demonstrations, PPCA deconfounder and its check, BC, mask intervention",
     arg("--profile", choices=["demo", "smoke"], default="demo",
-        help="demo (about 3-4 min on 2 cores) or smoke (seconds)"),
+        help="demo (3-5 min on 2 cores, by CPU) or smoke (seconds)"),
     SEED,
     arg("--out-dir", "-o", type=Path, default=Path("demo-output"), help="where the table and PNG go (default: demo-output)"),
 )

@@ -250,22 +250,24 @@ def test_assemble_reports_a_partial_sweep_with_missing_cells_as_nan(tmp_path):
 
 @pytest.fixture(scope="module")
 def same_numerics_as_the_committed_cells():
-    """Skip a bit-for-bit test on a machine whose float kernels differ from the one that wrote the committed cells.
+    """Skip a bit-for-bit test of cells written before the host was recorded (the first round's, results/paper)
+    on a machine whose float kernels differ from the one that wrote them.
 
-    The fingerprint is the bundled expert's own returns on the first 8 evaluation episodes of the committed v2
-    expert cell, run as the cell runs them (8 sub-envs in lock-step: the batch size changes the rounding), with
-    no training in between: on the machine that wrote the cells they reproduce to the last bit; on another CPU
+    The fingerprint (``tests/v1_host_fingerprint.json``) is the bundled expert's own returns on 8 evaluation
+    episodes as that host computed them, run as the cells run them (8 sub-envs in lock-step: the batch size changes
+    the rounding), with no training in between: on that machine they reproduce to the last bit; on another CPU
     (seen: an AMD EPYC host, where they differ by up to 11) plain BC's training diverges from the first differing
     rounding, so no cell can match there and the test says why instead of failing.
     """
+    import json
+
     from deconf.il.envs import make_env
     from deconf.il.evaluate import evaluate
     from deconf.il.expert import load_expert
 
-    committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "results.nc"
-    ref = xr.open_dataset(committed, engine="h5netcdf").load().sel(config="expert", seed=0)
-    got = evaluate(load_expert(), lambda: make_env(), 8, seed=int(ref["episode_seed"].values[0]), num_envs=8).returns
-    want = ref["returns"].values[:8]
+    ref = json.loads((Path(__file__).resolve().parent / "v1_host_fingerprint.json").read_text())
+    want = np.asarray(ref["returns"])
+    got = evaluate(load_expert(), lambda: make_env(), len(want), seed=int(ref["episode_seeds"][0]), num_envs=8).returns
     if not np.array_equal(got, want):
         pytest.skip("this machine's float kernels differ from the one that wrote the committed cells: the expert's "
                     f"returns on the reference episodes differ by up to {np.abs(got - want).max():.3g}")

@@ -52,7 +52,7 @@ def run_demo(
     Parameters
     ----------
     profile : str or Profile
-        "demo" (default, about 3 min on 2 cores) or "smoke" (seconds; for tests).
+        "demo" (default, 3-5 min on 2 cores, by CPU) or "smoke" (seconds; for tests).
     seed : int
         Seeds every stochastic step.
     out_dir : path
