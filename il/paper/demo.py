@@ -3,7 +3,7 @@
 bundled expert -> demonstrations (cached Minari dataset) -> drop the 3rd state dim, append the previous
 action -> fit a linear-Gaussian state-space model on the kept state's episodes (z_t = E[Z_t | x_{1:t}], filtered
 online in the environment; k=8) -> robust BC without and with z, and the strongest combination the experiments
-measured with the 3rd dim dropped (results/v2, two seeds so far): a graph-conditioned BC over the groups kept
+measured with the 3rd dim dropped (results/v2, 10 seeds): a graph-conditioned BC over the groups kept
 state | previous action, trained on random group masks, whose graph is chosen by expert query (de Haan et al. 2019), with a plain BC
 refitted on the chosen inputs and the guard (the refit is kept only if its imitation loss on 1000 expert-labeled
 states it visits beats the refit on all inputs, i.e. plain BC) -> a table of returns (mean and 95% interval over evaluation episodes) next to the
