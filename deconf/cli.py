@@ -450,9 +450,10 @@ def _tables(text: str) -> list[str]:
 
 @command(
     "demo",
-    "the main job: Hopper-v5 expert demonstrations, PPCA deconfounder and its check, BC, mask intervention",
+    "the main job: Hopper-v5 expert demonstrations, LGSSM deconfounder and its check, robust BC,"
+    " graph search by expert query",
     arg("--profile", choices=["demo", "smoke"], default="demo",
-        help="demo (3-5 min on 2 cores, by CPU) or smoke (seconds)"),
+        help="demo (about 3 min on 2 cores) or smoke (seconds)"),
     SEED,
     arg("--out-dir", "-o", type=Path, default=Path("demo-output"), help="where the table and PNG go (default: demo-output)"),
 )

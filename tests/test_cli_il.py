@@ -18,7 +18,15 @@ def test_demo_smoke_prints_table_and_writes_png(tmp_path, monkeypatch, capsys):
                 "predictive check: p-value"):
         assert row in out
     assert (tmp_path / "demo" / "mask_learning.png").stat().st_size > 1000
-    assert (tmp_path / "demo" / "demo_results.md").read_text().count("|") > 20
+    table = (tmp_path / "demo" / "demo_results.md").read_text()
+    assert table.count("|") > 20
+    # the CLI ran the substitute's fit and check in a second process; in one process the table is the same
+    from deconf.il.paper.demo import run_demo
+
+    one = run_demo("smoke", out_dir=tmp_path / "one", progress=False, echo=lambda s: None, workers=1)
+    assert one["table"] + "\n" == table
+    with pytest.raises(ValueError, match="workers must be 1 or 2"):
+        run_demo("smoke", out_dir=tmp_path / "bad", workers=3)
 
 
 def test_experiment_and_report_smoke(tmp_path, monkeypatch, capsys):

@@ -8,6 +8,9 @@ state | previous action, trained on random group masks, whose graph is chosen by
 refitted on the chosen inputs and the guard (the refit is kept only if its imitation loss on 1000 expert-labeled
 states it visits beats the refit on all inputs, i.e. plain BC) -> a table of returns (mean and 95% interval over evaluation episodes) next to the
 expert and the oracle (BC on the full clean observation), and a PNG of the mask-learning curve.
+
+On two or more cores the substitute's fit and held-out check (the longest step: EM with missing entries) and
+the two cells after it run in a second process while the BC cells train here.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 from deconf.il.demonstrations import generate_demonstrations
 from deconf.il.evaluate import EvalResult
 from deconf.il.expert import load_expert
-from deconf.il.paper.cell import run_cell
+from deconf.il.paper.cell import CellResult, run_cell
 from deconf.il.paper.protocol import PROFILES, CellConfig, Profile
 from deconf.il.paper.report import demo_table, plot_mask_curve, save_figure
 
@@ -38,6 +41,51 @@ DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "graph-condit
 REFIT_LABEL = "refit at the guarded graph"
 
 
+def _fit_and_check(demos: Any, prof: Profile, seed: int) -> Any:
+    """The demo's substitute: LGSSM (k = DEMO_K) on the kept state's episodes, with its held-out check."""
+    import deconf
+
+    x = demos.states(DEMO_CELLS[2].drop_dims)
+    return deconf.substitute(x, DEMO_MODEL, DEMO_K, episode_starts=demos.episode_starts, seed=seed,
+                             check_kwargs={"num_samples": max(prof.check_samples, 20)},
+                             **prof.model_settings(DEMO_MODEL))
+
+
+def _run_cells(indices: list[int], demos: Any, prof: Profile, seed: int, sub: Any = None, progress: bool = False,
+               done: Any = None) -> list[tuple[int, CellResult]]:
+    """Run ``DEMO_CELLS[i]`` for i in ``indices`` in this process, one torch thread (as in either layout)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        expert = load_expert()
+        out = []
+        for i in indices:
+            cell = DEMO_CELLS[i]
+            res = run_cell(cell, demos, prof, seed=seed, expert=expert, progress=progress,
+                           substitution=sub if cell.deconfounder == DEMO_MODEL else None)
+            out.append((i, res))
+            if done is not None:
+                done(i, res)
+        return out
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _substitute_part(demos: Any, prof: Profile, seed: int) -> tuple[Any, list[tuple[int, CellResult]]]:
+    """Worker job: fit and check the substitute, then the cells that need it or nothing (BC + z, expert)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        sub = _fit_and_check(demos, prof, seed)
+    finally:
+        torch.set_num_threads(threads)
+    return sub.check, _run_cells([3, 0], demos, prof, seed, sub)
+
+
 def run_demo(
     profile: str | Profile = "demo",
     *,
@@ -46,63 +94,90 @@ def run_demo(
     root: str | Path | None = None,
     progress: bool = True,
     echo: Any = print,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """Run the demo pipeline and print its table; returns the table rows and file paths.
 
     Parameters
     ----------
     profile : str or Profile
-        "demo" (default, 3-5 min on 2 cores, by CPU) or "smoke" (seconds; for tests).
+        "demo" (default, about 3 min on 2 cores) or "smoke" (seconds; for tests).
     seed : int
         Seeds every stochastic step.
     out_dir : path
         Where the PNG and a markdown copy of the table go.
     root : path, optional
         Minari dataset root (default ``~/.cache/deconf/datasets``).
+    workers : int, optional
+        1: everything in this process; 2 (default where there are 2 or more cores): the substitute's fit and
+        held-out check (the longest step) and the cells that use it run in a second process while the BC cells
+        run here. Every cell uses one torch thread, so the numbers are the same either way.
     """
-    import deconf
+    import os
 
     prof = PROFILES[profile] if isinstance(profile, str) else profile
+    workers = min(2, os.cpu_count() or 1) if workers is None else workers
+    if workers not in (1, 2):
+        raise ValueError(f"workers must be 1 or 2; got {workers!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    expert = load_expert()
     echo(f"[1/4] demonstrations: {prof.demo_episodes} expert episodes on Hopper-v5 (cached after the first run)")
-    demos = generate_demonstrations(expert, prof.demo_episodes, seed=seed, root=root, progress=progress,
+    demos = generate_demonstrations(load_expert(), prof.demo_episodes, seed=seed, root=root, progress=progress,
                                     max_episode_steps=prof.max_episode_steps)
     echo(f"      {len(demos)} transitions, expert demonstration return {demos.episode_returns.mean():.0f}")
     drop = DEMO_CELLS[2].drop_dims
+    where = " (in a second process, while step 3 runs)" if workers == 2 else ""
     echo(f"[2/4] drop state dim {drop} (the paper's '3rd', thigh angle) and append the previous action;"
-         f" fit {DEMO_MODEL.upper()} (k={DEMO_K}) on the kept state's episodes and check it")
-    x = demos.states(drop)
-    kwargs = prof.model_settings(DEMO_MODEL)
-    sub = deconf.substitute(x, DEMO_MODEL, DEMO_K, episode_starts=demos.episode_starts, seed=seed,
-                            check_kwargs={"num_samples": max(prof.check_samples, 20)}, **kwargs)
-    chk = sub.check
-    echo(f"      held-out predictive check: p-value {chk.pvalue:.3f}, per-row calibration KS {chk.calibration:.3f}"
-         f" (p={chk.calibration_pvalue:.2g}), held-out log-lik/entry {chk.heldout_loglik:.3f}")
-    if chk.calibration_pvalue < 0.05:
-        echo(f"      calibration rejected at 0.05: the linear model misses structure of Hopper's (nonlinear)"
-             " dynamics; z_t still carries part of the dropped dim (R2 below)")
-    echo("[3/4] robust BC (tanh output, AdamW, 3-member ensemble) with and without z, and the graph search over"
-         " kept state | previous action")
+         f" fit {DEMO_MODEL.upper()} (k={DEMO_K}) on the kept state's episodes and check it{where}")
+
+    def report_check(chk: Any) -> None:
+        echo(f"      held-out predictive check: p-value {chk.pvalue:.3f}, per-row calibration KS {chk.calibration:.3f}"
+             f" (p={chk.calibration_pvalue:.2g}), held-out log-lik/entry {chk.heldout_loglik:.3f}")
+        if chk.calibration_pvalue < 0.05:
+            echo("      calibration rejected at 0.05: the linear model misses structure of Hopper's (nonlinear)"
+                 " dynamics; z_t still carries part of the dropped dim (R2 below)")
+
+    step3 = ("[3/4] robust BC (tanh output, AdamW, 3-member ensemble) with and without z, and the graph search over"
+             " kept state | previous action")
+
+    def report_cell(i: int, res: CellResult) -> None:
+        echo(f"      {DEMO_LABELS[i]:30s} {res.mean:8.1f}  ({res.seconds:.0f} s)")
+
+    here = [1, 2, 4]  # oracle, BC, graph search (its refit on all inputs is BC's fit, shared in this process)
+    if workers == 2:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+            job = pool.submit(_substitute_part, demos, prof, seed)
+            echo(step3)
+            results = _run_cells(here, demos, prof, seed, progress=progress, done=report_cell)
+            chk, theirs = job.result()
+        report_check(chk)
+        for i, res in theirs:
+            report_cell(i, res)
+    else:
+        sub = _fit_and_check(demos, prof, seed)
+        chk = sub.check
+        report_check(chk)
+        echo(step3)
+        theirs = _run_cells([3, 0], demos, prof, seed, sub, progress=progress, done=report_cell)
+        results = _run_cells(here, demos, prof, seed, progress=progress, done=report_cell)
+    by_index = dict(results + theirs)
     rows = []
     curve = None
-    for cell, label in zip(DEMO_CELLS, DEMO_LABELS):
-        # the substitute cells reuse the substitution fitted and checked above instead of refitting it
-        res = run_cell(cell, demos, prof, seed=seed, expert=expert, progress=progress,
-                       substitution=sub if cell.deconfounder == DEMO_MODEL else None)
+    for i, (cell, label) in enumerate(zip(DEMO_CELLS, DEMO_LABELS)):
+        res = by_index[i]
         ev = EvalResult.from_returns(res.returns, np.zeros(len(res.returns)), res.episode_seeds)
         rows.append({"config": label, "mean": ev.mean, "ci_low": ev.ci_low, "ci_high": ev.ci_high,
                      "episodes": len(res.returns), "mask": res.mask, "inputs": res.input_names,
                      "r2": res.r2_xz, "r2_x": res.r2_x, "queries": res.expert_queries})
         if cell.mask_learning:
             curve = res.curve
-        echo(f"      {label:30s} {ev.mean:8.1f}  [{ev.ci_low:7.1f}, {ev.ci_high:7.1f}]  ({res.seconds:.0f} s)")
         if res.refit_returns is not None:  # a plain robust BC on exactly the chosen inputs
             ev = EvalResult.from_returns(res.refit_returns, np.zeros(len(res.refit_returns)), res.episode_seeds)
             rows.append({**rows[-1], "config": REFIT_LABEL, "mean": ev.mean, "ci_low": ev.ci_low,
                          "ci_high": ev.ci_high, "mask": res.refit_mask})
-            echo(f"      {REFIT_LABEL:30s} {ev.mean:8.1f}  [{ev.ci_low:7.1f}, {ev.ci_high:7.1f}]")
     table = demo_table(rows, prof, seed)
     echo("[4/4] results\n" + table)
     (out / "demo_results.md").write_text(table + "\n")
