@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 from scipy import stats
@@ -332,9 +332,23 @@ def discrepancy(model: FactorModel, values: np.ndarray, z_eval: np.ndarray, held
     ndarray (m,)
         T_i for the m rows with held-out entries, in row order.
     """
+    return _statistic(model, z_eval, heldout)(values)
+
+
+def _statistic(model: FactorModel, z_eval: np.ndarray, heldout: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """:func:`discrepancy` as a function of the values, with the emission gathered at the held-out entries once
+    (:meth:`FactorModel.entry_log_prob`): the check evaluates it for the data and every replicate."""
     rows = np.flatnonzero(heldout.any(1))
-    lp = model.log_prob_obs(values, z_eval)[:, rows]  # (S, m, p)
-    return (lp * heldout[rows].astype(np.float64)).sum(-1).mean(0)
+    hr, hc = np.nonzero(heldout[rows])
+    lp_at = model.entry_log_prob(z_eval, rows[hr], hc)
+    s = np.asarray(z_eval).shape[0] if np.ndim(z_eval) == 3 else 1
+
+    def stat(values: np.ndarray) -> np.ndarray:
+        lp = np.zeros((s, rows.size, heldout.shape[1]))  # (S, m, p), zero off the held-out entries
+        lp[:, hr, hc] = lp_at(values)
+        return lp.sum(-1).mean(0)
+
+    return stat
 
 
 class HeldoutLogPredictive(NamedTuple):
@@ -456,7 +470,8 @@ def predictive_check(
     x_rep = fm.sample_obs(z_rep, seed=s_obs)  # (R, n, p)
 
     rows = np.flatnonzero(held.any(1))
-    observed_stat = discrepancy(fm, xn, z_eval, held)
+    statistic = _statistic(fm, z_eval, held)
+    observed_stat = statistic(xn)
     replicated_stat = np.empty((num_samples, rows.size))
     iterator = range(num_samples)
     if progress:
@@ -464,21 +479,22 @@ def predictive_check(
 
         iterator = tqdm(iterator, desc=f"check {fm.kind} k={fm.latent_dim}", leave=False, disable=None)
     for r in iterator:
-        replicated_stat[r] = discrepancy(fm, np.where(held, x_rep[r], xn), z_eval, held)
+        replicated_stat[r] = statistic(np.where(held, x_rep[r], xn))
 
     row_pvalues = _row_pvalues(observed_stat, replicated_stat, np.random.default_rng(s_ties))
     ks = stats.kstest(row_pvalues, "uniform")
 
     # held-out log predictive density: exact where the model integrates z out (LGSSM), else with all S + R draws
-    lp_rep = fm.log_prob_obs(xn, z_rep)  # (R, n, p)
+    hr, hf = np.nonzero(held)
+    lp_rep = fm.entry_log_prob(z_rep, hr, hf)(xn)  # (R, |H|): log p(x_ij | z_i^r) at the held-out entries
     exact = getattr(fm, "heldout_log_density", None)
     if exact is not None:
         row_loglik, per_entry, se = _per_entry(exact(xn, held, **seq), held[rows].sum(1).astype(np.float64))
     else:
-        row_loglik, per_entry, se = heldout_log_predictive(np.concatenate([fm.log_prob_obs(xn, z_eval), lp_rep]),
-                                                           held)
-
-    hr, hf = np.nonzero(held)
+        draws = np.concatenate([fm.entry_log_prob(z_eval, hr, hf)(xn), lp_rep])  # (S + R, |H|)
+        lp = np.zeros((len(draws), rows.size, p))  # the rows with held-out entries, zero elsewhere
+        lp[:, np.searchsorted(rows, hr), hf] = draws
+        row_loglik, per_entry, se = heldout_log_predictive(lp, held[rows])
     return CheckResult(
         pvalue=float(row_pvalues.mean()),
         row_pvalues=row_pvalues,
@@ -498,5 +514,5 @@ def predictive_check(
         z=z_rep,
         x_heldout=xn[hr, hf],
         x_rep=x_rep[:, hr, hf],
-        loglik=lp_rep[:, hr, hf],
+        loglik=lp_rep,
     )

@@ -563,7 +563,10 @@ def _shapes(s: _Subject) -> None:
         few = min(7, n)
         _array(m.transform(x[:few]), (few, k), f"transform of {few} rows")
     z = _array(m.sample_latent(x, num, seed=1, **kw), (num, n, k), "sample_latent")
-    _array(m.log_prob_obs(x, z), (num, n, p), "log_prob_obs")
+    lp = _array(m.log_prob_obs(x, z), (num, n, p), "log_prob_obs")
+    rows, cols = np.random.default_rng(3).integers(0, n, 50), np.random.default_rng(4).integers(0, p, 50)
+    at = _array(m.entry_log_prob(z, rows, cols)(x), (num, 50), "entry_log_prob")
+    s.close(at, lp[:, rows, cols], "entry_log_prob differs from log_prob_obs at the same entries")
     _array(m.sample_obs(z, seed=2), (num, n, p), "sample_obs")
     _array(m.sample_posterior_predictive(2, seed=0), (2, n, p), "sample_posterior_predictive")
     _array(m.sample_posterior_predictive(2, x=x, seed=0, **kw), (2, n, p), "sample_posterior_predictive(x=)")
@@ -627,6 +630,7 @@ def _not_fitted(s: _Subject) -> None:
         "transform": lambda: m.transform(x, **kw),
         "sample_latent": lambda: m.sample_latent(x, 2, **kw),
         "log_prob_obs": lambda: m.log_prob_obs(x, np.zeros((1, s.n, s.k))),
+        "entry_log_prob": lambda: m.entry_log_prob(np.zeros((1, s.n, s.k)), [0], [0]),
         "sample_obs": lambda: m.sample_obs(np.zeros((1, 3, s.k))),
         "score_samples": lambda: m.score_samples(x, **kw),
         "score": lambda: m.score(x, **kw),

@@ -15,10 +15,11 @@ from __future__ import annotations
 import inspect
 import json
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 import sklearn.exceptions
+import pyro.distributions as dist
 import torch
 from sklearn.base import BaseEstimator, ClassNamePrefixFeaturesOutMixin, TransformerMixin
 
@@ -32,7 +33,7 @@ class NotFittedError(sklearn.exceptions.NotFittedError, RuntimeError):
 class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator, ABC):
     """Base class of the factor models: a scikit-learn estimator and transformer.
 
-    Subclasses implement ``_fit``, ``_sample_latent``, ``_log_prob_obs``, ``_sample_obs``,
+    Subclasses implement ``_fit``, ``_sample_latent``, ``_log_prob_obs`` (or ``_obs_dist``), ``_sample_obs``,
     ``_posterior_mean``, ``_score_samples``, ``model``, ``guide`` and the state hooks, and extend
     :meth:`_check_params` with their own hyperparameters. ``__init__`` stores its arguments unchanged (the
     scikit-learn convention); they are validated when fitting or loading.
@@ -172,6 +173,38 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
         with torch.no_grad():
             return self._log_prob_obs(t, zt).double().numpy()
 
+    def entry_log_prob(self, z: Any, rows: Any, cols: Any) -> Callable[[Any], np.ndarray]:
+        """log p(x_ij | z_i) at the entries (rows[e], cols[e]) only, as a function of the data:
+        z (s, n, k), rows and cols (E,) -> f(x (n, p)) -> (s, E), equal to ``log_prob_obs(x, z)[:, rows, cols]``.
+
+        The emission's parameters are computed once and gathered at the entries (models with the ``_obs_dist``
+        hook, not overriding ``_log_prob_obs``, with a Normal or Poisson emission), so calling ``f`` for many x that differ only there (the
+        replicates of a predictive check) is cheap; other models evaluate ``log_prob_obs`` in ``f``.
+        """
+        self._check_fitted()
+        zt = torch.as_tensor(np.asarray(z), dtype=self.dtype)
+        zt = zt[None] if zt.ndim == 2 else zt
+        r = torch.as_tensor(np.asarray(rows, dtype=np.int64))
+        c = torch.as_tensor(np.asarray(cols, dtype=np.int64))
+        if r.shape != c.shape or r.ndim != 1:
+            raise ValueError(f"rows and cols must be 1-D of one length; got shapes {tuple(r.shape)}, {tuple(c.shape)}")
+        gathered = None
+        if type(self)._log_prob_obs is FactorModel._log_prob_obs:  # the emission is _obs_dist (not overridden)
+            with torch.no_grad():
+                d = self._obs_dist(zt)
+            if type(d) in (dist.Normal, dist.Poisson, torch.distributions.Normal, torch.distributions.Poisson):
+                names = ("loc", "scale") if isinstance(d, torch.distributions.Normal) else ("rate",)
+                gathered = type(d)(*(getattr(d, k).expand(d.batch_shape)[:, r, c] for k in names))
+
+        def log_prob(x: Any) -> np.ndarray:
+            t, _ = self._prepare(x)
+            with torch.no_grad():
+                if gathered is None:
+                    return self._log_prob_obs(t, zt)[:, r, c].double().numpy()
+                return gathered.log_prob(self._obs_value(t)[r, c]).double().numpy()
+
+        return log_prob
+
     def sample_obs(self, z: Any, *, seed: int = 0) -> np.ndarray:
         """Draw x ~ p(x | z): z (s, n, k) -> (s, n, p)."""
         self._check_fitted()
@@ -222,8 +255,18 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
     @abstractmethod
     def _sample_latent(self, x: torch.Tensor, mask: torch.Tensor | None, s: int, gen: torch.Generator) -> torch.Tensor: ...
 
-    @abstractmethod
-    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor: ...
+    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Entry-wise log p(x | z), (s, n, p). Implement it, or the ``_obs_dist`` hook (and ``_obs_value``)."""
+        return self._obs_dist(z).log_prob(self._obs_value(x))
+
+    def _obs_dist(self, z: torch.Tensor) -> torch.distributions.Distribution:
+        """p(x | z) entry-wise: a distribution of batch shape (s, n, p). Optional: with it,
+        :meth:`entry_log_prob` gathers the emission at a few entries once instead of evaluating all of them."""
+        raise NotImplementedError(f"{type(self).__name__} implements neither _log_prob_obs nor _obs_dist")
+
+    def _obs_value(self, x: torch.Tensor) -> torch.Tensor:
+        """The data as ``_obs_dist`` scores it (e.g. binned counts); checks it where the model needs it."""
+        return x
 
     @abstractmethod
     def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor: ...

@@ -300,9 +300,12 @@ class DeepExponentialFamily(SVIFactorModel):
         loc, scale = self.net_.encode(x, mask)[0]
         return lognormal_draws(loc, scale, s, gen, positive=True)[0]
 
-    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    def _obs_dist(self, z: torch.Tensor) -> dist.Distribution:
+        return self.net_.obs_dist(z, self.net_.w_mean(0))
+
+    def _obs_value(self, x: torch.Tensor) -> torch.Tensor:
         self._check(x, None)
-        return self.net_.obs_dist(z, self.net_.w_mean(0)).log_prob(x)
+        return x
 
     def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         fx = self.net_.obs_dist(z, self.net_.w_mean(0))

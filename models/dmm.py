@@ -585,9 +585,8 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         loc, scale = self._filter(ep)
         return loc + scale * torch.randn((s, *loc.shape), generator=gen, dtype=loc.dtype)
 
-    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        loc, scale = self.net_.emit(z)
-        return dist.Normal(loc, scale).log_prob(x)
+    def _obs_dist(self, z: torch.Tensor) -> dist.Normal:
+        return dist.Normal(*self.net_.emit(z))
 
     def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         loc, scale = self.net_.emit(z)

@@ -623,9 +623,9 @@ class LinearGaussianSSM(SequenceFactorModel):
         return (-0.5 * (quad + logdet + h.sum(-1).to(s.dtype) * np.log(2 * np.pi))).numpy()
 
     # ------------------------------------------------------------------ emission p(x_t | z_t)
-    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    def _obs_dist(self, z: torch.Tensor) -> dist.Normal:
         th = self._theta
-        return dist.Normal(z @ th.C.T + th.d, th.r.sqrt()).log_prob(x)
+        return dist.Normal(z @ th.C.T + th.d, th.r.sqrt())
 
     def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         th = self._theta

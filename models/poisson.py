@@ -317,8 +317,11 @@ class PoissonFactorization(SVIFactorModel):
         loc, scale = self.net_.encode(self._counts(x, mask), mask)
         return lognormal_draws(loc, scale, s, gen, positive=True)[0]
 
-    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return dist.Poisson(z @ self.net_.w_mean()).log_prob(self._counts(x, None))
+    def _obs_dist(self, z: torch.Tensor) -> dist.Poisson:
+        return dist.Poisson(z @ self.net_.w_mean())
+
+    def _obs_value(self, x: torch.Tensor) -> torch.Tensor:
+        return self._counts(x, None)
 
     def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         counts = torch.poisson(z @ self.net_.w_mean(), generator=gen)

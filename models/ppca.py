@@ -250,9 +250,8 @@ class PPCA(FactorModel):
         eps = torch.randn((s, *mean.shape), generator=gen, dtype=mean.dtype)
         return mean + torch.einsum("...kl,s...l->s...k", chol, eps)  # chol (k, k) or per row (n, k, k)
 
-    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        loc = z @ self._W.T + self._mu
-        return dist.Normal(loc, self._s2.sqrt()).log_prob(x)
+    def _obs_dist(self, z: torch.Tensor) -> dist.Normal:
+        return dist.Normal(z @ self._W.T + self._mu, self._s2.sqrt())
 
     def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         loc = z @ self._W.T + self._mu

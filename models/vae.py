@@ -162,9 +162,8 @@ class VAE(SVIFactorModel):
         loc, scale = self.net_.encode(x, mask)
         return lognormal_draws(loc, scale, s, gen, positive=False)[0]
 
-    def _log_prob_obs(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        loc, scale = self.net_.decode(z)
-        return dist.Normal(loc, scale).log_prob(x)
+    def _obs_dist(self, z: torch.Tensor) -> dist.Normal:
+        return dist.Normal(*self.net_.decode(z))
 
     def _sample_obs(self, z: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         loc, scale = self.net_.decode(z)

@@ -299,3 +299,20 @@ def test_check_runs_for_the_vae():
     model = MODELS["vae"](1, max_steps=300, progress=False)
     res = predictive_check(model, x, num_samples=30, seed=0)
     assert res.model.kind == "vae" and np.isfinite(res.heldout_loglik) and 0 <= res.pvalue <= 1
+
+
+def test_entry_log_prob_gathers_the_emission_and_rejects_bad_indices():
+    """entry_log_prob(z, rows, cols)(x) is log_prob_obs(x, z)[:, rows, cols] (the check's statistic uses it for
+    every replicate); for a model that overrides _log_prob_obs it evaluates that instead of the _obs_dist hook."""
+    data = ppca_data(200, 5, 2, seed=0)
+    m = PPCA(2).fit(data.x)
+    z = m.sample_latent(data.x, 3, seed=1)
+    rows, cols = np.array([0, 5, 5, 199]), np.array([4, 0, 3, 2])
+    np.testing.assert_allclose(m.entry_log_prob(z, rows, cols)(data.x), m.log_prob_obs(data.x, z)[:, rows, cols],
+                               rtol=1e-12)
+    counts = np.arange(1000).reshape(200, 5) % 4
+    oracle = _PoissonOracle(np.full((200, 5), 2.0)).fit(counts)
+    np.testing.assert_array_equal(oracle.entry_log_prob(np.zeros((200, 1)), rows, cols)(counts),
+                                  oracle.log_prob_obs(counts, np.zeros((200, 1)))[:, rows, cols])
+    with pytest.raises(ValueError, match="rows and cols must be 1-D of one length"):
+        m.entry_log_prob(z, [0, 1], [0])
