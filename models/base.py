@@ -178,8 +178,9 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
         z (s, n, k), rows and cols (E,) -> f(x (n, p)) -> (s, E), equal to ``log_prob_obs(x, z)[:, rows, cols]``.
 
         The emission's parameters are computed once and gathered at the entries (models with the ``_obs_dist``
-        hook, not overriding ``_log_prob_obs``, with a Normal or Poisson emission), so calling ``f`` for many x that differ only there (the
-        replicates of a predictive check) is cheap; other models evaluate ``log_prob_obs`` in ``f``.
+        hook that do not override ``_log_prob_obs``, with a Normal or Poisson emission), so calling ``f`` for many
+        x that differ only there (the replicates of a predictive check) is cheap; other models evaluate
+        ``log_prob_obs`` in ``f``.
         """
         self._check_fitted()
         zt = torch.as_tensor(np.asarray(z), dtype=self.dtype)
@@ -188,6 +189,9 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
         c = torch.as_tensor(np.asarray(cols, dtype=np.int64))
         if r.shape != c.shape or r.ndim != 1:
             raise ValueError(f"rows and cols must be 1-D of one length; got shapes {tuple(r.shape)}, {tuple(c.shape)}")
+        n, p = zt.shape[-2], self.n_features_in_
+        if r.numel() and not (0 <= int(r.min()) and int(r.max()) < n and 0 <= int(c.min()) and int(c.max()) < p):
+            raise ValueError(f"rows must lie in [0, {n}) (z's rows) and cols in [0, {p}) (the features)")
         gathered = None
         if type(self)._log_prob_obs is FactorModel._log_prob_obs:  # the emission is _obs_dist (not overridden)
             with torch.no_grad():
@@ -198,6 +202,8 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
 
         def log_prob(x: Any) -> np.ndarray:
             t, _ = self._prepare(x)
+            if t.shape[0] != n:
+                raise ValueError(f"x has {t.shape[0]} rows but z has {n}")
             with torch.no_grad():
                 if gathered is None:
                     return self._log_prob_obs(t, zt)[:, r, c].double().numpy()

@@ -316,3 +316,7 @@ def test_entry_log_prob_gathers_the_emission_and_rejects_bad_indices():
                                   oracle.log_prob_obs(counts, np.zeros((200, 1)))[:, rows, cols])
     with pytest.raises(ValueError, match="rows and cols must be 1-D of one length"):
         m.entry_log_prob(z, [0, 1], [0])
+    with pytest.raises(ValueError, match=r"rows must lie in \[0, 200\).*cols in \[0, 5\)"):
+        m.entry_log_prob(z, [0, 200], [0, 1])
+    with pytest.raises(ValueError, match="x has 10 rows but z has 200"):
+        m.entry_log_prob(z, rows, cols)(data.x[:10])
