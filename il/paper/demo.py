@@ -15,6 +15,8 @@ the two cells after it run in a second process while the BC cells train here.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -41,26 +43,36 @@ DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "graph-condit
 REFIT_LABEL = "refit at the guarded graph"
 
 
-def _fit_and_check(demos: Any, prof: Profile, seed: int) -> Any:
-    """The demo's substitute: LGSSM (k = DEMO_K) on the kept state's episodes, with its held-out check."""
-    import deconf
-
-    x = demos.states(DEMO_CELLS[2].drop_dims)
-    return deconf.substitute(x, DEMO_MODEL, DEMO_K, episode_starts=demos.episode_starts, seed=seed,
-                             check_kwargs={"num_samples": max(prof.check_samples, 20)},
-                             **prof.model_settings(DEMO_MODEL))
-
-
-def _run_cells(indices: list[int], demos: Any, prof: Profile, seed: int, sub: Any = None, progress: bool = False,
-               done: Any = None) -> list[tuple[int, CellResult]]:
-    """Run ``DEMO_CELLS[i]`` for i in ``indices`` in this process, one torch thread (as in either layout)."""
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """Every step of the demo runs with one torch thread, in either layout, so both give the same numbers."""
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        expert = load_expert()
-        out = []
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit_and_check(demos: Any, prof: Profile, seed: int) -> Any:
+    """The demo's substitute: LGSSM (k = DEMO_K) on the kept state's episodes, with its held-out check."""
+    import deconf
+
+    x = demos.states(DEMO_CELLS[2].drop_dims)
+    with _one_thread():
+        return deconf.substitute(x, DEMO_MODEL, DEMO_K, episode_starts=demos.episode_starts, seed=seed,
+                                 check_kwargs={"num_samples": max(prof.check_samples, 20)},
+                                 **prof.model_settings(DEMO_MODEL))
+
+
+def _run_cells(indices: list[int], demos: Any, prof: Profile, seed: int, sub: Any = None, progress: bool = False,
+               done: Any = None) -> list[tuple[int, CellResult]]:
+    """Run ``DEMO_CELLS[i]`` for i in ``indices`` in this process; ``done(i, result)`` after each."""
+    expert = load_expert()
+    out = []
+    with _one_thread():
         for i in indices:
             cell = DEMO_CELLS[i]
             res = run_cell(cell, demos, prof, seed=seed, expert=expert, progress=progress,
@@ -68,21 +80,12 @@ def _run_cells(indices: list[int], demos: Any, prof: Profile, seed: int, sub: An
             out.append((i, res))
             if done is not None:
                 done(i, res)
-        return out
-    finally:
-        torch.set_num_threads(threads)
+    return out
 
 
 def _substitute_part(demos: Any, prof: Profile, seed: int) -> tuple[Any, list[tuple[int, CellResult]]]:
-    """Worker job: fit and check the substitute, then the cells that need it or nothing (BC + z, expert)."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        sub = _fit_and_check(demos, prof, seed)
-    finally:
-        torch.set_num_threads(threads)
+    """The second process's job: fit and check the substitute, then BC + z and the expert."""
+    sub = _fit_and_check(demos, prof, seed)
     return sub.check, _run_cells([3, 0], demos, prof, seed, sub)
 
 
@@ -146,13 +149,12 @@ def run_demo(
     here = [1, 2, 4]  # oracle, BC, graph search (its refit on all inputs is BC's fit, shared in this process)
     if workers == 2:
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-            job = pool.submit(_substitute_part, demos, prof, seed)
+        with mp.get_context("spawn").Pool(1) as pool:  # leaving the block (Ctrl-C too) terminates the worker
+            job = pool.apply_async(_substitute_part, (demos, prof, seed))
             echo(step3)
             results = _run_cells(here, demos, prof, seed, progress=progress, done=report_cell)
-            chk, theirs = job.result()
+            chk, theirs = job.get()
         report_check(chk)
         for i, res in theirs:
             report_cell(i, res)
