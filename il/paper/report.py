@@ -205,6 +205,9 @@ def markdown_summary(res: xr.Dataset) -> str:
         roles.append((f"{names[m]} z (chosen k)",
                       lambda t, m=m: f"{drop(t)}-{m}{choices[TABLES[t].drop_dims].latent_dim[m]}", False))
     roles.append(("random projection (k=1)", lambda t: f"{drop(t)}-random1", False))
+    roles.append(("random projection (k of the best sequence model)",
+                  lambda t: (lambda ch: f"{drop(t)}-random{ch.latent_dim[ch.best_sequence]}")(choices[TABLES[t].drop_dims]),
+                  False))
     for which in ("none", "best_static", "best_sequence"):
         for mode, suffix in (("policy execution", "mask"), ("expert query", "maskexp")):
             def key(t: str, which: str = which, suffix: str = suffix) -> str:
