@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.deconf-installed
 
-.PHONY: demo test bench experiment notebooks smoke clean install
+.PHONY: demo test test-long bench experiment notebooks smoke clean install
 
 install: $(STAMP)
 
@@ -22,7 +22,10 @@ demo: $(STAMP)
 	$(BIN)/deconf demo
 
 test: $(STAMP)
-	$(BIN)/pytest -q --durations=15
+	$(BIN)/pytest -q --durations=15 -m "not long"
+
+test-long: $(STAMP)
+	$(BIN)/pytest -q -m long
 
 bench: $(STAMP)
 	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/run.py

@@ -40,9 +40,18 @@ def test_lgssm_filtered_z_adds_what_x_lacks(demos, drop):
     assert abs(r2_static - r2_x) < 1e-6  # z = E[z | x_t] is linear in x_t
 
 
+def test_dmm_short_run_recovers_most_of_the_dropped_torso_angle(demos):
+    """The fast profile of the next test (in ``make test``): the same setting with 200 steps (annealed over all of
+    them) measured 0.901 from x alone's 0.793 in 38 s (seed 0, this round's host)."""
+    r2_x, r2_xz = _r2(demos, (1,), "dmm", 16, progress=False, warmup=1.0, max_steps=200)
+    assert r2_x < 0.8 and r2_xz >= 0.85 and r2_xz > r2_x + 0.05, (r2_x, r2_xz)
+
+
+@pytest.mark.long
 def test_dmm_with_the_long_warmup_recovers_the_dropped_torso_angle(demos):
     """The issue's floor, 0.9, with the 2nd dim dropped, the harder one: the DMM annealed over all 2000 steps
     (``warmup=1``) measured 0.908 / 0.916 at k=16, seeds 0 / 1 (the defaults: 0.880 / 0.882); the same setting gives
-    0.928 for the 3rd dim (seed 0), the defaults 0.923 (``benchmarks/hopper_recovery.py``)."""
+    0.928 for the 3rd dim (seed 0), the defaults 0.923 (``benchmarks/hopper_recovery.py``). Six minutes here, so
+    ``make test-long`` runs it, not ``make test``."""
     r2_x, r2_xz = _r2(demos, (1,), "dmm", 16, progress=False, warmup=1.0, max_steps=2000)
     assert r2_x < 0.8 and r2_xz >= 0.9, (r2_x, r2_xz)
