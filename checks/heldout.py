@@ -338,17 +338,19 @@ def discrepancy(model: FactorModel, values: np.ndarray, z_eval: np.ndarray, held
 def _statistic(model: FactorModel, z_eval: np.ndarray, heldout: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     """:func:`discrepancy` as a function of the values, with the emission gathered at the held-out entries once
     (:meth:`FactorModel.entry_log_prob`): the check evaluates it for the data and every replicate."""
+    hr, hc = np.nonzero(heldout)
+    lp_at = model.entry_log_prob(z_eval, hr, hc)
+    return lambda values: _by_row(lp_at(values), heldout).sum(-1).mean(0)
+
+
+def _by_row(lp: np.ndarray, heldout: np.ndarray) -> np.ndarray:
+    """Log-probs at the held-out entries (D, |H|), in ``np.nonzero(heldout)`` order -> (D, m, p) over the m rows
+    with held-out entries, zero elsewhere (the layout the sums over a row's held-out entries run on)."""
     rows = np.flatnonzero(heldout.any(1))
-    hr, hc = np.nonzero(heldout[rows])
-    lp_at = model.entry_log_prob(z_eval, rows[hr], hc)
-    s = np.asarray(z_eval).shape[0] if np.ndim(z_eval) == 3 else 1
-
-    def stat(values: np.ndarray) -> np.ndarray:
-        lp = np.zeros((s, rows.size, heldout.shape[1]))  # (S, m, p), zero off the held-out entries
-        lp[:, hr, hc] = lp_at(values)
-        return lp.sum(-1).mean(0)
-
-    return stat
+    hr, hc = np.nonzero(heldout)
+    out = np.zeros((lp.shape[0], rows.size, heldout.shape[1]))
+    out[:, np.searchsorted(rows, hr), hc] = lp
+    return out
 
 
 class HeldoutLogPredictive(NamedTuple):
@@ -492,9 +494,7 @@ def predictive_check(
         row_loglik, per_entry, se = _per_entry(exact(xn, held, **seq), held[rows].sum(1).astype(np.float64))
     else:
         draws = np.concatenate([fm.entry_log_prob(z_eval, hr, hf)(xn), lp_rep])  # (S + R, |H|)
-        lp = np.zeros((len(draws), rows.size, p))  # the rows with held-out entries, zero elsewhere
-        lp[:, np.searchsorted(rows, hr), hf] = draws
-        row_loglik, per_entry, se = heldout_log_predictive(lp, held[rows])
+        row_loglik, per_entry, se = heldout_log_predictive(_by_row(draws, held), held[rows])
     return CheckResult(
         pvalue=float(row_pvalues.mean()),
         row_pvalues=row_pvalues,

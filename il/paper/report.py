@@ -205,9 +205,11 @@ def markdown_summary(res: xr.Dataset) -> str:
         roles.append((f"{names[m]} z (chosen k)",
                       lambda t, m=m: f"{drop(t)}-{m}{choices[TABLES[t].drop_dims].latent_dim[m]}", False))
     roles.append(("random projection (k=1)", lambda t: f"{drop(t)}-random1", False))
-    roles.append(("random projection (k of the best sequence model)",
-                  lambda t: (lambda ch: f"{drop(t)}-random{ch.latent_dim[ch.best_sequence]}")(choices[TABLES[t].drop_dims]),
-                  False))
+    def random_at_sequence_k(t: str) -> str:
+        ch = choices[TABLES[t].drop_dims]
+        return f"{drop(t)}-random{ch.latent_dim[ch.best_sequence]}"
+
+    roles.append(("random projection (k of the best sequence model)", random_at_sequence_k, False))
     for which in ("none", "best_static", "best_sequence"):
         for mode, suffix in (("policy execution", "mask"), ("expert query", "maskexp")):
             def key(t: str, which: str = which, suffix: str = suffix) -> str:
