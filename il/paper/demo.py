@@ -2,15 +2,16 @@
 
 bundled expert -> demonstrations (cached Minari dataset) -> drop the 3rd state dim, append the previous
 action -> fit a linear-Gaussian state-space model on the kept state's episodes (z_t = E[Z_t | x_{1:t}], filtered
-online in the environment; k=8) -> robust BC without and with z, and the strongest combination the experiments
-measured with the 3rd dim dropped (results/v2, 10 seeds): a graph-conditioned BC over the groups kept
-state | previous action, trained on random group masks, whose graph is chosen by expert query (de Haan et al. 2019), with a plain BC
-refitted on the chosen inputs and the guard (the refit is kept only if its imitation loss on 1000 expert-labeled
-states it visits beats the refit on all inputs, i.e. plain BC) -> a table of returns (mean and 95% interval over evaluation episodes) next to the
-expert and the oracle (BC on the full clean observation), and a PNG of the mask-learning curve.
+online in the environment; k=16, the k the experiments' compare chose) -> robust BC without and with z, and the
+strongest combination the experiments measured with the 3rd dim dropped (results/v2): a graph-conditioned BC over
+the groups kept state | previous action | z, trained on random group masks, whose graph is chosen by expert query
+(de Haan et al. 2019), with a plain BC refitted on the chosen inputs and the guard (the refit is kept only if its
+imitation loss on 1000 expert-labeled states it visits beats the refit on all inputs, i.e. BC + z) -> a table of
+returns (mean and 95% interval over evaluation episodes) next to the expert and the oracle (BC on the full clean
+observation), and a PNG of the mask-learning curve.
 
 On two or more cores the substitute's fit and held-out check (the longest step: EM with missing entries) and
-the two cells after it run in a second process while the BC cells train here.
+the two cells that use z run in a second process while the other cells train here.
 """
 
 from __future__ import annotations
@@ -29,17 +30,19 @@ from deconf.il.paper.cell import CellResult, run_cell
 from deconf.il.paper.protocol import PROFILES, CellConfig, Profile
 from deconf.il.paper.report import demo_table, plot_mask_curve, save_figure
 
-#: the substitute of the demo: the exact sequence model. The experiments' compare chose k=16, but its held-out
-#: check (EM with missing entries) takes minutes at k=16, so the 3-minute demo uses k=8
-DEMO_MODEL, DEMO_K = "lgssm", 8
+#: the substitute of the demo: the exact sequence model at the k the experiments' compare chose; the demo profile
+#: caps EM at 30 iterations (fit and the check's refit alike), which keeps the held-out check (EM with missing
+#: entries, per-row covariances) near a minute: on the demo's data the dropped dim's held-out R2 from [x, z] was
+#: 0.70 after 30 iterations and 0.68 after 100 or 300 (converged)
+DEMO_MODEL, DEMO_K = "lgssm", 16
 DEMO_CELLS = (
     CellConfig(deconfounder="expert"),
     CellConfig(deconfounder="oracle"),
     CellConfig(drop_dims=(2,), deconfounder="none"),
     CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K),
-    CellConfig(drop_dims=(2,), deconfounder="none", mask_learning=True, mask_mode="expert"),
+    CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K, mask_learning=True, mask_mode="expert"),
 )
-DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "graph-conditioned BC + graph (expert query)")
+DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "graph-conditioned BC on z + graph (expert query)")
 REFIT_LABEL = "refit at the guarded graph"
 
 
@@ -83,10 +86,15 @@ def _run_cells(indices: list[int], demos: Any, prof: Profile, seed: int, sub: An
     return out
 
 
+#: the cells that use z (second process) and the others (this one)
+THEIRS, HERE = [3, 4], [1, 2, 0]
+
+
 def _substitute_part(demos: Any, prof: Profile, seed: int) -> tuple[Any, list[tuple[int, CellResult]]]:
-    """The second process's job: fit and check the substitute, then BC + z and the expert."""
+    """The second process's job: fit and check the substitute, then BC + z and the graph search on z (its refit on
+    all inputs, the guard's reference, is BC + z's fit, shared in this process)."""
     sub = _fit_and_check(demos, prof, seed)
-    return sub.check, _run_cells([3, 0], demos, prof, seed, sub)
+    return sub.check, _run_cells(THEIRS, demos, prof, seed, sub)
 
 
 def run_demo(
@@ -141,19 +149,18 @@ def run_demo(
                  " dynamics; z_t still carries part of the dropped dim (R2 below)")
 
     step3 = ("[3/4] robust BC (tanh output, AdamW, 3-member ensemble) with and without z, and the graph search over"
-             " kept state | previous action")
+             " kept state | previous action | z")
 
     def report_cell(i: int, res: CellResult) -> None:
         echo(f"      {DEMO_LABELS[i]:30s} {res.mean:8.1f}  ({res.seconds:.0f} s)")
 
-    here = [1, 2, 4]  # oracle, BC, graph search (its refit on all inputs is BC's fit, shared in this process)
     if workers == 2:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(1) as pool:  # leaving the block (Ctrl-C too) terminates the worker
             job = pool.apply_async(_substitute_part, (demos, prof, seed))
             echo(step3)
-            results = _run_cells(here, demos, prof, seed, progress=progress, done=report_cell)
+            results = _run_cells(HERE, demos, prof, seed, progress=progress, done=report_cell)
             chk, theirs = job.get()
         report_check(chk)
         for i, res in theirs:
@@ -163,8 +170,8 @@ def run_demo(
         chk = sub.check
         report_check(chk)
         echo(step3)
-        theirs = _run_cells([3, 0], demos, prof, seed, sub, progress=progress, done=report_cell)
-        results = _run_cells(here, demos, prof, seed, progress=progress, done=report_cell)
+        theirs = _run_cells(THEIRS, demos, prof, seed, sub, progress=progress, done=report_cell)
+        results = _run_cells(HERE, demos, prof, seed, progress=progress, done=report_cell)
     by_index = dict(results + theirs)
     rows = []
     curve = None
@@ -183,7 +190,7 @@ def run_demo(
     table = demo_table(rows, prof, seed)
     echo("[4/4] results\n" + table)
     (out / "demo_results.md").write_text(table + "\n")
-    ax = plot_mask_curve(curve, label="graph-conditioned BC, expert query",
+    ax = plot_mask_curve(curve, label="graph-conditioned BC on z, expert query",
                          eval_episodes=prof.mask.eval_episodes, title="Graph search, Hopper-v5, 3rd dim dropped")
     png = save_figure(ax, out / "mask_learning.png")
     echo(f"table: {out / 'demo_results.md'}\nmask-learning curve: {png}")

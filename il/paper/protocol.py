@@ -153,7 +153,7 @@ PROFILES: dict[str, Profile] = {
         # the paper profile's expert-query guard; its refit on all inputs is the demo's plain BC row (a shared fit)
         mask=MaskInterventionConfig(iterations=4, episodes_per_iteration=4, expert_labels=2000, eval_episodes=2,
                                     guard_episodes=2, guard_labels=1000),
-        model_kwargs={"lgssm": {"max_iter": 100}}, bc={"robust": True}, mask_groups=True, refit=True,
+        model_kwargs={"lgssm": {"max_iter": 30}}, bc={"robust": True}, mask_groups=True, refit=True,
     ),
     # issue 13: robust BC everywhere, grouped mask search with refit, k chosen by compare, 20 episodes per cell
     "paper": Profile(
