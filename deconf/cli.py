@@ -98,6 +98,21 @@ def _positive(text: str) -> int:
     return v
 
 
+def _seed_list(text: str) -> list[int]:
+    """``"0,3-9"`` -> [0, 3, 4, ..., 9] (order kept)."""
+    out: list[int] = []
+    for part in text.split(","):
+        a, sep, b = part.strip().partition("-")
+        try:
+            lo, hi = int(a), int(b) if sep else int(a)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected seeds like 0,3-9; got {text!r}") from None
+        if lo < 0 or hi < lo:
+            raise argparse.ArgumentTypeError(f"expected seeds like 0,3-9 (ranges low-high, no negatives); got {text!r}")
+        out += range(lo, hi + 1)
+    return out
+
+
 def _seed(text: str) -> int:
     try:
         v = int(text)
@@ -473,6 +488,8 @@ def _demo(args: argparse.Namespace) -> int:
     "the study: Tables 1-5 and the figures (resumable; cells run in parallel processes or on Ray)",
     arg("--tables", type=_tables, default=["1", "2", "3", "4", "5"], help="comma-separated tables (default: 1,2,3,4,5)"),
     arg("--seeds", type=_positive, default=10, help="training seeds per cell (default: 10)"),
+    arg("--run-seeds", type=_seed_list, default=None,
+        help="run only these seeds, in this order, e.g. 0,3-9 (default: all of 0 .. seeds-1)"),
     arg("--profile", choices=["smoke", "demo", "paper", "paper-v1"], default="paper",
         help="budget (default: paper; paper-v1: the first round's protocol)"),
     arg("--out", type=Path, default=Path("results"), help="output folder (default: results)"),
@@ -497,9 +514,16 @@ def _experiment(args: argparse.Namespace) -> int:
         raise CLIError(f"--only {args.only!r} / --skip {args.skip!r} leave no configuration of tables "
                        f"{','.join(args.tables)}; keys: {keys}")
     _out_dir(args, "out", "--out")
-    path = run_sweep(args.tables, seeds=args.seeds, profile=args.profile, out=args.out, workers=args.workers,
-                     executor=args.executor, address=args.address, only=args.only, skip=args.skip,
-                     assemble_only=args.assemble_only)
+    if args.run_seeds is not None:
+        from deconf.il.paper.sweep import check_seed_order
+
+        try:
+            check_seed_order(args.run_seeds, args.seeds)
+        except ValueError as e:
+            raise CLIError(f"--run-seeds: {e}") from None
+    path = run_sweep(args.tables, seeds=args.seeds, run_seeds=args.run_seeds, profile=args.profile, out=args.out,
+                     workers=args.workers, executor=args.executor, address=args.address, only=args.only,
+                     skip=args.skip, assemble_only=args.assemble_only)
     if not args.no_report:
         rep = write_report(path)
         print(rep["markdown"])

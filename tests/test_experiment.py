@@ -446,6 +446,47 @@ def test_plan_puts_cells_that_share_inputs_or_a_fit_in_one_job(tmp_path):
         ["drop1-none"], ["drop2-ppca2", "drop2-ppca2-mask"]]
 
 
+def test_plan_runs_only_the_given_seeds_in_their_order(tmp_path):
+    """``order`` picks seeds and their order (e.g. the paper profile's cheaper seeds, without the held-out check,
+    first); bad orders are refused before anything runs."""
+    from deconf.il.paper.sweep import check_seed_order, plan, run_sweep
+
+    cells = [CellConfig((2,), "none"), CellConfig((2,), "ppca", 2)]
+    jobs = plan(cells, 10, tmp_path, [0, 3, 4, 1])
+    assert [s for _, s in jobs] == [0, 0, 3, 3, 4, 4, 1, 1]
+    assert [s for _, s in plan(cells, 10, tmp_path)] == [s for s in range(10) for _ in range(2)]
+    assert check_seed_order((2, 0), 3) == [2, 0]
+    for bad, match in (([3], "outside 0 .. 2"), ([0, 0], "repeats"), ([], "empty"), ([True], "integers"),
+                       ("01", "integers"), ([0.5], "integers")):
+        with pytest.raises(ValueError, match=match):
+            check_seed_order(bad, 3)
+    with pytest.raises(ValueError, match="outside"):
+        run_sweep(["1"], seeds=2, run_seeds=[2], profile="smoke", out=tmp_path / "r", progress=False)
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_sweep_over_some_seeds_leaves_the_others_missing(tmp_path):
+    from deconf.il.paper.sweep import run_sweep
+
+    lines: list[str] = []
+    path = run_sweep(["1"], seeds=2, run_seeds=[1], out=tmp_path / "a", profile="smoke", workers=1, only=SMOKE_ONLY,
+                     root=str(tmp_path / "datasets"), progress=False, echo=lines.append)
+    assert any("(seeds 1 of 2)" in line for line in lines), lines
+    res = xr.open_dataset(path, engine="h5netcdf").load()
+    assert np.isnan(res["returns"].sel(seed=0)).all() and np.isfinite(res["returns"].sel(seed=1)).all()
+
+
+def test_cli_run_seeds_parses_ranges_and_refuses_bad_ones(capsys):
+    from deconf.cli import _seed_list, main
+
+    assert _seed_list("0,3-5,1") == [0, 3, 4, 5, 1]
+    for bad in ("a", "3-1", "-1", "1-"):
+        with pytest.raises(Exception, match="expected seeds like 0,3-9"):
+            _seed_list(bad)
+    assert main(["experiment", "--seeds", "3", "--run-seeds", "0,3", "--profile", "smoke"]) != 0
+    assert "--run-seeds" in capsys.readouterr().err
+
+
 def test_shared_bc_is_train_bc_bit_for_bit_and_keys_on_everything_it_reads():
     """The memo returns the very policy ``train_bc`` would train: same predictions bit for bit as a fresh fit,
     one fit for equal arguments (a refit on all columns is plain BC), new fits when data or settings differ."""

@@ -257,14 +257,16 @@ def restore_cells(out: Path, cells: Sequence[CellConfig], profile: Profile) -> i
     return written
 
 
-def plan(cells: Sequence[CellConfig], seeds: int, out: Path) -> list[tuple[list[CellConfig], int]]:
+def plan(cells: Sequence[CellConfig], seeds: int, out: Path,
+         order: Sequence[int] | None = None) -> list[tuple[list[CellConfig], int]]:
     """The missing (cells, seed) jobs: cells sharing a fit, or the same inputs (plain BC and its mask-learning
     cells, which share BC fits through :func:`~deconf.il.paper.cell.shared_bc`), form one job; seed-major
-    order, so an interrupted sweep has every row for the first seeds rather than every seed for the first rows."""
+    order, so an interrupted sweep has every row for the first seeds rather than every seed for the first rows.
+    ``order`` (seeds in 0 .. seeds-1): run only these seeds, in this order (default: 0 .. seeds-1)."""
     from dataclasses import replace
 
     jobs: list[tuple[list[CellConfig], int]] = []
-    for s in range(seeds):
+    for s in (range(seeds) if order is None else check_seed_order(order, seeds)):
         groups: dict[str, list[CellConfig]] = {}
         for c in cells:
             if not cell_path(out, c, s).exists():
@@ -275,10 +277,26 @@ def plan(cells: Sequence[CellConfig], seeds: int, out: Path) -> list[tuple[list[
     return jobs
 
 
+def check_seed_order(order: Sequence[int], seeds: int) -> list[int]:
+    """``order`` as a list of distinct seeds in 0 .. seeds-1 (ValueError otherwise)."""
+    if isinstance(order, (str, bytes)) or any(isinstance(s, bool) or not isinstance(s, (int, np.integer)) for s in order):
+        raise ValueError(f"run_seeds must be a sequence of integers; got {order!r}")
+    out = [int(s) for s in order]
+    if not out:
+        raise ValueError("run_seeds is empty")
+    bad = [s for s in out if not 0 <= s < seeds]
+    if bad:
+        raise ValueError(f"run_seeds {bad} are outside 0 .. {seeds - 1} (seeds={seeds})")
+    if len(set(out)) < len(out):
+        raise ValueError(f"run_seeds repeats a seed: {out}")
+    return out
+
+
 def run_sweep(
     tables: Sequence[str] = ("1", "2", "3"),
     *,
     seeds: int = 5,
+    run_seeds: Sequence[int] | None = None,
     profile: str | Profile = "paper",
     out: str | Path = "results",
     workers: int | None = None,
@@ -300,6 +318,10 @@ def run_sweep(
         per dropped-dims setting (``choices/``, once).
     seeds : int
         Training seeds 0 .. seeds-1 per cell (the paper protocol asks for at least 5).
+    run_seeds : sequence of int, optional
+        Run only these of the seeds, in this order (e.g. ``[0, 3, 4, ..., 9]`` first: the paper profile runs
+        the held-out check only for seeds below ``check_seeds``, so those cost more); ``results.nc`` still has
+        ``seeds`` seeds, the others NaN until they run.
     profile : "smoke", "demo", "paper" or a Profile
     out : path
         Output folder: ``cells/`` (one file per finished cell and seed) and ``results.nc``.
@@ -316,6 +338,8 @@ def run_sweep(
         sweep that is still running elsewhere.
     """
     prof = PROFILES[profile] if isinstance(profile, str) else profile
+    if run_seeds is not None:
+        run_seeds = check_seed_order(run_seeds, seeds)
     out = Path(out).resolve()  # absolute: Ray workers may start in another folder
     (out / "cells").mkdir(parents=True, exist_ok=True)
     if executor not in ("local", "ray"):
@@ -351,14 +375,17 @@ def run_sweep(
     restored = restore_cells(out, every, prof)  # all of them: a filtered run must not drop rows from results.nc
     if restored:
         echo(f"{restored} finished cells restored from {out / 'results.nc'}")
-    jobs = plan(cells, seeds, out)
+    jobs = plan(cells, seeds, out, run_seeds)
     todo = sum(len(g) for g, _ in jobs)
-    echo(f"{len(cells)} configurations x {seeds} seeds: {len(cells) * seeds - todo} cells already done, {todo} to run "
+    n = seeds if run_seeds is None else len(run_seeds)
+    which = "" if run_seeds is None else f" (seeds {','.join(map(str, run_seeds))} of {seeds})"
+    echo(f"{len(cells)} configurations x {n} seeds{which}: {len(cells) * n - todo} cells already done, {todo} to run "
          f"in {len(jobs)} jobs ({prof.name} profile)")
     _execute(run_group, [([asdict(c) for c in g], s, prof, str(out), root) for g, s in jobs], desc="cells",
              weights=[len(g) for g, _ in jobs], echo=echo, **run)
     rows = _rows_to_keep(out, every, cells, seeds)
-    path = assemble(out, rows, seeds, tables=tables, profile=prof, choices=choices, allow_missing=len(rows) > len(cells))
+    partial = len(rows) > len(cells) or run_seeds is not None and len(run_seeds) < seeds
+    path = assemble(out, rows, seeds, tables=tables, profile=prof, choices=choices, allow_missing=partial)
     echo(f"results: {path}")
     return path
 
