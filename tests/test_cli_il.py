@@ -51,3 +51,18 @@ def test_experiment_rejects_bad_tables():
     with pytest.raises(SystemExit) as e:
         main(["experiment", "--tables", "7"])
     assert e.value.code == 2
+
+
+def test_the_demo_runs_the_committed_experiments_best_sequence_substitute():
+    """The demo's substitute is the sequence model and k that compare chose for its setting in results/v2, and its
+    graph search runs on that z (the strongest combination measured there)."""
+    from pathlib import Path
+
+    from deconf.il.paper.demo import DEMO_CELLS, DEMO_K, DEMO_MODEL
+    from deconf.il.paper.sweep import load_choices
+
+    drop = DEMO_CELLS[2].drop_dims
+    choice = load_choices(Path(__file__).resolve().parents[1] / "results" / "v2", [drop])[drop]
+    assert (DEMO_MODEL, DEMO_K) == (choice.best_sequence, choice.latent_dim[choice.best_sequence])
+    search = next(c for c in DEMO_CELLS if c.mask_learning)
+    assert (search.deconfounder, search.latent_dim, search.mask_mode, search.drop_dims) == (DEMO_MODEL, DEMO_K, "expert", drop)
