@@ -594,6 +594,9 @@ def plot_mask_curve(curve: np.ndarray | None, ax: Any = None, *, label: str = "m
         ax = _new_axes(1, 1, (5, 3.2))[0, 0]
     if curve is not None:
         ax.plot(np.arange(1, len(curve) + 1), curve, marker="o", label=label)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations are whole numbers
     ax.set_xlabel("mask-learning iteration")
     ax.set_ylabel(f"return of current mask ({eval_episodes} ep.)")
     ax.set_title(title)
