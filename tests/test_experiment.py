@@ -375,6 +375,36 @@ def test_paired_differences_compare_mask_refits_with_bc_without_the_previous_act
     assert "| plain BC without the previous action | 8 [" in markdown_summary(res)
 
 
+def test_power_table_lists_rows_wider_than_a_tenth_of_the_expert(tmp_path):
+    """Issue 13's power criterion: a row whose interval over seeds is wider than +-10% of the expert's return is
+    listed with the seeds it would need (1/sqrt scaling); a narrow row, a one-seed row and a file without an
+    expert row are not; a mask row is judged by its refit (the final policy)."""
+    from deconf.il.paper.cell import CellResult
+    from deconf.il.paper.report import markdown_power, power_table
+    from deconf.il.paper.sweep import _write_atomic, assemble, result_to_dataset
+
+    expert, plain, noprev = CellConfig(deconfounder="expert"), CellConfig((2,), "none"), CellConfig((2,), "none", prev_action=False)
+    mask, single = CellConfig((2,), "none", 0, True), CellConfig((2,), "history")
+    returns = {expert.key: [100.0, 100.0], plain.key: [0.0, 100.0], noprev.key: [100.0, 101.0], mask.key: [0.0, 100.0]}
+    for c, seeds in ((expert, 2), (plain, 2), (noprev, 2), (mask, 2), (single, 1)):
+        for s in range(seeds):
+            r = CellResult(np.full(2, returns.get(c.key, [0.0])[s]), np.arange(2), np.zeros(3),
+                           refit_returns=np.full(2, 100.0 + s) if c is mask else None)
+            _write_atomic(result_to_dataset(c, s, r), cell_path(tmp_path, c, s))
+    cells = [expert, plain, noprev, mask, single]
+    res = xr.open_dataset(assemble(tmp_path, cells, 2, tables=["1"], profile=PROFILES["smoke"], choices=CHOICES,
+                                   allow_missing=True), engine="h5netcdf").load()
+    rows = power_table(res)
+    assert [r["config"] for r in rows] == [plain.key]  # the mask row's refit (100, 101) is narrow
+    assert rows[0]["half_width"] == pytest.approx(50.0) and rows[0]["target"] == pytest.approx(10.0)
+    assert rows[0]["seeds_needed"] == 50  # 2 x (50 / 10)^2
+    assert f"| {plain.key}: " in markdown_power(res)
+    assert [r["config"] for r in power_table(res, 0.004)] == [plain.key, noprev.key, mask.key]  # 0.5 > 0.4
+    assert power_table(res.drop_sel(config=expert.key)) == [] and markdown_power(res, 0.9) == ""
+    with pytest.raises(ValueError, match="frac"):
+        power_table(res, 1.5)
+
+
 @needs_expert
 def test_check_seeds_skip_the_check_and_change_nothing_else(tmp_path):
     """A seed at or above ``check_seeds`` skips the held-out check: the same z (so the same cell), no check numbers."""

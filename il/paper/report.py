@@ -280,6 +280,45 @@ def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = No
     return "\n".join(out)
 
 
+def power_table(res: xr.Dataset, frac: float = 0.1) -> list[dict[str, Any]]:
+    """Rows whose 95% interval over seeds is wider than +-``frac`` of the expert's mean return (issue 13's power
+    criterion), widest first: config, label, seeds done, the interval's half-width (of the refit, the final policy,
+    for a mask row with a refit), the target half-width and
+    the seeds the row would need if the half-width shrinks as 1/sqrt(seeds) (a planning estimate, not a
+    guarantee; rows with fewer than 2 seeds are left out: their interval says nothing about the spread over seeds).
+    Without an expert row (or its mean) the target is undefined and the list is empty."""
+    if not 0 < frac < 1:
+        raise ValueError(f"frac must be in (0, 1); got {frac!r}")
+    summ = summarize(res)
+    if "expert" not in set(map(str, res.config.values)) or not np.isfinite(float(summ["mean"].sel(config="expert"))):
+        return []
+    target = frac * float(summ["mean"].sel(config="expert"))
+    rows = []
+    for c in map(str, res.config.values):
+        s = summ.sel(config=c)
+        n = int(s.n_seeds)
+        refit = bool(np.isfinite(float(s.refit_mean)))
+        lo, hi = (s.refit_ci_low, s.refit_ci_high) if refit else (s.ci_low, s.ci_high)
+        half = (float(hi) - float(lo)) / 2
+        if n >= 2 and np.isfinite(half) and half > target:
+            label = str(s.label.values) + (", refit" if refit else "")
+            rows.append({"config": c, "label": label, "seeds": n, "half_width": half,
+                         "target": target, "seeds_needed": int(np.ceil(n * (half / target) ** 2))})
+    return sorted(rows, key=lambda r: -r["half_width"])
+
+
+def markdown_power(res: xr.Dataset, frac: float = 0.1) -> str:
+    """:func:`power_table` as markdown (empty string when every row meets the criterion or there is no expert)."""
+    rows = power_table(res, frac)
+    if not rows:
+        return ""
+    out = [f"Rows whose 95% interval over seeds is wider than +-{100 * frac:.0f}% of the expert's return "
+           f"(+-{rows[0]['target']:.0f}), widest first; seeds needed: if the half-width shrinks as 1/sqrt(seeds) "
+           "(an estimate for planning).", "", "| row | seeds done | half-width | seeds needed |", "|---|---:|---:|---:|"]
+    out += [f"| {r['config']}: {r['label']} | {r['seeds']} | {r['half_width']:.0f} | {r['seeds_needed']} |" for r in rows]
+    return "\n".join(out)
+
+
 def _attr(res: xr.Dataset, name: str, default: Any) -> dict[str, Any]:
     return dict(zip(map(str, res.config.values), _coord(res, name, default)))
 
@@ -552,7 +591,10 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
         summary = ("## Summary: Tables 1-3 side by side\n\nMean return over seeds [95% bootstrap CI] (seeds done); "
                    "mask rows: the graph-conditioned policy at its chosen graph / the plain BC refitted on the "
                    f"refit graph's inputs.\n\n{summary}\n\n## The tables\n\n")
-    (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{summary}{md}\n\n## Cost\n\n{cost}\n\n{images}\n")
+    power = markdown_power(res)
+    power = f"## Power\n\n{power}\n\n" if power else ""
+    (out / "RESULTS.md").write_text(f"# Results ({results.name})\n\n{summary}{md}\n\n{power}## Cost\n\n{cost}\n\n"
+                                    f"{images}\n")
     return {"markdown": md, "files": [str(out / "RESULTS.md")] + [str(p) for _, p in figs]}
 
 
