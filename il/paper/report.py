@@ -397,13 +397,30 @@ def _new_axes(nrows: int, ncols: int, figsize: tuple[float, float]) -> np.ndarra
 
 def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
     """Figure 3: return of the current mask vs mask-learning iteration, one curve per mask-learning row; panels:
-    one per (table, mode) with mask learning. ``axes``: as many (default: a new figure); returns them."""
-    modes = _attr(res, "mask_mode", "policy")
+    one per (table, mode) with mask learning. ``axes``: as many (default: a new figure, one row per table and a
+    column per mode, unused cells hidden); returns the panels' axes."""
+    import json
+
+    modes, demos, drops = _attr(res, "mask_mode", "policy"), _attr(res, "demos", 0), _attr(res, "drop_dims", "")
+    default_demos = json.loads(res.attrs.get("profile", "{}")).get("demo_episodes", "?")
     panels = [(t, m) for t in _report_tables(res) for m in ("policy", "expert")
               if any(int(res.mask_learning.sel(config=c)) and (modes[c] or "policy") == m for c in table_rows(res, t))]
     panels = panels or [(t, "policy") for t in _report_tables(res)[:1]]
     new = axes is None
-    axes = _new_axes(1, len(panels), (4.5 * len(panels), 3.4))[0] if new else np.atleast_1d(axes).ravel()
+    if new:
+        from matplotlib.ticker import MaxNLocator
+
+        rows = list(dict.fromkeys(t for t, _ in panels))
+        cols = list(dict.fromkeys(m for _, m in panels))
+        grid = _new_axes(len(rows), len(cols), (5.0 * len(cols), 3.2 * len(rows)))
+        for ax in grid.ravel():
+            ax.set_visible(False)
+        axes = np.array([grid[rows.index(t), cols.index(m)] for t, m in panels])
+        for ax in axes:
+            ax.set_visible(True)
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    else:
+        axes = np.atleast_1d(axes).ravel()
     for ax, (t, mode) in zip(axes, panels):
         for c in table_rows(res, t):
             if not int(res.mask_learning.sel(config=c)) or (modes[c] or "policy") != mode:
@@ -415,7 +432,14 @@ def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
             it = np.arange(1, curve.sizes["iteration"] + 1)[keep]
             m = curve.mean("seed").values[keep]
             sd = curve.std("seed").values[keep] if curve.sizes["seed"] > 1 else np.zeros_like(m)
-            ax.plot(it, m, marker=".", label=str(res.label.sel(config=c).values).split(",")[0])
+            name = str(res.label.sel(config=c).values).split(",")[0]
+            if t == "4":  # the setting and the demonstrations count tell this table's curves apart
+                dims = [int(d) + 1 for d in str(drops[c]).replace("_", ",").split(",") if d.strip()]
+                if dims and not name.startswith("full state"):
+                    name = "+".join(f"{d}{'st' if d == 1 else 'nd' if d == 2 else 'rd' if d == 3 else 'th'}"
+                                    for d in dims) + f" dropped, {name}"
+                name += f", {demos[c] or default_demos} demos"
+            ax.plot(it, m, marker=".", label=name)
             ax.fill_between(it, m - sd, m + sd, alpha=0.15)
         title = TITLES.get(t, t).split(":")[1].strip() if ":" in TITLES.get(t, "") else t
         ax.set_title(f"{title}\n{'policy execution' if mode == 'policy' else 'expert query'}", fontsize=8)
