@@ -434,10 +434,8 @@ def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
             sd = curve.std("seed").values[keep] if curve.sizes["seed"] > 1 else np.zeros_like(m)
             name = str(res.label.sel(config=c).values).split(",")[0]
             if t == "4":  # the setting and the demonstrations count tell this table's curves apart
-                dims = [int(d) + 1 for d in str(drops[c]).replace("_", ",").split(",") if d.strip()]
-                if dims and not name.startswith("full state"):
-                    name = "+".join(f"{d}{'st' if d == 1 else 'nd' if d == 2 else 'rd' if d == 3 else 'th'}"
-                                    for d in dims) + f" dropped, {name}"
+                if str(drops[c]) and not name.startswith("full state"):
+                    name = f"{_dims_name(drops[c])} dropped, {name}"
                 name += f", {demos[c] or default_demos} demos"
             ax.plot(it, m, marker=".", label=name)
             ax.fill_between(it, m - sd, m + sd, alpha=0.15)
@@ -488,6 +486,12 @@ def plot_returns(res: xr.Dataset, axes: Any = None, *, table: str | None = None)
     return axes
 
 
+def _dims_name(drop_dims: str) -> str:
+    """A results file's ``drop_dims`` ("2", "2,3"; 0-based) as the tables name them: "3rd", "3rd+4th"."""
+    dims = [int(d) + 1 for d in str(drop_dims).replace("_", ",").split(",") if d.strip()]
+    return "+".join(f"{d}{'st' if d == 1 else 'nd' if d == 2 else 'rd' if d == 3 else 'th'}" for d in dims)
+
+
 def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
     """Held-out R^2 of the dropped dims from [x, z] per model (static vs sequence) and dropped-dims setting, with
     the kept state alone (x) and the history control for reference; returns the axes."""
@@ -495,7 +499,11 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
     dec, mask, drop = _attr(res, "deconfounder", ""), _attr(res, "mask_learning", 0), _attr(res, "drop_dims", "")
     k = _attr(res, "latent_dim", 0)
     order = ["history", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random"]
-    settings = sorted({drop[c] for c in dec if drop[c] and dec[c] in order})
+    from deconf.il.paper.protocol import TABLES
+
+    table_order = [",".join(map(str, TABLES[t].drop_dims)) for t in sorted(TABLES) if TABLES[t].drop_dims is not None]
+    settings = sorted({drop[c] for c in dec if drop[c] and dec[c] in order},
+                      key=lambda d: (table_order.index(d) if d in table_order else len(table_order), d))
     new = ax is None
     if new:
         ax = _new_axes(1, 1, (7.5, 3.4))[0, 0]
@@ -515,7 +523,7 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
         x_only = [float(summ.r2_x.sel(config=c)) for c in dec if drop[c] == d and np.isfinite(float(summ.r2_x.sel(config=c)))]
         if x_only:
             ax.hlines(np.mean(x_only), j - 0.45, j + 0.45, color="k", ls=":", lw=1)
-    ax.set_xticks(np.arange(len(settings)), [f"dims {d} dropped" for d in settings])
+    ax.set_xticks(np.arange(len(settings)), [f"{_dims_name(d)} state dim{'s' * (',' in d)} dropped" for d in settings])
     ax.set_ylim(0, 1.12)
     ax.set_ylabel("held-out R2 of the dropped dims from [x, z]")
     ax.set_title("Can z recover the hidden dims? blue: static, orange: sequence, grey: controls; dotted: x alone",
