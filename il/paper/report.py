@@ -534,29 +534,43 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
 
 
 def plot_demo_counts(res: xr.Dataset, ax: Any = None, *, table: str = "4") -> Any:
-    """Return vs number of demonstrations for the rows of the demonstrations-count table; returns the axes."""
+    """Return vs number of demonstrations for the rows of the demonstrations-count table (a mask row by its refit,
+    the final policy); returns the axes."""
+    import json
+
     summ = summarize(res)
     rows = table_rows(res, table)
-    demos = _attr(res, "demos", 0)
+    demos, drops = _attr(res, "demos", 0), _attr(res, "drop_dims", "")
+    default_demos = json.loads(res.attrs.get("profile", "{}")).get("demo_episodes", 0)
     new = ax is None
     if new:
-        ax = _new_axes(1, 1, (6, 3.6))[0, 0]
+        ax = _new_axes(1, 1, (6.5, 3.8))[0, 0]
     series: dict[str, list[str]] = {}
     for c in rows:
         if c == "expert":
             continue
         name = str(res.label.sel(config=c).values).split(f", {demos[c]} demos")[0]
+        if str(drops[c]) and not name.startswith("full state") and "oracle" not in name:
+            name = f"{_dims_name(drops[c])} dropped, {name}"
         series.setdefault(name, []).append(c)
-    for name, cs in series.items():
-        cs = sorted(cs, key=lambda c: demos[c])
-        n = np.array([demos[c] for c in cs])
-        m = np.array([float(summ["mean"].sel(config=c)) for c in cs])
-        lo = np.array([float(summ.ci_low.sel(config=c)) for c in cs])
-        hi = np.array([float(summ.ci_high.sel(config=c)) for c in cs])
-        ax.errorbar(n, m, yerr=[np.nan_to_num(m - lo), np.nan_to_num(hi - m)], marker="o", capsize=2, label=name)
+    counts = sorted({demos[c] or default_demos for cs in series.values() for c in cs})
+    for i, (name, cs) in enumerate(series.items()):
+        cs = sorted(cs, key=lambda c: demos[c] or default_demos)
+        n = np.array([demos[c] or default_demos for c in cs], dtype=float)
+        refit = all(np.isfinite(float(summ.refit_mean.sel(config=c))) for c in cs)
+        pre = "refit_" if refit else ""
+        m = np.array([float(summ[f"{pre}mean"].sel(config=c)) for c in cs])
+        lo = np.array([float(summ[f"{pre}ci_low"].sel(config=c)) for c in cs])
+        hi = np.array([float(summ[f"{pre}ci_high"].sel(config=c)) for c in cs])
+        shift = 1 + 0.02 * (i - (len(series) - 1) / 2)  # side by side on the log axis, so the intervals do not hide
+        ax.errorbar(n * shift, m, yerr=[np.nan_to_num(m - lo), np.nan_to_num(hi - m)], marker="o", capsize=2,
+                    label=name + (", refit" if refit else ""))
     if "expert" in rows:
         ax.axhline(float(summ["mean"].sel(config="expert")), color="0.6", ls="--", lw=0.8, label="expert")
     ax.set_xscale("log")
+    if counts:
+        ax.set_xticks(counts, [str(c) for c in counts])
+        ax.minorticks_off()
     ax.set_xlabel("demonstration episodes")
     ax.set_ylabel("return (mean over seeds, 95% CI)")
     ax.set_title(TITLES.get(table, table), fontsize=9)
