@@ -32,7 +32,7 @@ from deconf.il.paper.report import demo_table, plot_mask_curve, save_figure
 
 #: the substitute of the demo: the exact sequence model at the k the experiments' compare chose; the demo profile
 #: caps EM at 30 iterations (fit and the check's refit alike), which keeps the held-out check (EM with missing
-#: entries, per-row covariances) near a minute: on the demo's data the dropped dim's held-out R2 from [x, z] was
+#: entries, per-row covariances) at about 70 s here (fit and check, beside the other process): on the demo's data the dropped dim's held-out R2 from [x, z] was
 #: 0.70 after 30 iterations and 0.68 after 100 or 300 (converged)
 DEMO_MODEL, DEMO_K = "lgssm", 16
 DEMO_CELLS = (

@@ -399,10 +399,8 @@ def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
     """Figure 3: return of the current mask vs mask-learning iteration, one curve per mask-learning row; panels:
     one per (table, mode) with mask learning. ``axes``: as many (default: a new figure, one row per table and a
     column per mode, unused cells hidden); returns the panels' axes."""
-    import json
-
     modes, demos, drops = _attr(res, "mask_mode", "policy"), _attr(res, "demos", 0), _attr(res, "drop_dims", "")
-    default_demos = json.loads(res.attrs.get("profile", "{}")).get("demo_episodes", "?")
+    default_demos = _default_demos(res)
     panels = [(t, m) for t in _report_tables(res) for m in ("policy", "expert")
               if any(int(res.mask_learning.sel(config=c)) and (modes[c] or "policy") == m for c in table_rows(res, t))]
     panels = panels or [(t, "policy") for t in _report_tables(res)[:1]]
@@ -486,6 +484,13 @@ def plot_returns(res: xr.Dataset, axes: Any = None, *, table: str | None = None)
     return axes
 
 
+def _default_demos(res: xr.Dataset) -> int:
+    """The profile's demonstration count, which a cell with ``demos == 0`` used (0 if the file does not say)."""
+    import json
+
+    return int(json.loads(res.attrs.get("profile", "{}")).get("demo_episodes", 0))
+
+
 def _dims_name(drop_dims: str) -> str:
     """A results file's ``drop_dims`` ("2", "2,3"; 0-based) as the tables name them: "3rd", "3rd+4th"."""
     dims = [int(d) + 1 for d in str(drop_dims).replace("_", ",").split(",") if d.strip()]
@@ -536,12 +541,10 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
 def plot_demo_counts(res: xr.Dataset, ax: Any = None, *, table: str = "4") -> Any:
     """Return vs number of demonstrations for the rows of the demonstrations-count table (a mask row by its refit,
     the final policy); returns the axes."""
-    import json
-
     summ = summarize(res)
     rows = table_rows(res, table)
     demos, drops = _attr(res, "demos", 0), _attr(res, "drop_dims", "")
-    default_demos = json.loads(res.attrs.get("profile", "{}")).get("demo_episodes", 0)
+    default_demos = _default_demos(res)
     new = ax is None
     if new:
         ax = _new_axes(1, 1, (6.5, 3.8))[0, 0]
