@@ -490,6 +490,9 @@ def _demo(args: argparse.Namespace) -> int:
     arg("--seeds", type=_positive, default=10, help="training seeds per cell (default: 10)"),
     arg("--run-seeds", type=_seed_list, default=None,
         help="run only these seeds, in this order, e.g. 0,3-9 (default: all of 0 .. seeds-1)"),
+    arg("--max-seeds", type=_positive, default=None,
+        help="power stage: rows whose 95%% interval after --seeds seeds is wider than +-10%% of the expert's return "
+             "get the seeds the 1/sqrt(seeds) rule asks for, at most this many (default: none)"),
     arg("--profile", choices=["smoke", "demo", "paper", "paper-v1"], default="paper",
         help="budget (default: paper; paper-v1: the first round's protocol)"),
     arg("--out", type=Path, default=Path("results"), help="output folder (default: results)"),
@@ -507,6 +510,8 @@ def _experiment(args: argparse.Namespace) -> int:
     from deconf.il.paper.protocol import PROFILES
     from deconf.il.paper.sweep import planned_cells, run_sweep
 
+    if args.max_seeds is not None and args.max_seeds < args.seeds:
+        raise CLIError(f"--max-seeds ({args.max_seeds}) must be at least --seeds ({args.seeds})")
     prof = PROFILES[args.profile]
     if (args.only is not None or args.skip is not None) and not planned_cells(args.tables, args.out, prof, args.only,
                                                                               args.skip):
@@ -523,7 +528,7 @@ def _experiment(args: argparse.Namespace) -> int:
             raise CLIError(f"--run-seeds: {e}") from None
     path = run_sweep(args.tables, seeds=args.seeds, run_seeds=args.run_seeds, profile=args.profile, out=args.out,
                      workers=args.workers, executor=args.executor, address=args.address, only=args.only,
-                     skip=args.skip, assemble_only=args.assemble_only)
+                     skip=args.skip, assemble_only=args.assemble_only, max_seeds=args.max_seeds)
     if not args.no_report:
         rep = write_report(path)
         print(rep["markdown"])

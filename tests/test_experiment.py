@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -596,3 +597,98 @@ def test_a_filtered_sweep_keeps_the_other_rows_of_the_results_file(tmp_path):
                             engine="h5netcdf").load()
     assert list(again.config.values) == list(first.config.values) == ["drop2-none-mask", "drop2-none-maskexp"]
     np.testing.assert_array_equal(again["returns"].values, first["returns"].values)
+
+
+def _write_returns(out: Path, cell: CellConfig, seed: int, value: float) -> None:
+    from deconf.il.paper.cell import CellResult
+    from deconf.il.paper.sweep import _write_atomic, result_to_dataset
+
+    r = CellResult(np.full(2, value), np.arange(2), np.zeros(3))
+    _write_atomic(result_to_dataset(cell, seed, r), cell_path(out, cell, seed))
+
+
+def test_the_power_stage_targets_rows_wider_than_a_tenth_of_the_expert_from_the_first_seeds_only(tmp_path):
+    """The two-stage seeds design: after ``seeds`` seeds a wide row gets ceil(n (half / target)^2) seeds, capped
+    at ``max_seeds``; a narrow row and a row missing first-stage seeds get none; second-stage cells do not move
+    the targets; the results file runs to the largest target, NaN past each row's own, and counts as missing only
+    cells below a row's target."""
+    from deconf.il.paper.sweep import power_targets, stack
+
+    expert, wide, wider, narrow, short = (CellConfig(deconfounder="expert"), CellConfig((2,), "none"),
+                                          CellConfig((1,), "none"), CellConfig((2,), "history"),
+                                          CellConfig((2, 3), "none"))
+    first = {expert.key: [100.0] * 4, wide.key: [75.0, 100.0, 85.0, 110.0], wider.key: [0.0, 100.0, 0.0, 100.0],
+             narrow.key: [100.0, 101.0, 100.0, 101.0], short.key: [0.0, 100.0, 0.0]}
+    for c in (expert, wide, wider, narrow, short):
+        for s, v in enumerate(first[c.key]):
+            _write_returns(tmp_path, c, s, v)
+    cells = [expert, wide, wider, narrow, short]
+    kw = dict(tables=["1"], profile=PROFILES["smoke"], choices=CHOICES, allow_missing=True)
+    res = stack(tmp_path, cells, 4, **kw)
+    half = {k: (np.subtract(*bootstrap_ci(np.array(first[k]))[::-1])) / 2 for k in (wide.key, wider.key)}
+    targets = power_targets(res, 4, 12)
+    assert set(targets) == {wide.key, wider.key}  # narrow: within +-10; short: 3 of its 4 first seeds
+    assert 4 < targets[wide.key] == int(np.ceil(4 * (half[wide.key] / 10.0) ** 2)) < 12
+    assert targets[wider.key] == 12  # would need 4 x (50 / 10)^2 = 100
+    assert power_targets(res, 4, 12, keys=[wide.key]) == {wide.key: targets[wide.key]}
+    with pytest.raises(ValueError, match="at least seeds"):
+        power_targets(res, 4, 3)
+    for s in range(4, 12):  # the second stage, with wild values that would change a target computed from them
+        _write_returns(tmp_path, wider, s, 1000.0 * (s % 2))
+    full = stack(tmp_path, cells, 4, targets=targets, max_seeds=12, **kw)
+    assert power_targets(full, 4, 12) == targets
+    assert full.sizes["seed"] == 12 and json.loads(full.attrs["seed_targets"]) == targets
+    assert np.isfinite(full["returns"].sel(config=wider.key)).all()
+    assert np.isnan(full["returns"].sel(config=narrow.key, seed=slice(4, None))).all()
+    # missing: short's seed 3 and wide's seeds 4 .. target-1 (narrow's seeds past 4 are not asked for)
+    assert full.attrs["missing_cells"] == 1 + targets[wide.key] - 4
+    assert full.attrs["seeds"] == 4 and full.attrs["max_seeds"] == 12
+
+
+def test_plan_runs_the_power_stage_after_the_first_seeds(tmp_path):
+    """Second-stage jobs come after every first-stage seed, seed-major, with only the rows whose target is past
+    the seed, still grouped by shared fit; finished cells are skipped."""
+    from deconf.il.paper.sweep import plan
+
+    none, ppca, ppca_mask = CellConfig((2,), "none"), CellConfig((2,), "ppca", 2), CellConfig((2,), "ppca", 2, True)
+    _write_returns(tmp_path, none, 2, 1.0)
+    jobs = plan([none, ppca, ppca_mask], 2, tmp_path, targets={ppca_mask.key: 4, none.key: 3})
+    assert [(s, [c.key for c in g]) for g, s in jobs] == [
+        (0, ["drop2-none"]), (0, ["drop2-ppca2", "drop2-ppca2-mask"]), (1, ["drop2-none"]),
+        (1, ["drop2-ppca2", "drop2-ppca2-mask"]), (2, ["drop2-ppca2-mask"]), (3, ["drop2-ppca2-mask"])]
+    assert [s for _, s in plan([none], 2, tmp_path, [1], targets={none.key: 5})] == [1, 3, 4]
+
+
+def test_cli_refuses_max_seeds_below_seeds(capsys, tmp_path):
+    from deconf.cli import main
+
+    assert main(["experiment", "--seeds", "5", "--max-seeds", "3", "--out", str(tmp_path)]) != 0
+    assert "--max-seeds (3) must be at least --seeds (5)" in capsys.readouterr().err
+
+
+def test_a_sweep_with_max_seeds_plans_the_power_stage_and_assembles_it(tmp_path):
+    """run_sweep with max_seeds: the rows wide after the first seeds get their second stage (here already on
+    disk, so nothing runs), results.nc records the targets, and assembling again gives the same file."""
+    from deconf.il.paper.sweep import run_sweep
+
+    cells = sweep_cells(["5"], profile=PROFILES["smoke"])
+    for c in cells:  # expert 100; full-none-n2 alternates 100 / 0 (wide); the others 100 / 101 (narrow)
+        for s in range(8):
+            _write_returns(tmp_path, c, s, 100.0 if c.key == "expert" else
+                           (100.0 - 100.0 * (s % 2) if c.key == "full-none-n2" else 100.0 + s % 2))
+    lines: list[str] = []
+    kw = dict(seeds=4, max_seeds=8, profile="smoke", out=tmp_path, workers=1, root=str(tmp_path / "datasets"),
+              progress=False, echo=lines.append)
+    res = xr.open_dataset(run_sweep(["5"], **kw), engine="h5netcdf").load()
+    assert any("power stage: 1 rows" in line and "0 cells to run" in line for line in lines), lines
+    assert json.loads(res.attrs["seed_targets"]) == {"full-none-n2": 8} and res.attrs["missing_cells"] == 0
+    assert res.sizes["seed"] == 8 and np.isfinite(res["returns"].sel(config="full-none-n2")).all()
+    assert np.isnan(res["returns"].sel(config="oracle-n2", seed=slice(4, None))).all()
+    again = xr.open_dataset(run_sweep(["5"], assemble_only=True, **kw), engine="h5netcdf").load()
+    xr.testing.assert_identical(again.drop_attrs(), res.drop_attrs())
+    assert again.attrs["seed_targets"] == res.attrs["seed_targets"]
+    lines.clear()
+    plain = xr.open_dataset(run_sweep(["5"], **{**kw, "max_seeds": None}), engine="h5netcdf").load()
+    assert plain.sizes["seed"] == 4 and any("cells past seed 3" in line for line in lines), lines
+    with pytest.raises(ValueError, match="max_seeds must be an integer >= seeds"):
+        run_sweep(["5"], **{**kw, "max_seeds": 3})

@@ -257,24 +257,46 @@ def restore_cells(out: Path, cells: Sequence[CellConfig], profile: Profile) -> i
     return written
 
 
-def plan(cells: Sequence[CellConfig], seeds: int, out: Path,
-         order: Sequence[int] | None = None) -> list[tuple[list[CellConfig], int]]:
+def plan(cells: Sequence[CellConfig], seeds: int, out: Path, order: Sequence[int] | None = None,
+         targets: dict[str, int] | None = None) -> list[tuple[list[CellConfig], int]]:
     """The missing (cells, seed) jobs: cells sharing a fit, or the same inputs (plain BC and its mask-learning
     cells, which share BC fits through :func:`~deconf.il.paper.cell.shared_bc`), form one job; seed-major
     order, so an interrupted sweep has every row for the first seeds rather than every seed for the first rows.
-    ``order`` (seeds in 0 .. seeds-1): run only these seeds, in this order (default: 0 .. seeds-1)."""
+    ``order`` (seeds in 0 .. seeds-1): run only these seeds, in this order (default: 0 .. seeds-1).
+    ``targets`` (config key -> seeds, from :func:`power_targets`): after the first stage, seeds ``seeds`` ..
+    target-1 of those rows (the power design's second stage), also seed-major."""
     from dataclasses import replace
 
+    targets = targets or {}
+    first = list(range(seeds)) if order is None else check_seed_order(order, seeds)
     jobs: list[tuple[list[CellConfig], int]] = []
-    for s in (range(seeds) if order is None else check_seed_order(order, seeds)):
+    for s in [*first, *range(seeds, max([seeds, *targets.values()]))]:
         groups: dict[str, list[CellConfig]] = {}
         for c in cells:
-            if not cell_path(out, c, s).exists():
+            if (s < seeds or targets.get(c.key, 0) > s) and not cell_path(out, c, s).exists():
                 # DAgger trains on aggregated data (no fit to share): its own job, for parallelism
                 share = c.fit_key or (c.key if c.dagger else replace(c, mask_learning=False, mask_mode="policy").key)
                 groups.setdefault(share, []).append(c)
         jobs += [(g, s) for g in groups.values()]
     return jobs
+
+
+def power_targets(res: xr.Dataset, seeds: int, max_seeds: int, frac: float = 0.1,
+                  keys: Iterable[str] | None = None) -> dict[str, int]:
+    """The second stage of a two-stage (Stein-type) seeds design: for each row whose 95% interval over its first
+    ``seeds`` seeds is wider than +-``frac`` of the expert's return
+    (:func:`~deconf.il.paper.report.power_table`), the seeds the 1/sqrt(seeds) rule asks for, at most
+    ``max_seeds``. Computed from the first ``seeds`` seeds only and only for rows that have all of them, so the
+    targets do not move as second-stage cells arrive: a resumed run, or a rerun from a clean checkout, plans the
+    same cells. ``keys``: only these rows (default: all)."""
+    from deconf.il.paper.report import power_table
+
+    if max_seeds < seeds:
+        raise ValueError(f"max_seeds ({max_seeds}) must be at least seeds ({seeds})")
+    first = res.sel(seed=res["seed"] < seeds)
+    keep = None if keys is None else set(keys)
+    return {r["config"]: min(max_seeds, r["seeds_needed"]) for r in power_table(first, frac)
+            if r["seeds"] == seeds and r["seeds_needed"] > seeds and (keep is None or r["config"] in keep)}
 
 
 def check_seed_order(order: Sequence[int], seeds: int) -> list[int]:
@@ -308,6 +330,7 @@ def run_sweep(
     progress: bool = True,
     echo: Callable[[str], Any] = print,
     assemble_only: bool = False,
+    max_seeds: int | None = None,
 ) -> Path:
     """Run every missing (cell, seed) of the tables, then assemble ``<out>/results.nc``.
 
@@ -336,8 +359,17 @@ def run_sweep(
     assemble_only : bool
         Run nothing: assemble ``results.nc`` from the cells done so far (the others NaN), e.g. to report a
         sweep that is still running elsewhere.
+    max_seeds : int, optional
+        A second stage for power (:func:`power_targets`): after the ``seeds`` seeds, each row whose 95% interval
+        is wider than +-10% of the expert's return gets the seeds the 1/sqrt(seeds) rule asks for, at most
+        ``max_seeds``; ``results.nc`` then has ``max(targets)`` seeds, NaN past each row's target
+        (``attrs["seed_targets"]``). Default: no second stage.
     """
     prof = PROFILES[profile] if isinstance(profile, str) else profile
+    if max_seeds is not None and (isinstance(max_seeds, bool) or not isinstance(max_seeds, (int, np.integer))
+                                  or max_seeds < seeds):
+        raise ValueError(f"max_seeds must be an integer >= seeds ({seeds}); got {max_seeds!r}")
+    second = max_seeds is not None and max_seeds > seeds
     if run_seeds is not None:
         run_seeds = check_seed_order(run_seeds, seeds)
     out = Path(out).resolve()  # absolute: Ray workers may start in another folder
@@ -356,7 +388,9 @@ def run_sweep(
         every = sweep_cells(tables, choices=choices, profile=prof)
         restore_cells(out, every, prof)
         cells = _rows_to_keep(out, every, sweep_cells(tables, only, choices=choices, profile=prof, skip=skip), seeds)
-        path = assemble(out, cells, seeds, tables=tables, profile=prof, choices=choices, allow_missing=True)
+        kw = dict(tables=tables, profile=prof, choices=choices, allow_missing=True)
+        targets = power_targets(stack(out, cells, seeds, **kw), seeds, max_seeds) if second else None
+        path = assemble(out, cells, seeds, targets=targets, max_seeds=max_seeds, **kw)
         echo(f"results (assembled from the finished cells): {path}")
         return path
     dims = tables_dims(tables)
@@ -385,7 +419,25 @@ def run_sweep(
              weights=[len(g) for g, _ in jobs], echo=echo, **run)
     rows = _rows_to_keep(out, every, cells, seeds)
     partial = len(rows) > len(cells) or run_seeds is not None and len(run_seeds) < seeds
-    path = assemble(out, rows, seeds, tables=tables, profile=prof, choices=choices, allow_missing=partial)
+    kw = dict(tables=tables, profile=prof, choices=choices)
+    targets = None
+    if second:
+        # targets for every row kept (an only/skip run must not cut another row's second stage out of results.nc);
+        # jobs only for the chosen cells
+        targets = power_targets(stack(out, rows, seeds, allow_missing=True, **kw), seeds, max_seeds)
+        jobs = [(g, s) for g, s in plan(cells, seeds, out, run_seeds, targets) if s >= seeds]
+        todo = sum(len(g) for g, _ in jobs)
+        echo(f"power stage: {len(targets)} rows wider than +-10% of the expert's return after {seeds} seeds get "
+             f"up to {max(targets.values(), default=seeds)} (at most {max_seeds}): {todo} cells to run in "
+             f"{len(jobs)} jobs")
+        _execute(run_group, [([asdict(c) for c in g], s, prof, str(out), root) for g, s in jobs], desc="power",
+                 weights=[len(g) for g, _ in jobs], echo=echo, **run)
+    else:
+        later = sum(1 for p in (out / "cells").glob("*__seed*.nc") if int(p.stem.rpartition("__seed")[2]) >= seeds)
+        if later:
+            echo(f"{later} cells past seed {seeds - 1} (a power stage's) are left out of results.nc; pass max_seeds "
+                 "(--max-seeds) to keep them")
+    path = assemble(out, rows, seeds, targets=targets, max_seeds=max_seeds, allow_missing=partial, **kw)
     echo(f"results: {path}")
     return path
 
@@ -485,20 +537,39 @@ def _strings_as_objects(ds: xr.Dataset) -> xr.Dataset:
 
 
 def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequence[str], profile: Profile,
-             choices: dict[tuple[int, ...], Choices] | None = None, allow_missing: bool = False) -> Path:
-    """Stack the per-cell files into ``results.nc`` with dims (config, seed, episode, iteration).
+             choices: dict[tuple[int, ...], Choices] | None = None, allow_missing: bool = False,
+             targets: dict[str, int] | None = None, max_seeds: int | None = None) -> Path:
+    """Stack the per-cell files into ``<out>/results.nc`` with dims (config, seed, episode, iteration)
+    (:func:`stack`) and write it atomically."""
+    res = stack(out, cells, seeds, tables=tables, profile=profile, choices=choices, allow_missing=allow_missing,
+                targets=targets, max_seeds=max_seeds)
+    path = out / "results.nc"
+    _write_atomic(res, path)
+    return path
+
+
+def stack(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequence[str], profile: Profile,
+          choices: dict[tuple[int, ...], Choices] | None = None, allow_missing: bool = False,
+          targets: dict[str, int] | None = None, max_seeds: int | None = None) -> xr.Dataset:
+    """The per-cell files as one Dataset with dims (config, seed, episode, iteration).
 
     ``allow_missing``: cells not run yet become NaN (returns) / "" (strings), and ``attrs["missing_cells"]``
     counts them, so a partial sweep can be reported; the report counts the seeds each row has.
+    ``targets`` (config key -> seeds, the power stage's): those rows have seeds 0 .. target-1, the seed dim is
+    as long as the largest target, and seeds past a row's target are NaN without counting as missing.
     """
     import importlib.metadata as md
+
+    targets = dict(targets or {})
+    want = {c.key: max(seeds, targets.get(c.key, seeds)) for c in cells}
+    n_seeds = max([seeds, *want.values()])
 
     def read(c: CellConfig, s: int) -> xr.Dataset | None:
         path = cell_path(out, c, s)
         return _strings_as_objects(xr.open_dataset(path, engine="h5netcdf").load()) if path.exists() else None
 
-    parts = {(c.key, s): read(c, s) for c in cells for s in range(seeds)}
-    missing = [f"{k} seed {s}" for (k, s), ds in parts.items() if ds is None]
+    parts = {(c.key, s): read(c, s) if s < want[c.key] else None for c in cells for s in range(n_seeds)}
+    missing = [f"{k} seed {s}" for (k, s), ds in parts.items() if ds is None and s < want[k]]
     if missing and not allow_missing:
         raise FileNotFoundError(f"{len(missing)} cells are not done yet (e.g. {missing[0]}); run the sweep or pass "
                                 "allow_missing=True")
@@ -512,9 +583,9 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
     blank = template
     per_config = []
     for c in cells:
-        ds = xr.concat([parts[(c.key, s)] if parts[(c.key, s)] is not None else blank for s in range(seeds)],
+        ds = xr.concat([parts[(c.key, s)] if parts[(c.key, s)] is not None else blank for s in range(n_seeds)],
                        dim="seed", combine_attrs="drop_conflicts")
-        per_config.append(ds.assign_coords(seed=np.arange(seeds)))
+        per_config.append(ds.assign_coords(seed=np.arange(n_seeds)))
     res = xr.concat(per_config, dim="config", combine_attrs="drop")
     in_table = {c.key: ",".join(t for t in tables if c.key in {x.key for x in table_cells(t, choices, profile)})
                 for c in cells}
@@ -543,10 +614,9 @@ def assemble(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequ
         "protocol": json.dumps(protocol_record(profile, tables, choices), default=str),
         "tables": ",".join(tables),
         "seeds": seeds,
+        **({"max_seeds": int(max_seeds), "seed_targets": json.dumps(targets, sort_keys=True)} if max_seeds else {}),
         "missing_cells": len(missing),
         "versions": json.dumps(versions),
         "python": sys.version.split()[0],
     }
-    path = out / "results.nc"
-    _write_atomic(res, path)
-    return path
+    return res
