@@ -31,7 +31,7 @@ bench: $(STAMP)
 	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/run.py
 
 experiment: $(STAMP)
-	$(BIN)/deconf experiment --tables 1,2,3,4,5 --seeds 10 --max-seeds 40 --profile paper --out results/v2
+	$(BIN)/deconf experiment --tables 1,2,3,4,5 --seeds 10 --max-seeds 20 --profile paper --out results/v2
 
 notebooks: $(STAMP)
 	$(BIN)/python notebooks/execute.py

@@ -297,15 +297,17 @@ def sweep_cells_v1() -> list[CellConfig]:
 
 @needs_expert
 @pytest.mark.slow
-@pytest.mark.parametrize("key", ["drop2-none", "drop1-none"])
-def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path, request):
-    """`deconf experiment --profile paper` reproduces the committed results: two of its cells (seed 0), rerun from
-    this checkout, give the committed returns to the last bit, on a host like the one that wrote them (the cell's
-    ``host``; for a cell from before the host was recorded, the expert fingerprint above)."""
+@pytest.mark.parametrize(("key", "seed"), [("drop2-none", 0), ("drop1-none", 0), ("drop1-none", 19)])
+def test_committed_v2_cells_reproduce_bit_for_bit(key, seed, tmp_path, request):
+    """`deconf experiment --profile paper` reproduces the committed results: three of its cells (seed 0 of two rows,
+    and the last seed of the power stage's plain-BC row with the 2nd dim dropped), rerun from this checkout, give the
+    committed returns to the last bit, on a host like the one that wrote them (the cell's ``host``; for a cell from
+    before the host was recorded, the expert fingerprint above)."""
     from deconf.il.paper.sweep import host_id, run_one
 
     committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "results.nc"
-    ref = xr.open_dataset(committed, engine="h5netcdf").load().sel(config=key, seed=0)
+    ref = xr.open_dataset(committed, engine="h5netcdf").load().sel(config=key, seed=seed)
+    assert np.isfinite(ref["returns"].values).all(), f"{key} seed {seed} is not in the committed results"
     written_on = str(ref["host"].values) if "host" in ref else ""
     if not written_on:
         request.getfixturevalue("same_numerics_as_the_committed_cells")
@@ -313,8 +315,8 @@ def test_committed_v2_cells_reproduce_bit_for_bit(key, tmp_path, request):
         pytest.skip(f"the committed cell was written on {written_on!r}; this host is {host_id()!r}, whose float "
                     "kernels may round differently")
     cell = next(c for c in sweep_cells(["1", "2", "3"], choices=CHOICES, profile=PROFILES["paper"]) if c.key == key)
-    run_one(asdict(cell), 0, PROFILES["paper"], str(tmp_path), None)
-    new = xr.open_dataset(cell_path(tmp_path, cell, 0), engine="h5netcdf").load()
+    run_one(asdict(cell), seed, PROFILES["paper"], str(tmp_path), None)
+    new = xr.open_dataset(cell_path(tmp_path, cell, seed), engine="h5netcdf").load()
     np.testing.assert_array_equal(new["returns"].values, ref["returns"].values)
     np.testing.assert_array_equal(new["episode_seed"].values, ref["episode_seed"].values)
 
@@ -643,6 +645,19 @@ def test_the_power_stage_targets_rows_wider_than_a_tenth_of_the_expert_from_the_
     # missing: short's seed 3 and wide's seeds 4 .. target-1 (narrow's seeds past 4 are not asked for)
     assert full.attrs["missing_cells"] == 1 + targets[wide.key] - 4
     assert full.attrs["seeds"] == 4 and full.attrs["max_seeds"] == 12
+    # the report: wider's stage (0 / 1000 alternating) leaves it wide; its first-stage half-width is shown
+    from deconf.il.paper.report import markdown_power
+
+    md = markdown_power(full)
+    assert "Power stage: the 2 rows wider than +-10% after the first 4 seeds" in md and "(1 at the cap of 12" in md
+    line = next(ln for ln in md.splitlines() if ln.startswith(f"| {wider.key}: "))
+    assert line.endswith(f" | {half[wider.key]:.0f} | {power_table_needed(full, wider.key)} |"), line
+
+
+def power_table_needed(res: xr.Dataset, key: str) -> int:
+    from deconf.il.paper.report import power_table
+
+    return next(r["seeds_needed"] for r in power_table(res) if r["config"] == key)
 
 
 def test_plan_runs_the_power_stage_after_the_first_seeds(tmp_path):

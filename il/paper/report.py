@@ -7,6 +7,7 @@ pyplot).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -168,7 +169,6 @@ def markdown_summary(res: xr.Dataset) -> str:
     """Tables 1-3 side by side, one line per role (plain BC, each z at its chosen k, the controls, mask learning
     on plain / best static / best sequence z, DAgger): mean over seeds [95% CI] and the seeds done; mask rows give
     the conditioned policy and its refit. The README's summary table."""
-    import json
 
     from deconf.il.paper.protocol import STATIC_MODELS, SEQUENCE_MODELS, TABLES, Choices
 
@@ -308,14 +308,35 @@ def power_table(res: xr.Dataset, frac: float = 0.1) -> list[dict[str, Any]]:
 
 
 def markdown_power(res: xr.Dataset, frac: float = 0.1) -> str:
-    """:func:`power_table` as markdown (empty string when every row meets the criterion or there is no expert)."""
+    """:func:`power_table` as markdown (empty string when every row meets the criterion or there is no expert).
+
+    For a file with a power stage (``attrs["seed_targets"]``, :func:`~deconf.il.paper.sweep.power_targets`): what
+    the stage asked for, the rows it brought inside, and for each row still wider its half-width after the first
+    stage's seeds."""
     rows = power_table(res, frac)
+    targets = json.loads(res.attrs.get("seed_targets", "{}") or "{}")
+    first = int(res.attrs.get("seeds", 0))
+    out = []
+    if targets and first:
+        wide = {r["config"]: r for r in power_table(res.sel(seed=res["seed"] < first), frac)}
+        inside = [k for k in targets if k not in {r["config"] for r in rows}]
+        capped = sum(t == int(res.attrs.get("max_seeds", -1)) for t in targets.values())
+        out += [f"Power stage: the {len(targets)} rows wider than +-{100 * frac:.0f}% after the first {first} seeds "
+                f"were given {min(targets.values())}-{max(targets.values())} seeds ({capped} at the cap of "
+                f"{res.attrs.get('max_seeds')}; {sum(t - first for t in targets.values())} more cells), targets from "
+                f"the first {first} seeds only. Inside after it: {len(inside)} of them"
+                + (f" ({', '.join(sorted(inside))})." if inside else "."), ""]
     if not rows:
-        return ""
-    out = [f"Rows whose 95% interval over seeds is wider than +-{100 * frac:.0f}% of the expert's return "
-           f"(+-{rows[0]['target']:.0f}), widest first; seeds needed: if the half-width shrinks as 1/sqrt(seeds) "
-           "(an estimate for planning).", "", "| row | seeds done | half-width | seeds needed |", "|---|---:|---:|---:|"]
-    out += [f"| {r['config']}: {r['label']} | {r['seeds']} | {r['half_width']:.0f} | {r['seeds_needed']} |" for r in rows]
+        return "\n".join(out[:-1]) if out else ""
+    staged = bool(out)
+    out += [f"Rows whose 95% interval over seeds is wider than +-{100 * frac:.0f}% of the expert's return "
+            f"(+-{rows[0]['target']:.0f}), widest first; seeds needed: if the half-width shrinks as 1/sqrt(seeds) "
+            "(an estimate for planning).", "",
+            "| row | seeds done | half-width |" + (f" after {first} seeds |" if staged else "") + " seeds needed |",
+            "|---|---:|---:|" + ("---:|" if staged else "") + "---:|"]
+    for r in rows:
+        was = f" {wide[r['config']]['half_width']:.0f} |" if staged and r["config"] in wide else " |" if staged else ""
+        out.append(f"| {r['config']}: {r['label']} | {r['seeds']} | {r['half_width']:.0f} |{was} {r['seeds_needed']} |")
     return "\n".join(out)
 
 
@@ -486,7 +507,6 @@ def plot_returns(res: xr.Dataset, axes: Any = None, *, table: str | None = None)
 
 def _default_demos(res: xr.Dataset) -> int:
     """The profile's demonstration count, which a cell with ``demos == 0`` used (0 if the file does not say)."""
-    import json
 
     return int(json.loads(res.attrs.get("profile", "{}")).get("demo_episodes", 0))
 
@@ -630,7 +650,6 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
     if "4" in _report_tables(res):
         figs.append(("demonstrations count", save_figure(plot_demo_counts(res), out / "demo_counts.png")))
     images = "\n\n".join(f"![{name}]({path.name})" for name, path in figs)
-    import json
 
     choices = {f.stem: json.loads(f.read_text()).get("seconds", np.nan)
                for f in sorted((results.parent / "choices").glob("*.json"))}
