@@ -335,7 +335,7 @@ def markdown_power(res: xr.Dataset, frac: float = 0.1) -> str:
             "| row | seeds done | half-width |" + (f" after {first} seeds |" if staged else "") + " seeds needed |",
             "|---|---:|---:|" + ("---:|" if staged else "") + "---:|"]
     for r in rows:
-        was = f" {wide[r['config']]['half_width']:.0f} |" if staged and r["config"] in wide else " |" if staged else ""
+        was = "" if not staged else f" {wide[r['config']]['half_width']:.0f} |" if r["config"] in wide else " |"
         out.append(f"| {r['config']}: {r['label']} | {r['seeds']} | {r['half_width']:.0f} |{was} {r['seeds_needed']} |")
     return "\n".join(out)
 
@@ -507,7 +507,6 @@ def plot_returns(res: xr.Dataset, axes: Any = None, *, table: str | None = None)
 
 def _default_demos(res: xr.Dataset) -> int:
     """The profile's demonstration count, which a cell with ``demos == 0`` used (0 if the file does not say)."""
-
     return int(json.loads(res.attrs.get("profile", "{}")).get("demo_episodes", 0))
 
 
