@@ -632,7 +632,6 @@ def test_the_power_stage_targets_rows_wider_than_a_tenth_of_the_expert_from_the_
     assert set(targets) == {wide.key, wider.key}  # narrow: within +-10; short: 3 of its 4 first seeds
     assert 4 < targets[wide.key] == int(np.ceil(4 * (half[wide.key] / 10.0) ** 2)) < 12
     assert targets[wider.key] == 12  # would need 4 x (50 / 10)^2 = 100
-    assert power_targets(res, 4, 12, keys=[wide.key]) == {wide.key: targets[wide.key]}
     with pytest.raises(ValueError, match="at least seeds"):
         power_targets(res, 4, 3)
     for s in range(4, 12):  # the second stage, with wild values that would change a target computed from them

@@ -281,22 +281,20 @@ def plan(cells: Sequence[CellConfig], seeds: int, out: Path, order: Sequence[int
     return jobs
 
 
-def power_targets(res: xr.Dataset, seeds: int, max_seeds: int, frac: float = 0.1,
-                  keys: Iterable[str] | None = None) -> dict[str, int]:
+def power_targets(res: xr.Dataset, seeds: int, max_seeds: int, frac: float = 0.1) -> dict[str, int]:
     """The second stage of a two-stage (Stein-type) seeds design: for each row whose 95% interval over its first
     ``seeds`` seeds is wider than +-``frac`` of the expert's return
     (:func:`~deconf.il.paper.report.power_table`), the seeds the 1/sqrt(seeds) rule asks for, at most
     ``max_seeds``. Computed from the first ``seeds`` seeds only and only for rows that have all of them, so the
     targets do not move as second-stage cells arrive: a resumed run, or a rerun from a clean checkout, plans the
-    same cells. ``keys``: only these rows (default: all)."""
+    same cells."""
     from deconf.il.paper.report import power_table
 
     if max_seeds < seeds:
         raise ValueError(f"max_seeds ({max_seeds}) must be at least seeds ({seeds})")
     first = res.sel(seed=res["seed"] < seeds)
-    keep = None if keys is None else set(keys)
     return {r["config"]: min(max_seeds, r["seeds_needed"]) for r in power_table(first, frac)
-            if r["seeds"] == seeds and r["seeds_needed"] > seeds and (keep is None or r["config"] in keep)}
+            if r["seeds"] == seeds and r["seeds_needed"] > seeds}
 
 
 def check_seed_order(order: Sequence[int], seeds: int) -> list[int]:
