@@ -561,23 +561,43 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _task_name(text: str) -> str:
+    from deconf.il.tasks import get_task
+
+    try:
+        return get_task(text).name
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 @command(
     "train-expert",
-    "train the SAC expert on Hopper-v5 with stable-baselines3 and export its actor (resumes from checkpoints)",
-    arg("--steps", type=_positive, default=160_000,
-        help="environment steps (default: 160000, the recipe of the bundled expert with --seed 0)"),
+    "train a task's expert with stable-baselines3 (SAC, or TQC from sb3-contrib) and export its actor"
+    " (resumes from checkpoints)",
+    arg("--task", type=_task_name, default="hopper",
+        help="hopper, walker2d or halfcheetah (default: hopper); the algorithm and steps default to the task's recipe"),
+    arg("--steps", type=_positive, default=None,
+        help="environment steps (default: the task's recipe: 160000 for hopper, 1000000 for walker2d and halfcheetah)"),
+    arg("--algo", choices=["sac", "tqc"], default=None, help="default: the task's recipe (sac for hopper, tqc otherwise)"),
     SEED,
-    arg("--out", type=Path, default=None, help="actor weights file (default: the bundled expert's path)"),
-    arg("--checkpoint-dir", type=Path, default=Path("sac-checkpoints"), help="checkpoints, for resuming (default: sac-checkpoints)"),
+    arg("--out", type=Path, default=None, help="actor weights file (default: the task's bundled expert's path)"),
+    arg("--checkpoint-dir", type=Path, default=None,
+        help="checkpoints, for resuming (default: sac-checkpoints for hopper, TASK-checkpoints otherwise)"),
 )
 def _train_expert(args: argparse.Namespace) -> int:
-    from deconf.il.evaluate import evaluate
     from deconf.il.envs import make_env
-    from deconf.il.expert import EXPERT_PATH, train_expert
+    from deconf.il.evaluate import evaluate
+    from deconf.il.expert import train_expert
+    from deconf.il.tasks import get_task
 
-    out = args.out or EXPERT_PATH
-    actor = train_expert(out, total_timesteps=args.steps, seed=args.seed, checkpoint_dir=args.checkpoint_dir)
-    res = evaluate(actor, make_env, 20, seed=1_000)
+    task = get_task(args.task)
+    recipe = task.expert_recipe
+    out = args.out or task.expert_path
+    ckpt = args.checkpoint_dir or Path("sac-checkpoints" if task.name == "hopper" else f"{task.name}-checkpoints")
+    actor = train_expert(out, env_id=task.env_id, algo=args.algo or recipe.get("algo", "sac"),
+                         total_timesteps=args.steps or int(recipe.get("steps", 160_000)), seed=args.seed,
+                         checkpoint_dir=ckpt)
+    res = evaluate(actor, lambda: make_env(task.env_id), 20, seed=1_000)
     print(f"wrote {out}; deterministic return over 20 episodes: {res}")
     return 0
 

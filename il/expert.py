@@ -1,7 +1,9 @@
-"""The bundled Hopper-v5 expert: a SAC actor trained once with stable-baselines3.
+"""The bundled experts: SAC / TQC actors trained once with stable-baselines3, one per task.
 
-The shipped file ``assets/hopper_sac_actor.safetensors`` holds only the actor's weights (an MLP
-obs -> 256 -> 256 -> action mean, tanh-squashed), so running the expert needs torch alone. Actors are saved as
+Each task of :mod:`deconf.il.tasks` names its expert file (``Task.expert_path``): Hopper-v5's
+``assets/hopper_sac_actor.safetensors`` (SAC), Walker2d-v5's and HalfCheetah-v5's TQC actors. A file holds only
+the actor's weights (an MLP obs -> 256 -> 256 -> action mean, tanh-squashed), so running an expert needs torch
+alone. Actors are saved as
 deconf files of type ``"expert_actor"`` (:mod:`deconf.io`); the shipped file predates that and is read as the
 legacy ``format="deconf.expert"`` (version 1), tensor for tensor as stored.
 
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -63,8 +66,15 @@ class ExpertActor(nn.Module):
         return io.write(path, self.state_dict(), meta, type="expert_actor")
 
 
-def load_expert(path: str | Path = EXPERT_PATH) -> ExpertActor:
-    """Load an expert actor from a safetensors file (no unpickling).
+def load_expert(path: str | Path | None = None, *, task: Any = "hopper") -> ExpertActor:
+    """Load an expert actor from a safetensors file (no unpickling): ``path``, or the bundled expert of ``task``.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        An actor file written by :meth:`ExpertActor.save` or :func:`train_expert`.
+    task : str or Task
+        Used when ``path`` is None: the task (:func:`deconf.il.tasks.get_task`) whose bundled expert to load.
 
     Raises
     ------
@@ -74,9 +84,19 @@ def load_expert(path: str | Path = EXPERT_PATH) -> ExpertActor:
         If the file is corrupt (damaged bytes, a checksum mismatch, broken metadata or weights that do not fit
         it), not an expert actor, or from an unknown version.
     """
+    if path is None:
+        from deconf.il.tasks import get_task
+
+        t = get_task(task)
+        if t.expert_path is None:
+            raise ValueError(f"task {t.name!r} has no bundled expert; pass path= or use your own expert callable")
+        path = t.expert_path
+        hint = f"run `deconf train-expert --task {t.name}` to make them"
+    else:
+        hint = "run `deconf train-expert` to make them"
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"expert weights not found at {path}; run `deconf train-expert` to make them")
+        raise FileNotFoundError(f"expert weights not found at {path}; {hint}")
     tensors, meta = io.read(path, type="expert_actor")
     if meta.get("version") != "1":
         raise ValueError(f"{path}: unsupported deconf expert actor version {meta.get('version')!r}; this deconf reads 1")
@@ -103,47 +123,98 @@ def actor_from_sb3(sac_model) -> ExpertActor:
     return actor
 
 
+def _atomic(save, path: Path) -> None:
+    """Call ``save(tmp)`` then rename over ``path``, so a kill mid-write keeps the previous checkpoint."""
+    tmp = path.with_name(path.name + ".tmp")
+    save(tmp)
+    # SB3 appends ".zip" to a model path that lacks it
+    written = tmp if tmp.exists() else tmp.with_name(tmp.name + ".zip")
+    written.replace(path)
+
+
 def train_expert(
     out: str | Path = EXPERT_PATH,
     *,
+    env_id: str = ENV_ID,
+    algo: str = "sac",
     total_timesteps: int = 150_000,
     seed: int = 0,
     checkpoint_dir: str | Path | None = None,
     checkpoint_every: int = 10_000,
+    eval_episodes: int = 5,
     progress_bar: bool = True,
 ) -> ExpertActor:
-    """Train SAC on Hopper-v5 with stable-baselines3 and export the actor to ``out``.
+    """Train SAC (or TQC from sb3-contrib) on ``env_id`` with stable-baselines3 and export the actor to ``out``.
 
-    Every ``checkpoint_every`` steps the actor is exported and the SB3 model and replay buffer are saved
-    to ``checkpoint_dir``; calling again with the same ``checkpoint_dir`` resumes from the latest
-    checkpoint, so an interrupted run loses at most ``checkpoint_every`` steps. Takes about 25-35
-    minutes for 150k steps on 2 CPU cores. (The SB3 checkpoint is SB3's own zip format: resume only from
-    checkpoints you wrote; the shipped artifact is the actor's safetensors file.)
+    Every ``checkpoint_every`` steps the actor is exported, evaluated deterministically on ``eval_episodes``
+    episodes (appended to ``progress.jsonl``), and the SB3 model and replay buffer are saved to
+    ``checkpoint_dir`` (written beside and renamed, so a kill mid-write keeps the previous checkpoint); calling
+    again with the same ``checkpoint_dir`` resumes from the latest checkpoint, so an interrupted run loses at
+    most ``checkpoint_every`` steps. The SB3 checkpoint is SB3's own zip and pickle format: resume only from
+    checkpoints you wrote; the shipped artifact is the actor's safetensors file.
+
+    Parameters
+    ----------
+    algo : {"sac", "tqc"}
+        SB3's SAC, or sb3-contrib's TQC (truncated quantile critics); both with their defaults and
+        ``learning_starts=10_000``, as RL Zoo's MuJoCo recipes.
     """
     import gymnasium as gym
-    from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
+
+    if algo == "sac":
+        from stable_baselines3 import SAC as Algo
+    elif algo == "tqc":
+        try:
+            from sb3_contrib import TQC as Algo
+        except ImportError as e:  # pragma: no cover - the il extra installs it
+            raise ImportError("algo='tqc' needs sb3-contrib: pip install 'deconf[il]'") from e
+    else:
+        raise ValueError(f"algo must be 'sac' or 'tqc', got {algo!r}")
+    for name, v in (("total_timesteps", total_timesteps), ("checkpoint_every", checkpoint_every)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
 
     out = Path(out)
     ckpt = Path(checkpoint_dir) if checkpoint_dir is not None else out.parent / "sac_checkpoints"
     ckpt.mkdir(parents=True, exist_ok=True)
 
+    def _evaluate(actor: ExpertActor) -> list[float]:
+        env = gym.make(env_id)
+        rets = []
+        for ep in range(eval_episodes):
+            obs, _ = env.reset(seed=10_000 + ep)
+            done, total = False, 0.0
+            while not done:
+                obs, r, term, trunc, _ = env.step(actor.predict(obs))
+                total += float(r)
+                done = term or trunc
+            rets.append(total)
+        env.close()
+        return rets
+
     class _Checkpoint(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % checkpoint_every == 0:
-                actor_from_sb3(self.model).save(ckpt / f"actor_{self.num_timesteps:07d}.safetensors")
-                self.model.save(ckpt / "sac_latest.zip")
-                self.model.save_replay_buffer(ckpt / "replay_latest.pkl")
+                actor = actor_from_sb3(self.model)
+                actor.save(ckpt / f"actor_{self.num_timesteps:07d}.safetensors")
+                _atomic(self.model.save, ckpt / "sac_latest.zip")
+                _atomic(self.model.save_replay_buffer, ckpt / "replay_latest.pkl")
+                if eval_episodes:
+                    rets = _evaluate(actor)
+                    with open(ckpt / "progress.jsonl", "a") as f:
+                        f.write(json.dumps({"steps": self.num_timesteps, "returns": rets,
+                                            "mean": float(np.mean(rets))}) + "\n")
             return True
 
-    env = gym.make(ENV_ID)
+    env = gym.make(env_id)
     if (ckpt / "sac_latest.zip").exists() and (ckpt / "replay_latest.pkl").exists():
-        model = SAC.load(ckpt / "sac_latest.zip", env=env, device="cpu")
+        model = Algo.load(ckpt / "sac_latest.zip", env=env, device="cpu")
         model.load_replay_buffer(ckpt / "replay_latest.pkl")
         remaining = max(0, total_timesteps - model.num_timesteps)
         reset = False
     else:
-        model = SAC("MlpPolicy", env, seed=seed, learning_starts=10_000, verbose=0, device="cpu")
+        model = Algo("MlpPolicy", env, seed=seed, learning_starts=10_000, verbose=0, device="cpu")
         remaining, reset = total_timesteps, True
     if remaining:
         model.learn(total_timesteps=remaining, callback=_Checkpoint(), progress_bar=progress_bar,

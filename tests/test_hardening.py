@@ -449,7 +449,14 @@ def test_cli_help_texts_and_defaults():
     from deconf.cli import build_parser
 
     parser = build_parser()
-    assert parser.parse_args(["train-expert"]).steps == 160_000
+    from deconf.il.tasks import get_task
+
+    args = parser.parse_args(["train-expert"])
+    assert args.task == "hopper" and args.steps is None  # None: the task's recipe
+    assert get_task(args.task).expert_recipe == {"algo": "sac", "steps": 160_000, "seed": 0}
+    assert parser.parse_args(["train-expert", "--task", "Walker2d-v5"]).task == "walker2d"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train-expert", "--task", "ant"])
     demo_help = build_parser()._subparsers._group_actions[0].choices["demo"].format_help()
     assert "10 min" not in demo_help and "about 3 min" in demo_help
     assert parser.parse_args(["report", "r.nc"]).out_dir is None  # writes nothing unless -o is given

@@ -1,0 +1,187 @@
+"""Tasks: one frozen record per robot, looked up by name everywhere a Hopper default used to stand.
+
+A :class:`Task` names a gymnasium environment and what the study needs to know about it: the observation's
+names and which of them are positions and which velocities, the action width, the episode length, the bundled
+expert (its file, how it was trained and its measured return) and the named hidden-dim settings a study hides.
+:data:`TASKS` holds the bundled ones (``"hopper"``, ``"walker2d"``, ``"halfcheetah"``); :func:`get_task` looks one
+up by name or gymnasium id, and :func:`register_task` adds a user's own.
+
+>>> from deconf.il.tasks import get_task
+>>> hopper = get_task("hopper")
+>>> hopper.env_id, hopper.obs_dim, hopper.action_dim
+('Hopper-v5', 11, 3)
+>>> hopper.obs_names[1], hopper.hidden["torso angle hidden"]
+('rooty', (1,))
+>>> get_task("Walker2d-v5").name
+'walker2d'
+>>> hopper.velocity_of(1)  # the observed column holding the torso angle's velocity (for physics controls)
+7
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ASSETS = Path(__file__).parent / "assets"
+
+
+@dataclass(frozen=True)
+class Task:
+    """One robot: a gymnasium id and what the study needs to know about its observation and expert.
+
+    Attributes
+    ----------
+    name : str
+        Short lower-case name (``"hopper"``), used on the command line and in results folders.
+    env_id : str
+        Gymnasium id (``"Hopper-v5"``).
+    obs_names : tuple of str
+        Name of each observation dim, (p,).
+    positions, velocities : tuple of int
+        0-based indices of the position (joint angle, height) and velocity dims of the observation.
+    action_dim : int
+    max_episode_steps : int
+        Gymnasium's episode cap for the id (1000 for the MuJoCo locomotion tasks).
+    dt : float
+        Seconds per environment step (MuJoCo timestep x frame skip), for physics controls.
+    expert_path : Path or None
+        The bundled expert's actor weights (:func:`deconf.il.expert.load_expert`); None when not bundled.
+    expert_recipe : dict
+        How the bundled expert was trained (``algo``, ``steps``, ``seed``: the arguments of
+        :func:`deconf.il.expert.train_expert`).
+    expert_return : float or None
+        The bundled expert's measured deterministic return (mean over 20 episodes), or None.
+    hidden : dict of str to tuple of int
+        Named hidden-dim settings of the study (``"torso angle hidden": (1,)``), 0-based indices.
+    reference_returns : tuple of float or None
+        D4RL's (random, expert) returns for normalized scores, or None.
+    """
+
+    name: str
+    env_id: str
+    obs_names: tuple[str, ...]
+    positions: tuple[int, ...]
+    velocities: tuple[int, ...]
+    action_dim: int
+    max_episode_steps: int = 1000
+    dt: float = 0.008
+    expert_path: Path | None = None
+    expert_recipe: dict[str, Any] = field(default_factory=dict)
+    expert_return: float | None = None
+    hidden: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    reference_returns: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.name or self.name != self.name.lower() or not self.name.replace("_", "").isalnum():
+            raise ValueError(f"Task name must be a non-empty lower-case identifier, got {self.name!r}")
+        p = len(self.obs_names)
+        for what in ("positions", "velocities"):
+            idx = getattr(self, what)
+            if any(not isinstance(i, int) or not 0 <= i < p for i in idx) or len(set(idx)) != len(idx):
+                raise ValueError(f"Task {self.name!r}: {what} must be distinct indices in [0, {p}), got {idx}")
+        if set(self.positions) & set(self.velocities):
+            raise ValueError(f"Task {self.name!r}: a dim cannot be both a position and a velocity")
+        if not isinstance(self.action_dim, int) or self.action_dim < 1:
+            raise ValueError(f"Task {self.name!r}: action_dim must be a positive int, got {self.action_dim!r}")
+        for label, dims in self.hidden.items():
+            if not dims or any(not 0 <= d < p for d in dims):
+                raise ValueError(f"Task {self.name!r}: hidden setting {label!r} has dims {dims} outside [0, {p})")
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.obs_names)
+
+    def dims_label(self, dims: tuple[int, ...]) -> str:
+        """A reader's name for a hidden-dims setting: the named setting if there is one, else the dims' names."""
+        dims = tuple(dims)
+        for label, d in self.hidden.items():
+            if d == dims:
+                return label
+        if not dims:
+            return "nothing hidden"
+        return " + ".join(self.obs_names[d] for d in dims) + " hidden"
+
+    def velocity_of(self, dim: int) -> int | None:
+        """The observed column holding the velocity of position ``dim``, or None.
+
+        MuJoCo's locomotion observations list the positions (without the x position) and then the velocities of
+        all joints, x velocity first, so position ``positions[i]`` has velocity ``velocities[i + 1]``.
+        """
+        if dim not in self.positions or len(self.velocities) != len(self.positions) + 1:
+            return None
+        return self.velocities[self.positions.index(dim) + 1]
+
+    def normalized_score(self, ret: Any) -> Any:
+        """D4RL-normalized score ``100 (ret - random) / (expert - random)`` (needs ``reference_returns``)."""
+        if self.reference_returns is None:
+            raise ValueError(f"task {self.name!r} has no reference returns for normalized scores")
+        lo, hi = self.reference_returns
+        return 100.0 * (ret - lo) / (hi - lo)
+
+
+def _names(prefix: tuple[str, ...], joints: tuple[str, ...]) -> tuple[str, ...]:
+    """MuJoCo locomotion observation names: rootz, rooty, the joints' angles, then every velocity."""
+    pos = ("rootz", "rooty", *joints)
+    vel = ("vx", "vz", "v_rooty", *(f"v_{j}" for j in joints))
+    return (*prefix, *pos, *vel)
+
+
+def _locomotion(name: str, env_id: str, joints: tuple[str, ...], action_dim: int, dt: float, **kw: Any) -> Task:
+    npos = 2 + len(joints)
+    return Task(name, env_id, _names((), joints), tuple(range(npos)), tuple(range(npos, 2 * npos + 1)), action_dim,
+                dt=dt, **kw)
+
+
+#: the bundled tasks, by name
+TASKS: dict[str, Task] = {}
+
+
+def register_task(task: Task, *, overwrite: bool = False) -> Task:
+    """Add a task to :data:`TASKS` (e.g. your own robot); its name and gymnasium id must be new unless ``overwrite``."""
+    if not isinstance(task, Task):
+        raise TypeError(f"task must be a Task, got {type(task).__name__}")
+    if not overwrite:
+        for t in TASKS.values():
+            if t.name == task.name or t.env_id == task.env_id:
+                raise ValueError(f"a task named {t.name!r} ({t.env_id}) is already registered; pass overwrite=True")
+    TASKS[task.name] = task
+    return task
+
+
+def get_task(task: str | Task) -> Task:
+    """The task named ``task`` (its name or gymnasium id, any case); a :class:`Task` is returned as is."""
+    if isinstance(task, Task):
+        return task
+    if not isinstance(task, str):
+        raise TypeError(f"task must be a task name or a Task, got {type(task).__name__}")
+    key = task.strip().lower()
+    for t in TASKS.values():
+        if key in (t.name, t.env_id.lower()):
+            return t
+    raise ValueError(f"unknown task {task!r}; choose from {sorted(TASKS)} (or register_task your own)")
+
+
+register_task(_locomotion(
+    "hopper", "Hopper-v5", ("thigh", "leg", "foot"), 3, 0.008,
+    expert_path=ASSETS / "hopper_sac_actor.safetensors",
+    expert_recipe={"algo": "sac", "steps": 160_000, "seed": 0}, expert_return=3380.0,
+    hidden={"torso angle hidden": (1,), "thigh angle hidden": (2,), "thigh and leg angles hidden": (2, 3),
+            "velocities hidden": tuple(range(5, 11))},
+    reference_returns=(-20.272305, 3234.3),
+))
+register_task(_locomotion(
+    "walker2d", "Walker2d-v5", ("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"), 6, 0.008,
+    expert_path=ASSETS / "walker2d_tqc_actor.safetensors",
+    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0},
+    hidden={"torso angle hidden": (1,), "thigh angle hidden": (2,), "velocities hidden": tuple(range(8, 17))},
+    reference_returns=(1.629008, 4592.3),
+))
+register_task(_locomotion(
+    "halfcheetah", "HalfCheetah-v5", ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"), 6, 0.05,
+    expert_path=ASSETS / "halfcheetah_tqc_actor.safetensors",
+    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0},
+    hidden={"torso angle hidden": (1,), "back thigh angle hidden": (2,), "velocities hidden": tuple(range(8, 17))},
+    reference_returns=(-280.178953, 12135.0),
+))
