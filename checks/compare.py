@@ -1,16 +1,24 @@
 """Compare factor models and latent dimensions with the held-out predictive check, and pick one.
 
 Every (model, k) pair is checked on the same held-out entries (one mask per seed), so their held-out
-log-likelihoods are comparable.
+log-likelihoods are comparable, as long as the models are models of the same data. A Poisson factorization with
+``encode="quantile"`` is a model of the data's quantile bins (counts 0 .. B-1), not of x: its held-out
+log-likelihood is a probability of a bin, PPCA's a density of a real value, and the two numbers do not compare.
+Each model's data is the coordinate ``data`` along ``model`` (``"x"``, or ``"quantile counts (B bins)"``).
 
 Selection rule (:func:`select`)
 -------------------------------
+0. Rank only models of one data: those of x itself when there are any, else those of the first model's data.
+   The others are reported, not ranked (``attrs["unranked_models"]``, and the note below).
 1. Keep the fits whose calibration is not rejected: the KS test of uniform per-row p-values has
    ``calibration_pvalue >= alpha`` (0.05 by default). If every fit is rejected, keep them all and say so in
    ``attrs["selection_note"]``.
 2. Among those, find the best held-out log-likelihood per entry, ``best``, and its standard error ``se``.
 3. Choose the simplest fit whose held-out log-likelihood is at least ``best - se`` (the one-standard-error
    rule): the smallest latent dimension k, ties broken by the order of the ``models`` list.
+
+When the chosen k is the largest of the chosen model's grid (and the model could take a larger one),
+:func:`compare` says so in ``attrs["grid_note"]``: a larger k may fit better, so extend the grid.
 """
 
 from __future__ import annotations
@@ -38,9 +46,30 @@ VARIABLES: dict[str, str] = {
 }
 
 SELECTION_RULE = (
-    "among fits with calibration_pvalue >= alpha (all fits if none), the smallest latent_dim, then the earliest "
-    "model in the list, whose heldout_loglik is within one standard error of the best"
+    "among the fits of one data (x itself if any model has it) with calibration_pvalue >= alpha (all of them if "
+    "none), the smallest latent_dim, then the earliest model in the list, whose heldout_loglik is within one "
+    "standard error of the best"
 )
+
+#: the ``data`` label of a model of the data as given
+DATA_X = "x"
+
+
+def _data_of(model: FactorModel) -> str:
+    """What a model's likelihood is a distribution of: ``"x"``, or the quantile bins of a model that encodes x as
+    counts itself (``encode="quantile"``, :class:`~deconf.models.PoissonFactorization`)."""
+    if getattr(model, "encode", None) == "quantile":
+        return f"quantile counts ({int(model.n_bins)} bins)"
+    return DATA_X
+
+
+def _check_alpha(alpha: Any) -> float:
+    """A significance level: a real number strictly between 0 and 1."""
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float, np.integer, np.floating)):
+        raise TypeError(f"alpha must be a number between 0 and 1, e.g. 0.05; got {alpha!r} ({type(alpha).__name__})")
+    if not 0 < float(alpha) < 1:
+        raise ValueError(f"alpha must be between 0 and 1 (exclusive), e.g. 0.05; got {alpha!r}")
+    return float(alpha)
 
 
 def _model_name(model: str | FactorModel) -> str:
@@ -70,6 +99,7 @@ def compare(
     Parameters
     ----------
     x : array-like of shape (n, p)
+        Complete rows (no NaN): drop or impute the others first; the check holds out entries itself.
     models : sequence of str or FactorModel
         Registry names ("ppca", "vae", "pf", "def") or instances (their hyperparameters are used, with each k).
         Their order breaks ties in the selection rule.
@@ -81,7 +111,7 @@ def compare(
     heldout_frac, num_samples, num_eval
         Passed to :func:`deconf.checks.predictive_check`.
     alpha : float
-        Level at which a fit's calibration is rejected.
+        Level at which a fit's calibration is rejected, in (0, 1); checked before any fit.
     model_kwargs : dict, optional
         Hyperparameters per model name, e.g. ``{"vae": {"hidden": (64,)}}``; they also apply to an instance of
         that kind (each fit is :func:`deconf.models.make` of the model with ``latent_dim`` and these).
@@ -96,9 +126,12 @@ def compare(
     Returns
     -------
     xarray.Dataset
-        Dimensions ``model`` (names) and ``latent_dim``; variables in :data:`VARIABLES`; ``attrs`` with
-        ``chosen_model`` (str), ``chosen_latent_dim`` (int), ``selection_rule``, ``alpha``, ``seed``,
-        ``heldout_frac``, ``num_samples``, ``selection_note`` (all netCDF-safe).
+        Dimensions ``model`` (names) and ``latent_dim``; variables in :data:`VARIABLES`; the coordinate ``data``
+        (model,): what each model's held-out log-likelihood is of (``"x"`` or ``"quantile counts (B bins)"``);
+        ``attrs`` with ``chosen_model`` (str), ``chosen_latent_dim`` (int), ``selection_rule``, ``alpha``,
+        ``seed``, ``heldout_frac``, ``num_samples``, ``selection_note``, ``ranked_data`` and ``unranked_models``
+        (only models of one data are ranked: see the module docstring), ``grid_note`` ("" unless the chosen k is
+        the largest tried: then extend ``latent_dims``), all netCDF-safe.
 
     References
     ----------
@@ -106,7 +139,8 @@ def compare(
     Hastie, T., Tibshirani, R. & Friedman, J. (2009). The Elements of Statistical Learning, 7.10 (one-SE rule).
     """
     seed = check_seed(seed)
-    xt = as_data(x, "x")
+    alpha = _check_alpha(alpha)
+    xt = as_data(x, "x", mask_hint=False)
     p = xt.shape[1]
     models = [models] if isinstance(models, (str, FactorModel)) else list(models)  # one model, not its letters
     if not models:
@@ -129,6 +163,8 @@ def compare(
     unknown = set(kwargs) - set(names)
     if unknown:
         raise ValueError(f"model_kwargs names models not compared: {sorted(unknown)}")
+    # one unfitted model per name, before any fit: bad hyperparameters fail now, and each model's data is known
+    data = [_data_of(make(m, **kwargs.get(n, {}))) for n, m in zip(names, models)]
 
     values = {v: np.full((len(names), len(dims)), np.nan) for v in VARIABLES}
     jobs = [(i, j) for i in range(len(names)) for j in range(len(dims))]
@@ -157,11 +193,25 @@ def compare(
         {v: (("model", "latent_dim"), a, {"description": VARIABLES[v]}) for v, a in values.items()},
         coords={"model": names, "latent_dim": dims},
     )
+    ds = ds.assign_coords(data=("model", data, {"description": "what the model's held-out log-likelihood is of; "
+                                                               "only models of one data are ranked"}))
     ds.attrs.update(
         {"alpha": float(alpha), "seed": int(seed), "heldout_frac": float(heldout_frac), "num_samples": int(num_samples),
          "skipped": ", ".join(skipped)}  # static fits with k >= p (left NaN)
     )
-    return select(ds, alpha=alpha)
+    ds = select(ds, alpha=alpha)
+    ds.attrs["grid_note"] = _grid_note(ds, p, sequential)
+    return ds
+
+
+def _grid_note(ds: xr.Dataset, p: int, sequential: set[str]) -> str:
+    """A note when the chosen k is the largest of the chosen model's fitted grid and the model could take more."""
+    name, k = ds.attrs["chosen_model"], int(ds.attrs["chosen_latent_dim"])
+    fitted = ds["latent_dim"].values[np.isfinite(ds["heldout_loglik"].sel(model=name).values)]
+    if fitted.size < 2 or k < fitted.max() or (name not in sequential and k + 1 >= p):
+        return ""
+    return (f"the chosen k={k} is the largest latent dimension tried for {name}, so a larger k may fit better: "
+            f"extend the grid (e.g. up to k={2 * k}) and compare again")
 
 
 def select(ds: xr.Dataset, *, alpha: float = 0.05) -> xr.Dataset:
@@ -177,17 +227,29 @@ def select(ds: xr.Dataset, *, alpha: float = 0.05) -> xr.Dataset:
     Returns
     -------
     xarray.Dataset
-        ``ds`` with ``attrs["chosen_model"]``, ``attrs["chosen_latent_dim"]``, ``attrs["selection_rule"]`` and
-        ``attrs["selection_note"]``, and a variable ``chosen`` (1 for the chosen fit, else 0).
+        ``ds`` with ``attrs["chosen_model"]``, ``attrs["chosen_latent_dim"]``, ``attrs["selection_rule"]``,
+        ``attrs["selection_note"]``, ``attrs["ranked_data"]`` and ``attrs["unranked_models"]`` (models of other
+        data than the ranked one, by the coordinate ``data``; without it every model is of x), and a variable
+        ``chosen`` (1 for the chosen fit, else 0).
     """
+    alpha = _check_alpha(alpha)
     ds = ds.transpose("model", "latent_dim").copy()
     ll = ds["heldout_loglik"].values
     se = ds["heldout_loglik_se"].values
-    ok = ds["calibration_pvalue"].values >= alpha
+    models = [str(m) for m in ds["model"].values]
+    data = [str(d) for d in ds["data"].values] if "data" in ds.coords else [DATA_X] * len(models)
+    ranked_data = DATA_X if DATA_X in data else data[0]
+    ranked = np.array([d == ranked_data for d in data])[:, None]  # (model, 1): models of the ranked data
+    ok = ranked & (ds["calibration_pvalue"].values >= alpha)
     note = "the chosen fit's calibration is not rejected"
     if not ok.any():
-        ok = np.isfinite(ll)
+        ok = ranked & np.isfinite(ll)
         note = f"every fit's calibration is rejected at alpha={alpha}; the rule was applied to all fits"
+    unranked = [m for m, d in zip(models, data) if d != ranked_data]
+    if unranked:
+        of = "; ".join(f"{m}'s is of {d}" for m, d in zip(models, data) if d != ranked_data)
+        note += (f"; not ranked: {', '.join(unranked)} (held-out log-likelihoods of other data than {ranked_data}: "
+                 f"{of}, so the numbers do not compare)")
     cand = ok & np.isfinite(ll)
     if not cand.any():
         raise ValueError("no fit has a finite held-out log-likelihood; nothing to choose")
@@ -206,6 +268,8 @@ def select(ds: xr.Dataset, *, alpha: float = 0.05) -> xr.Dataset:
             "selection_rule": SELECTION_RULE,
             "selection_note": note,
             "alpha": float(alpha),
+            "ranked_data": ranked_data,
+            "unranked_models": ", ".join(unranked),
         }
     )
     return ds

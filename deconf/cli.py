@@ -5,7 +5,9 @@ Adding a command is one function decorated with :func:`command`, which names it 
 ``argparse.Namespace`` and returns the exit code. Errors a user can fix (a missing or non-numeric file, NaN,
 a bad option) raise :class:`CLIError`, ``ValueError`` or ``TypeError`` and end as one line on stderr and exit
 code 2, never a traceback; output folders are checked before any fitting, and a folder a failed command created
-is removed again. Heavy modules (numpy, torch) load inside the commands, so Ctrl-C at any time prints one line.
+is removed again (``fit``, ``check`` and ``compare`` write into a hidden folder beside ``-o`` and rename it into
+place, so even a killed command leaves no half-written ``-o``). Heavy modules (numpy, torch) load inside the
+commands, so Ctrl-C at any time prints one line.
 """
 
 from __future__ import annotations
@@ -159,10 +161,24 @@ def _model_kwargs(name: str, items: Sequence[tuple[str | None, str, Any]], *, al
     return out
 
 
+class _RegistryHelp(str):
+    """A help text naming the registered models (:data:`deconf.models.MODELS`), filled in only when help is
+    shown, since the registry imports torch: ``{models}`` becomes every name, ``{sequence}`` the sequence models.
+    argparse expands a help text with ``text % params``, which this overrides."""
+
+    def __mod__(self, params: Any) -> str:
+        from deconf.models import MODELS
+
+        names = ", ".join(MODELS)
+        sequence = ", ".join(n for n, c in MODELS.items() if c.sequential)
+        return str.__mod__(str.format(self, models=names, sequence=sequence), params)
+
+
 # shared arguments
 DATA = arg("data", type=Path, help="data matrix (rows = samples): .npy, .csv or netCDF (.nc)")
 VAR = arg("--var", default=None, help="netCDF variable holding the matrix (needed if the file has several)")
-MODEL = arg("--model", "-m", default="ppca", type=str.lower, help="factor model: ppca, vae, pf, def (default: ppca)")
+MODEL = arg("--model", "-m", default="ppca", type=str.lower,
+            help=_RegistryHelp("factor model: {models} (default: ppca; sequence models: {sequence})"))
 LATENT_DIM = arg("--latent-dim", "-k", type=_positive, default=1, help="latent dimension k (default: 1)")
 SEED = arg("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
 OUT_DIR = arg("--out-dir", "-o", type=Path, default=Path("deconf-out"), help="output folder (default: deconf-out)")
@@ -172,15 +188,26 @@ NUM_SAMPLES = arg("--num-samples", type=_positive, default=200, help="posterior 
 MODEL_ARG = arg("--model-arg", "-a", type=_model_arg, action="append", default=[], metavar="KEY=VALUE",
                 help="a model hyperparameter, repeatable: e.g. -a encode=quantile (pf), -a likelihood=normal (def), "
                      "-a hidden=[64,64]; prefix the model in compare: -a pf.encode=quantile")
+EPISODE_STARTS = arg(
+    "--episode-starts", type=Path, default=None, metavar="FILE",
+    help=_RegistryHelp("episode boundaries for the sequence models ({sequence}): a .npy, .csv or .txt file with "
+                       "one 0 or 1 per data row, 1 on each episode's first row (so the first row is 1; every "
+                       "episode has at least 2 rows). Default: the whole file is one episode"))
+EPISODE_COLUMN = arg(
+    "--episode-column", default=None, metavar="NAME",
+    help="episode boundaries for the sequence models from the CSV data's column NAME, an episode id (a number or "
+         "a name): a new episode starts where it changes, so each episode's rows must be together, in time "
+         "order. The column is left out of the data")
 STANDARDIZE = arg("--standardize", action="store_true",
                   help="scale every column to mean 0 and sd 1 before fitting (for columns on unequal scales)")
 
 
 # ---------------------------------------------------------------------------------------------- data files
-def load_matrix(path: str | Path, var: str | None = None) -> np.ndarray:
+def load_matrix(path: str | Path, var: str | None = None, *, without: str | None = None) -> np.ndarray:
     """Read a numeric matrix (n, p) from .npy, .csv (an optional header line) or netCDF; float64.
 
-    The file is read by :func:`deconf.io.read_matrix` and validated as fit data (2-d, numeric, finite).
+    The file is read by :func:`deconf.io.read_matrix` (``without``: a CSV column to leave out) and validated as
+    fit data (2-d, numeric, finite: rows with NaN must be dropped or imputed first).
 
     Raises
     ------
@@ -191,11 +218,11 @@ def load_matrix(path: str | Path, var: str | None = None) -> np.ndarray:
     from deconf.models.validation import as_data
 
     try:
-        x = io.read_matrix(path, var)
+        x = io.read_matrix(path, var, without=without)
     except io.MatrixFileError as e:
         raise CLIError(str(e)) from None
     try:
-        return as_data(x, Path(path).name).double().numpy()
+        return as_data(x, Path(path).name, mask_hint=False).double().numpy()
     except (TypeError, ValueError) as e:
         raise CLIError(str(e)) from None
 
@@ -268,7 +295,7 @@ def _load_x(args: argparse.Namespace, *, standardize: bool = True) -> Any:
 
     from deconf.models.validation import check_fit_data
 
-    x = load_matrix(args.data, args.var)
+    x = load_matrix(args.data, args.var, without=getattr(args, "episode_column", None))
     fit_x = x
     if getattr(args, "standardize", False):
         from deconf.substitute import Standardization
@@ -278,6 +305,129 @@ def _load_x(args: argparse.Namespace, *, standardize: bool = True) -> Any:
         warnings.simplefilter("ignore")
         check_fit_data(torch.from_numpy(fit_x), args.data.name)
     return fit_x if standardize else x
+
+
+def _episode_starts(args: argparse.Namespace, n: int, models: Sequence[str]) -> Any:
+    """The episode starts (n,) bool of ``--episode-starts`` or ``--episode-column``, validated; None without
+    either. Either is an error unless one of ``models`` is a sequence model (static ones ignore episodes)."""
+    import numpy as np
+
+    from deconf import io
+    from deconf.models import MODELS
+    from deconf.models.sequence import as_starts
+
+    path, column = getattr(args, "episode_starts", None), getattr(args, "episode_column", None)
+    if path is None and column is None:
+        return None
+    if path is not None and column is not None:
+        raise CLIError("give --episode-starts or --episode-column, not both")
+    flag = f"--episode-starts {path}" if path is not None else f"--episode-column {column}"
+    sequence = [m for m, c in MODELS.items() if c.sequential]
+    if not any(m in sequence for m in models):
+        raise CLIError(f"{flag}: episodes are for the sequence models ({', '.join(sequence)}); "
+                       f"{', '.join(models)} treat the rows as independent")
+    if path is not None:
+        try:
+            flags = np.asarray(io.read_matrix(path))
+        except io.MatrixFileError as e:
+            raise CLIError(f"--episode-starts: {e}") from None
+        if flags.ndim == 2 and 1 in flags.shape:  # a column (n, 1), or a row
+            flags = flags.reshape(-1)
+        if flags.ndim != 1 or flags.dtype.kind not in "biuf":
+            raise CLIError(f"{flag}: needs one column of 0 and 1, one per data row; got shape {flags.shape}")
+        if flags.shape[0] != n:
+            raise CLIError(f"{flag} has {flags.shape[0]} rows, but {args.data.name} has {n}: give one 0 or 1 per "
+                           "data row")
+        bad = np.flatnonzero(~np.isin(flags, (0, 1)))
+        if bad.size:
+            raise CLIError(f"{flag}: row {bad[0]} holds {flags[bad[0]]:g}; it may hold only 0 and 1 (1 on each "
+                           "episode's first row)")
+        starts = flags.astype(bool)
+        if not starts[0]:
+            raise CLIError(f"{flag}: row 0 is 0, but the first row always starts an episode: make it 1")
+    else:
+        try:
+            ids = io.read_column(args.data, column)
+        except io.MatrixFileError as e:
+            raise CLIError(f"--episode-column: {e}") from None
+        starts = np.r_[True, ids[1:] != ids[:-1]]
+        firsts = np.flatnonzero(starts)
+        seen: dict[str, int] = {}
+        for row in firsts:
+            if ids[row] in seen:
+                raise CLIError(f"{flag}: episode {ids[row]!r} starts again at row {row}, after other episodes "
+                               f"(it began at row {seen[ids[row]]}); put each episode's rows together, in time order")
+            seen[ids[row]] = int(row)
+    try:
+        return as_starts(starts, n, name=flag)
+    except (TypeError, ValueError) as e:
+        raise CLIError(str(e)) from None
+
+
+def _episodes_text(sequential: bool, starts: Any) -> str:
+    """How many episodes the sequence models were given (empty when no model is one)."""
+    if not sequential:
+        return ""
+    if starts is None:
+        return " (one episode; --episode-starts or --episode-column give several)"
+    count = int(starts.sum())
+    return f" ({count} episode{'s' if count != 1 else ''})"
+
+
+def _staged_out_dir(args: argparse.Namespace) -> Any:
+    """``with _staged_out_dir(args) as tmp``: the command writes into ``tmp``, a new hidden folder beside
+    ``--out-dir`` (``.NAME.*.partial``), which becomes ``--out-dir`` only when the block ends without an error:
+    renamed into place (atomic) if ``--out-dir`` does not exist, else its files moved in one by one (each atomic).
+    On an error or Ctrl-C the folder is removed; a SIGKILL can leave only the hidden one, never a partial
+    ``--out-dir``. Checked before any work: the folder is created at once (in the deepest existing parent, so
+    missing parents are made only at the end), and an existing ``--out-dir`` is probed for writing."""
+    import contextlib
+    import shutil
+    import tempfile
+
+    from deconf import io
+
+    final = Path(args.out_dir)
+    if final.exists() and not final.is_dir():
+        raise CLIError(f"--out-dir {final} is an existing file, not a folder; give a folder")
+    base = next(q for q in [final.absolute().parent, *final.absolute().parents] if q.exists())
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=base))
+    except OSError as e:
+        raise CLIError(f"--out-dir {final} cannot be written: {e.strerror or e}") from None
+    try:
+        if final.is_dir():
+            with tempfile.TemporaryFile(dir=final):
+                pass
+    except OSError as e:
+        tmp.rmdir()
+        raise CLIError(f"--out-dir {final} cannot be written: {e.strerror or e}") from None
+
+    @contextlib.contextmanager
+    def staged() -> Any:
+        try:
+            yield tmp
+            os.chmod(tmp, io.creation_mode(folder=True))  # mkdtemp makes it 0700; a folder gets what mkdir gives
+            if final.is_dir():
+                for f in tmp.iterdir():
+                    os.replace(f, final / f.name)
+                tmp.rmdir()
+            else:
+                final.parent.mkdir(parents=True, exist_ok=True)
+                os.rename(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+
+    return staged()
+
+
+def _standardize_helps(model: Any) -> bool:
+    """Whether ``--standardize`` can change ``model``'s fit: not for one that bins each column at its quantiles
+    (``encode="quantile"``: binning ignores scale) nor for one of counts (scaled counts are no counts)."""
+    if getattr(model, "encode", None) == "quantile":
+        return False
+    return not model.__sklearn_tags__().input_tags.positive_only
 
 
 def _scale_note(x: Any) -> str:
@@ -292,17 +442,17 @@ def _scale_note(x: Any) -> str:
             "try --standardize")
 
 
-def _verdict(summary: Any, x: Any, standardized: bool) -> str:
+def _verdict(summary: Any, x: Any, standardized: bool, model: Any) -> str:
     rejected = summary.calibration_pvalue < 0.05
     text = f"calibration of the per-row p-values is {'rejected' if rejected else 'not rejected'} at 0.05"
-    return text + (_scale_note(x) if rejected and not standardized else "")
+    return text + (_scale_note(x) if rejected and not standardized and _standardize_helps(model) else "")
 
 
 # ---------------------------------------------------------------------------------------------- commands
 @command(
     "fit",
     "fit a factor model and save the substitute confounder z = E[Z | x]",
-    DATA, VAR, MODEL, LATENT_DIM, MODEL_ARG, STANDARDIZE, SEED, OUT_DIR,
+    DATA, VAR, MODEL, LATENT_DIM, MODEL_ARG, STANDARDIZE, EPISODE_STARTS, EPISODE_COLUMN, SEED, OUT_DIR,
     arg("--no-check", action="store_true", help="skip the held-out predictive check"),
     HELDOUT_FRAC, NUM_SAMPLES,
 )
@@ -313,32 +463,35 @@ def _fit(args: argparse.Namespace) -> int:
 
     import deconf
 
-    out = _out_dir(args)
-    kwargs = _model_kwargs(args.model, args.model_arg)
-    x = _load_x(args, standardize=False)
-    start = time.perf_counter()
-    sub = deconf.substitute(
-        x, model=args.model, latent_dim=args.latent_dim, seed=args.seed, check=False, standardize=args.standardize,
-        **kwargs,
-    )
-    fit_seconds = time.perf_counter() - start
-    if not args.no_check:
-        from deconf.checks import predictive_check
-
-        sub.check_result = predictive_check(
-            sub.model, x if sub.standardization is None else sub.standardization.apply(x), seed=args.seed,
-            heldout_frac=args.heldout_frac, num_samples=args.num_samples, progress=True,
+    with _staged_out_dir(args) as out:
+        kwargs = _model_kwargs(args.model, args.model_arg)
+        x = _load_x(args, standardize=False)
+        starts = _episode_starts(args, x.shape[0], [args.model])
+        start = time.perf_counter()
+        sub = deconf.substitute(
+            x, model=args.model, latent_dim=args.latent_dim, seed=args.seed, check=False, standardize=args.standardize,
+            episode_starts=starts, **kwargs,
         )
-        sub.check = sub.check_result.summary()
-    scaled = " (standardized columns)" if args.standardize else ""
-    print(f"fitted {args.model} with k={args.latent_dim} on {x.shape[0]} rows x {x.shape[1]} features{scaled} "
-          f"in {fit_seconds:.2f} s")
-    if sub.check is not None:
-        print(_check_table(sub.check))
-        print(_verdict(sub.check, x, args.standardize))
-    path = sub.save(out / "substitution.safetensors")
-    np.save(out / "z.npy", sub.z_values)
-    print(f"wrote {path} and {out / 'z.npy'} (z: {sub.z_values.shape[0]} x {sub.z_values.shape[1]})")
+        fit_seconds = time.perf_counter() - start
+        if not args.no_check:
+            from deconf.checks import predictive_check
+
+            sub.check_result = predictive_check(
+                sub.model, x if sub.standardization is None else sub.standardization.apply(x), seed=args.seed,
+                heldout_frac=args.heldout_frac, num_samples=args.num_samples, progress=True,
+                episode_starts=sub.episode_starts,
+            )
+            sub.check = sub.check_result.summary()
+        scaled = " (standardized columns)" if args.standardize else ""
+        print(f"fitted {args.model} with k={args.latent_dim} on {x.shape[0]} rows x {x.shape[1]} features{scaled}"
+              f"{_episodes_text(sub.sequential, starts)} in {fit_seconds:.2f} s")
+        if sub.check is not None:
+            print(_check_table(sub.check))
+            print(_verdict(sub.check, x, args.standardize, sub.model))
+        sub.save(out / "substitution.safetensors")
+        np.save(out / "z.npy", sub.z_values)
+    print(f"wrote {args.out_dir / 'substitution.safetensors'} and {args.out_dir / 'z.npy'} "
+          f"(z: {sub.z_values.shape[0]} x {sub.z_values.shape[1]})")
     return 0
 
 
@@ -373,7 +526,8 @@ def _compact_check(res: Any) -> Any:
 @command(
     "check",
     "held-out posterior predictive check of one model (p-values, calibration, held-out log-likelihood)",
-    DATA, VAR, MODEL, LATENT_DIM, MODEL_ARG, STANDARDIZE, HELDOUT_FRAC, NUM_SAMPLES, SEED, OUT_DIR, NO_FIGURES,
+    DATA, VAR, MODEL, LATENT_DIM, MODEL_ARG, STANDARDIZE, EPISODE_STARTS, EPISODE_COLUMN, HELDOUT_FRAC, NUM_SAMPLES,
+    SEED, OUT_DIR, NO_FIGURES,
     arg("--full", action="store_true",
         help="write the full ArviZ InferenceData (every posterior and replicate draw; ~130 MB for 3000 x 60) "
              "instead of the compact check.nc (summary and per-row p-values)"),
@@ -382,26 +536,31 @@ def _check(args: argparse.Namespace) -> int:
     from deconf.checks import plot_heldout_ppc, plot_row_pvalues, predictive_check
     from deconf.models import make
 
-    out = _out_dir(args)
-    k = 1 if args.latent_dim is None else args.latent_dim
-    model = make(args.model, latent_dim=k, **_model_kwargs(args.model, args.model_arg))
-    x = _load_x(args)
-    res = predictive_check(
-        model, x, heldout_frac=args.heldout_frac, num_samples=args.num_samples, seed=args.seed, progress=True,
-    )
-    print(_check_table(res.summary()))
-    print(_verdict(res.summary(), x, args.standardize))
-    written = [out / "check.nc"]
-    idata = res.to_inference_data() if args.full or not args.no_figures else None
-    if args.full:
-        idata.to_netcdf(str(written[0]))
-    else:
-        _compact_check(res).to_netcdf(written[0])
-    if not args.no_figures:
-        written.append(_savefig(plot_row_pvalues(res, ax=_figure(), idata=idata).figure, out / "check_row_pvalues.png"))
-        axes = plot_heldout_ppc(res, idata=idata, seed=args.seed, axes=_figure())
-        written.append(_savefig(axes.ravel()[0].figure, out / "check_heldout_ppc.png"))
-    print("wrote " + ", ".join(str(p) for p in written))
+    with _staged_out_dir(args) as out:
+        k = 1 if args.latent_dim is None else args.latent_dim
+        model = make(args.model, latent_dim=k, **_model_kwargs(args.model, args.model_arg))
+        x = _load_x(args)
+        starts = _episode_starts(args, x.shape[0], [args.model])
+        res = predictive_check(
+            model, x, heldout_frac=args.heldout_frac, num_samples=args.num_samples, seed=args.seed, progress=True,
+            episode_starts=starts,
+        )
+        if model.sequential:
+            print(f"{args.model} on {x.shape[0]} rows{_episodes_text(True, starts)}")
+        print(_check_table(res.summary()))
+        print(_verdict(res.summary(), x, args.standardize, model))
+        written = [out / "check.nc"]
+        idata = res.to_inference_data() if args.full or not args.no_figures else None
+        if args.full:
+            idata.to_netcdf(str(written[0]))
+        else:
+            _compact_check(res).to_netcdf(written[0])
+        if not args.no_figures:
+            written.append(_savefig(plot_row_pvalues(res, ax=_figure(), idata=idata).figure,
+                                    out / "check_row_pvalues.png"))
+            axes = plot_heldout_ppc(res, idata=idata, seed=args.seed, axes=_figure())
+            written.append(_savefig(axes.ravel()[0].figure, out / "check_heldout_ppc.png"))
+    print("wrote " + ", ".join(str(args.out_dir / p.name) for p in written))
     return 0
 
 
@@ -409,48 +568,61 @@ def _check(args: argparse.Namespace) -> int:
     "compare",
     "compare models and latent dimensions with the held-out check and choose one",
     DATA, VAR,
-    arg("--models", type=_name_list, default=["ppca"], help="comma-separated models (default: ppca)"),
+    arg("--models", type=_name_list, default=["ppca"],
+        help=_RegistryHelp("comma-separated models, of {models} (default: ppca)")),
     arg("--latent-dims", "-k", type=_int_list, default=[1, 2, 3], help="latent dimensions, e.g. 1,2,3 or 1-5 (default: 1-3)"),
     MODEL_ARG, STANDARDIZE, HELDOUT_FRAC, NUM_SAMPLES,
     arg("--alpha", type=_fraction, default=0.05, help="level at which calibration is rejected (default: 0.05)"),
-    SEED, OUT_DIR, NO_FIGURES,
+    EPISODE_STARTS, EPISODE_COLUMN, SEED, OUT_DIR, NO_FIGURES,
 )
 def _compare(args: argparse.Namespace) -> int:
     from deconf.checks import compare, plot_compare
+    from deconf.models import MODELS, make
 
-    out = _out_dir(args)
-    kwargs = {m: _model_kwargs(m, args.model_arg, all_models=len(args.models) == 1) for m in args.models}
-    unused = [f"{m}.{k}" for m, k, _ in args.model_arg if m is not None and m not in args.models]
-    unused += [k for m, k, _ in args.model_arg if m is None and not any(k in kw for kw in kwargs.values())]
-    if unused:
-        raise CLIError(f"--model-arg {unused[0]}: no model in --models {','.join(args.models)} takes it")
-    x = _load_x(args)
-    ds = compare(
-        x, models=args.models, latent_dims=args.latent_dims, seed=args.seed, heldout_frac=args.heldout_frac,
-        num_samples=args.num_samples, alpha=args.alpha, progress=True,
-        model_kwargs={m: kw for m, kw in kwargs.items() if kw} or None,
-    )
-    rows = []
-    for name in ds["model"].values:
-        for k in ds["latent_dim"].values:
-            c = ds.sel(model=name, latent_dim=k)
-            rows.append({
-                "model": str(name), "k": int(k), "pvalue": float(c["pvalue"]), "ks": float(c["calibration"]),
-                "ks_p": float(c["calibration_pvalue"]),
-                "ll": f"{float(c['heldout_loglik']):.4f} ± {float(c['heldout_loglik_se']):.4f}",
-                "time": float(c["fit_seconds"]), "chosen": "*" if int(c["chosen"]) else "",
-            })
-    print(_table(rows, [("model", "model"), ("k", "k"), ("pvalue", "p-value"), ("ks", "KS"), ("ks_p", "KS p"),
-                        ("ll", "held-out ll/entry"), ("time", "fit s"), ("chosen", "chosen")]))
-    note = ds.attrs["selection_note"]
-    if "every fit" in note and not args.standardize:
-        note += _scale_note(x)
-    print(f"chosen: {ds.attrs['chosen_model']} with k={ds.attrs['chosen_latent_dim']} ({note})")
-    written = [out / "compare.nc"]
-    ds.to_netcdf(written[0])
-    if not args.no_figures:
-        written.append(_savefig(plot_compare(ds, axes=_figure())[0].figure, out / "compare.png"))
-    print("wrote " + ", ".join(str(p) for p in written))
+    with _staged_out_dir(args) as out:
+        kwargs = {m: _model_kwargs(m, args.model_arg, all_models=len(args.models) == 1) for m in args.models}
+        unused = [f"{m}.{k}" for m, k, _ in args.model_arg if m is not None and m not in args.models]
+        unused += [k for m, k, _ in args.model_arg if m is None and not any(k in kw for kw in kwargs.values())]
+        if unused:
+            raise CLIError(f"--model-arg {unused[0]}: no model in --models {','.join(args.models)} takes it")
+        x = _load_x(args)
+        starts = _episode_starts(args, x.shape[0], args.models)
+        ds = compare(
+            x, models=args.models, latent_dims=args.latent_dims, seed=args.seed, heldout_frac=args.heldout_frac,
+            num_samples=args.num_samples, alpha=args.alpha, progress=True, episode_starts=starts,
+            model_kwargs={m: kw for m, kw in kwargs.items() if kw} or None,
+        )
+        several = len(set(ds["data"].values)) > 1  # then say which data each log-likelihood is of
+        rows = []
+        for name in ds["model"].values:
+            for k in ds["latent_dim"].values:
+                c = ds.sel(model=name, latent_dim=k)
+                rows.append({
+                    "model": str(name), "k": int(k), "pvalue": float(c["pvalue"]), "ks": float(c["calibration"]),
+                    "ks_p": float(c["calibration_pvalue"]),
+                    "ll": f"{float(c['heldout_loglik']):.4f} ± {float(c['heldout_loglik_se']):.4f}",
+                    "data": str(c["data"].values), "time": float(c["fit_seconds"]),
+                    "chosen": "*" if int(c["chosen"]) else "",
+                })
+        print(_table(rows, [("model", "model"), ("k", "k"), ("pvalue", "p-value"), ("ks", "KS"), ("ks_p", "KS p"),
+                            ("ll", "held-out ll/entry"), *([("data", "of")] if several else []), ("time", "fit s"),
+                            ("chosen", "chosen")]))
+        note = ds.attrs["selection_note"]
+        if "every fit" in note and not args.standardize and any(
+                _standardize_helps(make(m, **kwargs[m])) for m in args.models):
+            note += _scale_note(x)
+        if any(MODELS[m].sequential for m in args.models):
+            print(f"sequence models on {x.shape[0]} rows{_episodes_text(True, starts)}")
+        print(f"chosen: {ds.attrs['chosen_model']} with k={ds.attrs['chosen_latent_dim']} ({note})")
+        if ds.attrs["grid_note"]:
+            k = int(ds.attrs["chosen_latent_dim"])
+            print(f"note: k={k} is the largest of --latent-dims for {ds.attrs['chosen_model']}, so a larger k may "
+                  f"fit better: extend the grid (e.g. -k {min(args.latent_dims)}-{2 * k}) and compare again")
+        written = [out / "compare.nc"]
+        ds.to_netcdf(written[0])
+        if not args.no_figures:
+            written.append(_savefig(plot_compare(ds, axes=_figure())[0].figure, out / "compare.png"))
+    print("wrote " + ", ".join(str(args.out_dir / p.name) for p in written))
     return 0
 
 

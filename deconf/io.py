@@ -24,6 +24,8 @@ formats of their own, without a checksum. :func:`read` accepts them when asked f
 from __future__ import annotations
 
 import hashlib
+import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -34,7 +36,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "READABLE_VERSIONS", "LEGACY_FORMATS", "checksum", "write", "read",
-           "read_matrix"]
+           "read_matrix", "read_column", "creation_mode"]
 
 FORMAT = "deconf"
 FORMAT_VERSION = "2"
@@ -55,12 +57,25 @@ def checksum(tensors: dict[str, torch.Tensor]) -> str:
     return "sha256:" + h.hexdigest()
 
 
+def creation_mode(*, folder: bool = False) -> int:
+    """The permission bits a new file (0o666) or folder (0o777) gets from ``open``/``mkdir`` under this process's
+    umask, e.g. 0o644 / 0o755 for umask 022: what writers that create files with other modes are set to."""
+    try:  # Linux: read the umask without changing it (os.umask both sets and returns it)
+        with open("/proc/self/status", encoding="ascii") as f:
+            mask = next(int(line.split()[1], 8) for line in f if line.startswith("Umask:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return (0o777 if folder else 0o666) & ~mask
+
+
 def write(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, str], *,
           type: str | None = None) -> Path:
     """Write tensors and string metadata to ``path`` atomically (a temp file, then rename).
 
     ``format``, ``format_version`` and ``checksum`` are set here (any given in ``meta`` are replaced), and
-    ``type`` when given (else ``meta`` should hold it). Raises ``ValueError`` when ``path`` is a folder;
+    ``type`` when given (else ``meta`` should hold it). The file gets the permissions of any new file under the
+    umask (:func:`creation_mode`; safetensors itself writes 0600). Raises ``ValueError`` when ``path`` is a folder;
     nothing is left behind when writing fails.
     """
     path = Path(path)
@@ -73,6 +88,7 @@ def write(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, st
     tmp = path.with_name(path.name + ".tmp")
     try:
         save_file(tensors, str(tmp), metadata=meta)
+        os.chmod(tmp, creation_mode())
         tmp.replace(path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -145,19 +161,26 @@ class MatrixFileError(ValueError):
     """A data file that cannot be read as a matrix; the message is one line naming the file."""
 
 
-def read_matrix(path: str | Path, var: str | None = None) -> Any:
+def read_matrix(path: str | Path, var: str | None = None, *, without: str | None = None) -> Any:
     """The array stored in a .npy, .csv (an optional header line) or netCDF file, as read (not yet validated).
+
+    A CSV is UTF-8 (a byte-order mark, as spreadsheet programs write, is fine) with ``,`` between fields and
+    ``.`` as the decimal mark; its first line is a header when none of its fields is a number. A .npy file is
+    read without pickle, always: a file that is not .npy data (text, a pickle, a zip) is named as what it is.
 
     Parameters
     ----------
     path : str or Path
     var : str, optional
         The netCDF variable (needed when the file holds several 2-d ones).
+    without : str, optional
+        A CSV header name: that column is left out (e.g. an episode id, read by :func:`read_column`).
 
     Raises
     ------
     MatrixFileError
-        A missing or unreadable file, a folder, an unknown format, a non-numeric CSV or a missing variable.
+        A missing, empty or unreadable file, a folder, an unknown format, a non-numeric CSV or one written with
+        other separators (``;``, tabs, decimal commas), a missing variable or column.
     """
     path = Path(path)
     if path.is_dir():
@@ -165,11 +188,13 @@ def read_matrix(path: str | Path, var: str | None = None) -> Any:
     if not path.is_file():
         raise MatrixFileError(f"{path}: no such file")
     suffix = path.suffix.lower()
+    if without is not None and suffix not in MATRIX_SUFFIXES["csv"]:
+        raise MatrixFileError(f"{path}: only a CSV file with a header line has named columns")
     try:
         if suffix in MATRIX_SUFFIXES["npy"]:
-            return np.load(path, allow_pickle=False)
+            return _read_npy(path)
         if suffix in MATRIX_SUFFIXES["csv"]:
-            return _read_csv(path)
+            return _read_csv(path, without)
         if suffix in MATRIX_SUFFIXES["netcdf"]:
             return _read_netcdf(path, var)
     except MatrixFileError:
@@ -181,6 +206,61 @@ def read_matrix(path: str | Path, var: str | None = None) -> Any:
     raise MatrixFileError(f"{path}: unknown format {suffix or '(no extension)'}; use .npy, .csv or .nc")
 
 
+def read_column(path: str | Path, name: str) -> np.ndarray:
+    """The values of the CSV column headed ``name``, as stripped strings (n,), one per data row.
+
+    Raises
+    ------
+    MatrixFileError
+        As :func:`read_matrix`, and for a file without a header line or without that column.
+    """
+    path = Path(path)
+    if path.suffix.lower() not in MATRIX_SUFFIXES["csv"]:
+        raise MatrixFileError(f"{path}: only a CSV file with a header line has named columns")
+    if not path.is_file():
+        raise MatrixFileError(f"{path}: no such file")
+    names, skip = _csv_layout(path)
+    j = _column_index(path, names, name)
+    try:
+        with open(path, encoding="utf-8-sig", errors="replace") as f:
+            values = np.loadtxt(f, delimiter=",", skiprows=skip, usecols=[j], dtype=str, ndmin=1)
+    except ValueError as e:
+        raise MatrixFileError(f"{path}: cannot read its column {name!r} ({str(e).splitlines()[0]})") from None
+    return np.char.strip(values)
+
+
+#: the first bytes of each kind of file that may be misnamed .npy
+_NPY_MAGIC, _ZIP_MAGIC, _PICKLE_MAGIC = b"\x93NUMPY", b"PK\x03\x04", b"\x80"
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    """A .npy file, never unpickled: other contents and object arrays are one clear error each."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if not head.startswith(_NPY_MAGIC):
+        if head.startswith(_ZIP_MAGIC):
+            what = "a zip archive (an .npz of several arrays?); save one array with numpy.save, or load the .npz " \
+                   "and save the matrix you want"
+        elif head.startswith(_PICKLE_MAGIC):
+            what = "a Python pickle, which deconf never loads (unpickling can run code); save the array with numpy.save"
+        elif not head:
+            what = "empty"
+        elif b"\x00" not in head:
+            what = "text, not numpy's binary format; if it is a CSV, give it a .csv name"
+        else:
+            what = "not numpy's .npy format; save the array with numpy.save"
+        raise MatrixFileError(f"{path}: the file is {what}")
+    try:
+        return np.load(path, allow_pickle=False)
+    except ValueError as e:
+        if "allow_pickle" not in str(e):
+            raise
+        raise MatrixFileError(
+            f"{path} holds an array of Python objects, which deconf never loads (unpickling can run code); "
+            "save a numeric array, e.g. numpy.save(path, x.astype(float))"
+        ) from None
+
+
 def _is_number(text: str) -> bool:
     try:
         float(text)
@@ -189,11 +269,38 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _read_csv(path: Path) -> np.ndarray:
-    """A numeric CSV; the first line is a header only when none of its fields is a number."""
-    with open(path, encoding="utf-8", errors="replace") as f:
-        first = f.readline()
-    fields = [t.strip() for t in first.strip().split(",")]
+def _other_layout(line: str) -> tuple[str, str] | None:
+    """``(how, the pandas arguments that read it)`` for a line of numbers written with another separator or decimal
+    mark than ``,`` and ``.``, else None."""
+    for sep, called in ((";", "';'"), ("\t", "tabs")):
+        fields = [t.strip() for t in line.strip().split(sep)]
+        if len(fields) < 2:
+            continue
+        if all(_is_number(t) for t in fields):
+            return f"fields separated by {called}", f"sep={sep!r}"
+        if all(_is_number(t.replace(",", ".")) for t in fields) and any("," in t for t in fields):
+            return (f"fields separated by {called} and ',' as the decimal mark (a spreadsheet's export in a locale "
+                    "such as German or French)", f"sep={sep!r}, decimal=','")
+    return None
+
+
+def _csv_layout(path: Path) -> tuple[list[str] | None, int]:
+    """``(header names or None, lines to skip)`` of a numeric CSV; one clear error for an empty file, a first
+    line that mixes numbers and text, or another separator or decimal mark (a spreadsheet's locale export)."""
+    with open(path, encoding="utf-8-sig", errors="replace") as f:  # -sig: a byte-order mark is not data
+        lines = [line for line in (f.readline(), f.readline()) if line.strip()]
+    if not lines:
+        raise MatrixFileError(f"{path}: the file is empty; a CSV needs one line per sample, its fields separated by ','")
+    for line in lines:
+        other = _other_layout(line)
+        if other is not None:
+            how, args = other
+            raise MatrixFileError(
+                f"{path}: its numbers are written with {how}, but deconf reads ',' between fields and '.' as the "
+                f"decimal mark; export it again with those settings, or convert it, e.g. "
+                f"pandas.read_csv(path, {args}).to_csv('fixed.csv', index=False)"
+            )
+    fields = [t.strip() for t in lines[0].strip().split(",")]
     numeric = [_is_number(t) for t in fields]
     if any(numeric) and not all(numeric):
         bad = [t for t, ok in zip(fields, numeric) if not ok]
@@ -201,10 +308,35 @@ def _read_csv(path: Path) -> np.ndarray:
             f"{path}: line 1 mixes numbers and text ({', '.join(repr(t) for t in bad[:3])}): a typo in the data, or a "
             "header with numeric names? Fix the line, or make every field of a header a name"
         )
+    if all(numeric):
+        return None, 0
+    return [t.strip('"') for t in fields], 1
+
+
+def _column_index(path: Path, names: list[str] | None, name: str) -> int:
+    if names is None:
+        raise MatrixFileError(f"{path}: has no header line, so no column is named {name!r}")
+    if name not in names:
+        raise MatrixFileError(f"{path}: has no column {name!r}; its columns are {', '.join(names)}")
+    return names.index(name)
+
+
+def _read_csv(path: Path, without: str | None = None) -> np.ndarray:
+    """A numeric CSV (:func:`_csv_layout`), without the column headed ``without``."""
+    names, skip = _csv_layout(path)
+    cols = None
+    if without is not None:
+        drop = _column_index(path, names, without)
+        cols = [j for j in range(len(names)) if j != drop]
     try:
-        return np.loadtxt(path, delimiter=",", skiprows=0 if all(numeric) else 1, ndmin=2, dtype=np.float64)
+        with open(path, encoding="utf-8-sig", errors="replace") as f, warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numpy warns "input contained no data" for a header alone
+            x = np.loadtxt(f, delimiter=",", skiprows=skip, usecols=cols, ndmin=2, dtype=np.float64)
     except ValueError as e:
         raise MatrixFileError(f"{path}: not a numeric CSV ({str(e).splitlines()[0]})") from None
+    if x.shape[0] == 0:
+        raise MatrixFileError(f"{path}: has a header line but no data rows")
+    return x
 
 
 def _read_netcdf(path: Path, var: str | None) -> np.ndarray:

@@ -66,7 +66,7 @@ class Standardization:
         """(m, p) -> standardized float64 (m, p); a list of (T_i, p) episodes maps element-wise."""
         if isinstance(x, (list, tuple)) and len(x) > 0 and all(np.ndim(e) == 2 for e in x):
             return [self.apply(e, name) for e in x]
-        t = as_data(x, name, min_rows=1, n_features=self.mean.shape[0])
+        t = as_data(x, name, min_rows=1, n_features=self.mean.shape[0], mask_hint=False)
         return (t.numpy() - self.mean) / self.scale
 
 
@@ -149,8 +149,13 @@ class Substitution:
         """Posterior means for new rows without refitting: (m, p) -> (m, k), same array kind as ``new_obs``.
 
         For a sequence model ``new_obs`` holds whole episodes (``episode_starts`` (m,) marks their first rows,
-        or pass a list of (T_i, p) arrays; omitted: one episode) and the result is the filtered means.
+        or pass a list of (T_i, p) arrays; omitted: one episode) and the result is the filtered means. Rows must
+        be complete (no NaN): drop or impute the others first.
         """
+        from deconf.models.sequence import stack_episodes
+
+        stacked = stack_episodes(new_obs, episode_starts, "new_obs")[0] if self.sequential else new_obs
+        as_data(stacked, "new_obs", min_rows=1, n_features=self.obs.shape[1], mask_hint=False)  # no mask= here
         rows = new_obs if self.standardization is None else self.standardization.apply(new_obs, "new_obs")
         if self.sequential:
             return _like(self.model.posterior_mean(rows, episode_starts=episode_starts), new_obs, "latent")
@@ -299,7 +304,8 @@ def substitute(
     Parameters
     ----------
     obs : array-like of shape (n, p), or a list of (T_i, p) episodes
-        numpy array, torch tensor or xarray DataArray (rows = samples).
+        numpy array, torch tensor or xarray DataArray (rows = samples), complete: drop or impute rows with NaN
+        first (a model's own ``fit(x, mask=)`` can leave entries out, but the check here holds out entries itself).
     model : str or FactorModel
         Static: "ppca" (exact), "vae", "pf" (Poisson factorization), "def" (deep exponential family).
         Sequence: "lgssm" (linear-Gaussian state space, exact Kalman filter), "dmm" (deep Markov model).
@@ -340,7 +346,7 @@ def substitute(
     if not isinstance(standardize, bool):
         raise TypeError(f"standardize must be True or False; got {standardize!r}")
     rows, episode_starts = stack_episodes(obs, episode_starts, "obs")
-    x = as_data(rows, "obs")  # validates before anything is fitted
+    x = as_data(rows, "obs", mask_hint=False)  # validates before anything is fitted
     fm = _model_for(model, latent_dim, model_kwargs)
     scaling = Standardization.fit(x.numpy()) if standardize else None
     x_fit = x if scaling is None else torch.from_numpy(scaling.apply(x))

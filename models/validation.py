@@ -34,6 +34,7 @@ def as_data(
     min_rows: int = 2,
     n_features: int | None = None,
     check_finite: bool = True,
+    mask_hint: bool = True,
 ) -> torch.Tensor:
     """Validate a data matrix and return it as a 2-D floating tensor.
 
@@ -51,6 +52,9 @@ def as_data(
         Required number of columns (the width the model was fitted on).
     check_finite : bool
         Set False only when the caller proves finiteness another way (see ``PPCA.posterior_mean``).
+    mask_hint : bool
+        Whether the NaN error suggests ``mask=``: True for the models' own methods, which take it; False for
+        callers that need complete rows (``deconf.substitute``, ``transform``, ``compare``, the CLI).
 
     Raises
     ------
@@ -96,9 +100,10 @@ def as_data(
                     f"{name} has values up to {float(np.abs(arr).max()):.3g} in magnitude, beyond the range of "
                     f"{str(dtype).replace('torch.', '')}; rescale it (e.g. standardize=True)."
                 )
-            raise ValueError(
-                f"{name} contains NaN or inf in {bad} row(s); drop or impute them, or pass mask= to mark entries as missing."
-            )
+            first = int(torch.nonzero(~finite.all(1))[0, 0])
+            fix = ("drop or impute them, or pass mask= to mark entries as missing." if mask_hint
+                   else "drop or impute those rows first.")
+            raise ValueError(f"{name} contains NaN or inf in {bad} row(s) (the first is row {first}); {fix}")
     return t
 
 
