@@ -350,7 +350,8 @@ def _episode_starts(args: argparse.Namespace, n: int, models: Sequence[str]) -> 
             ids = io.read_column(args.data, column)
         except io.MatrixFileError as e:
             raise CLIError(f"--episode-column: {e}") from None
-        starts = np.r_[True, ids[1:] != ids[:-1]]
+        ids = [str(v) for v in ids]
+        starts = np.r_[True, [a != b for a, b in zip(ids[1:], ids[:-1])]]
         firsts = np.flatnonzero(starts)
         seen: dict[str, int] = {}
         for row in firsts:
