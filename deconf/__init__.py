@@ -14,7 +14,8 @@ import sys
 import types
 
 __version__ = "0.1.0"
-__all__ = ["substitute", "Substitution", "compare", "load", "save_model", "__version__"]
+__all__ = ["substitute", "Substitution", "compare", "load", "save_model", "estimate_effects", "EffectEstimates",
+           "__version__"]
 
 _LAZY = {
     "substitute": "deconf.substitute",
@@ -22,6 +23,8 @@ _LAZY = {
     "load": "deconf.substitute",
     "save_model": "deconf.substitute",
     "compare": "deconf.checks",
+    "estimate_effects": "deconf.effects",
+    "EffectEstimates": "deconf.effects",
 }
 
 
