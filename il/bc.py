@@ -35,6 +35,9 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from deconf.il.validation import (check_array, check_choice, check_columns, check_flag, check_int, check_number,
+                                  check_seed)
+
 Groups = tuple[tuple[int, ...], ...]
 
 #: The settings ``robust=True`` fills in (any of them can still be overridden by keyword).
@@ -45,7 +48,16 @@ PLAIN_BC = {"output": "linear", "optimizer": "adam", "weight_decay": 0.0, "membe
 
 def validate_groups(groups: Sequence[Sequence[int]], d: int) -> Groups:
     """Check that ``groups`` partitions ``range(d)`` (each column in exactly one non-empty group)."""
-    out = tuple(tuple(int(i) for i in g) for g in groups)
+    if isinstance(groups, (str, bytes)) or not hasattr(groups, "__iter__"):
+        raise TypeError(f"groups must be a sequence of sequences of column indices; got {groups!r}")
+    out = []
+    for g in groups:
+        if isinstance(g, (str, bytes)) or not hasattr(g, "__iter__"):
+            raise TypeError(f"groups must be a sequence of sequences of column indices; got {groups!r}")
+        if any(isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)) for i in g):
+            raise TypeError(f"groups must hold integer column indices; got {groups!r}")
+        out.append(tuple(int(i) for i in g))
+    out = tuple(out)
     flat = sorted(i for g in out for i in g)
     if any(len(g) == 0 for g in out) or flat != list(range(d)):
         raise ValueError(f"groups must partition the {d} input columns into non-empty groups, got {groups}")
@@ -99,16 +111,22 @@ class BCPolicy(nn.Module):
                  graph_conditioned: bool = False, *, output: str = "linear", members: int = 1,
                  columns: Sequence[int] | None = None, groups: Sequence[Sequence[int]] | None = None) -> None:
         super().__init__()
-        if output not in ("linear", "tanh"):
-            raise ValueError(f"output must be 'linear' or 'tanh', got {output!r}")
-        if members < 1:
-            raise ValueError("members must be >= 1")
+        check_int(input_dim, "input_dim", minimum=1)
+        check_int(action_dim, "action_dim", minimum=1)
+        check_choice(output, "output", ("linear", "tanh"))
+        check_int(members, "members", minimum=1)
+        check_flag(graph_conditioned, "graph_conditioned")
+        if isinstance(hidden, (str, bytes, int, np.integer)) or not hasattr(hidden, "__iter__"):
+            raise TypeError(f"hidden must be a tuple of positive integers (layer widths); got {hidden!r}")
+        for h in hidden:
+            if isinstance(h, (bool, np.bool_)) or not isinstance(h, (int, np.integer)):
+                raise TypeError(f"hidden must hold positive integers (layer widths); got {hidden!r}")
+            if h < 1:
+                raise ValueError(f"hidden must hold positive integers (layer widths); got {hidden!r}")
         self.input_dim, self.action_dim = int(input_dim), int(action_dim)
         self.hidden, self.graph_conditioned = tuple(int(h) for h in hidden), bool(graph_conditioned)
         self.output, self.members = output, int(members)
-        self.columns = None if columns is None else tuple(int(c) for c in columns)
-        if self.columns is not None and (not self.columns or not all(0 <= c < self.input_dim for c in self.columns)):
-            raise ValueError(f"columns must be a non-empty subset of range({self.input_dim}), got {columns}")
+        self.columns = None if columns is None else check_columns(columns, "columns", self.input_dim)
         width_in = self.input_dim if self.columns is None else len(self.columns)
         self.groups = None if groups is None else validate_groups(groups, width_in)
         nets = []
@@ -134,6 +152,9 @@ class BCPolicy(nn.Module):
     def members_forward(self, x: torch.Tensor, mask: torch.Tensor | None = None,
                         noise_std: float = 0.0, generator: torch.Generator | None = None) -> torch.Tensor:
         """Each member's actions (M, n, a) for raw inputs ``x`` (n, d) (training uses this)."""
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"calling a BCPolicy takes a torch tensor, got {type(x).__name__}; use "
+                            "policy.predict(inputs) for numpy arrays")
         if self.columns is not None:
             x = x.index_select(-1, self._cols)
         h = (x - self.input_mean) / self.input_std
@@ -177,7 +198,8 @@ class BCPolicy(nn.Module):
         if single:
             x = x[None]
         if x.shape[-1] != self.input_dim:
-            raise ValueError(f"expected inputs with {self.input_dim} columns, got shape {tuple(x.shape)}")
+            raise ValueError(f"inputs must have {self.input_dim} columns (the width the policy was trained on); got "
+                             f"shape {tuple(x.shape)}: the observations must be laid out as the training inputs")
         m = None
         if mask is not None:
             m = torch.as_tensor(np.asarray(mask), dtype=torch.float32)
@@ -255,6 +277,37 @@ def _validation_split(episode_ids: np.ndarray, val_frac: float, seed: int) -> np
     return np.isin(episode_ids, val)
 
 
+def _check_train_args(inputs: np.ndarray, actions: np.ndarray, args: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Every :func:`train_bc` argument, checked before anything is computed; returns the data as numpy arrays."""
+    x = check_array(inputs, "inputs", min_rows=2)
+    y = check_array(actions, "actions", min_rows=2)
+    if len(x) != len(y):
+        raise ValueError(f"inputs and actions must have the same number of rows; got {len(x)} and {len(y)}")
+    check_int(args["epochs"], "epochs", minimum=1)
+    check_int(args["batch_size"], "batch_size", minimum=1)
+    check_number(args["lr"], "lr", minimum=0.0, strict=True)
+    check_seed(args["seed"])
+    for flag in ("graph_conditioned", "progress", "robust"):
+        check_flag(args[flag], flag)
+    if args["weight_decay"] is not None:
+        check_number(args["weight_decay"], "weight_decay", minimum=0.0)
+    if args["output"] is not None:
+        check_choice(args["output"], "output", ("linear", "tanh"))
+    if args["optimizer"] is not None:
+        check_choice(args["optimizer"], "optimizer", ("adam", "adamw"))
+    if args["members"] is not None:
+        check_int(args["members"], "members", minimum=1)
+    check_number(args["input_noise"], "input_noise", minimum=0.0)
+    check_number(args["val_frac"], "val_frac", minimum=0.0, maximum=1.0, strict_max=True)
+    if args["episode_ids"] is not None:
+        ids = check_array(args["episode_ids"], "episode_ids", ndim=1, integer=True)
+        if len(ids) != len(x):
+            raise ValueError(f"episode_ids must have one entry per row of inputs ({len(x)}); got {len(ids)}")
+    if args["columns"] is not None:
+        check_columns(args["columns"], "columns", x.shape[1])
+    return x, y
+
+
 def train_bc(
     inputs: np.ndarray,
     actions: np.ndarray,
@@ -327,20 +380,31 @@ def train_bc(
     -------
     BCPolicy
         In eval mode, with ``input_mean`` / ``input_std`` from ``inputs`` (std floored at 1e-6 -> 1).
+
+    Raises
+    ------
+    TypeError
+        For non-numeric data, a non-integer count or seed, or a flag (``robust``, ...) that is not True/False.
+    ValueError
+        For data that is not 2-D, has fewer than 2 rows, NaN or inf, or rows that do not match; a count below 1
+        (``epochs``, ``batch_size``, ``members``), a non-positive ``lr``, a negative ``weight_decay`` or
+        ``input_noise``, ``val_frac`` outside [0, 1), an unknown ``output`` / ``optimizer``, ``columns`` out of
+        range or repeated, ``groups`` that do not partition the columns. Each message names the argument.
     """
+    x_in, y_in = _check_train_args(inputs, actions, locals())  # locals() holds the parameters only, here
+    seed = int(seed)  # a numpy integer too (torch.Generator takes Python ints only)
     preset = {**(ROBUST_BC if robust else PLAIN_BC)}
     for key, val in (("output", output), ("optimizer", optimizer), ("weight_decay", weight_decay),
                      ("members", members)):
         if val is not None:
             preset[key] = val
-    if preset["optimizer"] not in ("adam", "adamw"):
-        raise ValueError(f"optimizer must be 'adam' or 'adamw', got {preset['optimizer']!r}")
     members = int(preset["members"])
-    x = torch.as_tensor(np.asarray(inputs), dtype=torch.float32)
-    y = torch.as_tensor(np.asarray(actions), dtype=torch.float32)
-    if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):
-        raise ValueError(f"inputs (n, d) and actions (n, a) must be 2-d with equal n, got {tuple(x.shape)}, "
-                         f"{tuple(y.shape)}")
+    x = torch.as_tensor(x_in, dtype=torch.float32)
+    y = torch.as_tensor(y_in, dtype=torch.float32)
+    for name, raw, t in (("inputs", x_in, x), ("actions", y_in, y)):
+        if not bool(torch.isfinite(t).all()):  # finite in float64, but not in the policy's float32
+            raise ValueError(f"{name} has values up to {float(np.abs(raw).max()):.3g} in magnitude, beyond float32's "
+                             "range; rescale it")
     n, d = x.shape
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -420,7 +484,11 @@ def refit_bc(inputs: np.ndarray, actions: np.ndarray, mask: np.ndarray, *, robus
         Not graph-conditioned; takes all d columns (so it runs in the same environment) and reads only
         ``columns = flatnonzero(mask)``.
     """
-    cols = np.flatnonzero(np.asarray(mask) > 0)
+    x = check_array(inputs, "inputs", min_rows=2)
+    m = check_array(mask, "mask", ndim=1, width=None)
+    if len(m) != x.shape[1] or not np.isin(m, (0, 1)).all():
+        raise ValueError(f"mask must be a 0/1 vector with one entry per input column ({x.shape[1]}); got {m!r}")
+    cols = np.flatnonzero(m > 0)
     if len(cols) == 0:
-        raise ValueError("the chosen graph keeps no input")
+        raise ValueError("mask keeps no input: the chosen graph must keep at least one column")
     return train_bc(inputs, actions, robust=robust, columns=cols.tolist(), **kwargs)

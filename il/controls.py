@@ -16,19 +16,35 @@ from typing import Any
 
 import numpy as np
 
+from deconf.il.validation import check_array, check_int, check_seed
 from deconf.models.sequence import as_starts, stack_episodes
 
 
 class RandomProjection:
-    """The control for z: k random projections of the standardized x (same interface as a Substitution)."""
+    """The control for z: k random projections of the standardized x (same interface as a Substitution).
+
+    Parameters
+    ----------
+    x : array-like of shape (n, p)
+        The rows whose mean and std standardize x (n >= 2).
+    k : int
+        Number of projections (>= 1).
+    seed : int
+        Seeds the projection matrix (p, k), entries N(0, 1 / p).
+    """
 
     def __init__(self, x: np.ndarray, k: int, *, seed: int) -> None:
+        x = check_array(x, "x", min_rows=2)
+        check_int(k, "k", minimum=1)
+        check_seed(seed)
         rng = np.random.default_rng(seed)
         self.mean, self.std = x.mean(0), x.std(0) + 1e-8
         self.proj = rng.normal(size=(x.shape[1], k)) / np.sqrt(x.shape[1])
         self.latent_dim = k
 
     def transform(self, x: np.ndarray) -> np.ndarray:
+        """z = standardized x @ projections, (m, p) -> (m, k)."""
+        x = check_array(x, "x", width=len(self.mean), min_rows=0)
         return ((np.asarray(x) - self.mean) / self.std) @ self.proj
 
 
@@ -51,11 +67,13 @@ class HistoryStack:
     sequential = True
 
     def __init__(self, num_features: int, lags: Sequence[int] | None = None) -> None:
+        if lags is not None and (isinstance(lags, (str, bytes)) or not hasattr(lags, "__iter__") or any(
+                isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) for v in lags)):
+            raise ValueError(f"lags must be distinct positive integers; got {lags!r}")
         lags = tuple(range(4, 49, 4)) if lags is None else tuple(int(v) for v in lags)
         if not lags or any(v < 1 for v in lags) or len(set(lags)) != len(lags):
             raise ValueError(f"lags must be distinct positive integers; got {lags}")
-        if int(num_features) < 1:
-            raise ValueError(f"num_features must be positive; got {num_features}")
+        check_int(num_features, "num_features", minimum=1)
         self.num_features, self.lags = int(num_features), tuple(sorted(lags))
         self.latent_dim = len(self.lags) * self.num_features
 
@@ -81,7 +99,9 @@ class HistoryFilter:
     interface): ``reset(env_mask)``, ``step(x (num_envs, p), env_mask) -> (num_envs, H p)``."""
 
     def __init__(self, stack: HistoryStack, num_envs: int) -> None:
-        self.stack, self.num_envs = stack, int(num_envs)
+        if not isinstance(stack, HistoryStack):
+            raise TypeError(f"stack must be a HistoryStack; got {type(stack).__name__}")
+        self.stack, self.num_envs = stack, check_int(num_envs, "num_envs", minimum=1)
         depth = max(stack.lags) + 1
         self._frames = np.zeros((self.num_envs, depth, stack.num_features))  # [:, 0] is x_t
         self._fresh = np.ones(self.num_envs, dtype=bool)

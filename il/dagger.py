@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 
 from deconf.il.bc import BCPolicy, train_bc
 from deconf.il.expert_labels import collect_expert_labels, true_state
+from deconf.il.validation import check_array, check_callable, check_flag, check_int, check_policy, check_seed
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,39 @@ class DaggerResult:
     labels_per_round: np.ndarray
     expert_queries: int
     episodes: int
+
+
+def _check_dagger_args(expert: Any, make_env_fn: Any, inputs: Any, actions: Any, iterations: Any,
+                       episodes_per_iteration: Any, expert_labels: Any, seed: Any, train_kwargs: Any,
+                       wrap_vector: Any, state_fn: Any, progress: Any) -> None:
+    """Every :func:`dagger` argument, checked before the first fit (the data again by :func:`train_bc`)."""
+    import inspect
+
+    check_policy(expert, "expert")
+    check_callable(make_env_fn, "make_env_fn")
+    x = check_array(inputs, "inputs", min_rows=2)
+    y = check_array(actions, "actions", min_rows=2)
+    if len(x) != len(y):
+        raise ValueError(f"inputs and actions must have the same number of rows; got {len(x)} and {len(y)}")
+    check_int(iterations, "iterations", minimum=1)
+    check_int(episodes_per_iteration, "episodes_per_iteration", minimum=1)
+    check_int(expert_labels, "expert_labels", minimum=1)
+    if expert_labels < iterations:
+        raise ValueError(f"expert_labels ({expert_labels}) must be at least iterations ({iterations}): the label "
+                         "budget is split over the rounds, and each needs one label")
+    check_seed(seed)
+    if train_kwargs is not None:
+        if not isinstance(train_kwargs, dict):
+            raise TypeError(f"train_kwargs must be a dict of train_bc settings; got {type(train_kwargs).__name__}")
+        known = set(inspect.signature(train_bc).parameters) - {"inputs", "actions"}
+        unknown = sorted(set(train_kwargs) - known)
+        if unknown:
+            raise ValueError(f"train_kwargs has settings train_bc does not take: {', '.join(unknown)}")
+        if "seed" in train_kwargs:
+            raise ValueError("train_kwargs must not set seed: dagger's seed= seeds every fit")
+    check_callable(wrap_vector, "wrap_vector", allow_none=True)
+    check_callable(state_fn, "state_fn")
+    check_flag(progress, "progress")
 
 
 def dagger(
@@ -97,7 +131,20 @@ def dagger(
     Returns
     -------
     DaggerResult
+
+    Raises
+    ------
+    TypeError
+        If ``expert``, ``make_env_fn``, ``wrap_vector`` or ``state_fn`` is not callable, a count or seed is not an
+        integer, or ``train_kwargs`` is not a dict.
+    ValueError
+        For data :func:`~deconf.il.bc.train_bc` cannot use, a count below 1, fewer ``expert_labels`` than
+        ``iterations``, a negative ``seed``, or ``train_kwargs`` naming a setting train_bc does not take (or
+        ``seed``). ``episode_ids`` and ``val_frac`` in ``train_kwargs`` are dropped (the expert's labels belong to
+        no demonstration episode).
     """
+    _check_dagger_args(expert, make_env_fn, inputs, actions, iterations, episodes_per_iteration, expert_labels, seed,
+                       train_kwargs, wrap_vector, state_fn, progress)
     kw = {"robust": True, **(train_kwargs or {}), "seed": seed, "progress": False}
     kw.pop("episode_ids", None)
     kw.pop("val_frac", None)  # aggregated rows have no demonstration episode ids

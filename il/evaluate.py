@@ -20,6 +20,7 @@ import torch
 from gymnasium.vector import VectorEnv
 from scipy import stats
 
+from deconf.il.validation import check_actions, check_array, check_callable, check_int, check_policy, check_seed
 from deconf.il.vector_env import LeanVectorEnv
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
@@ -53,7 +54,11 @@ class EvalResult:
 
     @classmethod
     def from_returns(cls, returns: np.ndarray, lengths: np.ndarray, seeds: np.ndarray) -> EvalResult:
-        """Summarize per-episode returns (n,) with a 95% t interval."""
+        """Summarize per-episode returns (n,) with a 95% t interval (``lengths`` and ``seeds`` also (n,))."""
+        check_array(returns, "returns", ndim=1)
+        for name, v in (("lengths", lengths), ("seeds", seeds)):
+            if len(check_array(v, name, ndim=1, min_rows=0)) != len(returns):
+                raise ValueError(f"{name} must have one entry per return ({len(returns)}); got {len(v)}")
         r = np.asarray(returns, dtype=np.float64)
         mean = float(r.mean())
         half = 0.0
@@ -66,9 +71,10 @@ class EvalResult:
         return f"{self.mean:.1f} [{self.ci_low:.1f}, {self.ci_high:.1f}] (n={len(self.returns)})"
 
 
-def _as_policy_fn(policy: PolicyFn | object) -> PolicyFn:
-    predict = getattr(policy, "predict", None)
-    return predict if callable(predict) else policy  # type: ignore[return-value]
+def _as_policy_fn(policy: PolicyFn | object, name: str = "policy_fn") -> PolicyFn:
+    """The policy's ``predict`` if it has one, else the policy itself (a ``TypeError`` naming ``name`` if neither
+    is callable)."""
+    return check_policy(policy, name)
 
 
 def evaluate(
@@ -103,11 +109,21 @@ def evaluate(
     Returns
     -------
     EvalResult
+
+    Raises
+    ------
+    TypeError
+        If ``policy_fn``, ``make_env_fn`` or ``wrap_vector`` is not callable, or a count or seed is not an integer.
+    ValueError
+        For ``n_episodes`` or ``num_envs`` below 1, a negative ``seed``, or actions of the wrong width or with NaN.
     """
-    if n_episodes < 1:
-        raise ValueError("n_episodes must be >= 1")
     act = _as_policy_fn(policy_fn)
-    num_envs = min(n_episodes, 8) if num_envs is None else max(1, min(int(num_envs), n_episodes))
+    check_callable(make_env_fn, "make_env_fn")
+    n_episodes = check_int(n_episodes, "n_episodes", minimum=1)
+    seed = check_seed(seed)  # a Python int: gymnasium's seeding takes no numpy integers
+    check_int(num_envs, "num_envs", minimum=1, allow_none=True)
+    check_callable(wrap_vector, "wrap_vector", allow_none=True)
+    num_envs = min(n_episodes, 8) if num_envs is None else min(int(num_envs), n_episodes)
     envs = LeanVectorEnv([make_env_fn for _ in range(num_envs)])
     if wrap_vector is not None:
         envs = wrap_vector(envs)
@@ -119,7 +135,7 @@ def evaluate(
         obs, _ = envs.reset(seed=[seed + int(j) for j in episode])
         with torch.inference_mode():
             while np.any(episode < n_episodes):
-                actions = np.asarray(act(obs))
+                actions = check_actions(act(obs), num_envs, envs.single_action_space.shape, "policy_fn")
                 obs, rew, term, trunc, _ = envs.step(actions.reshape((num_envs, *envs.single_action_space.shape)))
                 ep_return += rew
                 ep_len += 1
@@ -141,7 +157,17 @@ def evaluate(
 
 
 def heldout_r2(features: np.ndarray, target: np.ndarray, episode_ids: np.ndarray) -> float:
-    """R^2 of a least-squares fit of ``target`` (n, d) on ``features`` (n, f), held out by episode (last 20%)."""
+    """R^2 of a least-squares fit of ``target`` (n, d) on ``features`` (n, f), held out by episode (last 20%).
+
+    ``episode_ids`` (n,) gives each row's episode; the rows of the last 20% of the episodes are held out (with a
+    single episode, the fit is scored on its own rows).
+    """
+    features = check_array(features, "features", min_rows=2)
+    target = check_array(target, "target", ndim=(1, 2), min_rows=2)
+    episode_ids = check_array(episode_ids, "episode_ids", ndim=1, integer=True)
+    if not len(features) == len(target) == len(episode_ids):
+        raise ValueError(f"features, target and episode_ids must have the same number of rows; got "
+                         f"{len(features)}, {len(target)} and {len(episode_ids)}")
     cut = np.quantile(np.unique(episode_ids), 0.8)
     tr, te = episode_ids <= cut, episode_ids > cut
     if not te.any():
@@ -149,4 +175,6 @@ def heldout_r2(features: np.ndarray, target: np.ndarray, episode_ids: np.ndarray
     a = np.c_[features, np.ones(len(features))]
     coef, *_ = np.linalg.lstsq(a[tr], target[tr], rcond=None)
     resid = target[te] - a[te] @ coef
+    if not ((target[te] - target[te].mean(0)) ** 2).sum() > 0:
+        raise ValueError("target is constant on the held-out rows: R^2 is undefined")
     return float(1 - (resid**2).sum() / ((target[te] - target[te].mean(0)) ** 2).sum())

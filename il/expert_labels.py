@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from gymnasium.vector import VectorEnv
 
-from deconf.il.evaluate import _as_policy_fn
+from deconf.il.validation import check_actions, check_callable, check_int, check_policy, check_seed
 from deconf.il.vector_env import LeanVectorEnv
 
 
@@ -112,10 +112,23 @@ def collect_expert_labels(
     Returns
     -------
     LabeledStates
+
+    Raises
+    ------
+    TypeError
+        If ``policy_fn``, ``expert``, ``make_env_fn``, ``wrap_vector`` or ``state_fn`` is not callable, or a count or
+        seed is not an integer.
+    ValueError
+        For ``n_episodes`` or ``max_labels`` below 1, a negative ``seed``, or actions of the wrong width or with NaN.
     """
-    act, label = _as_policy_fn(policy_fn), _as_policy_fn(expert)
+    act, label = check_policy(policy_fn, "policy_fn"), check_policy(expert, "expert")
+    check_callable(make_env_fn, "make_env_fn")
+    E = check_int(n_episodes, "n_episodes", minimum=1)
+    seed = check_seed(seed)  # a Python int: gymnasium's seeding takes no numpy integers
+    check_int(max_labels, "max_labels", minimum=1, allow_none=True)
+    check_callable(wrap_vector, "wrap_vector", allow_none=True)
+    check_callable(state_fn, "state_fn")
     budget = np.inf if max_labels is None else int(max_labels)
-    E = int(n_episodes)
     base = LeanVectorEnv([make_env_fn for _ in range(E)])
     envs = base if wrap_vector is None else wrap_vector(base)
     # true_state reads the unwrapped env: resolve the wrapper chains once, not per step and sub-env
@@ -132,10 +145,15 @@ def collect_expert_labels(
                 s = np.stack([state_fn(sources[i]) for i in idx])
                 inputs.append(np.asarray(obs)[idx].copy())
                 states.append(s)
-                labels.append(np.asarray(label(s)).reshape(len(idx), -1))
+                lab = np.asarray(label(s))
+                if lab.size == 0 or lab.size % len(idx):
+                    raise ValueError(f"expert returned actions of shape {lab.shape} for {len(idx)} state(s); it must "
+                                     f"return one action per state, e.g. shape ({len(idx)}, a)")
+                labels.append(lab.reshape(len(idx), -1))
                 rows.append(idx)
                 n += len(idx)
-                actions = np.asarray(act(obs)).reshape((E, *envs.single_action_space.shape))
+                shape = envs.single_action_space.shape
+                actions = check_actions(act(obs), E, shape, "policy_fn").reshape((E, *shape))
                 obs, rew, term, trunc, _ = envs.step(actions)
                 returns[active] += rew[active]
                 lengths[active] += 1

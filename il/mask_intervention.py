@@ -52,6 +52,8 @@ from tqdm.auto import tqdm
 
 from deconf.il.bc import Groups, group_masks, validate_groups
 from deconf.il.evaluate import evaluate
+from deconf.il.validation import (check_array, check_callable, check_choice, check_flag, check_int, check_number,
+                                  check_policy, check_seed)
 
 MODES = ("policy", "expert")
 
@@ -95,6 +97,15 @@ class MaskInterventionConfig:
         With ``refit`` given and > 0: episodes per candidate of the guard (:func:`guard_choice`; 0: no guard).
     guard_labels : int
         Expert mode: expert labels per candidate of the guard (``guard_episodes`` episodes side by side).
+
+    Raises
+    ------
+    ValueError
+        For any field it cannot use, naming the field: a count below its minimum (``iterations``,
+        ``episodes_per_iteration``, ``expert_labels``, ``score_graphs`` >= 1; ``eval_episodes``,
+        ``exact_max_groups``, ``guard_episodes``, ``guard_labels`` >= 0) or not an integer, a negative seed, a
+        ``tau`` or ``ridge_alpha`` that is not positive and finite, a negative ``parsimony``, an unknown ``mode``,
+        and in expert mode fewer ``expert_labels`` than ``iterations``.
     """
 
     iterations: int = 30
@@ -114,15 +125,31 @@ class MaskInterventionConfig:
     guard_labels: int = 1000
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.tau, (int, float)) and np.isfinite(self.tau) and self.tau > 0):
-            raise ValueError(f"tau must be a positive number; got {self.tau!r}")
-        if not (isinstance(self.parsimony, (int, float)) and np.isfinite(self.parsimony) and self.parsimony >= 0):
-            raise ValueError(f"parsimony must be a finite number >= 0 (posterior standard deviations); "
-                             f"got {self.parsimony!r}")
-        for name in ("guard_episodes", "guard_labels"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-                raise ValueError(f"{name} must be an integer >= 0; got {v!r}")
+        # every field: one ValueError naming it, whether its type or its value is wrong
+        for name, minimum in (("iterations", 1), ("episodes_per_iteration", 1), ("eval_episodes", 0),
+                              ("expert_labels", 1), ("exact_max_groups", 0), ("score_graphs", 1),
+                              ("guard_episodes", 0), ("guard_labels", 0), ("seed", 0), ("eval_seed", 0)):
+            _config_int(getattr(self, name), name, minimum)
+        _config_number(self.tau, "tau", "a positive number", strict=True)
+        _config_number(self.ridge_alpha, "ridge_alpha", "a positive number (the ridge penalty)", strict=True)
+        _config_number(self.parsimony, "parsimony", "a finite number >= 0 (posterior standard deviations)")
+        if not isinstance(self.standardize_returns, (bool, np.bool_)):
+            raise ValueError(f"standardize_returns must be True or False; got {self.standardize_returns!r}")
+        check_choice(self.mode, "mode", MODES)
+        if self.mode == "expert" and self.expert_labels < self.iterations:
+            raise ValueError(f"expert_labels ({self.expert_labels}) must be at least iterations ({self.iterations}): "
+                             "the label budget is split over the iterations, and each needs one label")
+
+
+def _config_int(value: object, name: str, minimum: int) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}; got {value!r}")
+
+
+def _config_number(value: object, name: str, what: str, *, strict: bool = False) -> None:
+    if (isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating))
+            or not np.isfinite(value) or value < 0 or (strict and value == 0)):
+        raise ValueError(f"{name} must be {what}; got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -222,7 +249,9 @@ def guard_choice(candidates: Sequence[Callable[[np.ndarray], np.ndarray]], make_
 
     Parameters
     ----------
-    candidates : sequence of callables, obs (n, d) -> actions (n, a)
+    candidates : sequence of policies
+        Each a callable, obs (n, d) -> actions (n, a), or an object with such a ``predict`` (e.g. a
+        :class:`~deconf.il.bc.BCPolicy`; its ``predict`` is used).
     make_env_fn : callable
         Builds one environment whose observations are the policies' inputs (before ``wrap_vector``).
 
@@ -230,18 +259,28 @@ def guard_choice(candidates: Sequence[Callable[[np.ndarray], np.ndarray]], make_
     -------
     GuardResult
     """
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    check_choice(mode, "mode", MODES)
     if mode == "expert" and expert is None:
         raise ValueError("mode='expert' needs an expert")
-    if not candidates:
-        raise ValueError("guard_choice needs at least one candidate")
+    if isinstance(candidates, (str, bytes)) or not hasattr(candidates, "__len__") or not candidates:
+        raise ValueError("guard_choice needs at least one candidate policy (candidates)")
+    # a policy's predict if it has one: a BCPolicy is a torch module, whose __call__ takes tensors
+    acts = [check_policy(c, f"candidates[{i}]") for i, c in enumerate(candidates)]
+    check_callable(make_env_fn, "make_env_fn")
+    for name, v in (("episodes", episodes), ("expert_labels", expert_labels)):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+            raise TypeError(f"{name} must be an integer; got {v!r}")
     if episodes < 1 or (mode == "expert" and expert_labels < 1):
         raise ValueError(f"the guard needs episodes >= 1 (and expert_labels >= 1 in expert mode); "
                          f"got {episodes}, {expert_labels}")
+    seed = check_seed(seed)
+    if mode == "expert":
+        check_policy(expert, "expert")
+    check_callable(wrap_vector, "wrap_vector", allow_none=True)
+    check_callable(state_fn, "state_fn", allow_none=True)
     scores = np.empty(len(candidates))
     queries = 0
-    for i, act in enumerate(candidates):
+    for i, act in enumerate(acts):
         if mode == "policy":
             scores[i] = evaluate(act, make_env_fn, episodes, seed=seed, num_envs=episodes,
                                  wrap_vector=wrap_vector).mean
@@ -272,13 +311,24 @@ def fit_energy(masks: np.ndarray, returns: np.ndarray, *, ridge_alpha: float = 1
         ``w = (Gc^T Gc + alpha I)^{-1} Gc^T Rc`` with centered ``Gc``, ``Rc`` (``Rc`` also scaled to
         unit std if ``standardize`` and the std is positive).
     """
-    gc, rc = _centered(masks, returns, standardize)
+    gc, rc = _centered(masks, returns, standardize, ridge_alpha)
     d = gc.shape[1]
-    return np.linalg.solve(gc.T @ gc + ridge_alpha * np.eye(d), gc.T @ rc)
+    try:
+        return np.linalg.solve(gc.T @ gc + ridge_alpha * np.eye(d), gc.T @ rc)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"the energy fit is singular for these {len(gc)} masks with ridge_alpha={ridge_alpha}; "
+                         "use ridge_alpha > 0") from None
 
 
-def _centered(masks: np.ndarray, returns: np.ndarray, standardize: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Centered masks (n, d) and centered (optionally unit-std) returns (n,) of the energy fit."""
+def _centered(masks: np.ndarray, returns: np.ndarray, standardize: bool,
+              ridge_alpha: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centered masks (n, d) and centered (optionally unit-std) returns (n,) of the energy fit (arguments checked)."""
+    masks = check_array(masks, "masks")
+    returns = check_array(returns, "returns", ndim=1)
+    if len(masks) != len(returns):
+        raise ValueError(f"masks and returns must have the same number of rows; got {len(masks)} and {len(returns)}")
+    check_number(ridge_alpha, "ridge_alpha", minimum=0.0)
+    check_flag(standardize, "standardize")
     g = np.asarray(masks, dtype=np.float64)
     r = np.asarray(returns, dtype=np.float64)
     gc, rc = g - g.mean(0), r - r.mean()
@@ -306,13 +356,20 @@ def energy_posterior_sd(masks: np.ndarray, returns: np.ndarray, weights: np.ndar
     numpy.ndarray of shape (d,)
         ``inf`` where there are too few rows (n <= d + 1) to estimate ``s^2``.
     """
-    gc, rc = _centered(masks, returns, standardize)
+    gc, rc = _centered(masks, returns, standardize, ridge_alpha)
     n, d = gc.shape
+    weights = check_array(weights, "weights", ndim=1)
+    if len(weights) != d:
+        raise ValueError(f"weights must have one entry per mask column ({d}); got {len(weights)}")
     if n <= d + 1:
         return np.full(d, np.inf)
     res = rc - gc @ np.asarray(weights, dtype=np.float64)
     s2 = float(res @ res) / (n - d - 1)
-    return np.sqrt(s2 * np.diag(np.linalg.inv(gc.T @ gc + ridge_alpha * np.eye(d))))
+    try:
+        return np.sqrt(s2 * np.diag(np.linalg.inv(gc.T @ gc + ridge_alpha * np.eye(d))))
+    except np.linalg.LinAlgError:
+        raise ValueError(f"the energy fit is singular for these {n} masks with ridge_alpha={ridge_alpha}; "
+                         "use ridge_alpha > 0") from None
 
 
 def imitation_losses(policy: object, inputs: np.ndarray, expert_actions: np.ndarray, graphs: np.ndarray,
@@ -333,6 +390,16 @@ def imitation_losses(policy: object, inputs: np.ndarray, expert_actions: np.ndar
     -------
     numpy.ndarray of shape (m,)
     """
+    if not callable(getattr(policy, "predict", None)):
+        raise TypeError(f"policy must have predict(inputs, mask=...) (a graph-conditioned policy); got "
+                        f"{type(policy).__name__}")
+    check_array(inputs, "inputs")
+    check_array(expert_actions, "expert_actions")
+    if len(inputs) != len(expert_actions):
+        raise ValueError(f"inputs and expert_actions must have the same number of rows; got {len(inputs)} and "
+                         f"{len(expert_actions)}")
+    groups = validate_groups(groups, _mask_dim(policy))
+    check_array(graphs, "graphs", width=len(groups))
     x, y = np.asarray(inputs, dtype=np.float32), np.asarray(expert_actions, dtype=np.float32)
     cols = group_masks(np.asarray(graphs, dtype=np.float32), groups, _mask_dim(policy))
     out = np.empty(len(cols))
@@ -358,6 +425,16 @@ def _input_dim(make_env_fn: Callable[[], gym.Env], wrap_vector: Callable[[Vector
         envs.close()
 
 
+def _check_graph_policy(policy: object) -> None:
+    """``policy`` must be graph-conditioned: a ``predict(obs, mask=...)`` that takes a mask."""
+    if not callable(getattr(policy, "predict", None)):
+        raise TypeError(f"policy must be a graph-conditioned policy with predict(obs, mask=...) (e.g. "
+                        f"train_bc(..., graph_conditioned=True)); got {type(policy).__name__}")
+    if getattr(policy, "graph_conditioned", True) is False:
+        raise ValueError("policy is not graph-conditioned, so it cannot be run under a graph; train it with "
+                         "train_bc(..., graph_conditioned=True)")
+
+
 def _mask_dim(policy: object) -> int:
     return int(getattr(policy, "mask_dim", getattr(policy, "input_dim")))
 
@@ -378,6 +455,11 @@ def evaluate_masks(policy: object, make_env_fn: Callable[[], gym.Env], masks: np
     -------
     numpy.ndarray of shape (T,)
     """
+    _check_graph_policy(policy)
+    width = _mask_dim(policy) if hasattr(policy, "mask_dim") or hasattr(policy, "input_dim") else None
+    masks = check_array(masks, "masks", width=width)
+    if not np.isin(masks, (0, 1)).all():
+        raise ValueError("masks must hold 0/1 entries")
     cache: dict[tuple[int, ...], float] = {}
     out = np.empty(len(masks))
     for t, m in enumerate(np.asarray(masks, dtype=np.int64)):
@@ -386,6 +468,17 @@ def evaluate_masks(policy: object, make_env_fn: Callable[[], gym.Env], masks: np
             cache[key] = evaluate(_masked(policy, m.astype(np.float32)), make_env_fn, n_episodes, seed=seed).mean
         out[t] = cache[key]
     return out
+
+
+def _refit_policy(refit: Callable[[np.ndarray], object], mask: np.ndarray) -> object:
+    """``refit(mask)``, which must be a policy: a callable (obs -> actions) or an object with ``predict``."""
+    policy = refit(mask)
+    try:
+        check_policy(policy, "refit(mask)")
+    except TypeError:
+        raise TypeError(f"refit must return a policy (a callable obs -> actions, or an object with predict, e.g. "
+                        f"refit_bc(...)); refit(mask) returned {type(policy).__name__}") from None
+    return policy
 
 
 def mask_intervention(
@@ -434,12 +527,35 @@ def mask_intervention(
     Returns
     -------
     MaskResult
+
+    Raises
+    ------
+    TypeError
+        If ``policy`` has no ``predict``, ``config`` is not a :class:`MaskInterventionConfig`, a function argument
+        (``make_env_fn``, ``wrap_vector``, ``state_fn``, ``refit``, ``expert``) is not callable, or ``refit``
+        returns something that is not a policy.
+    ValueError
+        If ``policy`` is not graph-conditioned, ``mode`` is unknown, expert mode lacks an ``expert`` or has fewer
+        labels than iterations, ``seed`` is negative, or ``groups`` do not partition the mask columns.
     """
-    mode = config.mode if mode is None else mode
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    if mode == "expert" and expert is None:
-        raise ValueError("mode='expert' needs an expert")
+    _check_graph_policy(policy)
+    check_callable(make_env_fn, "make_env_fn")
+    if not isinstance(config, MaskInterventionConfig):
+        raise TypeError(f"config must be a MaskInterventionConfig; got {type(config).__name__}")
+    if seed is not None:
+        seed = check_seed(seed)
+    check_flag(progress, "progress")
+    check_callable(wrap_vector, "wrap_vector", allow_none=True)
+    mode = config.mode if mode is None else check_choice(mode, "mode", MODES)
+    if mode == "expert":
+        if expert is None:
+            raise ValueError("mode='expert' needs an expert")
+        check_policy(expert, "expert")
+        if config.expert_labels < config.iterations:
+            raise ValueError(f"config.expert_labels ({config.expert_labels}) must be at least config.iterations "
+                             f"({config.iterations}) in expert mode: each iteration needs one label")
+    check_callable(state_fn, "state_fn", allow_none=True)
+    check_callable(refit, "refit", allow_none=True)
     seed = config.seed if seed is None else seed
     rng = np.random.default_rng(seed)
     venv = {"wrap_vector": wrap_vector}
@@ -519,10 +635,10 @@ def mask_intervention(
     mask = modes[-1].copy() if T else np.zeros(d, dtype=np.int64)
     episodes, refit_mask, refit_policy, guard_scores = T * E, None, None, None
     if refit is not None:
-        refit_mask, refit_policy = mask, refit(mask)
+        refit_mask, refit_policy = mask, _refit_policy(refit, mask)
         full = np.ones(d, dtype=np.int64)
         if config.guard_episodes > 0 and not np.array_equal(mask, full):
-            candidates = [refit_policy, refit(full)]
+            candidates = [refit_policy, _refit_policy(refit, full)]
             guard = guard_choice(candidates, make_env_fn, mode=mode, episodes=config.guard_episodes,
                                  expert_labels=config.guard_labels,
                                  seed=int(rng.integers(2**31 - 1 - config.guard_episodes)),

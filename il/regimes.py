@@ -53,6 +53,7 @@ import numpy as np
 
 from deconf.il.demonstrations import Demonstrations
 from deconf.il.envs import DropObservationDims, PreviousActionObservation, validate_dims
+from deconf.il.validation import check_actions, check_flag, check_int, check_number, check_policy, check_seed
 
 #: Per-dim std of the bundled expert's Hopper-v5 states (10 episodes, reset seeds 0..9): the noise scale.
 HOPPER_STATE_STD = np.array([0.1865, 0.0786, 0.1282, 0.3093, 0.6056, 0.5807, 1.4641, 1.1216, 2.0753, 3.1867,
@@ -75,9 +76,7 @@ class ActionRepeat(gym.Wrapper):
 
     def __init__(self, env: gym.Env, repeat: int) -> None:
         super().__init__(env)
-        if int(repeat) < 1:
-            raise ValueError(f"repeat must be >= 1, got {repeat}")
-        self.repeat = int(repeat)
+        self.repeat = check_int(repeat, "repeat", minimum=1)
         self._t = 0
         self._held: np.ndarray | None = None
 
@@ -121,7 +120,13 @@ class ObservationNoise(gym.ObservationWrapper):
     def __init__(self, env: gym.Env, std: float | Sequence[float] | np.ndarray) -> None:
         super().__init__(env)
         p = env.observation_space.shape[0]
-        std = np.broadcast_to(np.asarray(std, dtype=np.float64), (p,)).copy()
+        arr = np.asarray(std)
+        if arr.dtype.kind not in "fiu":
+            raise TypeError(f"std must be a number or {p} numbers (one per observation dim); got {std!r}")
+        if arr.ndim > 1 or (arr.ndim == 1 and len(arr) != p):
+            raise ValueError(f"std must be a number or have one entry per observation dim ({p} for "
+                             f"{getattr(env.spec, 'id', 'this env')}); got shape {arr.shape}")
+        std = np.broadcast_to(arr.astype(np.float64), (p,)).copy()
         if np.any(std < 0) or not np.all(np.isfinite(std)):
             raise ValueError("noise std must be finite and >= 0")
         self.std = std
@@ -172,7 +177,9 @@ class Regime:
     noise : float
         Observation noise std as a fraction of each dim's scale (``noise_scale``); 0: clean.
     noise_scale : array-like of shape (p,)
-        Per-dim scale (default: :data:`HOPPER_STATE_STD`).
+        Per-dim scale, one entry per observation dim of ``env_id`` (default: :data:`HOPPER_STATE_STD`, Hopper-v5's
+        11 dims). With noise on another env, pass that env's scale, e.g. ``noise_scale=demos.observations.std(0)``
+        of its expert demonstrations, or ``noise=1.0, noise_scale=<the absolute per-dim noise std>``.
     drop_dims : tuple of int
         0-based state dims the learner does not observe (the paper's "3rd" dim = index 2).
     env_id : str
@@ -200,11 +207,34 @@ class Regime:
     n_demos: int = 25
 
     def __post_init__(self) -> None:
-        if int(self.repeat) < 1:
-            raise ValueError("repeat must be >= 1")
-        if self.noise < 0:
-            raise ValueError("noise must be >= 0")
+        check_int(self.repeat, "repeat", minimum=1)
+        check_number(self.noise, "noise", minimum=0.0)
+        scale = np.asarray(self.noise_scale)
+        if scale.dtype.kind not in "fiu" or scale.ndim != 1 or len(scale) == 0:
+            raise ValueError(f"noise_scale must be one number per observation dim; got {self.noise_scale!r}")
+        if not (np.isfinite(scale).all() and (scale >= 0).all()):
+            raise ValueError("noise_scale must be finite and >= 0")
+        object.__setattr__(self, "noise_scale", tuple(float(v) for v in scale))
+        if not isinstance(self.env_id, str):
+            raise TypeError(f"env_id must be a gymnasium id (str); got {self.env_id!r}")
+        if (self.noise > 0 and self.env_id != "Hopper-v5"
+                and np.array_equal(self.noise_scale, HOPPER_STATE_STD)):
+            raise ValueError(
+                f"Regime(env_id={self.env_id!r}, noise={self.noise}) would scale the noise by Hopper-v5's state std "
+                "(the default noise_scale, HOPPER_STATE_STD: 11 dims); give the noise scale of "
+                f"{self.env_id}'s observation, one entry per dim: noise_scale=<per-dim std of its states> (e.g. "
+                "demos.observations.std(0) of its expert demonstrations)")
+        if isinstance(self.drop_dims, (str, bytes)) or not hasattr(self.drop_dims, "__iter__"):
+            raise TypeError(f"drop_dims must be a tuple of 0-based dims; got {self.drop_dims!r}")
+        for d in self.drop_dims:
+            check_int(d, "drop_dims", minimum=0)
         object.__setattr__(self, "drop_dims", tuple(int(d) for d in self.drop_dims))
+        if len(set(self.drop_dims)) != len(self.drop_dims):
+            raise ValueError(f"drop_dims repeats a dim: {self.drop_dims}")
+        check_int(self.frame_skip, "frame_skip", minimum=1)
+        check_int(self.max_episode_steps, "max_episode_steps", minimum=1, allow_none=True)
+        check_flag(self.learner_repeat, "learner_repeat")
+        check_int(self.n_demos, "n_demos", minimum=1)
 
     @property
     def noise_std(self) -> np.ndarray:
@@ -219,6 +249,11 @@ class Regime:
         if repeat and self.repeat > 1:
             env = ActionRepeat(env, self.repeat)
         if self.noise > 0:
+            p = env.observation_space.shape[0]
+            if len(self.noise_scale) != p:
+                env.close()
+                raise ValueError(f"noise_scale has {len(self.noise_scale)} entries but {self.env_id} observes {p} "
+                                 f"dims; pass noise_scale with one entry per observation dim")
             env = ObservationNoise(env, self.noise_std)
         return env
 
@@ -231,6 +266,7 @@ class Regime:
 
         ``drop_dims`` overrides the regime's; the previous action is the learner's own (zeros after reset).
         """
+        check_flag(prev_action, "prev_action")
         env = self._base(repeat=self.learner_repeat)
         drop = self.drop_dims if drop_dims is None else tuple(drop_dims)
         if drop:
@@ -260,7 +296,10 @@ def rollout_expert(expert: Any, regime: Regime, seed: int) -> dict[str, np.ndarr
     -------
     dict with ``observations`` (T, p), ``clean_observations`` (T, p), ``actions`` (T, a), ``rewards`` (T,)
     """
-    act = expert.predict if callable(getattr(expert, "predict", None)) else expert
+    act = check_policy(expert, "expert")
+    if not isinstance(regime, Regime):
+        raise TypeError(f"regime must be a Regime; got {type(regime).__name__}")
+    seed = check_seed(seed)
     env = regime.make_expert_env()
     try:
         space = env.action_space
@@ -268,8 +307,8 @@ def rollout_expert(expert: Any, regime: Regime, seed: int) -> dict[str, np.ndarr
         observations, clean, actions, rewards = [], [], [], []
         while True:
             x = info.get("clean_observation", obs)
-            a = np.clip(np.asarray(act(np.asarray(x)[None]), dtype=space.dtype).reshape(space.shape),
-                        space.low, space.high)
+            a = np.clip(np.asarray(check_actions(act(np.asarray(x)[None]), 1, space.shape, "expert"),
+                                   dtype=space.dtype).reshape(space.shape), space.low, space.high)
             nobs, r, term, trunc, info2 = env.step(a)
             observations.append(np.asarray(obs))
             clean.append(np.asarray(x))
@@ -306,7 +345,12 @@ def generate_regime_demonstrations(expert: Any, regime: Regime, n_episodes: int 
         the applied actions, so ``prev_actions`` equals the learner env's previous-action columns. Not cached
         (a 1000-step episode takes about a second).
     """
-    n_episodes = regime.n_demos if n_episodes is None else int(n_episodes)
+    check_policy(expert, "expert")
+    if not isinstance(regime, Regime):
+        raise TypeError(f"regime must be a Regime; got {type(regime).__name__}")
+    n_episodes = regime.n_demos if n_episodes is None else check_int(n_episodes, "n_episodes", minimum=1)
+    seed = check_seed(seed)
+    check_flag(clean, "clean")
     obs, acts, rews, ids = [], [], [], []
     for i in range(n_episodes):
         ep = rollout_expert(expert, regime, seed + i)
@@ -321,4 +365,6 @@ def generate_regime_demonstrations(expert: Any, regime: Regime, n_episodes: int 
 
 def expert_returns(expert: Any, regime: Regime, n_episodes: int, *, seed: int = 10_000) -> np.ndarray:
     """(n,) the expert's returns in the regime, episode j from ``reset(seed=seed + j)``."""
+    check_int(n_episodes, "n_episodes", minimum=1)
+    seed = check_seed(seed)
     return np.asarray([rollout_expert(expert, regime, seed + j)["rewards"].sum() for j in range(n_episodes)])
