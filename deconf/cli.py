@@ -13,12 +13,13 @@ commands, so Ctrl-C at any time prints one line.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 __all__ = ["main", "build_parser", "command", "load_matrix", "CLIError"]
 
@@ -295,7 +296,15 @@ def _load_x(args: argparse.Namespace, *, standardize: bool = True) -> Any:
 
     from deconf.models.validation import check_fit_data
 
-    x = load_matrix(args.data, args.var, without=getattr(args, "episode_column", None))
+    column = getattr(args, "episode_column", None)
+    if column is not None:  # a non-CSV file or a missing column: an error naming the option, not just the file
+        from deconf import io
+
+        try:
+            io.read_column(args.data, column)
+        except io.MatrixFileError as e:
+            raise CLIError(f"--episode-column {column}: {e}") from None
+    x = load_matrix(args.data, args.var, without=column)
     fit_x = x
     if getattr(args, "standardize", False):
         from deconf.substitute import Standardization
@@ -307,7 +316,7 @@ def _load_x(args: argparse.Namespace, *, standardize: bool = True) -> Any:
     return fit_x if standardize else x
 
 
-def _episode_starts(args: argparse.Namespace, n: int, models: Sequence[str]) -> Any:
+def _episode_starts(args: argparse.Namespace, n: int, models: Sequence[str]) -> np.ndarray | None:
     """The episode starts (n,) bool of ``--episode-starts`` or ``--episode-column``, validated; None without
     either. Either is an error unless one of ``models`` is a sequence model (static ones ignore episodes)."""
     import numpy as np
@@ -346,11 +355,7 @@ def _episode_starts(args: argparse.Namespace, n: int, models: Sequence[str]) -> 
         if not starts[0]:
             raise CLIError(f"{flag}: row 0 is 0, but the first row always starts an episode: make it 1")
     else:
-        try:
-            ids = io.read_column(args.data, column)
-        except io.MatrixFileError as e:
-            raise CLIError(f"--episode-column: {e}") from None
-        ids = [str(v) for v in ids]
+        ids = [str(v) for v in io.read_column(args.data, column)]  # readable: _load_x read it first
         starts = np.r_[True, [a != b for a, b in zip(ids[1:], ids[:-1])]]
         firsts = np.flatnonzero(starts)
         seen: dict[str, int] = {}
@@ -375,14 +380,14 @@ def _episodes_text(sequential: bool, starts: Any) -> str:
     return f" ({count} episode{'s' if count != 1 else ''})"
 
 
-def _staged_out_dir(args: argparse.Namespace) -> Any:
+@contextlib.contextmanager
+def _staged_out_dir(args: argparse.Namespace) -> Iterator[Path]:
     """``with _staged_out_dir(args) as tmp``: the command writes into ``tmp``, a new hidden folder beside
     ``--out-dir`` (``.NAME.*.partial``), which becomes ``--out-dir`` only when the block ends without an error:
     renamed into place (atomic) if ``--out-dir`` does not exist, else its files moved in one by one (each atomic).
     On an error or Ctrl-C the folder is removed; a SIGKILL can leave only the hidden one, never a partial
-    ``--out-dir``. Checked before any work: the folder is created at once (in the deepest existing parent, so
-    missing parents are made only at the end), and an existing ``--out-dir`` is probed for writing."""
-    import contextlib
+    ``--out-dir``. Checked on entering, before any work: the folder is created at once (in the deepest existing
+    parent, so missing parents are made only at the end), and an existing ``--out-dir`` is probed for writing."""
     import shutil
     import tempfile
 
@@ -403,24 +408,19 @@ def _staged_out_dir(args: argparse.Namespace) -> Any:
     except OSError as e:
         tmp.rmdir()
         raise CLIError(f"--out-dir {final} cannot be written: {e.strerror or e}") from None
-
-    @contextlib.contextmanager
-    def staged() -> Any:
-        try:
-            yield tmp
-            os.chmod(tmp, io.creation_mode(folder=True))  # mkdtemp makes it 0700; a folder gets what mkdir gives
-            if final.is_dir():
-                for f in tmp.iterdir():
-                    os.replace(f, final / f.name)
-                tmp.rmdir()
-            else:
-                final.parent.mkdir(parents=True, exist_ok=True)
-                os.rename(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-
-    return staged()
+    try:
+        yield tmp
+        os.chmod(tmp, io.creation_mode(folder=True))  # mkdtemp makes it 0700; a folder gets what mkdir gives
+        if final.is_dir():
+            for f in tmp.iterdir():
+                os.replace(f, final / f.name)
+            tmp.rmdir()
+        else:
+            final.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def _standardize_helps(model: Any) -> bool:
@@ -444,6 +444,7 @@ def _scale_note(x: Any) -> str:
 
 
 def _verdict(summary: Any, x: Any, standardized: bool, model: Any) -> str:
+    """The check's verdict; ``try --standardize`` is added where it can help (:func:`_standardize_helps`)."""
     rejected = summary.calibration_pvalue < 0.05
     text = f"calibration of the per-row p-values is {'rejected' if rejected else 'not rejected'} at 0.05"
     return text + (_scale_note(x) if rejected and not standardized and _standardize_helps(model) else "")

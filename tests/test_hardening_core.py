@@ -336,8 +336,9 @@ def test_bad_episode_options_are_one_error_each_before_fitting(episodes, tmp_pat
         (["compare", d / "x.npy", "--models", "ppca,vae", "--episode-starts", d / "starts.npy"], ("ppca, vae",)),
         (["fit", d / "x.csv", *lgssm, "--episode-starts", d / "starts.npy", "--episode-column", "episode"],
          ("not both",)),
-        (["fit", d / "x.csv", *lgssm, "--episode-column", "run"], ("no column 'run'", "episode, f0, f1, f2")),
-        (["fit", d / "x.npy", *lgssm, "--episode-column", "episode"], ("header line",)),
+        (["fit", d / "x.csv", *lgssm, "--episode-column", "run"],
+         ("--episode-column run", "no column 'run'", "episode, f0, f1, f2")),
+        (["fit", d / "x.npy", *lgssm, "--episode-column", "episode"], ("--episode-column episode", "header line")),
         (["fit", tmp_path / "mixed.csv", *lgssm, "--episode-column", "episode"],
          ("episode '1' starts again at row 4", "together")),
     ]
