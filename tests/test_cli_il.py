@@ -14,11 +14,12 @@ def test_demo_smoke_prints_table_and_writes_png(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
     assert main(["demo", "--profile", "smoke", "-o", str(tmp_path / "demo")]) == 0
     out = capsys.readouterr().out
-    for row in ("| expert |", "| oracle BC (full state) |", "| BC |", "| BC + z |", "| graph-conditioned BC on z + graph (expert query) |",
-                "| refit at the guarded graph |",
+    from deconf.il.paper.demo import DEMO_LABELS, REFIT_LABEL
+
+    for row in (*(f"| {label} |" for label in (*DEMO_LABELS, REFIT_LABEL)), "**What this shows:**",
                 "predictive check: p-value"):
         assert row in out
-    assert (tmp_path / "demo" / "mask_learning.png").stat().st_size > 1000
+    assert (tmp_path / "demo" / "demo_results.png").stat().st_size > 1000
     table = (tmp_path / "demo" / "demo_results.md").read_text()
     assert table.count("|") > 20
     # the CLI ran the substitute's fit and check in a second process; in one process the table is the same
@@ -27,7 +28,7 @@ def test_demo_smoke_prints_table_and_writes_png(tmp_path, monkeypatch, capsys):
     one = run_demo("smoke", out_dir=tmp_path / "one", progress=False, echo=lambda s: None, workers=1)
     assert one["table"] + "\n" == table
     # the strongest combination: the graph search runs over kept state | previous action | z
-    search = next(r for r in one["rows"] if r["config"].startswith("graph-conditioned"))
+    search = next(r for r in one["rows"] if r["key"] == "search")
     assert {"x0", "a_prev0", "z0"} <= set(search["inputs"].split(",")), search["inputs"]
     with pytest.raises(ValueError, match="workers must be 1 or 2"):
         run_demo("smoke", out_dir=tmp_path / "bad", workers=3)

@@ -8,7 +8,8 @@ the groups kept state | previous action | z, trained on random group masks, whos
 (de Haan et al. 2019), with a plain BC refitted on the chosen inputs and the guard (the refit is kept only if its
 imitation loss on 1000 expert-labeled states it visits beats the refit on all inputs, i.e. BC + z) -> a table of
 returns (mean and 95% interval over evaluation episodes) next to the expert and the oracle (BC on the full clean
-observation), and a PNG of the mask-learning curve.
+observation), ending with one sentence of what it shows (the best remedy against plain BC, paired over the same
+evaluation episodes), and a PNG of each row's return and its difference to plain BC.
 
 On two or more cores the substitute's fit and held-out check (the longest step: EM with missing entries) and
 the two cells that use z run in a second process while the other cells train here.
@@ -28,7 +29,7 @@ from deconf.il.evaluate import EvalResult
 from deconf.il.expert import load_expert
 from deconf.il.paper.cell import CellResult, run_cell
 from deconf.il.paper.protocol import PROFILES, CellConfig, Profile
-from deconf.il.paper.report import demo_table, plot_mask_curve, save_figure
+from deconf.il.paper.report import demo_table, plot_demo, save_figure
 
 #: the substitute of the demo: the exact sequence model at the k the experiments' compare chose; the demo profile
 #: caps EM at 30 iterations (fit and the check's refit alike), which keeps the held-out check (EM with missing
@@ -42,8 +43,18 @@ DEMO_CELLS = (
     CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K),
     CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K, mask_learning=True, mask_mode="expert"),
 )
-DEMO_LABELS = ("expert", "oracle BC (full state)", "BC", "BC + z", "graph-conditioned BC on z + graph (expert query)")
-REFIT_LABEL = "refit at the guarded graph"
+#: each row's key (what :func:`~deconf.il.paper.report.demo_table` and the figure read) and its name for a reader
+DEMO_KEYS = ("expert", "oracle", "bc", "bc_z", "search")
+DEMO_LABELS = (
+    "expert (the bundled SAC policy)",
+    "BC on the full state (nothing hidden)",
+    "plain BC",
+    "BC + z (z: a state-space model's estimate of the hidden state)",
+    "BC on inputs chosen by expert queries",
+)
+REFIT_KEY, REFIT_LABEL = "refit", "BC retrained on the chosen inputs"
+#: what the demo hides (DEMO_CELLS[2].drop_dims, Hopper-v5's observation index 2)
+HIDDEN, HIDDEN_DIMS = "thigh angle", "state dim 3 of 11"
 
 
 @contextmanager
@@ -152,7 +163,7 @@ def run_demo(
              " kept state | previous action | z")
 
     def report_cell(i: int, res: CellResult) -> None:
-        echo(f"      {DEMO_LABELS[i]:30s} {res.mean:8.1f}  ({res.seconds:.0f} s)")
+        echo(f"      {DEMO_LABELS[i]:{max(map(len, DEMO_LABELS))}s} {res.mean:8.1f}  ({res.seconds:.0f} s)")
 
     if workers == 2:
         import multiprocessing as mp
@@ -174,24 +185,25 @@ def run_demo(
         results = _run_cells(HERE, demos, prof, seed, progress=progress, done=report_cell)
     by_index = dict(results + theirs)
     rows = []
-    curve = None
-    for i, (cell, label) in enumerate(zip(DEMO_CELLS, DEMO_LABELS)):
+    for i, (key, label) in enumerate(zip(DEMO_KEYS, DEMO_LABELS)):
         res = by_index[i]
-        ev = EvalResult.from_returns(res.returns, np.zeros(len(res.returns)), res.episode_seeds)
-        rows.append({"config": label, "mean": ev.mean, "ci_low": ev.ci_low, "ci_high": ev.ci_high,
-                     "episodes": len(res.returns), "mask": res.mask, "inputs": res.input_names,
-                     "r2": res.r2_xz, "r2_x": res.r2_x, "queries": res.expert_queries})
-        if cell.mask_learning:
-            curve = res.curve
-        if res.refit_returns is not None:  # a plain robust BC on exactly the chosen inputs
-            ev = EvalResult.from_returns(res.refit_returns, np.zeros(len(res.refit_returns)), res.episode_seeds)
-            rows.append({**rows[-1], "config": REFIT_LABEL, "mean": ev.mean, "ci_low": ev.ci_low,
-                         "ci_high": ev.ci_high, "mask": res.refit_mask})
-    table = demo_table(rows, prof, seed)
+        rows.append(_row(key, label, res.returns, res.episode_seeds, mask=res.mask, inputs=res.input_names,
+                         r2=res.r2_xz, r2_x=res.r2_x, queries=res.expert_queries))
+        if res.refit_returns is not None:  # a plain robust BC on exactly the chosen inputs (after the guard)
+            rows.append(_row(REFIT_KEY, REFIT_LABEL, res.refit_returns, res.episode_seeds, mask=res.refit_mask,
+                             inputs=res.input_names, r2=res.r2_xz, r2_x=res.r2_x, queries=res.expert_queries))
+    table = demo_table(rows, prof, seed, hidden=f"the {HIDDEN}", hidden_dims=HIDDEN_DIMS)
     echo("[4/4] results\n" + table)
     (out / "demo_results.md").write_text(table + "\n")
-    ax = plot_mask_curve(curve, label="graph-conditioned BC on z, expert query",
-                         eval_episodes=prof.mask.eval_episodes, title="Graph search, Hopper-v5, 3rd dim dropped")
-    png = save_figure(ax, out / "mask_learning.png")
-    echo(f"table: {out / 'demo_results.md'}\nmask-learning curve: {png}")
+    title = f"Hopper-v5, {HIDDEN} hidden (seed {seed}, {prof.eval_episodes} episodes)"
+    png = save_figure(plot_demo(rows, title=title), out / "demo_results.png")
+    echo(f"table: {out / 'demo_results.md'}\nfigure (returns and differences to plain BC): {png}")
     return {"rows": rows, "check": chk.to_dict(), "png": str(png), "table": table}
+
+
+def _row(key: str, label: str, returns: np.ndarray, seeds: np.ndarray, **fields: Any) -> dict[str, Any]:
+    """One row of the demo's table: its key and name, per-episode returns and their mean with a 95% t-interval."""
+    ev = EvalResult.from_returns(returns, np.zeros(len(returns)), seeds)
+    return {"key": key, "config": label, "mean": ev.mean, "ci_low": ev.ci_low, "ci_high": ev.ci_high,
+            "episodes": len(returns), "returns": np.asarray(returns, dtype=np.float64),
+            "episode_seeds": np.asarray(seeds), **fields}

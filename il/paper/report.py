@@ -666,27 +666,110 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
 
 
 # ---------------------------------------------------------------------------------------------- the demo
-def demo_table(rows: list[dict[str, Any]], prof: Any, seed: int) -> str:
-    """The demo's markdown table: one row per configuration (``rows`` from :func:`~deconf.il.paper.demo.run_demo`)."""
+#: the demo's remedies for the hidden dim, compared with plain BC (``key`` of a row of :func:`demo_table`)
+DEMO_REMEDIES = ("bc_z", "search", "refit")
+
+
+def _paired(a: np.ndarray, b: np.ndarray, seeds_a: np.ndarray, seeds_b: np.ndarray) -> dict[str, Any]:
+    """Mean of ``a - b`` with a 95% t-interval: paired by episode when both rows ran the same reset seeds,
+    else Welch's unpaired interval."""
+    from scipy import stats
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    paired = len(a) == len(b) and np.array_equal(seeds_a, seeds_b)
+    if paired:
+        d = a - b
+        n = len(d)
+        half = float(stats.t.ppf(0.975, n - 1) * d.std(ddof=1) / np.sqrt(n)) if n > 1 else np.nan
+        diff = float(d.mean())
+    else:
+        n = min(len(a), len(b))
+        va, vb = a.var(ddof=1) / len(a) if len(a) > 1 else np.nan, b.var(ddof=1) / len(b) if len(b) > 1 else np.nan
+        se = np.sqrt(va + vb)
+        dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1)) if n > 1 and se > 0 else max(n - 1, 1)
+        half = float(stats.t.ppf(0.975, dof) * se) if n > 1 else np.nan
+        diff = float(a.mean() - b.mean())
+    return {"diff": diff, "lo": diff - half, "hi": diff + half, "n": n, "paired": paired}
+
+
+def demo_verdict(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The demo's comparison: the best remedy (highest mean among :data:`DEMO_REMEDIES`) against plain BC.
+
+    Returns the best remedy's row (``best``), plain BC's and the full-state BC's rows, and the difference in
+    return per episode, best minus plain BC, with its 95% t-interval (``diff``, ``lo``, ``hi``; paired over the
+    ``n`` shared evaluation episodes when ``paired``), and whether the best remedy's own interval lies above
+    plain BC's (``clears``).
+    """
+    by = {r["key"]: r for r in rows}
+    plain, oracle = by["bc"], by.get("oracle")
+    best = max((by[k] for k in DEMO_REMEDIES if k in by), key=lambda r: r["mean"])
+    out = _paired(best["returns"], plain["returns"], best["episode_seeds"], plain["episode_seeds"])
+    return {**out, "best": best, "plain": plain, "oracle": oracle, "clears": bool(best["ci_low"] > plain["ci_high"])}
+
+
+def _signed(v: float) -> str:
+    return f"{v:+.0f}"
+
+
+def demo_sentence(rows: list[dict[str, Any]], *, hidden: str = "the thigh angle") -> str:
+    """One sentence of what the demo's table shows and how sure it is, computed from its numbers."""
+    v = demo_verdict(rows)
+    best, plain, oracle = v["best"], v["plain"], v["oracle"]
+    cost = (f"without {hidden}, plain BC returns {plain['mean']:.0f} against {oracle['mean']:.0f} for BC on the "
+            "full state; " if oracle is not None else "")
+    if v["n"] < 2 or not np.isfinite(v["lo"]):
+        return (f"**What this shows:** {cost}with one evaluation episode per row there is no interval, so this run "
+                "shows that the pipeline works, not which row is better.")
+    pairing = f"paired over the same {v['n']} episodes" if v["paired"] else f"{v['n']} episodes each, unpaired"
+    head = (f"**What this shows:** {cost}the best remedy here, {best['config']}, scores {_signed(v['diff'])} per "
+            f"episode against plain BC (95% interval [{_signed(v['lo'])}, {_signed(v['hi'])}], {pairing})")
+    if v["lo"] > 0:
+        tail = (", so on this training seed it beats plain BC" +
+                (", and its own interval clears plain BC's." if v["clears"] else
+                 ", though the two rows' own intervals overlap (the pairing is what separates them)."))
+    elif v["hi"] < 0:
+        tail = ", so on this training seed no remedy beats plain BC."
+    else:
+        tail = (", an interval that includes 0: this run cannot tell it from plain BC (one training seed; the "
+                "committed study, results/v2, runs 10 or more per row).")
+    return head + tail
+
+
+def demo_table(rows: list[dict[str, Any]], prof: Any, seed: int, *, hidden: str = "the thigh angle",
+               hidden_dims: str = "state dim 3 of 11") -> str:
+    """The demo's markdown table, one row per policy (``rows`` from :func:`~deconf.il.paper.demo.run_demo`), ending
+    with one sentence of what it shows (:func:`demo_sentence`).
+
+    R\u00b2 is printed only on rows whose policy reads z (it measures z: how well [kept state, z] recovers the hidden
+    dim).
+    """
+    r2_x = next((r["r2_x"] for r in rows if np.isfinite(r.get("r2_x", np.nan))), float("nan"))
     lines = [
-        f"Hopper-v5, 3rd state dim dropped, previous action appended (the expert and the oracle see the full state); "
-        f"seed {seed}, {prof.eval_episodes} evaluation episodes per row, mean and 95% t-interval over episodes. "
-        "R2: held-out R2 of the dropped dim from [x, z] (x alone: "
-        f"{next((r['r2_x'] for r in rows if np.isfinite(r['r2_x'])), float('nan')):.2f}).",
+        f"Hopper-v5 with {hidden} ({hidden_dims}) hidden from the learner, which also gets its previous action as "
+        f"an input; the expert and the full-state BC see everything. One training seed ({seed}); every row is "
+        f"evaluated on the same {prof.eval_episodes} episodes: mean return and 95% t-interval. "
+        f"R\u00b2 (rows that read z): held-out R\u00b2 of {hidden} from [kept state, z] (from the kept state alone: "
+        f"{r2_x:.2f}).",
         "",
-        "| configuration | return | 95% interval | R2 | graph (kept inputs) | expert labels |",
+        "| policy | return | 95% interval | R\u00b2 of the hidden dim | inputs it reads | expert labels |",
         "|---|---:|---|---:|---|---:|",
     ]
     for r in rows:
-        graph = ""
-        if r["mask"]:
-            names = r["inputs"].split(",")
-            kept = [n for n, b in zip(names, r["mask"]) if b == "1"]
-            graph = _groups(kept) or "(none)"
-        r2 = f"{r['r2']:.2f}" if np.isfinite(r["r2"]) else ""
+        inputs = _row_inputs(r)
+        r2 = f"{r['r2']:.2f}" if "z" in inputs.split(", ") and np.isfinite(r["r2"]) else ""
         q = str(r["queries"]) if r["queries"] else ""
-        lines.append(f"| {r['config']} | {r['mean']:.1f} | [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r2} | {graph} | {q} |")
-    return "\n".join(lines)
+        lines.append(f"| {r['config']} | {r['mean']:.1f} | [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r2} | {inputs} "
+                     f"| {q} |")
+    return "\n".join(lines + ["", demo_sentence(rows, hidden=hidden)])
+
+
+def _row_inputs(row: dict[str, Any]) -> str:
+    """What a demo row's policy reads: its kept input groups (by its mask, else all its inputs)."""
+    if row["key"] in ("expert", "oracle"):
+        return "full state"
+    names = [n for n in row["inputs"].split(",") if n]
+    kept = [n for n, b in zip(names, row["mask"]) if b == "1"] if row["mask"] else names
+    return _groups(kept) or "(none)"
 
 
 def _groups(kept: list[str]) -> str:
@@ -695,22 +778,48 @@ def _groups(kept: list[str]) -> str:
     return ", ".join(name for name, prefix in parts if any(k.startswith(prefix) for k in kept))
 
 
-def plot_mask_curve(curve: np.ndarray | None, ax: Any = None, *, label: str = "mask search", eval_episodes: int = 1,
-                    title: str = "Graph search") -> Any:
-    """One mask-learning curve (T,) against the iteration; returns the axes (a new figure's when ``ax`` is None)."""
-    new = ax is None
-    if new:
-        ax = _new_axes(1, 1, (5, 3.2))[0, 0]
-    if curve is not None:
-        ax.plot(np.arange(1, len(curve) + 1), curve, marker="o", label=label)
-    from matplotlib.ticker import MaxNLocator
+#: the demo figure's short row names, by row key
+DEMO_SHORT = {"expert": "expert", "oracle": "BC, full state", "bc": "plain BC", "bc_z": "BC + z",
+              "search": "BC, inputs chosen\nby expert queries", "refit": "BC retrained on\nthe chosen inputs"}
 
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations are whole numbers
-    ax.set_xlabel("mask-learning iteration")
-    ax.set_ylabel(f"return of current mask ({eval_episodes} ep.)")
-    ax.set_title(title)
-    if curve is not None:
-        ax.legend(loc="lower right")
+
+def plot_demo(rows: list[dict[str, Any]], axes: Any = None, *, title: str = "Hopper-v5, thigh angle hidden") -> Any:
+    """The demo's figure: each row's return with its 95% interval (left), and each policy's difference to plain BC
+    per episode with its paired 95% interval (right; green: the interval excludes 0 above, red: below).
+
+    Returns the two axes (a new figure's when ``axes`` is None).
+    """
+    new = axes is None
     if new:
-        ax.figure.tight_layout()
-    return ax
+        axes = _new_axes(1, 2, (10, 3.8))[0]
+    left, right = axes[0], axes[1]
+    y = np.arange(len(rows))
+    means = np.array([r["mean"] for r in rows])
+    err = np.array([[r["mean"] - r["ci_low"] for r in rows], [r["ci_high"] - r["mean"] for r in rows]])
+    left.errorbar(means, y, xerr=err, fmt="o", capsize=3, color="C0")
+    expert = next((r for r in rows if r["key"] == "expert"), None)
+    if expert is not None:
+        left.axvline(expert["mean"], color="0.6", lw=0.8, ls="--")
+    left.set_yticks(y, [DEMO_SHORT.get(r["key"], r["config"]) for r in rows], fontsize=7)
+    left.invert_yaxis()
+    left.set_xlabel("return per episode (mean, 95% interval; dashed: expert)", fontsize=8)
+    left.set_title(title, fontsize=9)
+
+    plain = next(r for r in rows if r["key"] == "bc")
+    others = [r for r in rows if r["key"] not in ("expert", "bc")]
+    diffs = [_paired(r["returns"], plain["returns"], r["episode_seeds"], plain["episode_seeds"]) for r in others]
+    yy = np.arange(len(others))
+    for j, d in enumerate(diffs):
+        ok = np.isfinite(d["lo"])
+        color = "C2" if ok and d["lo"] > 0 else "C3" if ok and d["hi"] < 0 else "0.4"
+        xerr = [[d["diff"] - d["lo"]], [d["hi"] - d["diff"]]] if ok else None
+        right.errorbar([d["diff"]], [j], xerr=xerr, fmt="o", capsize=3, color=color)
+    right.axvline(0.0, color="0.3", lw=0.8)
+    right.set_yticks(yy, [DEMO_SHORT.get(r["key"], r["config"]) for r in others], fontsize=7)
+    right.invert_yaxis()
+    right.set_xlabel("return minus plain BC's, per episode (paired 95% interval)", fontsize=8)
+    v = demo_verdict(rows)
+    right.set_title(f"best remedy vs plain BC: {v['diff']:+.0f} [{v['lo']:+.0f}, {v['hi']:+.0f}]", fontsize=9)
+    if new:
+        axes[0].figure.tight_layout()
+    return axes
