@@ -629,6 +629,15 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- imitation learning
+def _task_name(text: str) -> str:
+    from deconf.il.tasks import get_task
+
+    try:
+        return get_task(text).name
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _tables(text: str) -> list[str]:
     tables = [t.strip() for t in text.split(",") if t.strip()]
     bad = [t for t in tables if t not in ("1", "2", "3", "4", "5")]
@@ -660,7 +669,10 @@ def _demo(args: argparse.Namespace) -> int:
 @command(
     "experiment",
     "the study: Tables 1-5 and the figures (resumable; cells run in parallel processes or on Ray)",
-    arg("--tables", type=_tables, default=["1", "2", "3", "4", "5"], help="comma-separated tables (default: 1,2,3,4,5)"),
+    arg("--task", type=_task_name, default="hopper",
+        help="hopper (Tables 1-5), walker2d or halfcheetah (the key table, Tables 1-2; default: hopper)"),
+    arg("--tables", type=_tables, default=None,
+        help="comma-separated tables (default: all of the task's: 1,2,3,4,5 for hopper, 1,2 otherwise)"),
     arg("--seeds", type=_positive, default=10, help="training seeds per cell (default: 10)"),
     arg("--run-seeds", type=_seed_list, default=None,
         help="run only these seeds, in this order, e.g. 0,3-9 (default: all of 0 .. seeds-1)"),
@@ -669,7 +681,7 @@ def _demo(args: argparse.Namespace) -> int:
              "get the seeds the 1/sqrt(seeds) rule asks for, at most this many (default: none)"),
     arg("--profile", choices=["smoke", "demo", "paper", "paper-v1"], default="paper",
         help="budget (default: paper; paper-v1: the first round's protocol)"),
-    arg("--out", type=Path, default=Path("results"), help="output folder (default: results)"),
+    arg("--out", type=Path, default=None, help="output folder (default: results for hopper, results/TASK otherwise)"),
     arg("--workers", type=_positive, default=None, help="local worker processes (default: CPU cores)"),
     arg("--executor", choices=["local", "ray"], default="local", help="local processes or a Ray cluster"),
     arg("--address", default=None, help="Ray cluster address (with --executor ray; default: a local instance)"),
@@ -684,9 +696,20 @@ def _experiment(args: argparse.Namespace) -> int:
     from deconf.il.paper.protocol import PROFILES
     from deconf.il.paper.sweep import planned_cells, run_sweep
 
+    from dataclasses import replace
+
+    from deconf.il.paper.protocol import task_tables
+
     if args.max_seeds is not None and args.max_seeds < args.seeds:
         raise CLIError(f"--max-seeds ({args.max_seeds}) must be at least --seeds ({args.seeds})")
-    prof = PROFILES[args.profile]
+    prof = replace(PROFILES[args.profile], task=args.task)
+    tabs = task_tables(args.task)
+    if args.tables is None:
+        args.tables = sorted(tabs)
+    elif [t for t in args.tables if t not in tabs]:
+        raise CLIError(f"--tables: task {args.task} has tables {','.join(sorted(tabs))}; got {','.join(args.tables)}")
+    if args.out is None:
+        args.out = Path("results") if args.task == "hopper" else Path("results") / args.task
     if (args.only is not None or args.skip is not None) and not planned_cells(args.tables, args.out, prof, args.only,
                                                                               args.skip):
         keys = ", ".join(c.key for c in planned_cells(args.tables, args.out, prof))
@@ -700,7 +723,7 @@ def _experiment(args: argparse.Namespace) -> int:
             check_seed_order(args.run_seeds, args.seeds)
         except ValueError as e:
             raise CLIError(f"--run-seeds: {e}") from None
-    path = run_sweep(args.tables, seeds=args.seeds, run_seeds=args.run_seeds, profile=args.profile, out=args.out,
+    path = run_sweep(args.tables, seeds=args.seeds, run_seeds=args.run_seeds, profile=prof, out=args.out,
                      workers=args.workers, executor=args.executor, address=args.address, only=args.only,
                      skip=args.skip, assemble_only=args.assemble_only, max_seeds=args.max_seeds)
     if not args.no_report:
@@ -733,15 +756,6 @@ def _report(args: argparse.Namespace) -> int:
     print(rep["markdown"])
     print("wrote " + ", ".join(rep["files"]))
     return 0
-
-
-def _task_name(text: str) -> str:
-    from deconf.il.tasks import get_task
-
-    try:
-        return get_task(text).name
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 @command(

@@ -40,7 +40,7 @@ from deconf.il.envs import append_z, make_env
 from deconf.il.evaluate import evaluate, heldout_r2
 from deconf.il.mask_intervention import mask_intervention
 from deconf.il.paper.protocol import (
-    HOPPER_MODEL_KWARGS, SEQUENCE_MODELS, STATIC_MODELS, CellConfig, Choices, Profile, eval_seed,
+    HOPPER_MODEL_KWARGS, CellConfig, Choices, Profile, eval_seed, task_models,
 )
 
 @dataclass
@@ -106,8 +106,9 @@ def run_cell(
     torch.manual_seed(seed)
     ep_seed = eval_seed(seed)
     steps = {} if profile.max_episode_steps is None else {"max_episode_steps": profile.max_episode_steps}
+    env_id = profile.task_record.env_id
     if cell.deconfounder == "expert":
-        res = evaluate(expert, lambda: make_env(**steps), profile.eval_episodes, seed=ep_seed)
+        res = evaluate(expert, lambda: make_env(env_id, **steps), profile.eval_episodes, seed=ep_seed)
         return CellResult(res.returns, res.seeds, np.full(profile.mask.iterations, np.nan), seconds=time.perf_counter() - t0)
 
     drop = () if cell.deconfounder == "oracle" else cell.drop_dims
@@ -120,7 +121,7 @@ def run_cell(
                          getattr(sub, "latent_dim", 0) if sub is not None else 0, demos.actions.shape[1])
 
     def env_fn():  # z is appended for all sub-envs at once by evaluate (append_z)
-        return make_env(drop_dims=drop, prev_action=prev, **steps)
+        return make_env(env_id, drop_dims=drop, prev_action=prev, **steps)
 
     wrap = append_z(sub, range(len(demos.kept_dims(drop))))
     act, trained = _train(cell, profile, inputs, demos.actions, env_fn, wrap, n_state=len(demos.kept_dims(drop)),
@@ -300,7 +301,8 @@ def choose(drop: tuple[int, ...], demos: Demonstrations, profile: Profile, *, se
     grids = profile.compare["latent_dims"]
     kw = {"seed": seed, "num_samples": int(profile.compare.get("num_samples", 100)), "progress": progress}
     k, family = {}, []
-    for models, starts in ((STATIC_MODELS, None), (SEQUENCE_MODELS, demos.episode_starts)):
+    static_models, sequence_models = task_models(profile.task)
+    for models, starts in ((static_models, None), (sequence_models, demos.episode_starts)):
         # one compare per model (each has its own k grid); one seed, so every fit predicts the same held-out entries
         per_model = [deconf.compare(x, [m], tuple(grids[m]), episode_starts=starts,
                                     model_kwargs={m: profile.model_settings(m)}, **kw) for m in models]

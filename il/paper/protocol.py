@@ -78,6 +78,8 @@ class Profile:
         Demonstration counts of the demonstrations-count table.
     few_demos : int
         Demonstration count of the confusing regime (:data:`deconf.il.regimes.FEW_DEMOS`).
+    task : str
+        The robot (a name of :data:`deconf.il.tasks.TASKS`): its env, expert and tables (:func:`task_tables`).
     """
 
     name: str
@@ -96,6 +98,19 @@ class Profile:
     compare: dict[str, Any] = field(default_factory=dict)
     demo_counts: tuple[int, ...] = (5, 10, 25)
     few_demos: int = 2
+    task: str = "hopper"
+
+    def __post_init__(self) -> None:
+        from deconf.il.tasks import get_task
+
+        object.__setattr__(self, "task", get_task(self.task).name)  # a clear error for an unknown task, one spelling
+
+    @property
+    def task_record(self):
+        """The :class:`~deconf.il.tasks.Task` this profile runs."""
+        from deconf.il.tasks import get_task
+
+        return get_task(self.task)
 
     def mask_settings(self, mode: str) -> MaskInterventionConfig:
         """The mask-intervention settings of one mode ("policy" or "expert")."""
@@ -284,6 +299,7 @@ class Table:
     title: str
     paper: dict[str, float] = field(default_factory=dict)
     question: str = ""
+    rows: str = "main"
 
 
 #: Tables 1-3 follow de Haan et al. (2019), Hopper with the previous action appended (the paper's numbers are
@@ -300,6 +316,25 @@ TABLES: dict[str, Table] = {
     "5": Table((), "Table 5: the confusing regime (full state, 2 demonstrations)", {},
                "does mask learning remove the previous action where it confuses BC?"),
 }
+
+#: the key table's settings on every other robot, fixed before any result: the torso angle hidden (index 1) and
+#: the first thigh joint hidden (index 2), each with the previous action appended
+ROBOT_DROPS: dict[str, tuple[int, ...]] = {"1": (2,), "2": (1,)}
+
+
+def task_tables(task: Any = "hopper") -> dict[str, Table]:
+    """The tables of a task: Hopper's five (:data:`TABLES`); on every other robot the key table (:func:`key_rows`)
+    in two settings, ``"1"`` with the first thigh joint (index 2) and ``"2"`` with the torso angle (index 1) hidden."""
+    from deconf.il.tasks import get_task
+
+    t = get_task(task)
+    if t.name == "hopper":
+        return TABLES
+    return {n: Table(d, f"Table {n}: {t.env_id}, {t.dims_label(d)}",
+                     question="does z or the guarded mask search recover BC with the rules tuned on Hopper?",
+                     rows="key") for n, d in ROBOT_DROPS.items()}
+
+
 TABLE_DROPS: dict[str, tuple[int, ...]] = {t: tab.drop_dims for t, tab in TABLES.items() if tab.drop_dims}
 TITLES: dict[str, str] = {t: tab.title for t, tab in TABLES.items()}
 PAPER: dict[tuple[str, str], float] = {(t, k): v for t, tab in TABLES.items() for k, v in tab.paper.items()}
@@ -321,11 +356,14 @@ class Choices:
         return cls({str(k): int(v) for k, v in d["latent_dim"].items()}, str(d["best_static"]), str(d["best_sequence"]))
 
 
-def tables_dims(tables: Sequence[str]) -> list[tuple[int, ...]]:
+def tables_dims(tables: Sequence[str], task: Any = "hopper") -> list[tuple[int, ...]]:
     """The dropped-dims settings whose k choices the tables need (in order, unique)."""
+    tabs = task_tables(task)
     need: list[tuple[int, ...]] = []
     for t in tables:
-        for d in [TABLES[t].drop_dims] if t in ("1", "2", "3") else ([(2,)] if t == "4" else []):
+        if t not in tabs:
+            raise ValueError(f"unknown table {t!r}; choose from {sorted(tabs)}")
+        for d in [tabs[t].drop_dims] if tabs[t].drop_dims else ([(2,)] if t == "4" else []):
             if d not in need:
                 need.append(d)
     return need
@@ -348,6 +386,33 @@ def _main_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
     return rows
 
 
+#: the factor models of the key table (the robots): the two static models and both sequence models
+KEY_STATIC_MODELS = ("ppca", "vae")
+
+
+def task_models(task: Any = "hopper") -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The static and the sequence factor models whose k a task's tables need chosen."""
+    rows = {tab.rows for tab in task_tables(task).values()}
+    return (STATIC_MODELS if "main" in rows else KEY_STATIC_MODELS), SEQUENCE_MODELS
+
+
+def key_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
+    """The key table of a robot (previous action appended): expert; oracle BC; plain BC; plain BC without the
+    previous action; the history control; BC + PPCA z and BC + VAE z and BC + LGSSM z and BC + DMM z at compare's
+    k; the random control at the best sequence model's k; the guarded mask search in both modes on plain inputs
+    and on the best sequence z; DAgger at the expert-query budget."""
+    k = ch.latent_dim
+    k_seq = k[ch.best_sequence]
+    rows = [CellConfig(deconfounder="expert"), CellConfig(deconfounder="oracle"),
+            CellConfig(drop, "none"), CellConfig(drop, "none", prev_action=False), CellConfig(drop, "history")]
+    rows += [CellConfig(drop, m, k[m]) for m in (*KEY_STATIC_MODELS, *SEQUENCE_MODELS)]
+    rows.append(CellConfig(drop, "random", k_seq))
+    for dec, kk in (("none", 0), (ch.best_sequence, k_seq)):
+        rows += [CellConfig(drop, dec, kk, True, mask_mode=mode) for mode in ("policy", "expert")]
+    rows.append(CellConfig(drop, "none", dagger=True))
+    return rows
+
+
 def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = None,
                 profile: "Profile | None" = None) -> list[CellConfig]:
     """The rows of one table, in display order.
@@ -362,13 +427,17 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
 
     ``choices`` maps dropped dims to :class:`Choices` (needed by tables 1-4; :func:`tables_dims` lists them).
     """
-    if table not in TABLES:
-        raise ValueError(f"unknown table {table!r}; choose from {sorted(TABLES)}")
     prof = profile if profile is not None else PROFILES["paper"]
-    need = tables_dims([table])
+    tabs = task_tables(prof.task)
+    if table not in tabs:
+        raise ValueError(f"unknown table {table!r}; choose from {sorted(tabs)}")
+    need = tables_dims([table], prof.task)
     missing = [d for d in need if not choices or d not in choices]
     if missing:
         raise ValueError(f"table {table} needs the k choices (deconf.compare) for dropped dims {missing}")
+    tab = tabs[table]
+    if tab.rows == "key":
+        return key_rows(tab.drop_dims, choices[tab.drop_dims])
     if table in ("1", "2", "3"):
         return _main_rows(TABLES[table].drop_dims, choices[TABLES[table].drop_dims])
     if table == "4":
@@ -393,13 +462,16 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
 def protocol_record(profile: Profile, tables: Sequence[str] = (),
                     choices: dict[tuple[int, ...], Choices] | None = None) -> dict[str, Any]:
     """Everything a results file needs to say how it was made (JSON-serialisable by ``default=str``)."""
+    tabs, task = task_tables(profile.task), profile.task_record
     return {
+        "task": {"name": task.name, "env_id": task.env_id, "obs_names": task.obs_names,
+                 "expert_return": task.expert_return, "reference_returns": task.reference_returns},
         "profile": profile.to_dict(),
         "bc": profile.bc_settings(),
         "models": {m: profile.model_settings(m) for m in HOPPER_MODEL_KWARGS},
         "seed_rules": SEED_RULES,
         "choices": {",".join(map(str, d)): c.to_dict() for d, c in (choices or {}).items()},
-        "tables": {t: {"drop_dims": TABLES[t].drop_dims, "title": TABLES[t].title, "question": TABLES[t].question,
-                       "rows": [c.key for c in table_cells(t, choices, profile)], "paper": TABLES[t].paper}
+        "tables": {t: {"drop_dims": tabs[t].drop_dims, "title": tabs[t].title, "question": tabs[t].question,
+                       "rows": [c.key for c in table_cells(t, choices, profile)], "paper": tabs[t].paper}
                    for t in tables},
     }

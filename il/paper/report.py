@@ -14,7 +14,19 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from deconf.il.paper.protocol import PAPER, TITLES
+from deconf.il.paper.protocol import PAPER, Table
+
+
+def _tables_of(res: xr.Dataset) -> dict[str, Table]:
+    """The tables of the file's task (:func:`~deconf.il.paper.protocol.task_tables`; files without a task: Hopper)."""
+    from deconf.il.paper.protocol import task_tables
+
+    return task_tables(str(res.attrs.get("task", "hopper")))
+
+
+def _title(res: xr.Dataset, t: str) -> str:
+    tabs = _tables_of(res)
+    return tabs[t].title if t in tabs else "Table " + t
 
 def bootstrap_ci(values: np.ndarray, *, level: float = 0.95, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float]:
     """Percentile bootstrap interval of the mean of ``values`` (s,), resampling seeds."""
@@ -108,8 +120,7 @@ def table_rows(res: xr.Dataset, table: str) -> list[str]:
 
 def markdown_tables(res: xr.Dataset) -> str:
     """Markdown for every table in the results file, each followed by its paired differences."""
-    from deconf.il.paper.protocol import TABLES
-
+    TABLES = _tables_of(res)
     summ = summarize(res)
     n_seeds, n_ep = res.sizes["seed"], res.sizes["episode"]
     out = [f"Each cell: up to {n_seeds} training seeds x {n_ep} evaluation episodes (the seeds column counts those "
@@ -130,7 +141,7 @@ def markdown_tables(res: xr.Dataset) -> str:
             continue
         has_paper = any((t, r) in PAPER for r in rows)
         q = TABLES[t].question if t in TABLES else ""
-        out += [f"### {TITLES.get(t, 'Table ' + t)}", ""] + ([f"*{q}*", ""] if q else [])
+        out += [f"### {_title(res, t)}", ""] + ([f"*{q}*", ""] if q else [])
         out += ["| configuration | return | 95% CI | refit [95% CI] | seeds |" + (" paper |" if has_paper else "")
                 + " p | KS | R2(z) | R2(x,z) | mask | refit graph | budget |",
                 "|---|---:|---|---|---:|" + ("---:|" if has_paper else "") + "---:|---:|---:|---:|---|---|---:|"]
@@ -170,11 +181,12 @@ def markdown_summary(res: xr.Dataset) -> str:
     on plain / best static / best sequence z, DAgger): mean over seeds [95% CI] and the seeds done; mask rows give
     the conditioned policy and its refit. The README's summary table."""
 
-    from deconf.il.paper.protocol import STATIC_MODELS, SEQUENCE_MODELS, TABLES, Choices
+    from deconf.il.paper.protocol import STATIC_MODELS, SEQUENCE_MODELS, Choices
 
+    TABLES = _tables_of(res)
     record = json.loads(res.attrs.get("protocol", "{}"))
     choices = {tuple(int(d) for d in k.split(",")): Choices.from_dict(v) for k, v in record.get("choices", {}).items()}
-    tables = [t for t in ("1", "2", "3") if TABLES[t].drop_dims in choices and table_rows(res, t)]
+    tables = [t for t in ("1", "2", "3") if t in TABLES and TABLES[t].drop_dims in choices and table_rows(res, t)]
     if not tables:
         return ""
     summ = summarize(res)
@@ -203,7 +215,7 @@ def markdown_summary(res: xr.Dataset) -> str:
                                           ("history control", lambda t: f"{drop(t)}-history", False)]
     for m in (*STATIC_MODELS, *SEQUENCE_MODELS):
         roles.append((f"{names[m]} z (chosen k)",
-                      lambda t, m=m: f"{drop(t)}-{m}{choices[TABLES[t].drop_dims].latent_dim[m]}", False))
+                      lambda t, m=m: f"{drop(t)}-{m}{choices[TABLES[t].drop_dims].latent_dim.get(m, 0)}", False))
     roles.append(("random projection (k=1)", lambda t: f"{drop(t)}-random1", False))
     def random_at_sequence_k(t: str) -> str:
         ch = choices[TABLES[t].drop_dims]
@@ -221,7 +233,7 @@ def markdown_summary(res: xr.Dataset) -> str:
             what = {"none": "mask", "best_static": "best static z + mask", "best_sequence": "best sequence z + mask"}
             roles.append((f"{what[which]}, {mode}: conditioned / refit", key, True))
     roles.append(("DAgger (expert-query budget)", lambda t: f"{drop(t)}-none-dagger", False))
-    head = [TITLES.get(t, "Table " + t).split(": ", 1)[-1] for t in tables]
+    head = [_title(res, t).split(": ", 1)[-1] for t in tables]
     out = ["| row | " + " | ".join(head) + " |", "|---|" + "---:|" * len(tables)]
     for name, key, refit in roles:
         out.append(f"| {name} | " + " | ".join(cell(key(t), refit) for t in tables) + " |")
@@ -458,7 +470,7 @@ def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
                 name += f", {demos[c] or default_demos} demos"
             ax.plot(it, m, marker=".", label=name)
             ax.fill_between(it, m - sd, m + sd, alpha=0.15)
-        title = TITLES.get(t, t).split(":")[1].strip() if ":" in TITLES.get(t, "") else t
+        title = _title(res, t).split(":", 1)[1].strip() if ":" in _title(res, t) else t
         ax.set_title(f"{title}\n{'policy execution' if mode == 'policy' else 'expert query'}", fontsize=8)
         ax.set_xlabel("mask-learning iteration")
         ax.set_ylabel("return of the current mode graph")  # both modes: the mask search's own evaluations
@@ -466,7 +478,8 @@ def plot_curves(res: xr.Dataset, axes: Any = None) -> np.ndarray:
             ax.legend(fontsize=6)
     if new:
         fig = axes[0].figure
-        fig.suptitle("Figure 3: mask intervention on Hopper-v5 (mean +- sd over seeds)", fontsize=10)
+        env_id = json.loads(res.attrs.get("protocol", "{}")).get("task", {}).get("env_id", "Hopper-v5")
+        fig.suptitle(f"Figure 3: mask intervention on {env_id} (mean +- sd over seeds)", fontsize=10)
         fig.tight_layout()
     return axes
 
@@ -497,7 +510,7 @@ def plot_returns(res: xr.Dataset, axes: Any = None, *, table: str | None = None)
             ax.axvline(expert[0], color="0.6", lw=0.8, ls="--")
         ax.set_yticks(y, [str(summ.label.sel(config=c).values) for c in rows], fontsize=6)
         ax.invert_yaxis()
-        ax.set_title(TITLES.get(t, t), fontsize=9)
+        ax.set_title(_title(res, t), fontsize=9)
         ax.set_xlabel("return (mean over seeds, 95% bootstrap CI; dashed: expert)")
         ax.legend(fontsize=6, loc="lower left")
     if new:
@@ -523,8 +536,7 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
     dec, mask, drop = _attr(res, "deconfounder", ""), _attr(res, "mask_learning", 0), _attr(res, "drop_dims", "")
     k = _attr(res, "latent_dim", 0)
     order = ["history", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random"]
-    from deconf.il.paper.protocol import TABLES
-
+    TABLES = _tables_of(res)
     table_order = [",".join(map(str, TABLES[t].drop_dims)) for t in sorted(TABLES) if TABLES[t].drop_dims is not None]
     settings = sorted({drop[c] for c in dec if drop[c] and dec[c] in order},
                       key=lambda d: (table_order.index(d) if d in table_order else len(table_order), d))
@@ -595,7 +607,7 @@ def plot_demo_counts(res: xr.Dataset, ax: Any = None, *, table: str = "4") -> An
         ax.minorticks_off()
     ax.set_xlabel("demonstration episodes")
     ax.set_ylabel("return (mean over seeds, 95% CI)")
-    ax.set_title(TITLES.get(table, table), fontsize=9)
+    ax.set_title(_title(res, table), fontsize=9)
     ax.legend(fontsize=6)
     if new:
         ax.figure.tight_layout()
@@ -643,7 +655,7 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
     md = markdown_tables(res)
     figs = [("Figure 3: mask learning", save_figure(plot_curves(res), out / "figure3_mask_learning.png"))]
     for t in _report_tables(res):
-        figs.append((TITLES.get(t, "Table " + t), save_figure(plot_returns(res, table=t), out / f"returns_table{t}.png")))
+        figs.append((_title(res, t), save_figure(plot_returns(res, table=t), out / f"returns_table{t}.png")))
     if any(_attr(res, "drop_dims", "").values()) and np.isfinite(summarize(res).r2_xz).any():
         figs.append(("R2 of the dropped dims", save_figure(plot_r2(res), out / "r2.png")))
     if "4" in _report_tables(res):

@@ -51,7 +51,7 @@ def planned_cells(tables: Iterable[str], out: str | Path, profile: Profile, only
     model as a placeholder (the real keys carry the k that compare chooses)."""
     from deconf.il.paper.protocol import HOPPER_MODEL_KWARGS
 
-    dims = tables_dims(tables)
+    dims = tables_dims(tables, profile.task)
     choices = load_choices(Path(out), dims)
     for d in dims:
         choices.setdefault(d, Choices({m: 1 for m in HOPPER_MODEL_KWARGS}, "ppca", "lgssm"))
@@ -59,7 +59,7 @@ def planned_cells(tables: Iterable[str], out: str | Path, profile: Profile, only
 
 
 @functools.cache
-def host_id() -> str:
+def host_id(task: str = "hopper") -> str:
     """What a cell's numbers depend on beyond its configuration: the CPU model, the numerical libraries and the
     expert's weights (e.g. ``"AMD EPYC; x86_64; flags 3f9a0c1d; numpy 2.2.6; torch 2.13.0+cpu; mujoco 3.3.7;
     expert 1a2b3c4d5e6f"``; flags: a digest of the CPU's feature flags, which name the vector extensions).
@@ -71,8 +71,9 @@ def host_id() -> str:
     import importlib.metadata as md
     import platform
 
-    from deconf.il.expert import EXPERT_PATH
+    from deconf.il.tasks import get_task
 
+    expert_path = get_task(task).expert_path
     cpu, flags = platform.processor() or "unknown CPU", ""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -89,7 +90,7 @@ def host_id() -> str:
             libs.append(f"{pkg} {md.version(pkg)}")
         except md.PackageNotFoundError:
             pass
-    expert = hashlib.sha256(EXPERT_PATH.read_bytes()).hexdigest()[:12] if EXPERT_PATH.exists() else "none"
+    expert = hashlib.sha256(expert_path.read_bytes()).hexdigest()[:12] if expert_path and expert_path.exists() else "none"
     return "; ".join([cpu, platform.machine(), *libs, f"expert {expert}"])
 
 
@@ -138,7 +139,8 @@ def cell_path(out: Path, cell: CellConfig, seed: int) -> Path:
     return out / "cells" / f"{cell.key}__seed{seed}.nc"
 
 
-def result_to_dataset(cell: CellConfig, seed: int, res: CellResult, fit_seconds: float = 0.0) -> xr.Dataset:
+def result_to_dataset(cell: CellConfig, seed: int, res: CellResult, fit_seconds: float = 0.0,
+                      task: str = "hopper") -> xr.Dataset:
     """One (cell, seed) as a small Dataset with dims (episode,) and (iteration,); ``fit_seconds``: the factor-model
     fit this cell paid for (0 when it used a fit made or saved before); ``host``: :func:`host_id` of the machine
     that ran it (cells written before it was recorded have "")."""
@@ -156,7 +158,7 @@ def result_to_dataset(cell: CellConfig, seed: int, res: CellResult, fit_seconds:
             "mask": ((), res.mask),
             "refit_mask": ((), res.refit_mask),
             "inputs": ((), res.input_names),
-            "host": ((), host_id()),
+            "host": ((), host_id(task)),
         },
         attrs={"key": cell.key, "seed": seed, **{k: str(v) for k, v in asdict(cell).items()}},
     )
@@ -174,9 +176,10 @@ def _demos(profile: Profile, root: str | None, n: int = 0):
     from deconf.il.demonstrations import generate_demonstrations
     from deconf.il.expert import load_expert
 
-    expert = load_expert()
+    task = profile.task_record
+    expert = load_expert(task=task)
     demos = generate_demonstrations(expert, n or profile.demo_episodes, seed=0, root=root, progress=False,
-                                    max_episode_steps=profile.max_episode_steps)
+                                    max_episode_steps=profile.max_episode_steps, env_id=task.env_id)
     return demos, expert
 
 
@@ -217,7 +220,7 @@ def run_group(cells_fields: Sequence[dict[str, Any]], seed: int, profile: Profil
                 fp.parent.mkdir(parents=True, exist_ok=True)
                 sub.save(fp)
         res = run_cell(cell, demos, profile, seed=seed, expert=expert, substitution=sub)
-        _write_atomic(result_to_dataset(cell, seed, res, fit_seconds), path)
+        _write_atomic(result_to_dataset(cell, seed, res, fit_seconds, profile.task), path)
         refit = "" if res.refit_returns is None else f", refit {np.mean(res.refit_returns):.0f}"
         lines.append(f"{cell.key} seed {seed}: return {res.mean:.0f}{refit} over {len(res.returns)} episodes "
                      f"({res.seconds:.0f} s)")
@@ -239,6 +242,9 @@ def restore_cells(out: Path, cells: Sequence[CellConfig], profile: Profile) -> i
     stored = json.loads(res.attrs.get("profile", "{}")).get("name")
     if stored != profile.name:
         raise ValueError(f"{path} was written by the {stored!r} profile, not {profile.name!r}; use another --out")
+    stored_task = str(res.attrs.get("task", "hopper"))  # files written before tasks existed are Hopper's
+    if stored_task != profile.task:
+        raise ValueError(f"{path} holds the {stored_task!r} task's cells, not {profile.task!r}; use another --out")
     have = set(res["config"].values.tolist())
     coords = [n for n in res.coords if n not in ("config", "seed")]
     written = 0
@@ -376,8 +382,8 @@ def run_sweep(
         raise ValueError(f"executor must be 'local' or 'ray'; got {executor!r}")
     run = {"executor": executor, "workers": workers, "address": address, "progress": progress}
     if assemble_only:
-        choices = load_choices(out, tables_dims(tables))
-        ready = [t for t in tables if all(d in choices for d in tables_dims([t]))]
+        choices = load_choices(out, tables_dims(tables, prof.task))
+        ready = [t for t in tables if all(d in choices for d in tables_dims([t], prof.task))]
         if len(ready) < len(tables):
             echo(f"tables {', '.join(t for t in tables if t not in ready)} left out: their k choices are not made yet")
         if not ready:
@@ -391,11 +397,11 @@ def run_sweep(
         path = assemble(out, cells, seeds, targets=targets, max_seeds=max_seeds, **kw)
         echo(f"results (assembled from the finished cells): {path}")
         return path
-    dims = tables_dims(tables)
+    dims = tables_dims(tables, prof.task)
     missing = [d for d in dims if not choices_path(out, d).exists()]
     if missing and not prof.compare:
         raise ValueError(f"profile {prof.name!r} has no compare settings, so it cannot choose k for tables "
-                         f"{', '.join(t for t in tables if tables_dims([t]))}; run them with the paper or smoke profile")
+                         f"{', '.join(t for t in tables if tables_dims([t], prof.task))}; run them with the paper or smoke profile")
     for n in sorted({0, *prof.demo_counts, prof.few_demos} if set(tables) & {"4", "5"} else {0}):
         _demos(prof, root, n)  # generate (or load) each demonstration set once, before the workers read the cache
     if missing:
@@ -607,7 +613,10 @@ def stack(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequenc
         except md.PackageNotFoundError:
             pass
     res.attrs = {
-        "title": "deconf: Hopper-v5 experiments (de Haan et al. 2019, Tables 1-3 and Figure 3)",
+        "title": (f"deconf: {profile.task_record.env_id} experiments"
+                  + (" (de Haan et al. 2019, Tables 1-3 and Figure 3)" if profile.task == "hopper" else
+                     " (the key table with the Hopper rules unchanged)")),
+        "task": profile.task,
         "profile": json.dumps(profile.to_dict(), default=str),
         "protocol": json.dumps(protocol_record(profile, tables, choices), default=str),
         "tables": ",".join(tables),
