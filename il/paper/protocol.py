@@ -43,7 +43,7 @@ class Profile:
     ----------
     name : str
     demo_episodes : int
-        Expert episodes in the demonstrations (the paper used 10; DESIGN.md's anchors use 25).
+        Expert episodes in the demonstrations (de Haan et al. used 10; the study uses 25).
     max_episode_steps : int or None
         Episode cap for training data and evaluation (None: Hopper's 1000).
     bc_epochs : int
@@ -135,19 +135,16 @@ class Profile:
         return {**HOPPER_MODEL_KWARGS.get(model, {}), **self.model_kwargs.get(model, {})}
 
 
-#: the paper profile's mask budgets (issue 12's measured remedies): policy execution 8 x 4 = 32 episodes over
-#: the groups kept state | previous action | z; expert query 4 x 4 episodes and at most 2000 expert labels.
-#: Figure 3's curve: the current mode graph's return over 5 fixed-seed episodes at each iteration (a graph is
-#: evaluated once and cached, so this costs 5 episodes per distinct graph, at most 8 for the three groups)
-#: Policy execution keeps a group only when its energy weight exceeds one posterior standard deviation
-#: (``parsimony=1``): on seeds 0-1 the plain mode [w > 0] kept the previous action in the confusing regime, whose
-#: graph-conditioned policy is not harmed by it (3120 with it), so the search had no signal and kept it on a coin
-#: flip, and the refit with it was confused (2008). Every policy-execution cell is run with this rule.
-#: The guard (issue 12's "never worse than plain BC"): the refit at the search's graph is compared with the refit on
-#: all inputs, by 8 paired episodes (policy execution; 32 + 16 episodes in all) or by the imitation loss on 1000
-#: expert-labeled states each refit visits (expert query, 2 episodes; 2000 + 2000 labels, and DAgger gets 4000).
-#: With the 3rd dim hidden the previous action carries it, and both searches dropped it through the
-#: graph-conditioned policy, which barely uses it; the refit without it lost 301 (policy) / 74 (expert) to plain BC.
+#: The paper profile's mask budgets: policy execution 8 x 4 = 32 episodes over the groups kept state | previous
+#: action | z; expert query 4 x 4 episodes and at most 2000 expert labels. Figure 3's curve: the current mode
+#: graph's return over 5 fixed-seed episodes at each iteration (a graph is evaluated once and cached, so this costs
+#: 5 episodes per distinct graph, at most 8 for the three groups). Policy execution keeps a group only when its
+#: energy weight exceeds one posterior standard deviation (``parsimony=1``): a search whose energy cannot tell a
+#: harmless input from a useful one then drops it rather than keeping it on a coin flip. The guard ("never worse
+#: than plain BC"): the refit at the search's graph is compared with the refit on all inputs, by 8 paired episodes
+#: (policy execution) or by the imitation loss on 1000 expert-labeled states each refit visits (expert query,
+#: 2 episodes), and the better one is kept; DAgger gets the same label budget (4000). These rules were chosen on
+#: Hopper-v5 and are applied unchanged on every other robot.
 PAPER_MASK = MaskInterventionConfig(iterations=8, episodes_per_iteration=4, expert_labels=2000, eval_episodes=5,
                                     parsimony=1.0, guard_episodes=8)
 
@@ -170,7 +167,7 @@ PROFILES: dict[str, Profile] = {
                                     guard_episodes=2, guard_labels=1000),
         model_kwargs={"lgssm": {"max_iter": 30}}, bc={"robust": True}, mask_groups=True, refit=True,
     ),
-    # issue 13: robust BC everywhere, grouped mask search with refit, k chosen by compare, 20 episodes per cell
+    # the study: robust BC everywhere, grouped mask search with refit, k chosen by compare, 20 episodes per cell
     "paper": Profile(
         "paper", demo_episodes=25, bc_epochs=50, eval_episodes=20, check_samples=100, check_seeds=3, mask=PAPER_MASK,
         bc={"robust": True}, mask_groups=True, refit=True,
@@ -303,7 +300,7 @@ class Table:
 
 
 #: Tables 1-3 follow de Haan et al. (2019), Hopper with the previous action appended (the paper's numbers are
-#: one evaluation episode each, as the issue quotes them); 4 and 5 are this project's.
+#: one evaluation episode each, as the paper reports them); 4 and 5 are this project's.
 TABLES: dict[str, Table] = {
     "1": Table((2,), "Table 1: 3rd state dim dropped", {"drop2-vae1-mask": 1540.6},
                "does z (static or sequence) or mask learning recover BC when the thigh angle is hidden?"),

@@ -293,7 +293,7 @@ def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = No
 
 
 def power_table(res: xr.Dataset, frac: float = 0.1) -> list[dict[str, Any]]:
-    """Rows whose 95% interval over seeds is wider than +-``frac`` of the expert's mean return (issue 13's power
+    """Rows whose 95% interval over seeds is wider than +-``frac`` of the expert's mean return (the power
     criterion), widest first: config, label, seeds done, the interval's half-width (of the refit, the final policy,
     for a mask row with a refit), the target half-width and
     the seeds the row would need if the half-width shrinks as 1/sqrt(seeds) (a planning estimate, not a
