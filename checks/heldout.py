@@ -255,18 +255,23 @@ class CheckResult:
     def to_inference_data(self) -> Any:
         """The check as an :class:`arviz.InferenceData` (one chain, R draws).
 
-        Groups
-        ------
-        posterior
-            ``z`` (chain, draw, row, latent): the replication draws of p(z | observed entries).
-        posterior_predictive
-            ``x`` (chain, draw, heldout): replicated held-out entries; ``T`` (chain, draw, checked_row): the statistic
-            on each replicate.
-        observed_data
-            ``x`` (heldout): the held-out entries; ``T`` (checked_row): the statistic on them.
-        log_likelihood
-            ``x`` (chain, draw, heldout): log p(x_ij | z_i^r) of the held-out entries.
+        Returns
+        -------
+        arviz.InferenceData
+            With four groups:
 
+            ``posterior``
+                ``z`` (chain, draw, row, latent): the replication draws of p(z | observed entries).
+            ``posterior_predictive``
+                ``x`` (chain, draw, heldout): replicated held-out entries; ``T`` (chain, draw, checked_row): the
+                statistic on each replicate.
+            ``observed_data``
+                ``x`` (heldout): the held-out entries; ``T`` (checked_row): the statistic on them.
+            ``log_likelihood``
+                ``x`` (chain, draw, heldout): log p(x_ij | z_i^r) of the held-out entries.
+
+        Notes
+        -----
         The ``heldout`` dimension carries the coordinates ``heldout_row`` and ``heldout_feature``; ``checked_row``
         (the dimension of ``T``) lists the rows with held-out entries. The check's scalars are the attributes of
         ``observed_data``. ``az.plot_bpv(idata, kind="u_value", var_names=["T"])`` plots the per-row p-values

@@ -162,7 +162,7 @@ class DeepExponentialFamily(SVIFactorModel):
 
     @property
     def widths(self) -> tuple[int, ...]:
-        """Layer widths bottom to top, (latent_dim, *layers)."""
+        """Layer widths bottom to top, ``(latent_dim, *layers)``."""
         return (int(self.latent_dim), *self.layers)
 
     @property

@@ -1,0 +1,332 @@
+"""Pages generated when the site is built: the API reference and the results pages.
+
+* **API reference** (``api/generated/``): one page per public module. A module with ``__all__`` (``deconf``,
+  ``deconf.models``, ``deconf.checks``, ``deconf.io``, ``deconf.testing``) gets a summary table and the full
+  autodoc entry of each name it exports; a package without one (``deconf.il``, ``deconf.il.paper``) gets a table
+  of its modules and a page per module (``automodule`` with its public members). A new public name or module
+  appears without editing the docs.
+* **Results** (``results/``): one page per committed ``results/<name>/RESULTS.md`` of the repository, its figures
+  copied next to it, and an index. A new results folder appears at the next build.
+
+The pages are written only when their text changes, so an unchanged rebuild rereads nothing; files of pages that
+no longer exist (a results folder removed) are deleted.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import pkgutil
+import re
+import shutil
+import textwrap
+from pathlib import Path
+from typing import Any
+
+from sphinx.application import Sphinx
+from sphinx.pycode import ModuleAnalyzer
+
+REPO = Path(__file__).resolve().parents[2]
+
+#: modules documented name by name (their ``__all__``), then packages documented module by module
+NAMED_MODULES = ("deconf", "deconf.models", "deconf.checks", "deconf.io", "deconf.testing")
+PACKAGES = ("deconf.il", "deconf.il.paper")
+#: names of ``__all__`` that get no entry of their own
+SKIP_NAMES = {"__version__"}
+IMAGE_SUFFIXES = (".png", ".svg", ".jpg", ".jpeg", ".gif")
+
+
+# ---------------------------------------------------------------------------------------------- writing
+def _write(path: Path, text: str, written: set[Path]) -> None:
+    """Write ``text`` to ``path`` unless it already holds exactly that (keeps Sphinx's cache valid)."""
+    written.add(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.exists() or path.read_text(encoding="utf-8") != text:
+        path.write_text(text, encoding="utf-8")
+
+
+def _copy(src: Path, dst: Path, written: set[Path]) -> None:
+    written.add(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if not dst.exists() or dst.read_bytes() != src.read_bytes():
+        shutil.copyfile(src, dst)
+
+
+def _prune(folder: Path, written: set[Path]) -> None:
+    """Delete the files under ``folder`` this build did not write, then the folders left empty."""
+    if not folder.exists():
+        return
+    for path in sorted(folder.rglob("*"), reverse=True):
+        if path.is_file() and path not in written:
+            path.unlink()
+        elif path.is_dir() and not any(path.iterdir()):
+            path.rmdir()
+
+
+# ---------------------------------------------------------------------------------------------- API pages
+def _title(text: str, char: str = "=") -> str:
+    return f"{text}\n{char * len(text)}\n"
+
+
+def _summary(doc: str | None) -> str:
+    """The first paragraph of a docstring as one line, safe inside a table cell."""
+    if not doc:
+        return ""
+    para = inspect.cleandoc(doc).split("\n\n")[0]
+    line = " ".join(para.split())
+    if line.startswith(">>>"):
+        return ""
+    return re.sub(r"::$", ":", line)
+
+
+def _attribute_docs(module: str) -> dict[str, str]:
+    """``#:`` comments of a module's data, by name."""
+    try:
+        found = ModuleAnalyzer.for_module(module).find_attr_docs()
+    except Exception:  # a module without source (none of ours): no comments to show
+        return {}
+    return {name: "\n".join(lines) for (cls, name), lines in found.items() if cls == ""}
+
+
+def _kind(obj: Any) -> str:
+    if inspect.isclass(obj):
+        return "exception" if issubclass(obj, BaseException) else "class"
+    if callable(obj):
+        return "function"
+    return "data"
+
+
+def _table(rows: list[tuple[str, str]]) -> str:
+    out = [".. list-table::", "   :widths: 30 70", "   :class: deconf-summary", ""]
+    for ref, text in rows:
+        out += [f"   * - {ref}", f"     - {text}" if text else "     -"]
+    return "\n".join(out) + "\n"
+
+
+def named_module_page(modname: str) -> str:
+    """One module's page: its docstring, a table of ``__all__``, and each name's full entry."""
+    mod = importlib.import_module(modname)
+    names = [n for n in getattr(mod, "__all__", ()) if n not in SKIP_NAMES]
+    data_docs = _attribute_docs(modname)
+    rows, entries = [], []
+    for name in names:
+        obj = getattr(mod, name)
+        kind = _kind(obj)
+        target = f"{modname}.{name}"
+        if kind == "data":
+            doc = data_docs.get(name) or _attribute_docs(getattr(obj, "__module__", modname)).get(name, "")
+            rows.append((f":py:data:`~{target}`", _summary(doc)))
+            entries.append(f".. autodata:: {target}\n   :no-value:\n")
+        elif kind in ("class", "exception"):
+            rows.append((f":py:class:`~{target}`", _summary(inspect.getdoc(obj))))
+            entries.append(f".. auto{kind}:: {target}\n   :members:\n   :show-inheritance:\n")
+        else:
+            rows.append((f":py:func:`~{target}`", _summary(inspect.getdoc(obj))))
+            entries.append(f".. autofunction:: {target}\n")
+    parts = [
+        _title(f"``{modname}``"),
+        f".. automodule:: {modname}\n   :no-members:\n",
+        _title("Summary", "-"),
+        _table(rows),
+        _title("Reference", "-"),
+        *entries,
+    ]
+    return "\n".join(parts)
+
+
+def _submodules(pkgname: str) -> list[str]:
+    pkg = importlib.import_module(pkgname)
+    return sorted(
+        f"{pkgname}.{info.name}" for info in pkgutil.iter_modules(pkg.__path__)
+        if not info.name.startswith("_") and not info.ispkg
+    )
+
+
+def _subpackages(pkgname: str) -> list[str]:
+    pkg = importlib.import_module(pkgname)
+    return sorted(
+        f"{pkgname}.{info.name}" for info in pkgutil.iter_modules(pkg.__path__)
+        if not info.name.startswith("_") and info.ispkg
+    )
+
+
+def package_page(pkgname: str) -> str:
+    """A package's page: its docstring, a table of its modules and subpackages, a toctree of their pages."""
+    rows, pages = [], []
+    for name in _subpackages(pkgname) + _submodules(pkgname):
+        mod = importlib.import_module(name)
+        rows.append((f":py:mod:`{name}`", _summary(mod.__doc__)))
+        pages.append(name)
+    toc = ".. toctree::\n   :hidden:\n\n" + "".join(f"   {p}\n" for p in pages)
+    return "\n".join([
+        _title(f"``{pkgname}``"),
+        f".. automodule:: {pkgname}\n   :no-members:\n",
+        _title("Modules", "-"),
+        _table(rows),
+        toc,
+    ])
+
+
+def module_page(modname: str) -> str:
+    """A module of a package: its docstring and every public member defined in it."""
+    return "\n".join([_title(f"``{modname}``"), f".. automodule:: {modname}\n   :members:\n   :show-inheritance:\n"])
+
+
+def api_pages(out: Path, written: set[Path]) -> None:
+    for modname in NAMED_MODULES:
+        _write(out / f"{modname}.rst", named_module_page(modname), written)
+    for pkgname in PACKAGES:
+        _write(out / f"{pkgname}.rst", package_page(pkgname), written)
+        for modname in _submodules(pkgname):
+            _write(out / f"{modname}.rst", module_page(modname), written)
+    _write(out / CLI_FRAGMENT, cli_fragment(), written)
+
+
+# ---------------------------------------------------------------------------------------------- command line
+#: the CLI's help, included by guide/cli.md (excluded from the build as a page of its own in conf.py)
+CLI_FRAGMENT = "cli-commands.md"
+
+
+def cli_fragment() -> str:
+    """Every command's ``--help``, as argparse prints it (80 columns), one section each."""
+    import argparse
+    import os
+
+    from deconf.cli import build_parser
+
+    old = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100"
+    try:
+        parser = build_parser()
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parts = ["## `deconf`", "", "```text", parser.format_help().rstrip(), "```", ""]
+        for name, p in sub.choices.items():
+            parts += [f"## `deconf {name}`", "", "```text", p.format_help().rstrip(), "```", ""]
+    finally:
+        if old is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = old
+    return "\n".join(parts)
+
+
+# ---------------------------------------------------------------------------------------------- results
+_LINK = re.compile(r"(!?)\[([^\]]*)\]\(([^)\s]+)\)")
+
+
+def results_folders(root: Path = REPO / "results") -> list[Path]:
+    """The folders of ``results/`` that hold a ``RESULTS.md``, by name."""
+    return sorted(p.parent for p in root.glob("*/RESULTS.md"))
+
+
+def results_page(folder: Path, out: Path, written: set[Path]) -> str:
+    """The page of one results folder (its RESULTS.md with the title and links made the site's); copies its
+    figures into ``out`` and returns the page's title."""
+    name = folder.name
+    text = (folder / "RESULTS.md").read_text(encoding="utf-8")
+    shown: set[str] = set()
+
+    def link(m: re.Match) -> str:
+        bang, label, target = m.groups()
+        if re.match(r"[a-z][a-z0-9+.-]*:", target) or target.startswith("#"):
+            return m.group(0)  # a web link or an anchor on the page: as written
+        path = (folder / target).resolve()
+        if path.suffix.lower() in IMAGE_SUFFIXES and path.is_file() and path.parent == folder.resolve():
+            shown.add(path.name)
+            _copy(path, out / path.name, written)
+            return f"{bang}[{label}]({path.name})"
+        # any other file (results.nc, another folder): named, not linked, since the site does not hold it
+        shown_name = path.relative_to(REPO) if path.is_relative_to(REPO) else target
+        return f"{label} (`{shown_name}`)" if label and label != target else f"`{shown_name}`"
+
+    body = _LINK.sub(link, text)
+    lines = body.splitlines()
+    title = f"Results: {name}"
+    if lines and lines[0].startswith("# "):
+        lines = lines[1:]
+    files = sorted(p.name for p in folder.iterdir() if p.is_file())
+    extra = [f for f in files if f.lower().endswith(IMAGE_SUFFIXES) and f not in shown]
+    head = [
+        f"# {title}",
+        "",
+        f"*Generated when the site was built from `results/{name}/RESULTS.md` of the repository "
+        f"(files in the folder: {', '.join(f'`{f}`' for f in files)}).*",
+        "",
+    ]
+    tail = []
+    if extra:
+        tail = ["", "## Figures", ""]
+        for f in extra:
+            _copy(folder / f, out / f, written)
+            tail += [f"![{f}]({f})", ""]
+    _write(out / "index.md", "\n".join(head + lines + tail) + "\n", written)
+    return title
+
+
+def results_index(entries: list[tuple[str, str]]) -> str:
+    toc = "\n".join(f"{name}/index" for name, _ in entries)
+    listing = "\n".join(f"- [{title}]({name}/index.md)" for name, title in entries) or "No results folder yet."
+    return textwrap.dedent("""\
+        # Results
+
+        Every folder of the repository's `results/` that holds a `RESULTS.md` has a page here, made when the site
+        is built: the tables as `deconf report` wrote them from the folder's `results.nc`, and its figures. To
+        rewrite a folder's report from its results file, run `deconf report results/<name>/results.nc -o
+        results/<name>`; see [the study](../guide/study.md).
+
+        """) + listing + "\n\n```{toctree}\n:hidden:\n\n" + toc + "\n```\n"
+
+
+def results_pages(out: Path, written: set[Path]) -> None:
+    entries = [(folder.name, results_page(folder, out / folder.name, written)) for folder in results_folders()]
+    _write(out / "index.md", results_index(entries), written)
+
+
+# ---------------------------------------------------------------------------------------------- docstrings
+#: docstrings that are not yet valid reStructuredText, shown as written (a literal block) until their module is
+#: fixed, so the build stays strict for everything else; object (module.qualname) -> what is wrong
+VERBATIM: dict[str, str] = {
+    "deconf.il.paper.cell": "the 'Deconfounder choices' list continues lines with an indent docutils reads as a "
+                            "block quote",
+    "deconf.models.lgssm.LinearGaussianSSM": "the type ``ndarray (n_iter_,)`` of ``loglik_`` reads ``n_iter_`` "
+                                             "as a link target",
+}
+
+
+def _qualified(obj: Any) -> str:
+    if inspect.ismodule(obj):
+        return obj.__name__
+    return f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', '')}"
+
+
+def verbatim_docstring(app: Sphinx, what: str, name: str, obj: Any, options: Any, lines: list[str]) -> None:
+    """Show a docstring of :data:`VERBATIM` as written (after numpydoc, which then has no say)."""
+    if _qualified(obj) not in VERBATIM:
+        return
+    doc = inspect.getdoc(obj) or ""
+    lines[:] = ["*(This docstring is shown as written: it is not valid reStructuredText yet.)*", "", "::", ""]
+    lines += [f"    {line}" if line else "" for line in doc.splitlines()] + [""]
+
+
+def skip_foreign(app: Sphinx, what: str, name: str, obj: Any, skip: bool, options: Any) -> bool | None:
+    """Leave out members that another library adds to our classes (scikit-learn's ``set_*_request``)."""
+    module = getattr(obj, "__module__", None) or ""
+    if module.split(".")[0] in ("sklearn", "gymnasium", "torch"):
+        return True
+    return None
+
+
+# ---------------------------------------------------------------------------------------------- Sphinx
+def generate(app: Sphinx) -> None:
+    src = Path(app.srcdir)
+    for folder, make in ((src / "api" / "generated", api_pages), (src / "results", results_pages)):
+        written: set[Path] = set()
+        make(folder, written)
+        _prune(folder, written)
+
+
+def setup(app: Sphinx) -> dict[str, Any]:
+    app.connect("builder-inited", generate)
+    app.connect("autodoc-process-docstring", verbatim_docstring, priority=900)
+    app.connect("autodoc-skip-member", skip_foreign)
+    return {"parallel_read_safe": True, "parallel_write_safe": True}
