@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.deconf-installed
 
-.PHONY: demo test test-long bench experiment notebooks smoke clean install
+.PHONY: demo test test-long bench experiment notebooks smoke clean install docs
 
 install: $(STAMP)
 
@@ -15,7 +15,7 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet "torch==2.13.0"
-	$(BIN)/python -m pip install --quiet -e ".[il,dev]"
+	$(BIN)/python -m pip install --quiet -e ".[il,dev,docs]"
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -32,6 +32,10 @@ bench: $(STAMP)
 
 experiment: $(STAMP)
 	$(BIN)/deconf experiment --tables 1,2,3,4,5 --seeds 10 --max-seeds 20 --profile paper --out results/v2
+
+# the documentation site, strict (warnings are errors), into docs/_build/html; open docs/_build/html/index.html
+docs: $(STAMP)
+	$(BIN)/python -m sphinx -W --keep-going -b html docs docs/_build/html
 
 notebooks: $(STAMP)
 	$(BIN)/python notebooks/execute.py
