@@ -74,10 +74,16 @@ _STEADY_TOL = 1e-14
 _EIG_FLOOR = 1e-10
 #: smallest window length of the subspace start (see :func:`_initialise`)
 _INIT_LAGS = 5
+#: ``inputs="lagged"``: step of the integrator states per unit of a standardized column, and their noise
+_INTEGRATOR_SCALE = 0.01
+_INTEGRATOR_NOISE = 1e-8
+#: the values of ``LinearGaussianSSM(inputs=...)``
+_INPUTS = (None, "lagged")
 
 
 class _Theta(NamedTuple):
-    """Parameters as float64 tensors: A (k, k), C (p, k), d (p,), r (p,), Q (k, k), m0 (k,), V0 (k, k)."""
+    """Parameters as float64 tensors: A (k, k), C (p, k), d (p,), r (p,), Q (k, k), m0 (k,), V0 (k, k); with
+    ``inputs="lagged"`` also B (k, p) and b (k,) of the input-driven transition (None otherwise)."""
 
     A: torch.Tensor
     C: torch.Tensor
@@ -86,6 +92,13 @@ class _Theta(NamedTuple):
     Q: torch.Tensor
     m0: torch.Tensor
     V0: torch.Tensor
+    B: torch.Tensor | None = None
+    b: torch.Tensor | None = None
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The fields that hold a tensor (the saved ones)."""
+        return tuple(n for n in self._fields if getattr(self, n) is not None)
 
 
 # ---------------------------------------------------------------------- the shared Kalman algebra
@@ -264,6 +277,11 @@ class _Filtered:
     pf: torch.Tensor  # (T, B, k, k) per row (mask) or (T, 1, k, k) shared (no mask)
     logdet: torch.Tensor  # (T, B) or (T, 1)
     sched: _Schedule | None
+    # with inputs only: predicted means m_{t|t-1} (T, B, k); with inputs and a mask also the per-row effective
+    # transitions A_t (T, B, k, k) and predicted covariances P_{t|t-1} (T, B, k, k) (entry 0 unused / V0)
+    mp: torch.Tensor | None = None
+    trans: torch.Tensor | None = None
+    pp: torch.Tensor | None = None
 
 
 def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True) -> _Filtered:
@@ -271,6 +289,8 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
 
     ``keep_e=False`` keeps only the last step's innovations (``e`` is then (B, p); the means need no more).
     """
+    if th.B is not None:
+        return _filter_inputs(th, b, sched)
     t_max, nb, p = b.x.shape
     k = th.A.shape[0]
     dt = b.x.dtype
@@ -315,12 +335,72 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
     return _Filtered(mf, e, pf, logdet, None)
 
 
+def _predict_mean(th: _Theta, mf: torch.Tensor, x_prev: torch.Tensor, a_t: torch.Tensor, b_t: torch.Tensor,
+                  out: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """m_{t|t-1} = A m_{t-1|t-1} + B x_{t-1} + b (inputs, no missing entries): mf (n, k), x_prev (n, p)."""
+    return torch.addmm(th.b, mf, a_t, out=out).addmm_(x_prev, b_t)
+
+
+def _filter_inputs(th: _Theta, b: _Batch, sched: _Schedule | None = None) -> _Filtered:
+    """Kalman filter of the input-driven model z_t = A z_{t-1} + B x_{t-1} + b + w_t (exact, also with a mask).
+
+    Without a mask the inputs only shift the means: the covariance schedule is that of (A, C, r, Q, V0). With
+    a mask a missing input entry x_{t-1,j} = (C z_{t-1} + d)_j + v_{t-1,j} is integrated out exactly: v_{t-1,j}
+    is independent of z_{t-1} and of every observed entry, so the prediction step uses the per-row transition
+    A_t = A + B diag(1 - m_{t-1}) C, the input B (m_{t-1} x_{t-1} + (1 - m_{t-1}) d) + b and the noise
+    Q + B diag((1 - m_{t-1}) r) B^T.
+    """
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    dt = b.x.dtype
+    neg_ct, d = -th.C.T.contiguous(), th.d
+    a_t, b_t = th.A.T.contiguous(), th.B.T.contiguous()
+    mf, mp, e = b.empty(k), b.empty(k), b.empty(p)
+    active = b.active
+    mp[0] = th.m0
+    if b.obs is None:
+        if sched is None:
+            sched = _Schedule(th)
+        sched.extend(t_max)
+        gain_l = sched.get("gain").unbind(0)
+        gains = [gain_l[i] for i in sched.index(np.arange(t_max))]
+        for t in range(t_max):
+            n = int(active[t])
+            if t > 0:
+                _predict_mean(th, mf[t - 1, :n], b.x[t - 1, :n], a_t, b_t, out=mp[t, :n])
+            _correct(mp[t, :n], _innovation(mp[t, :n], b.x[t, :n], d, neg_ct, out=e[t, :n]), gains[t], out=mf[t, :n])
+        idx = torch.as_tensor(sched.index(np.arange(t_max)))
+        return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched, mp=mp)
+    w = b.obs / th.r
+    eye = torch.eye(k, dtype=dt)
+    pf = eye.repeat(t_max, nb, 1, 1)  # the padding stays PD
+    pp = eye.repeat(t_max, nb, 1, 1)
+    trans = th.A.expand(t_max, nb, k, k).clone()
+    pp[0] = th.V0
+    for t in range(t_max):
+        n = int(active[t])
+        if t > 0:
+            miss = 1.0 - b.obs[t - 1, :n]  # (n, p)
+            bm = th.B * miss[:, None, :]  # B diag(1 - m) (n, k, p)
+            trans[t, :n] = th.A + bm @ th.C
+            u = b.obs[t - 1, :n] * b.x[t - 1, :n] + miss * d
+            mp[t, :n] = (trans[t, :n] @ mf[t - 1, :n, :, None])[..., 0] + u @ th.B.T + th.b
+            pp[t, :n] = _sym(trans[t, :n] @ pf[t - 1, :n] @ trans[t, :n].mT + th.Q + (bm * th.r) @ th.B.T)
+        pf[t, :n], gain = _update_cov(pp[t, :n], w[t, :n], th.C, logdet=False)
+        _correct(mp[t, :n], _innovation(mp[t, :n], b.x[t, :n], d, neg_ct, out=e[t, :n]), gain, out=mf[t, :n])
+    logdet = _logdet_chol(torch.linalg.cholesky(pp)) - _logdet_chol(torch.linalg.cholesky(pf))
+    return _Filtered(mf, e, pf, logdet, None, mp=mp, trans=trans, pp=pp)
+
+
 def _loglik(th: _Theta, b: _Batch, f: _Filtered) -> torch.Tensor:
     """One-step predictive log N(x_t,obs; C m_{t|t-1} + d, S_t) per (t, slot): (T, B); padding is 0."""
     t_max, nb, p = b.x.shape
-    mp = torch.empty_like(f.mf)
-    mp[0] = th.m0
-    mp[1:] = f.mf[:-1] @ th.A.T
+    if f.mp is not None:
+        mp = f.mp
+    else:
+        mp = torch.empty_like(f.mf)
+        mp[0] = th.m0
+        mp[1:] = f.mf[:-1] @ th.A.T
     obs = torch.ones_like(b.x) if b.obs is None else b.obs
     we = obs * f.e / th.r
     quad = (we * f.e).sum(-1) - ((we @ th.C) * (f.mf - mp)).sum(-1)
@@ -358,13 +438,17 @@ def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _
         idx = sched.index(np.arange(t_max))
         rts_l = sched.get("rts").unbind(0)
         rts_at = [rts_l[i] for i in idx]
+    elif f.trans is not None:  # inputs and a mask: per-row transitions A_{t+1} and predictions P_{t+1|t}
+        pp_next = f.pp[1:]
+        rts = torch.cholesky_solve(f.trans[1:] @ f.pf[:-1], torch.linalg.cholesky(pp_next)).mT
+        rts_at = rts.unbind(0)
     else:
         pp_next = _predict_cov(f.pf[:-1], th)  # P_{t+1|t} of every row with a successor (padding stays PD)
         rts = torch.cholesky_solve(th.A @ f.pf[:-1], torch.linalg.cholesky(pp_next)).mT  # (T-1, B, k, k)
         rts_at = rts.unbind(0)
     # means: m_{t|T} = m_{t|t} + J_t (m_{t+1|T} - m_{t+1|t}), for the episodes that go on after t
     ms = f.mf.clone()
-    mp_next = f.mf @ th.A.T
+    mp_next = f.mf @ th.A.T if f.mp is None else torch.cat([f.mp[1:], f.mp[:1]])  # entry t: m_{t+1|t}
     ms_t, mp_t = ms.unbind(0), mp_next.unbind(0)
     for t in range(t_max - 2, -1, -1):
         n = int(active[t + 1])
@@ -456,6 +540,19 @@ class LinearGaussianSSM(SequenceFactorModel):
         Stop when the relative change of the training log-likelihood falls below ``tol``.
     progress : bool or None
         tqdm bar showing the log-likelihood; None shows it only when stderr is a terminal.
+    inputs : None or "lagged"
+        None (default): the model above. ``"lagged"``: the previous row drives the state,
+        z_t = A z_{t-1} + B x_{t-1} + b + w_t (t >= 2; z_1 ~ N(m0, V0)), emission unchanged. Every observed
+        column is an input; the model is not told which one matters. Needs ``latent_dim > p``: EM first fits
+        the plain model with ``latent_dim - p`` states (its CVA start, up to ``max_iter`` iterations), then
+        adds p unit-root integrator states, one per observed column (s_t = s_{t-1} + 0.01 (x_{t-1} - mean) / sd,
+        from 0 at each episode's start, no weight in C yet: the likelihood is unchanged), and runs up to
+        ``max_iter`` more EM iterations of the input-driven model, which may keep, mix or drop them. Filtering
+        stays online (x_{t-1} is known at time t; :class:`KalmanFilter` remembers it). Without a mask EM is
+        exact; with a mask the filter, smoother and likelihood are exact (a missing input is integrated out),
+        while the M-step replaces a missing input by its smoothed prediction (approximate). On Hopper with
+        the torso or the thigh angle hidden, this is what carries the angle (the integral of its observed
+        velocity) into z_t; see ``results/sequence/RECOVERY.md``.
 
     Attributes
     ----------
@@ -471,6 +568,8 @@ class LinearGaussianSSM(SequenceFactorModel):
         Observation-noise variances.
     m0_, V0_ : ndarray (k,), (k, k)
         Mean and covariance of z_1.
+    B_, b_ : ndarray (k, p), (k,)
+        Input matrix and offset of the transition (``inputs="lagged"`` only; None otherwise).
     loglik_ : ndarray (n_iter_,)
         Training log-likelihood (sum over all rows) before each M-step; the last entry is that of the fitted
         parameters. EM never decreases it.
@@ -495,25 +594,57 @@ class LinearGaussianSSM(SequenceFactorModel):
     kind = "lgssm"
     dtype = torch.float64
 
-    def __init__(self, latent_dim: int = 1, *, max_iter: int = 300, tol: float = 1e-6, progress: bool | None = None) -> None:
+    def __init__(
+        self, latent_dim: int = 1, *, max_iter: int = 300, tol: float = 1e-6, progress: bool | None = None,
+        inputs: str | None = None,
+    ) -> None:  # fmt: skip
         super().__init__(latent_dim)
         self.max_iter = max_iter
         self.tol = tol
         self.progress = progress
+        self.inputs = inputs
+
+    def _ordered_params(self) -> dict[str, Any]:
+        """As the base class, without ``inputs`` while it is None: the default model's repr and saved metadata
+        stay those of the model before the option existed."""
+        params = super()._ordered_params()
+        if params.get("inputs") is None:
+            params.pop("inputs", None)
+        return params
 
     def _check_params(self) -> None:
         super()._check_params()
         if int(self.max_iter) < 1:
             raise ValueError(f"max_iter must be at least 1; got {self.max_iter!r}")
         float(self.tol)  # a number (raises TypeError/ValueError otherwise)
+        if self.inputs not in _INPUTS:
+            raise ValueError(f"inputs must be one of {_INPUTS}; got {self.inputs!r}")
 
     # ------------------------------------------------------------------ fitting
     def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
         b = _Batch(ep)
-        th = _initialise(ep, self.latent_dim, seed)
-        progress = default_progress() if self.progress is None else bool(self.progress)
         history: list[float] = []
+        if self.inputs is None:
+            th = self._em(_initialise(ep, self.latent_dim, seed), b, history)
+        else:
+            p = ep.x.shape[1]
+            if int(self.latent_dim) <= p:
+                raise ValueError(
+                    f'inputs="lagged" needs latent_dim > p = {p} (latent_dim - p plain states plus one integrator '
+                    f"per observed column); got latent_dim={self.latent_dim}"
+                )
+            plain = self._em(_initialise(ep, int(self.latent_dim) - p, seed), b, history)
+            th = self._em(_with_integrators(plain, ep, _INTEGRATOR_SCALE), b, history)
+        self._theta = th
+        self._sched = _Schedule(th)
+        self.loglik_ = np.asarray(history)
+        self.n_iter_ = len(history)
+
+    def _em(self, th: _Theta, b: _Batch, history: list[float]) -> _Theta:
+        """Up to ``max_iter`` EM iterations from ``th``; appends each E-step's log-likelihood to ``history``."""
+        progress = default_progress() if self.progress is None else bool(self.progress)
         max_iter, tol = int(self.max_iter), float(self.tol)
+        start = len(history)
         with tqdm(total=max_iter, desc=type(self).__name__, disable=not progress, leave=False) as bar:
             for it in range(1, max_iter + 1):
                 f = _filter(th, b)
@@ -521,15 +652,12 @@ class LinearGaussianSSM(SequenceFactorModel):
                 history.append(ll)
                 bar.update(1)
                 bar.set_postfix(loglik=f"{ll:.6g}")
-                if it > 1 and abs(ll - history[-2]) <= tol * abs(ll):
+                if it > 1 and abs(ll - history[start + it - 2]) <= tol * abs(ll):
                     break
                 if it == max_iter:
                     break
                 th = _m_step(th, b, f, _smooth(th, b, f))
-        self._theta = th
-        self._sched = _Schedule(th)
-        self.loglik_ = np.asarray(history)
-        self.n_iter_ = len(history)
+        return th
 
     # ------------------------------------------------------------------ fitted values
     def _param(self, name: str) -> np.ndarray:
@@ -543,6 +671,10 @@ class LinearGaussianSSM(SequenceFactorModel):
     Q_ = property(lambda self: self._param("Q"), doc="Process-noise covariance (k, k).")
     m0_ = property(lambda self: self._param("m0"), doc="Mean of z_1 (k,).")
     V0_ = property(lambda self: self._param("V0"), doc="Covariance of z_1 (k, k).")
+    B_ = property(lambda self: None if self._theta.B is None else self._param("B"),
+                  doc='Input matrix (k, p) of the transition (inputs="lagged"; else None).')  # fmt: skip
+    b_ = property(lambda self: None if self._theta.b is None else self._param("b"),
+                  doc='Offset (k,) of the transition (inputs="lagged"; else None).')  # fmt: skip
 
     # ------------------------------------------------------------------ posterior
     def _run(self, ep: Episodes, *, keep_e: bool = True) -> tuple[_Batch, _Filtered]:
@@ -649,15 +781,28 @@ class LinearGaussianSSM(SequenceFactorModel):
         th = self._theta
         t_max, nb, p = b.x.shape
         k = th.A.shape[0]
-        trans = th.A.T.expand(t_max, k, k).clone()
-        trans[0] = 0.0
-        loc = torch.zeros((t_max, k), dtype=self.dtype)
-        loc[0] = th.m0
-        cov = th.Q.expand(t_max, k, k).clone()
-        cov[0] = th.V0
         live = torch.as_tensor(b.lengths[None, :] > np.arange(t_max)[:, None], dtype=self.dtype)[..., None]
         obs = live if b.obs is None else b.obs  # (T, B, p)
         obs = obs.expand(t_max, nb, p).transpose(0, 1)  # (B, T, p)
+        if th.B is None:
+            trans = th.A.T.expand(t_max, k, k).clone()
+            trans[0] = 0.0
+            loc = torch.zeros((t_max, k), dtype=self.dtype)
+            loc[0] = th.m0
+            cov = th.Q.expand(t_max, k, k).clone()
+            cov[0] = th.V0
+        else:  # inputs: x_{t-1} (its missing entries integrated out, as in :func:`_filter_inputs`) shifts z_t
+            x = b.x.transpose(0, 1)  # (B, T, p)
+            miss = 1.0 - obs[:, :-1]
+            bm = th.B * miss[..., None, :]  # (B, T-1, k, p)
+            trans = torch.zeros((nb, t_max, k, k), dtype=self.dtype)
+            trans[:, 1:] = (th.A + bm @ th.C).mT
+            loc = torch.empty((nb, t_max, k), dtype=self.dtype)
+            loc[:, 0] = th.m0
+            loc[:, 1:] = (obs[:, :-1] * x[:, :-1] + miss * th.d) @ th.B.T + th.b
+            cov = torch.empty((nb, t_max, k, k), dtype=self.dtype)
+            cov[:, 0] = th.V0
+            cov[:, 1:] = _sym(th.Q + (bm * th.r) @ th.B.T)
         unit = torch.full((), 1 / math.sqrt(2 * math.pi), dtype=self.dtype)
         return dist.GaussianHMM(
             dist.MultivariateNormal(torch.zeros(k, dtype=self.dtype), torch.eye(k, dtype=self.dtype)),
@@ -695,6 +840,11 @@ class LinearGaussianSSM(SequenceFactorModel):
         if obs is None:
             n = int(num_rows or 2)
             ep = Episodes(torch.zeros((n, self.n_features_in_), dtype=self.dtype), None, as_starts(episode_starts, n))
+            if self._theta.B is not None:  # inputs: each row drives the next, so rows are drawn one step at a time
+                b = _Batch(ep)
+                with pyro.plate("episodes", b.x.shape[1]):
+                    value = pyro.sample("obs", dist.Delta(self._simulate(b), event_dim=2))
+                return b.rows(value.transpose(0, 1))
         else:
             ep = self._episodes(obs, episode_starts, mask)
         b = _Batch(ep)
@@ -702,6 +852,22 @@ class LinearGaussianSSM(SequenceFactorModel):
         with pyro.plate("episodes", b.x.shape[1]):
             value = pyro.sample("obs", hmm, obs=None if obs is None else b.x.transpose(0, 1))
         return b.rows(value.transpose(0, 1))
+
+    def _simulate(self, b: _Batch) -> torch.Tensor:
+        """Ancestral draw of padded episodes (B, T_max, p) from the input-driven model (torch's global RNG,
+        which Pyro seeds); the padding is 0."""
+        th = self._theta
+        t_max, nb, p = b.x.shape
+        k = th.A.shape[0]
+        qc, vc = torch.linalg.cholesky(th.Q), torch.linalg.cholesky(th.V0)
+        out = torch.zeros((nb, t_max, p), dtype=self.dtype)
+        z = th.m0 + torch.randn((nb, k), dtype=self.dtype) @ vc.T
+        for t in range(t_max):
+            if t > 0:
+                z = z @ th.A.T + out[:, t - 1] @ th.B.T + th.b + torch.randn((nb, k), dtype=self.dtype) @ qc.T
+            out[:, t] = z @ th.C.T + th.d + th.r.sqrt() * torch.randn((nb, p), dtype=self.dtype)
+        live = torch.as_tensor(b.lengths[:, None] > np.arange(t_max)[None, :], dtype=self.dtype)
+        return out * live[..., None]
 
     def guide(
         self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None,
@@ -714,7 +880,7 @@ class LinearGaussianSSM(SequenceFactorModel):
     # ------------------------------------------------------------------ state
     def _get_state(self) -> dict[str, torch.Tensor]:
         th = self._theta
-        state = {f"{n}_": getattr(th, n) for n in _Theta._fields}
+        state = {f"{n}_": getattr(th, n) for n in th.names}
         state["loglik_"] = torch.as_tensor(self.loglik_, dtype=torch.float64)
         state["n_iter_"] = torch.tensor([self.n_iter_], dtype=torch.int64)
         return state
@@ -722,6 +888,8 @@ class LinearGaussianSSM(SequenceFactorModel):
     def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
         p, k = n_features, self.latent_dim
         shapes = {"A": (k, k), "C": (p, k), "d": (p,), "r": (p,), "Q": (k, k), "m0": (k,), "V0": (k, k)}
+        if self.inputs is not None:
+            shapes.update(B=(k, p), b=(k,))
         th = _Theta(**{n: expect_shape(tensors, f"{n}_", s).to(self.dtype).clone() for n, s in shapes.items()})
         if not bool((th.r > 0).all()):
             raise ValueError("saved r_ must be positive")
@@ -762,6 +930,8 @@ class KalmanFilter:
         self._a_t = self._th.A.T.contiguous()
         self._mf = self._th.m0.expand(self.num_envs, -1).clone()
         self._t = np.zeros(self.num_envs, dtype=np.int64)  # steps taken in the current episode
+        # inputs="lagged": the previous row of each env, the input of the next prediction
+        self._x_prev = None if self._th.B is None else torch.zeros((self.num_envs, self._p), dtype=self._th.A.dtype)
 
     def reset(self, env_mask: np.ndarray | None = None) -> None:
         """Start new episodes in the envs where ``env_mask`` (num_envs,) is True (all when omitted)."""
@@ -804,8 +974,11 @@ class KalmanFilter:
                 raise ValueError(f"env_mask must be a bool array of shape ({self.num_envs},); got {go.dtype} {go.shape}")
             if not go.all():
                 keep, t_keep = self._mf.clone(), self._t.copy()
+                x_keep = None if self._x_prev is None else self._x_prev.clone()
                 self.step(torch.where(torch.as_tensor(go)[:, None], xt, torch.zeros(())).numpy())
                 self._mf[~go], self._t[~go] = keep[~go], t_keep[~go]
+                if x_keep is not None:
+                    self._x_prev[~go] = x_keep[~go]
                 return self._mf.numpy().copy()
         if not math.isfinite(float(xt.sum())) and not bool(torch.isfinite(xt).all()):
             raise ValueError("x contains NaN or inf; the online filter needs complete observations.")
@@ -813,7 +986,11 @@ class KalmanFilter:
         t_min, t_max = int(t.min()), int(t.max())
         if not sched.converged:
             sched.extend(t_max + 1)
-        mp = self._mf @ self._a_t
+        if self._x_prev is None:
+            mp = self._mf @ self._a_t
+        else:
+            mp = _predict_mean(th, self._mf, self._x_prev, self._a_t, th.B.T.contiguous())
+            self._x_prev = xt.clone()
         if t_min == 0:
             mp[torch.as_tensor(t == 0)] = th.m0
         last = len(sched) - 1
@@ -863,7 +1040,54 @@ def _m_step(th: _Theta, b: _Batch, f: _Filtered, s: _Smoothed) -> _Theta:
     resid = ((obs * x * x).sum(0) - (theta * sxu).sum(1)) / n_obs
     scale = ((obs * x * x).sum(0) / n_obs - ((obs * x).sum(0) / n_obs) ** 2).clamp_min(1e-300)
     r = torch.maximum(resid, 1e-12 * scale)
-    return _Theta(a, theta[:, :k].contiguous(), theta[:, k].contiguous(), r, _pd(q), m0, _pd(v0))
+    c, d = theta[:, :k].contiguous(), theta[:, k].contiguous()
+    if th.B is None:
+        return _Theta(a, c, d, r, _pd(q), m0, _pd(v0))
+    # input-driven dynamics: regress z_t on g_{t-1} = [z_{t-1}, u_{t-1}, 1], u the previous row (its missing
+    # entries replaced by the smoothed prediction C m_{t-1|T} + d: with a mask this step is approximate)
+    u0 = x[cur - 1]
+    if b.ep.mask is not None:
+        o0 = obs[cur - 1]
+        u0 = o0 * u0 + (1 - o0) * (z0 @ th.C.T + th.d)
+    g = torch.cat([z0, u0, torch.ones(len(cur), 1, dtype=dt)], 1)
+    sgg = g.T @ g
+    sgg[:k, :k] += s.s_prev
+    szg = z1.T @ g
+    szg[:, :k] += s.s_cross
+    coef = torch.linalg.solve(sgg, szg.T).T  # (k, k + p + 1)
+    q = (s11 - coef @ szg.T) / len(cur)
+    a, bmat, bvec = coef[:, :k].contiguous(), coef[:, k : k + p].contiguous(), coef[:, k + p].contiguous()
+    return _Theta(a, c, d, r, _pd(q), m0, _pd(v0), bmat, bvec)
+
+
+def _with_integrators(th: _Theta, ep: Episodes, scale: float) -> _Theta:
+    """The input-driven model equal in distribution to the plain one ``th`` (k1 states), plus p integrators.
+
+    State k1 + j sums the previous rows' standardized column j, s_t = s_{t-1} + scale (x_{t-1,j} - mu_j) / sd_j
+    (a unit root driven by the input, starting at 0), with no weight in C yet and noise 1e-8, so the
+    likelihood is that of ``th``; EM then decides what to keep. Every column is integrated alike.
+    """
+    x, mask = ep.x, ep.mask
+    dt = x.dtype
+    k1, p = th.A.shape[0], x.shape[1]
+    obs = torch.ones_like(x) if mask is None else mask.to(dt)
+    cnt = obs.sum(0)
+    mu = (obs * x).sum(0) / cnt
+    sd = ((obs * (x - mu) ** 2).sum(0) / cnt).sqrt().clamp_min(1e-12)
+    gain = scale / sd
+    k = k1 + p
+    a = torch.zeros((k, k), dtype=dt)
+    a[:k1, :k1] = th.A
+    a[k1:, k1:] = torch.eye(p, dtype=dt)
+    bmat = torch.zeros((k, p), dtype=dt)
+    bmat[k1:] = torch.diag(gain)
+    bvec = torch.zeros(k, dtype=dt)
+    bvec[k1:] = -gain * mu
+    tiny = _INTEGRATOR_NOISE * torch.eye(p, dtype=dt)
+    q, v0 = torch.block_diag(th.Q, tiny), torch.block_diag(th.V0, tiny)
+    c = torch.cat([th.C, torch.zeros((p, p), dtype=dt)], 1)
+    m0 = torch.cat([th.m0, torch.zeros(p, dtype=dt)])
+    return _Theta(a, c, th.d, th.r, q, m0, v0, bmat, bvec)
 
 
 def _pd(m: torch.Tensor) -> torch.Tensor:
