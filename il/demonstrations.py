@@ -244,7 +244,9 @@ def _policy_fingerprint(policy: Any, env: gym.Env) -> str:
     if isinstance(policy, torch.nn.Module):
         _module_fingerprint(h, policy)
     elif isinstance(owner, torch.nn.Module):
-        h.update(f"method:{getattr(policy, '__name__', '')}".encode())
+        name = getattr(policy, "__name__", "")
+        if name != "predict":  # module.predict is what the rollout calls for the module itself: the same key
+            h.update(f"method:{name}".encode())
         _module_fingerprint(h, owner)
     else:
         act = check_policy(policy, "policy")

@@ -106,7 +106,7 @@ def test_torch_policies_are_keyed_by_their_weights_and_attributes_without_being_
     kw = dict(n_episodes=2, seed=0, env_id="Walker2d-v5")
     assert cached_dataset_id(policy=a, **kw) == cached_dataset_id(policy=Linear(), **kw)
     assert cached_dataset_id(policy=a, **kw) != cached_dataset_id(policy=b, **kw)
-    assert cached_dataset_id(policy=a.predict, **kw) == cached_dataset_id(policy=a.predict, **kw)
+    assert cached_dataset_id(policy=a.predict, **kw) == cached_dataset_id(policy=a, **kw)  # what the rollout calls
     p, q = BCPolicy(17, 6, (4,)), BCPolicy(17, 6, (4,), output="tanh")  # the same weights, another output layer
     q.load_state_dict(p.state_dict())
     assert cached_dataset_id(policy=p, **kw) != cached_dataset_id(policy=q, **kw)
