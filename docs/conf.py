@@ -39,7 +39,7 @@ autodoc_typehints = "signature"
 autodoc_preserve_defaults = True
 # a method without a docstring of its own is left out, not shown with gymnasium's or torch's
 autodoc_inherit_docstrings = False
-autodoc_default_options = {"members": True, "show-inheritance": True}
+autodoc_default_options = {"members": True, "show-inheritance": True, "no-value": True}
 # numpydoc's own member tables would list scikit-learn's inherited methods; autodoc's :members: documents ours
 numpydoc_show_class_members = False
 numpydoc_xref_param_type = False
@@ -63,5 +63,6 @@ html_last_updated_fmt = None
 html_theme_options = {
     "navigation_with_keys": True,
 }
-# no math in the docstrings (MathJax would come from a CDN); ``tests/test_docs.py`` checks the built pages
-# load nothing from the network
+# math as MathML made at build time (_ext/deconf_docs.py), not MathJax from a CDN; tests/test_docs.py checks the
+# built pages load nothing from the network
+html_math_renderer = "mathml"

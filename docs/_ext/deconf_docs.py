@@ -20,6 +20,7 @@ import pkgutil
 import re
 import shutil
 import textwrap
+from html import escape
 from pathlib import Path
 from typing import Any
 
@@ -131,6 +132,15 @@ def named_module_page(modname: str) -> str:
         _title("Reference", "-"),
         *entries,
     ]
+    inner = [m for m in _submodules(modname) if m not in NAMED_MODULES] if hasattr(mod, "__path__") else []
+    if inner:  # what each module of the package is about (its names are documented above)
+        parts.append(_title("Modules", "-"))
+        for sub in inner:
+            # a module shadowed by a function of the same name (deconf.substitute, deconf.checks.compare) is
+            # shown, not indexed: the name belongs to the function
+            shadowed = getattr(mod, sub.rpartition(".")[2], None) is not importlib.import_module(sub)
+            parts += [_title(f"``{sub}``", "~"),
+                      f".. automodule:: {sub}\n   :no-members:\n" + ("   :no-index:\n" if shadowed else "")]
     return "\n".join(parts)
 
 
@@ -169,7 +179,8 @@ def package_page(pkgname: str) -> str:
 
 def module_page(modname: str) -> str:
     """A module of a package: its docstring and every public member defined in it."""
-    return "\n".join([_title(f"``{modname}``"), f".. automodule:: {modname}\n   :members:\n   :show-inheritance:\n"])
+    return "\n".join([_title(f"``{modname}``"),
+                      f".. automodule:: {modname}\n   :members:\n   :undoc-members:\n   :show-inheritance:\n"])
 
 
 def api_pages(out: Path, written: set[Path]) -> None:
@@ -236,7 +247,7 @@ def results_page(folder: Path, out: Path, written: set[Path]) -> str:
             _copy(path, out / path.name, written)
             return f"{bang}[{label}]({path.name})"
         # any other file (results.nc, another folder): named, not linked, since the site does not hold it
-        shown_name = path.relative_to(REPO) if path.is_relative_to(REPO) else target
+        shown_name = path.relative_to(folder.parent.parent) if path.is_relative_to(folder.parent.parent) else target
         return f"{label} (`{shown_name}`)" if label and label != target else f"`{shown_name}`"
 
     body = _LINK.sub(link, text)
@@ -277,8 +288,9 @@ def results_index(entries: list[tuple[str, str]]) -> str:
         """) + listing + "\n\n```{toctree}\n:hidden:\n\n" + toc + "\n```\n"
 
 
-def results_pages(out: Path, written: set[Path]) -> None:
-    entries = [(folder.name, results_page(folder, out / folder.name, written)) for folder in results_folders()]
+def results_pages(out: Path, written: set[Path], root: Path = REPO / "results") -> None:
+    """A page per folder of ``root`` that holds a RESULTS.md, and their index, written into ``out``."""
+    entries = [(folder.name, results_page(folder, out / folder.name, written)) for folder in results_folders(root)]
     _write(out / "index.md", results_index(entries), written)
 
 
@@ -288,6 +300,8 @@ def results_pages(out: Path, written: set[Path]) -> None:
 VERBATIM: dict[str, str] = {
     "deconf.il.paper.cell": "the 'Deconfounder choices' list continues lines with an indent docutils reads as a "
                             "block quote",
+    "deconf.models.dmm": "the underline of the section 'Fitting (windows with the GRU run from the episode start)' "
+                         "is shorter than its title",
     "deconf.models.lgssm.LinearGaussianSSM": "the type ``ndarray (n_iter_,)`` of ``loglik_`` reads ``n_iter_`` "
                                              "as a link target",
 }
@@ -316,6 +330,44 @@ def skip_foreign(app: Sphinx, what: str, name: str, obj: Any, skip: bool, option
     return None
 
 
+# ---------------------------------------------------------------------------------------------- math
+# Math is rendered at build time as MathML (docutils' own LaTeX converter), which browsers display natively: no
+# MathJax, which would come from a CDN. LaTeX the converter does not know is a build warning (an error with -W).
+_SIZES = re.compile(r"\\(?:big|Big|bigg|Bigg)[lrm]?(?![a-zA-Z])")
+
+
+def _mathml(self: Any, tex: str, block: bool) -> str:
+    from docutils.utils.math.latex2mathml import tex2mathml
+    from sphinx.util import logging
+
+    tex = _SIZES.sub("", tex)  # delimiter sizes (\big, \Big, ...) only fine-tune the layout
+    try:
+        return tex2mathml(tex, as_block=block)
+    except Exception as e:  # noqa: BLE001 - docutils raises SyntaxError and others for unsupported LaTeX
+        logging.getLogger(__name__).warning("math not rendered (%s): %s", e, tex, location=self.builder.current_docname)
+        return f'<code class="math-source">{escape(tex)}</code>'
+
+
+def visit_math(self: Any, node: Any) -> None:
+    from docutils import nodes
+
+    self.body.append(f'<span class="math notranslate">{_mathml(self, node.astext(), False)}</span>')
+    raise nodes.SkipNode
+
+
+def visit_displaymath(self: Any, node: Any) -> None:
+    from docutils import nodes
+    from sphinx.util.math import get_node_equation_number
+
+    self.body.append(self.starttag(node, "div", CLASS="math notranslate"))
+    if node.get("number"):
+        self.body.append(f'<span class="eqno">({get_node_equation_number(self, node)})</span>')
+    for part in (p for p in node.astext().split("\n\n") if p.strip()):
+        self.body.append(_mathml(self, part, True))
+    self.body.append("</div>\n")
+    raise nodes.SkipNode
+
+
 # ---------------------------------------------------------------------------------------------- Sphinx
 def generate(app: Sphinx) -> None:
     src = Path(app.srcdir)
@@ -329,4 +381,5 @@ def setup(app: Sphinx) -> dict[str, Any]:
     app.connect("builder-inited", generate)
     app.connect("autodoc-process-docstring", verbatim_docstring, priority=900)
     app.connect("autodoc-skip-member", skip_foreign)
+    app.add_html_math_renderer("mathml", (visit_math, None), (visit_displaymath, None))
     return {"parallel_read_safe": True, "parallel_write_safe": True}
