@@ -628,6 +628,107 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- causal effects
+def _draws(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 0 or an integer >= 2; got {text!r}") from None
+    if v < 0 or v == 1:
+        raise argparse.ArgumentTypeError(f"expected 0 or an integer >= 2; got {text!r}")
+    return v
+
+
+def _effects_data(args: argparse.Namespace) -> tuple[Any, Any, list[str]]:
+    """(causes (n, m), outcome (n,), cause names) of ``DATA``: ``--outcome`` is a CSV header name or a 0-based
+    column index, the other columns are the causes."""
+    import numpy as np
+
+    from deconf import io
+
+    path, column = args.data, args.outcome
+    names = None
+    if path.suffix.lower() in io.MATRIX_SUFFIXES["csv"] and path.is_file():
+        try:
+            names = io._csv_layout(path)[0]
+        except io.MatrixFileError as e:
+            raise CLIError(str(e)) from None
+    if names is not None and column in names:
+        x = load_matrix(path, args.var, without=column)  # validated: numeric, finite
+        try:
+            y = np.asarray(io.read_column(path, column), dtype=np.float64)
+        except ValueError:
+            raise CLIError(f"--outcome {column}: the column is not numeric") from None
+        return x, y, [c for c in names if c != column]
+    full = load_matrix(path, args.var)
+    try:
+        j = int(column)
+    except ValueError:
+        known = f"; its columns are {', '.join(names)}" if names else " (a 0-based index: this file has no header)"
+        raise CLIError(f"--outcome {column}: {path.name} has no such column{known}") from None
+    p = full.shape[1]
+    if not -p <= j < p:
+        raise CLIError(f"--outcome {column}: {path.name} has {p} columns (indices 0 to {p - 1})")
+    j %= p
+    keep = [i for i in range(p) if i != j]
+    cause_names = [names[i] for i in keep] if names else [f"column_{i}" for i in keep]
+    return full[:, keep], full[:, j], cause_names
+
+
+@command(
+    "effects",
+    "causal effects of the causes in DATA on its --outcome column: naive and deconfounded, with intervals",
+    DATA, VAR,
+    arg("--outcome", "-y", required=True, metavar="COLUMN",
+        help="the outcome: a CSV header name or a 0-based column index; every other column is a cause"),
+    MODEL,
+    arg("--latent-dim", "-k", type=_positive, default=None,
+        help="latent dimension k (default: chosen among 1-3 by compare's rule)"),
+    arg("--outcome-model", choices=["linear", "logistic"], default="linear",
+        help="linear (real outcome) or logistic (0/1 outcome) (default: linear)"),
+    arg("--draws", type=_draws, default=50,
+        help="posterior draws of Z for the intervals' Z part, 0 or >= 2 (default: 50)"),
+    arg("--level", type=_fraction, default=0.95, help="coverage of the intervals (default: 0.95)"),
+    MODEL_ARG, STANDARDIZE, SEED,
+    arg("--out-dir", "-o", type=Path, default=None,
+        help="write effects.nc and effects.png into this folder (default: print the table only)"),
+    NO_FIGURES,
+)
+def _effects(args: argparse.Namespace) -> int:
+    from deconf.effects import estimate_effects
+
+    staged = _staged_out_dir(args) if args.out_dir is not None else contextlib.nullcontext(None)
+    with staged as out:
+        kwargs = _model_kwargs(args.model, args.model_arg)
+        causes, y, names = _effects_data(args)
+        res = estimate_effects(causes, y, model=args.model, latent_dim=args.latent_dim,
+                               outcome_model=args.outcome_model, n_draws=args.draws, level=args.level,
+                               standardize=args.standardize, cause_names=names, model_kwargs=kwargs, seed=args.seed)
+        chosen = " (chosen by compare's rule)" if args.latent_dim is None else ""
+        print(f"{args.model} k={res.latent_dim}{chosen} on {causes.shape[0]} rows x {causes.shape[1]} causes; "
+              f"outcome {args.outcome} ({args.outcome_model})")
+        if res.check is not None:
+            print(_check_table(res.check))
+            print(_verdict(res.check, causes, args.standardize, res.substitution.model))
+        print(f"R² of each latent of Ẑ on the causes: {', '.join(f'{v:.4f}' for v in res.latent_r2)} "
+              "(1 = collinear, refused)")
+        pct = f"{res.level:.0%}"
+        rows = [{"cause": c, "naive": float(res.naive[j]), "deconf": float(res.deconfounded[j]),
+                 "interval": f"[{res.interval[j, 0]:.4f}, {res.interval[j, 1]:.4f}]", "se": float(res.std_error[j]),
+                 "moved": "*" if not res.interval[j, 0] <= res.naive[j] <= res.interval[j, 1] else ""}
+                for j, c in enumerate(res.cause_names)]
+        print(_table(rows, [("cause", "cause"), ("naive", "naive"), ("deconf", "deconfounded"),
+                            ("interval", f"{pct} interval"), ("se", "se"), ("moved", "naive outside")]))
+        if out is not None:
+            written = [out / "effects.nc"]
+            res.to_dataset().to_netcdf(written[0])
+            if not args.no_figures:
+                written.append(_savefig(res.plot(_figure()).figure, out / "effects.png"))
+    if args.out_dir is not None:
+        print("wrote " + ", ".join(str(args.out_dir / p.name) for p in written))
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------- imitation learning
 def _task_name(text: str) -> str:
     from deconf.il.tasks import get_task

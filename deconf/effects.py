@@ -22,6 +22,7 @@ White, H. (1980). A heteroskedasticity-consistent covariance matrix estimator. E
 
 from __future__ import annotations
 
+import json
 import statistics
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Sequence
@@ -30,7 +31,8 @@ import numpy as np
 
 __all__ = [
     "estimate_effects", "EffectEstimates", "CollinearDesignError", "simulate_effects", "EffectSimulation",
-    "OUTCOME_MODELS", "COLLINEAR_TOL",
+    "exact_posterior_mean", "simulation_study", "study_table", "OUTCOME_MODELS", "COLLINEAR_TOL", "CAUSE_KINDS",
+    "STUDY_SETTINGS", "STUDY_OUTCOMES",
 ]  # fmt: skip
 
 #: the outcome models known by name (any scikit-learn estimator with ``coef_`` is accepted too)
@@ -43,7 +45,9 @@ COLLINEAR_TOL = 1e-6
 #: the kinds of causes :func:`simulate_effects` draws
 CAUSE_KINDS = ("binomial", "counts", "binary", "gaussian")
 
-_LOGIT_CAP = 30.0  # |linear predictor| beyond which a fitted probability is 0 or 1 to 13 digits: separation
+#: the smallest eigenvalue of the logistic information per row (standardized columns) below which the outcome
+#: counts as separated: a direction along which the fitted probabilities are all 0 or 1
+_SEPARATION_INFO = 1e-7
 
 
 class CollinearDesignError(ValueError):
@@ -231,6 +235,12 @@ class EffectEstimates:
         return ax
 
 
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    from scipy.special import expit
+
+    return expit(x)
+
+
 def _is_figure(obj: Any) -> bool:
     from matplotlib.figure import FigureBase
 
@@ -414,6 +424,8 @@ def _logistic(x: np.ndarray, y: np.ndarray, *, max_iter: int = 100) -> _Fit:
 
     ``ValueError`` when the outcome is (quasi-)separated: then the MLE does not exist.
     """
+    from scipy.special import expit
+
     d, _, sd = _standardize(x)
     n, q = d.shape
     dd = np.column_stack([np.ones(n), d])
@@ -429,7 +441,7 @@ def _logistic(x: np.ndarray, y: np.ndarray, *, max_iter: int = 100) -> _Fit:
     converged = False
     for _ in range(max_iter):
         eta = dd @ beta
-        p = 1.0 / (1.0 + np.exp(-eta))
+        p = expit(eta)
         w = p * (1 - p)
         hess = (dd * w[:, None]).T @ dd
         grad = dd.T @ (y - p)
@@ -449,13 +461,17 @@ def _logistic(x: np.ndarray, y: np.ndarray, *, max_iter: int = 100) -> _Fit:
             converged = True
             break
     eta = dd @ beta
-    if not converged or np.max(np.abs(eta)) > _LOGIT_CAP:
-        raise ValueError(
-            "the binary outcome is (almost) perfectly separated by the columns of the outcome model (fitted "
-            f"log-odds reach {np.max(np.abs(eta)):.3g}): the logistic maximum-likelihood effects do not exist; use "
-            "fewer causes or a penalized model, e.g. outcome_model=sklearn.linear_model.LogisticRegression(C=1.0)")
-    p = 1.0 / (1.0 + np.exp(-eta))
+    p = expit(eta)
     hess = (dd * (p * (1 - p))[:, None]).T @ dd
+    # (quasi-)separation: the likelihood keeps rising along a direction in which every row is fitted with
+    # probability 0 or 1, so Newton does not settle, or the information along it vanishes
+    info = np.linalg.eigvalsh(hess / n)[0]
+    if not converged or not info > _SEPARATION_INFO:
+        raise ValueError(
+            "the binary outcome is (almost) perfectly separated by the columns of the outcome model (smallest "
+            f"information per row {info:.2g}; fitted log-odds reach {np.max(np.abs(eta)):.3g}): the logistic "
+            "maximum-likelihood effects do not exist; use fewer causes or a penalized model, e.g. "
+            "outcome_model=sklearn.linear_model.LogisticRegression(C=1.0)")
     hinv = np.linalg.inv(hess)
     meat = (dd * ((y - p) ** 2)[:, None]).T @ dd
     cov = hinv @ meat @ hinv * n / max(n - q - 1, 1)
@@ -651,9 +667,9 @@ def estimate_effects(
     y = _outcome_vector(outcome, n, out.binary)
     _check_causes(a, names)
 
-    selection = None
+    selection, fitted_here = None, substitution is None
     if substitution is None:
-        substitution, selection = _fit_substitution(a, model, latent_dim, latent_dims, standardize, check,
+        substitution, selection = _fit_substitution(a, model, latent_dim, latent_dims, standardize,
                                                     model_kwargs or {}, seed)
     else:
         substitution = _given_substitution(substitution, n, latent_dim)
@@ -666,6 +682,10 @@ def estimate_effects(
         raise ValueError("the substitution's z holds NaN or inf; refit it (e.g. with standardize=True)")
     a_std = _standardize(a)[0]
     r2 = _check_design(a_std, z, names, substitution.model.kind)
+    if fitted_here and check:  # after the design is known to be identified: a refused design costs no check
+        from deconf.checks import predictive_check
+
+        substitution.check = predictive_check(substitution.model, _fit_rows(substitution), seed=seed)
 
     rng = np.random.default_rng(seed)
     naive_fit = out.fit(a, y)
@@ -679,9 +699,7 @@ def estimate_effects(
     latent_var = np.zeros(m)
     draws_mean = np.full(m, np.nan)
     if n_draws:
-        rows = substitution.obs if substitution.standardization is None else substitution.standardization.apply(
-            substitution.obs)
-        draws = substitution.model.sample_latent(rows, int(n_draws), seed=seed)  # (s, n, k)
+        draws = substitution.model.sample_latent(_fit_rows(substitution), int(n_draws), seed=seed)  # (s, n, k)
         coefs = np.array([out.fit(np.column_stack([a, d]), y).coef[:m] for d in draws])
         draws_mean = coefs.mean(0)
         latent_var = (1 + 1 / n_draws) * coefs.var(0, ddof=1)
@@ -700,8 +718,9 @@ def estimate_effects(
 
 
 def _fit_substitution(a: np.ndarray, model: Any, latent_dim: int | None, latent_dims: Sequence[int],
-                      standardize: bool, check: bool, model_kwargs: dict[str, Any], seed: int) -> tuple[Any, Any]:
-    """deconf.substitute on the causes, with k chosen by deconf.compare when ``latent_dim`` is None."""
+                      standardize: bool, model_kwargs: dict[str, Any], seed: int) -> tuple[Any, Any]:
+    """deconf.substitute on the causes (unchecked: the caller checks once the design is known to be identified),
+    with k chosen by deconf.compare when ``latent_dim`` is None."""
     from deconf.models import MODELS, FactorModel
     from deconf.substitute import Standardization, substitute
 
@@ -726,9 +745,14 @@ def _fit_substitution(a: np.ndarray, model: Any, latent_dim: int | None, latent_
         if model_kwargs:
             raise TypeError("model_kwargs are only used with a model name; configure the instance instead")
         model = type(model)(**{**model.get_params(), "latent_dim": latent_dim})
-        return substitute(a, model=model, standardize=standardize, check=check, seed=seed), selection
-    return substitute(a, model=model, latent_dim=latent_dim, standardize=standardize, check=check, seed=seed,
+        return substitute(a, model=model, standardize=standardize, check=False, seed=seed), selection
+    return substitute(a, model=model, latent_dim=latent_dim, standardize=standardize, check=False, seed=seed,
                       **model_kwargs), selection
+
+
+def _fit_rows(sub: Any) -> np.ndarray:
+    """The rows the substitution's model was fitted on (standardized when it was)."""
+    return sub.obs if sub.standardization is None else sub.standardization.apply(sub.obs)
 
 
 def _given_substitution(sub: Any, n: int, latent_dim: int | None) -> Any:
@@ -850,11 +874,11 @@ def simulate_effects(
     eta = c + z @ w
     eta[:, 0] += single_cause * u
     if causes == "binomial":
-        a = rng.binomial(2, 1.0 / (1.0 + np.exp(-eta))).astype(np.float64)
+        a = rng.binomial(2, _sigmoid(eta)).astype(np.float64)
     elif causes == "counts":
         a = rng.poisson(np.exp(eta)).astype(np.float64)
     elif causes == "binary":
-        a = (rng.random((n, m)) < 1.0 / (1.0 + np.exp(-eta))).astype(np.float64)
+        a = (rng.random((n, m)) < _sigmoid(eta)).astype(np.float64)
     else:
         a = eta + rng.standard_normal((n, m))
     b = rng.standard_normal(m) * effect_scale
@@ -864,5 +888,268 @@ def simulate_effects(
     if outcome == "linear":
         y = f + noise * orng.standard_normal(n)
     else:
-        y = (orng.random(n) < 1.0 / (1.0 + np.exp(-(f - f.mean())))).astype(np.float64)
+        y = (orng.random(n) < _sigmoid(f - f.mean())).astype(np.float64)
     return EffectSimulation(a, y, z, b, {"loadings": w, "intercepts": c, "confounding": g, "single_cause": u})
+
+
+# ---------------------------------------------------------------------------------------------- simulation study
+#: the settings of :func:`simulation_study`: keyword arguments of :func:`simulate_effects`
+STUDY_SETTINGS: dict[str, dict[str, Any]] = {
+    "identified": {"causes": "binomial"},
+    "counterexample": {"causes": "gaussian"},
+    "single_cause": {"causes": "binomial", "single_cause": 1.0},
+}
+
+#: the outcome kinds of the study and the outcome model each is estimated with
+STUDY_OUTCOMES = {"linear": "linear", "binary": "logistic"}
+
+
+def exact_posterior_mean(sim: EffectSimulation, causes: str, *, grid: int = 61) -> np.ndarray:
+    """E[Z | causes] under the true factor model of :func:`simulate_effects` (its loadings and intercepts): what an
+    exactly right factor model would give, (n, k).
+
+    Gaussian causes: the closed form (linear in the causes); binomial or binary causes: quadrature on a ``grid``^k
+    grid over [-5, 5]^k (k <= 2); counts: ``ValueError``. A single-cause confounder is ignored (as a factor model
+    of the causes would).
+    """
+    w, c = sim.params["loadings"], sim.params["intercepts"]
+    k = w.shape[0]
+    a = sim.causes
+    if causes == "gaussian":
+        prec = np.eye(k) + w @ w.T
+        return np.linalg.solve(prec, w @ (a - c).T).T
+    if causes not in ("binomial", "binary") or k > 2:
+        raise ValueError("exact_posterior_mean needs binomial or binary causes with k <= 2, or Gaussian causes")
+    trials = 2.0 if causes == "binomial" else 1.0
+    g = np.linspace(-5, 5, grid)
+    nodes = np.stack(np.meshgrid(*([g] * k), indexing="ij"), -1).reshape(-1, k)
+    eta = nodes @ w + c  # (q, m)
+    log_p, log_q = -np.logaddexp(0.0, -eta), -np.logaddexp(0.0, eta)
+    prior = -0.5 * (nodes**2).sum(1)
+    out = np.empty((a.shape[0], k))
+    for rows in np.array_split(np.arange(a.shape[0]), max(1, a.shape[0] // 1000)):
+        ll = a[rows] @ log_p.T + (trials - a[rows]) @ log_q.T + prior
+        ll -= ll.max(1, keepdims=True)
+        wts = np.exp(ll)
+        out[rows] = (wts @ nodes) / wts.sum(1, keepdims=True)
+    return out
+
+
+def simulation_study(
+    settings: Sequence[str] = ("identified", "counterexample"),
+    *,
+    n_datasets: int = 20,
+    n: int = 5000,
+    m: int = 50,
+    k: int = 2,
+    substitutes: Sequence[str] = ("vae", "ppca"),
+    model_kwargs: dict[str, dict[str, Any]] | None = None,
+    n_checked: int | None = None,
+    n_draws: int = 50,
+    seed: int = 0,
+    progress: bool = False,
+) -> Any:
+    """Estimate effects on simulated datasets with known truth and score every method.
+
+    For each setting of :data:`STUDY_SETTINGS` and dataset d (``simulate_effects(..., seed=seed + d)``; the linear
+    and the binary outcome share the causes), every method estimates the m effects: ``naive`` (causes only),
+    ``oracle`` (the true Z as covariate), ``exact`` (Ẑ = E[Z | causes] under the true factor model,
+    :func:`exact_posterior_mean`), each of ``substitutes`` (:func:`estimate_effects` with that factor model, k
+    given) and ``<model> draws`` (its ``draws_mean``, Wang & Blei's average over posterior draws).
+
+    Parameters
+    ----------
+    settings : sequence of str
+        Keys of :data:`STUDY_SETTINGS`.
+    n_datasets, n, m, k : int
+        Datasets per setting and their size.
+    substitutes : sequence of str
+        Factor models fitted to the causes of each dataset.
+    model_kwargs : dict, optional
+        Hyperparameters per factor model, e.g. ``{"vae": {"max_steps": 1000}}``.
+    n_checked : int, optional
+        Run the predictive check of the substitutes on the first ``n_checked`` datasets of each setting (default:
+        all; 0: none). A design refused as collinear is not checked.
+    n_draws : int
+        Posterior draws of Z per estimate.
+    seed : int
+        Seed of the first dataset (and of every fit).
+    progress : bool
+        Print one line per dataset.
+
+    Returns
+    -------
+    xarray.Dataset
+        Over ``setting``, ``outcome`` ("linear", "binary"), ``estimator`` and ``dataset``: ``rmse`` (over the m
+        causes), ``coverage`` (fraction of the causes whose true effect is in the 95% interval; NaN without an
+        interval), ``refused`` (1 when the design was refused as collinear), ``rmse_other`` (causes 1 .. m-1),
+        ``cause0_error``, ``cause0_z`` (in standard errors) and ``cause0_covered`` (cause 0 is the single-cause
+        confounder's), ``max_latent_r2``; over ``setting``, ``estimator`` and ``dataset``: ``check_pvalue``, ``check_calibration_pvalue``, ``fit_seconds``.
+        :func:`study_table` turns it into a markdown table.
+
+    References
+    ----------
+    Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528), sections 3-4.
+    D'Amour, A. (2019). On multi-cause approaches to causal inference with unobserved counfounding. AISTATS.
+    """
+    import time
+
+    import xarray as xr
+
+    from deconf.models.validation import check_seed
+    from deconf.substitute import substitute
+
+    seed = check_seed(seed)
+    unknown = [s for s in settings if s not in STUDY_SETTINGS]
+    if unknown:
+        raise ValueError(f"settings {unknown} are unknown; known: {sorted(STUDY_SETTINGS)}")
+    subs = list(substitutes)
+    methods = ["naive", "oracle", "exact"] + subs + [f"{s} draws" for s in subs]
+    outcomes = list(STUDY_OUTCOMES)
+    shape = (len(settings), len(outcomes), len(methods), n_datasets)
+    metric = {v: np.full(shape, np.nan) for v in ("rmse", "coverage", "refused", "rmse_other", "cause0_error",
+                                                  "cause0_z", "cause0_covered", "max_latent_r2")}
+    fit_shape = (len(settings), len(methods), n_datasets)
+    fits = {v: np.full(fit_shape, np.nan) for v in ("check_pvalue", "check_calibration_pvalue", "fit_seconds")}
+    checked = n_datasets if n_checked is None else int(n_checked)
+    kwargs = model_kwargs or {}
+
+    def score(i: int, o: int, method: str, d: int, est: np.ndarray, lo: Any, hi: Any, se: Any, truth: np.ndarray,
+              r2: float = np.nan) -> None:
+        j = methods.index(method)
+        metric["rmse"][i, o, j, d] = float(np.sqrt(np.mean((est - truth) ** 2)))
+        metric["refused"][i, o, j, d] = 0.0
+        metric["max_latent_r2"][i, o, j, d] = r2
+        metric["rmse_other"][i, o, j, d] = float(np.sqrt(np.mean((est[1:] - truth[1:]) ** 2)))
+        metric["cause0_error"][i, o, j, d] = float(est[0] - truth[0])
+        if lo is not None:
+            inside = (lo <= truth) & (truth <= hi)
+            metric["coverage"][i, o, j, d] = float(np.mean(inside))
+            metric["cause0_z"][i, o, j, d] = float((est[0] - truth[0]) / se[0])
+            metric["cause0_covered"][i, o, j, d] = float(inside[0])
+
+    q = statistics.NormalDist().inv_cdf(0.975)
+    for i, setting in enumerate(settings):
+        spec = STUDY_SETTINGS[setting]
+        for d in range(n_datasets):
+            t0 = time.perf_counter()
+            sims = {o: simulate_effects(n, m, k, outcome=o, seed=seed + d, **spec) for o in outcomes}
+            a = sims["linear"].causes
+            exact = exact_posterior_mean(sims["linear"], spec["causes"])
+            fitted = {}
+            for s in subs:
+                t = time.perf_counter()
+                fitted[s] = substitute(a, model=s, latent_dim=k, check=False, seed=seed + d, **kwargs.get(s, {}))
+                fits["fit_seconds"][i, methods.index(s), d] = time.perf_counter() - t
+            for o, (outcome, kind) in enumerate(STUDY_OUTCOMES.items()):
+                sim = sims[outcome]
+                fit = _Outcome(kind).fit
+                for method, cols in (("naive", a), ("oracle", np.column_stack([a, sim.confounder]))):
+                    f = fit(cols, sim.outcome)
+                    se = np.sqrt(np.diag(f.cov)[:m])
+                    score(i, o, method, d, f.coef[:m], f.coef[:m] - q * se, f.coef[:m] + q * se, se, sim.effects)
+                try:
+                    a_std = _standardize(a)[0]
+                    r2 = float(_check_design(a_std, exact, tuple(f"cause_{j}" for j in range(m)), "exact").max())
+                    f = fit(np.column_stack([a, exact]), sim.outcome)
+                    se = np.sqrt(np.diag(f.cov)[:m])
+                    score(i, o, "exact", d, f.coef[:m], f.coef[:m] - q * se, f.coef[:m] + q * se, se, sim.effects, r2)
+                except CollinearDesignError:
+                    metric["refused"][i, o, methods.index("exact"), d] = 1.0
+                for s in subs:
+                    j = methods.index(s)
+                    try:
+                        r = estimate_effects(a, sim.outcome, substitution=fitted[s], outcome_model=kind,
+                                             n_draws=n_draws, seed=seed + d)
+                    except CollinearDesignError:
+                        metric["refused"][i, o, j, d] = metric["refused"][i, o, methods.index(f"{s} draws"), d] = 1.0
+                        continue
+                    r2 = float(r.latent_r2.max())
+                    score(i, o, s, d, r.deconfounded, r.interval[:, 0], r.interval[:, 1], r.std_error, sim.effects, r2)
+                    if n_draws:
+                        score(i, o, f"{s} draws", d, r.draws_mean, None, None, None, sim.effects, r2)
+            if d < checked:
+                from deconf.checks import predictive_check
+
+                for s in subs:
+                    j = methods.index(s)
+                    if metric["refused"][i, 0, j, d] == 1.0:
+                        continue
+                    c = predictive_check(fitted[s].model, a, seed=seed + d).summary()
+                    fits["check_pvalue"][i, j, d] = c.pvalue
+                    fits["check_calibration_pvalue"][i, j, d] = c.calibration_pvalue
+            if progress:
+                row = ", ".join(f"{meth} {metric['rmse'][i, 0, methods.index(meth), d]:.4f}" for meth in methods)
+                print(f"{setting} dataset {d}: linear-outcome RMSE {row} ({time.perf_counter() - t0:.0f} s)",
+                      flush=True)
+
+    dims = ("setting", "outcome", "estimator", "dataset")
+    desc = {
+        "rmse": "root mean squared error of the m effect estimates",
+        "coverage": "fraction of the m true effects inside the 95% interval",
+        "refused": "1 when the design was refused as collinear (CollinearDesignError)",
+        "rmse_other": "root mean squared error of the effects of causes 1 .. m-1",
+        "cause0_error": "estimate - truth for cause 0 (the single-cause confounder's cause)",
+        "cause0_z": "(estimate - truth) / standard error for cause 0",
+        "cause0_covered": "1 when cause 0's true effect is inside its 95% interval",
+        "max_latent_r2": "largest R^2 of a latent of Z-hat on the causes",
+        "check_pvalue": "the substitute's held-out predictive p-value",
+        "check_calibration_pvalue": "KS p-value of the calibration of its per-row p-values",
+        "fit_seconds": "wall time of the factor model's fit",
+    }
+    data = {v: (dims, a_, {"description": desc[v]}) for v, a_ in metric.items()}
+    data.update({v: (("setting", "estimator", "dataset"), a_, {"description": desc[v]}) for v, a_ in fits.items()})
+    return xr.Dataset(
+        data,
+        coords={"setting": list(settings), "outcome": outcomes, "estimator": methods, "dataset": np.arange(n_datasets)},
+        attrs={"n": n, "m": m, "k": k, "n_draws": n_draws, "seed": seed, "n_checked": min(checked, n_datasets),
+               "substitutes": ", ".join(subs),
+               "settings": json.dumps({s: STUDY_SETTINGS[s] for s in settings})},
+    )
+
+
+def study_table(ds: Any) -> str:
+    """Markdown tables of :func:`simulation_study`'s result.
+
+    Per setting, outcome and estimator: the mean RMSE over the datasets (± its standard error), the ratio to the
+    naive RMSE, the mean coverage of the 95% intervals, how many designs were refused as collinear, and how often
+    the substitute's check passed (calibration p-value >= 0.05). For the ``single_cause`` setting also cause 0's
+    mean error, how often its interval covered the truth, and the other causes' RMSE.
+    """
+
+    def mean_se(v: np.ndarray) -> str:
+        v = v[np.isfinite(v)]
+        if not v.size:
+            return "—"
+        se = np.std(v, ddof=1) / np.sqrt(v.size) if v.size > 1 else np.nan
+        return f"{np.mean(v):.4f} ± {se:.4f}"
+
+    lines = ["| setting | outcome | estimator | RMSE | / naive | coverage | refused | check passed |",
+             "|---|---|---|---|---|---|---|---|"]
+    single = ["| outcome | estimator | cause 0: error | cause 0: covered | other causes: RMSE |", "|---|---|---|---|---|"]
+    for setting in ds["setting"].values:
+        for outcome in ds["outcome"].values:
+            cell = ds.sel(setting=setting, outcome=outcome)
+            naive = float(np.nanmean(cell["rmse"].sel(estimator="naive").values))
+            for est in ds["estimator"].values:
+                c = cell.sel(estimator=est)
+                rmse = c["rmse"].values
+                if not np.isfinite(c["refused"].values).any():
+                    continue  # not run in this setting
+                ratio = f"{np.nanmean(rmse) / naive:.2f}" if np.isfinite(rmse).any() else "—"
+                cov = c["coverage"].values
+                cov = f"{np.nanmean(cov):.1%}" if np.isfinite(cov).any() else "—"
+                refused = f"{int(np.nansum(c['refused'].values))}/{int(np.isfinite(c['refused'].values).sum())}"
+                chk = ds["check_calibration_pvalue"].sel(setting=setting, estimator=est).values
+                chk = chk[np.isfinite(chk)]
+                chk = f"{int((chk >= 0.05).sum())}/{chk.size}" if chk.size else "—"
+                lines.append(f"| {setting} | {outcome} | {est} | {mean_se(rmse)} | {ratio} | {cov} | {refused} | {chk} |")
+                if setting == "single_cause":
+                    covered = c["cause0_covered"].values
+                    covered = f"{np.nanmean(covered):.0%}" if np.isfinite(covered).any() else "—"
+                    single.append(f"| {outcome} | {est} | {mean_se(c['cause0_error'].values)} | {covered} | "
+                                  f"{mean_se(c['rmse_other'].values)} |")
+    out = "\n".join(lines)
+    if "single_cause" in ds["setting"].values:
+        out += "\n\nSingle-cause confounder (it enters cause 0 and the outcome only):\n\n" + "\n".join(single)
+    return out
