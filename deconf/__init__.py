@@ -1,11 +1,22 @@
 """deconf: substitute confounders with probabilistic factor models, and robust imitation learning.
 
->>> import deconf
->>> sub = deconf.substitute(x, model="ppca", latent_dim=2, seed=0)   # doctest: +SKIP
->>> sub.z, sub.augmented, sub.transform(x_new)                       # doctest: +SKIP
+Fit a factor model to the observed causes x (n, p); its posterior mean z = E[Z | x] (n, k) substitutes for
+the unobserved confounders, and a held-out predictive check says whether the model is good enough for that:
 
-The public names load on first use (PEP 562), so ``import deconf`` and the CLI's start-up stay fast and a
-Ctrl-C while torch loads ends as one line, not a traceback.
+>>> import deconf
+>>> from deconf.testing import ppca_data
+>>> x = ppca_data(300, 6, 2, seed=0).x
+>>> sub = deconf.substitute(x, model="ppca", latent_dim=2, seed=0, check_kwargs={"num_samples": 50})
+>>> sub.z.shape, sub.augmented.shape, sub.transform(x[:4]).shape
+((300, 2), (300, 8), (4, 2))
+>>> sub.check.rejected()  # the per-row p-values of the true model are calibrated
+False
+
+The public names: :func:`substitute` (returns a :class:`Substitution`), :func:`compare` (models and latent
+dimensions side by side), :func:`load` and :func:`save_model` (safetensors files, no pickle),
+:func:`estimate_effects` (the effects of several causes with a substitute confounder). They load on first use
+(PEP 562), so ``import deconf`` and the CLI's start-up stay fast and a Ctrl-C while torch loads ends as one
+line, not a traceback.
 """
 
 from __future__ import annotations

@@ -19,6 +19,18 @@ Legacy files: before this layer, BC policies (``format="deconf.bc"``, ``version`
 actor (``format="deconf.expert"``, ``version`` "1", e.g. the shipped ``hopper_sac_actor.safetensors``) had
 formats of their own, without a checksum. :func:`read` accepts them when asked for their type
 (``type="bc_policy"`` or ``"expert_actor"``) and returns their metadata as stored, with ``type`` added.
+
+>>> import tempfile
+>>> from pathlib import Path
+>>> import torch
+>>> from deconf import io
+>>> with tempfile.TemporaryDirectory() as folder:
+...     path = io.write(Path(folder) / "w.safetensors", {"w": torch.eye(2)}, {"note": "hi"}, type="model")
+...     tensors, meta = io.read(path, type="model")
+>>> tensors["w"].dtype, meta["type"], meta["note"], meta["format"], meta["format_version"]
+(torch.float32, 'model', 'hi', 'deconf', '2')
+>>> meta["checksum"] == io.checksum({"w": torch.eye(2)})
+True
 """
 
 from __future__ import annotations
@@ -47,7 +59,16 @@ LEGACY_FORMATS = {"deconf.bc": ("bc_policy", ("1", "2")), "deconf.expert": ("exp
 
 
 def checksum(tensors: dict[str, torch.Tensor]) -> str:
-    """SHA-256 over every tensor's name, dtype, shape and bytes, in name order: ``"sha256:<hex>"``."""
+    """SHA-256 over every tensor's name, dtype, shape and bytes, in name order: ``"sha256:<hex>"``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from deconf.io import checksum
+    >>> a = checksum({"w": torch.zeros(3)})
+    >>> a.startswith("sha256:"), a == checksum({"w": torch.zeros(3)}), a == checksum({"w": torch.zeros(3, 1)})
+    (True, True, False)
+    """
     h = hashlib.sha256()
     for name in sorted(tensors):
         t = tensors[name].detach().contiguous().cpu()
@@ -59,7 +80,14 @@ def checksum(tensors: dict[str, torch.Tensor]) -> str:
 
 def creation_mode(*, folder: bool = False) -> int:
     """The permission bits a new file (0o666) or folder (0o777) gets from ``open``/``mkdir`` under this process's
-    umask, e.g. 0o644 / 0o755 for umask 022: what writers that create files with other modes are set to."""
+    umask, e.g. 0o644 / 0o755 for umask 022: what writers that create files with other modes are set to.
+
+    Examples
+    --------
+    >>> from deconf.io import creation_mode
+    >>> creation_mode() & 0o111, creation_mode(folder=True) & 0o700  # files are not executable; folders are yours
+    (0, 448)
+    """
     try:  # Linux: read the umask without changing it (os.umask both sets and returns it)
         with open("/proc/self/status", encoding="ascii") as f:
             mask = next(int(line.split()[1], 8) for line in f if line.startswith("Umask:"))
@@ -77,6 +105,17 @@ def write(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, st
     ``type`` when given (else ``meta`` should hold it). The file gets the permissions of any new file under the
     umask (:func:`creation_mode`; safetensors itself writes 0600). Raises ``ValueError`` when ``path`` is a folder;
     nothing is left behind when writing fails.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import torch
+    >>> from deconf import io
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = io.write(Path(folder) / "a.safetensors", {"x": torch.arange(3)}, {"type": "model"})
+    ...     print(path.name, sorted(p.name for p in Path(folder).iterdir()))
+    a.safetensors ['a.safetensors']
     """
     path = Path(path)
     if path.is_dir():
@@ -117,6 +156,20 @@ def read(path: str | Path, *, type: str | Sequence[str] | None = None
         If ``path`` does not exist.
     ValueError
         For a corrupt, foreign or newer file, a checksum mismatch, or another type than ``type``.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import torch
+    >>> from deconf import io
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = io.write(Path(folder) / "m.safetensors", {"x": torch.ones(2)}, {}, type="model")
+    ...     tensors, meta = io.read(path, type=("model", "substitution"))
+    ...     io.read(path, type="bc_policy")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    ValueError: .../m.safetensors holds a deconf 'model', not a bc_policy
     """
     path = Path(path)
     types = (type,) if isinstance(type, str) else None if type is None else tuple(type)
@@ -181,6 +234,18 @@ def read_matrix(path: str | Path, var: str | None = None, *, without: str | None
     MatrixFileError
         A missing, empty or unreadable file, a folder, an unknown format, a non-numeric CSV or one written with
         other separators (``;``, tabs, decimal commas), a missing variable or column.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from deconf.io import read_column, read_matrix
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = Path(folder) / "data.csv"
+    ...     _ = path.write_text("a,b,episode\\n1.0,2.0,e1\\n3.0,4.5,e2\\n")
+    ...     print(read_matrix(path, without="episode"), read_column(path, "episode"))
+    [[1.  2. ]
+     [3.  4.5]] ['e1' 'e2']
     """
     path = Path(path)
     if path.is_dir():

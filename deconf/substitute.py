@@ -6,6 +6,13 @@ mean z = E[Z | x] as a substitute for unobserved confounders; downstream models 
 This module also creates the saved objects again: :func:`load` (``deconf.load``) and :func:`save_model`
 (``deconf.save_model``) turn models and substitutions into tensors and metadata and back, written and read by
 the format layer :mod:`deconf.io`, which knows no deconf object.
+
+>>> import deconf
+>>> from deconf.testing import ppca_data
+>>> x = ppca_data(200, 5, 2, seed=0).x
+>>> sub = deconf.substitute(x, "ppca", 2, seed=0, check=False)
+>>> sub.z.shape, sub.model
+((200, 2), PPCA(latent_dim=2, ddof=0, solver='auto', init='pca', max_iter=2000, tol=1e-10))
 """
 
 from __future__ import annotations
@@ -87,6 +94,25 @@ class Substitution:
         the same type before and after save/load; None when not run.
     episode_starts : ndarray of bool (n,) or None
         For a sequence model: True on each episode's first row of ``obs`` (``z_values`` are filtered means).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> import deconf
+    >>> from deconf.testing import ppca_data
+    >>> x = ppca_data(200, 5, 2, seed=0).x
+    >>> sub = deconf.substitute(x, "ppca", 2, seed=0, check_kwargs={"num_samples": 20})
+    >>> sub.latent_dim, sub.sequential, sub.check.model
+    (2, False, 'ppca')
+    >>> np.allclose(sub.transform(x[:3]), sub.z[:3])  # no refit: the same posterior means
+    True
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = sub.save(Path(folder) / "sub.safetensors")
+    ...     again = deconf.load(path)
+    >>> np.array_equal(again.z, sub.z), again.check == sub.check, again.check_result is None
+    (True, True, True)
     """
 
     model: FactorModel
@@ -166,6 +192,20 @@ class Substitution:
 
         Sequence models only (:class:`deconf.models.sequence.OnlineFilter`); a static model's z is
         ``transform`` row by row.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> import deconf
+        >>> from deconf.testing import lgssm_data
+        >>> data = lgssm_data(4, 30, p=4, k=2, seed=0)
+        >>> sub = deconf.substitute(data.x, "lgssm", 2, episode_starts=data.episode_starts, seed=0, check=False,
+        ...                         max_iter=5)
+        >>> f = sub.filter(num_envs=1)
+        >>> f.reset()
+        >>> online = np.concatenate([f.step(row[None]) for row in data.x[:30]])  # the first episode, step by step
+        >>> np.allclose(online, sub.z[:30])  # the filtered means z_t = E[z_t | x_1..x_t]
+        True
         """
         if not self.sequential:
             raise TypeError(f"{type(self.model).__name__} is a static model: its z is transform(x) row by row")
@@ -245,13 +285,34 @@ def model_from_state(tensors: dict[str, torch.Tensor], meta: dict[str, str], pre
 
 
 def save_model(model: FactorModel, path: str | Path) -> Path:
-    """Save a fitted factor model (safetensors, no pickle); :func:`deconf.load` restores it exactly."""
+    """Save a fitted factor model (safetensors, no pickle); :func:`deconf.load` restores it exactly.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> import deconf
+    >>> from deconf.models import PPCA
+    >>> from deconf.testing import ppca_data
+    >>> x = ppca_data(100, 5, 2, seed=0).x
+    >>> model = PPCA(2).fit(x)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     again = deconf.load(deconf.save_model(model, Path(folder) / "ppca.safetensors"))
+    >>> again
+    PPCA(latent_dim=2, ddof=0, solver='auto', init='pca', max_iter=2000, tol=1e-10)
+    >>> np.array_equal(again.transform(x), model.transform(x))
+    True
+    """
     tensors, meta = model_to_state(model)
     return io.write(path, tensors, meta, type="model")
 
 
 def load(path: str | Path) -> Any:
     """Load a :class:`~deconf.Substitution` or a factor model saved by deconf.
+
+    It reads only what :meth:`Substitution.save` and :func:`save_model` write (see :func:`save_model` for an
+    example); a file is never unpickled.
 
     Raises
     ------
@@ -339,6 +400,34 @@ def substitute(
     References
     ----------
     Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528).
+
+    Examples
+    --------
+    A static model, checked:
+
+    >>> import numpy as np
+    >>> import deconf
+    >>> from deconf.testing import lgssm_data, ppca_data
+    >>> x = ppca_data(300, 6, 2, seed=0).x
+    >>> sub = deconf.substitute(x, "ppca", latent_dim=2, seed=0, check_kwargs={"num_samples": 50})
+    >>> sub.z.shape, sub.augmented.shape
+    ((300, 2), (300, 8))
+    >>> 0 <= sub.check.pvalue <= 1, sub.check.rejected()
+    (True, False)
+
+    Columns on unequal scales: the scaling is kept, and ``transform`` applies it.
+
+    >>> scaled = deconf.substitute(x * [1, 10, 100, 1000, 1, 1], latent_dim=2, standardize=True, check=False)
+    >>> scaled.standardization.scale.shape
+    (6,)
+
+    A sequence model: ``z`` holds the filtered means of each episode.
+
+    >>> data = lgssm_data(4, 30, p=4, k=2, seed=0)
+    >>> seq = deconf.substitute(data.x, "lgssm", 2, episode_starts=data.episode_starts, seed=0, check=False,
+    ...                         max_iter=5)
+    >>> seq.sequential, seq.z.shape, seq.smoothed_z.shape
+    (True, (120, 2), (120, 2))
     """
     from deconf.models.sequence import as_starts, stack_episodes
 

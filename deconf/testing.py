@@ -183,6 +183,14 @@ def poisson_factor_data(
     ----------
     Gopalan, P., Hofman, J. M. & Blei, D. M. (2015). Scalable recommendation with hierarchical Poisson
     factorization. UAI.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deconf.testing import poisson_factor_data
+    >>> x, theta, params = poisson_factor_data(100, 6, 2, seed=0)
+    >>> x.shape, bool((x >= 0).all() and (x == np.round(x)).all()), params["beta"].shape
+    ((100, 6), True, (2, 6))
     """
     _check_sizes(n, p, k)
     if not (shape > 0 and rate > 0):
@@ -237,6 +245,13 @@ def lgssm_data(num_episodes: int = 12, length: int = 60, p: int = 6, k: int = 2,
     EpisodeData
         ``x`` (N, p), ``z`` (N, k), ``episode_starts`` (N,) with N = ``num_episodes * length``, ``params`` with
         ``"A"`` (k, k), ``"C"`` (p, k) with entries N(0, 1) and ``"r"`` (p,) uniform on [0.2, 0.5].
+
+    Examples
+    --------
+    >>> from deconf.testing import lgssm_data
+    >>> data = lgssm_data(3, 20, p=4, k=2, seed=0)
+    >>> data.x.shape, data.z.shape, int(data.episode_starts.sum()), data.params["A"].shape
+    ((60, 4), (60, 2), 3, (2, 2))
     """
     _check_sizes(num_episodes * length, p, k)
     if length < 2:
@@ -405,6 +420,15 @@ def factor_model_checks(
         def test_contract(name):
             CHECKS[name]()
 
+    For example:
+
+    >>> from deconf.models import PPCA
+    >>> from deconf.testing import factor_model_checks, ppca_data
+    >>> checks = dict(factor_model_checks(lambda: PPCA(2), ppca_data(100, 5, 2, seed=0).x))
+    >>> list(checks)[:3]
+    ['init', 'fit_returns_self', 'shapes_and_dtypes']
+    >>> checks["fit_returns_self"]()
+
     Parameters
     ----------
     make, data, episode_starts, fit_depends_on_seed, atol, missing
@@ -519,7 +543,18 @@ def check_factor_model(
     --------
     >>> from deconf.models import PPCA
     >>> from deconf.testing import check_factor_model, ppca_data
-    >>> check_factor_model(lambda: PPCA(2), ppca_data(100, 5, 2, seed=0).x)  # doctest: +SKIP
+    >>> x = ppca_data(100, 5, 2, seed=0).x
+    >>> check_factor_model(lambda: PPCA(2), x, checks=["fit_returns_self", "shapes_and_dtypes", "not_fitted_error"])
+
+    A model that breaks the contract fails with the name of the check:
+
+    >>> class Broken(PPCA):
+    ...     def posterior_mean(self, x, *, mask=None):
+    ...         return super().posterior_mean(x, mask=mask)[:, :1]  # one column short
+    >>> check_factor_model(lambda: Broken(2), x, checks=["shapes_and_dtypes"])  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    AssertionError: ...
     """
     wanted = None if checks is None else list(checks)
     unknown = sorted(set(wanted or ()) - set(_CHECKS))
