@@ -8,6 +8,17 @@ The models are scikit-learn estimators (``BaseEstimator`` + ``TransformerMixin``
 arguments (validated by :meth:`FactorModel._check_params` when fitting), ``get_params``/``set_params`` come from
 ``BaseEstimator``, ``fit(X, y=None, *, mask=None, seed=0)`` ignores ``y``, ``transform`` gives z and ``score``
 the mean log-likelihood, so ``Pipeline``, ``clone``, ``GridSearchCV`` and ``check_estimator`` work with them.
+
+>>> from sklearn.model_selection import GridSearchCV
+>>> from sklearn.pipeline import make_pipeline
+>>> from sklearn.preprocessing import StandardScaler
+>>> from deconf.models import PPCA
+>>> from deconf.testing import ppca_data
+>>> x = ppca_data(200, 6, 2, seed=0).x
+>>> make_pipeline(StandardScaler(), PPCA(2)).fit_transform(x).shape
+(200, 2)
+>>> GridSearchCV(PPCA(), {"latent_dim": [1, 2, 3]}, cv=3).fit(x).best_params_["latent_dim"] >= 2
+True
 """
 
 from __future__ import annotations
@@ -40,6 +51,38 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
     Public methods accept array-likes and return float64 numpy arrays.
 
     Shapes: n samples, p features, k latent dimensions, s posterior draws.
+
+    Examples
+    --------
+    Every model has the same methods; PPCA is the quickest to fit:
+
+    >>> import numpy as np
+    >>> from deconf.models import PPCA
+    >>> from deconf.testing import ppca_data
+    >>> x = ppca_data(200, 5, 2, seed=0).x
+    >>> m = PPCA(latent_dim=2).fit(x, seed=0)
+    >>> m.posterior_mean(x).shape, m.sample_latent(x, 10, seed=0).shape
+    ((200, 2), (10, 200, 2))
+    >>> m.score_samples(x).shape, m.sample_posterior_predictive(3, seed=0).shape
+    ((200,), (3, 200, 5))
+    >>> z = m.sample_latent(x, 4, seed=0)
+    >>> m.log_prob_obs(x, z).shape, m.sample_obs(z, seed=1).shape
+    ((4, 200, 5), (4, 200, 5))
+    >>> bool(np.isclose(m.score(x), m.score_samples(x).mean()))
+    True
+
+    Entries can be missing (``mask`` is True where an entry is observed):
+
+    >>> mask = np.random.default_rng(0).random(x.shape) > 0.1
+    >>> PPCA(2).fit(np.where(mask, x, np.nan), mask=mask).posterior_mean(x, mask=mask).shape
+    (200, 2)
+
+    A model used before ``fit`` says so:
+
+    >>> PPCA(2).transform(x)
+    Traceback (most recent call last):
+        ...
+    deconf.models.base.NotFittedError: this PPCA is not fitted yet; call .fit(x) first.
     """
 
     #: registry name used by :func:`deconf.substitute` and the saved-file format
@@ -283,7 +326,25 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
     # ------------------------------------------------------------------ Pyro
     @abstractmethod
     def model(self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None) -> torch.Tensor:
-        """The generative model as a Pyro callable; sites ``"z"`` (local) and ``"obs"``."""
+        """The generative model as a Pyro callable; sites ``"z"`` (local) and ``"obs"``.
+
+        Examples
+        --------
+        Prior predictive draws, and posterior ones through the guide, with Pyro's ``Predictive``:
+
+        >>> import torch
+        >>> from pyro.infer import Predictive
+        >>> from deconf.models import PPCA
+        >>> from deconf.testing import ppca_data
+        >>> x = torch.as_tensor(ppca_data(100, 5, 2, seed=0).x)
+        >>> m = PPCA(2).fit(x)
+        >>> prior = Predictive(m.model, num_samples=3)(num_rows=100)
+        >>> prior["z"].shape, prior["obs"].shape
+        (torch.Size([3, 100, 2]), torch.Size([3, 100, 5]))
+        >>> posterior = Predictive(m.model, guide=m.guide, num_samples=3, return_sites=["z"])(x)
+        >>> posterior["z"].shape
+        torch.Size([3, 100, 2])
+        """
 
     @abstractmethod
     def guide(self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None) -> torch.Tensor:
@@ -299,7 +360,21 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
         """Restore fitted tensors produced by :meth:`_get_state` (validate shapes; raise ValueError)."""
 
     def state(self) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-        """(tensors, metadata) describing this fitted model completely."""
+        """(tensors, metadata) describing this fitted model completely.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from deconf.models import PPCA
+        >>> from deconf.testing import ppca_data
+        >>> x = ppca_data(100, 5, 2, seed=0).x
+        >>> m = PPCA(2).fit(x)
+        >>> tensors, meta = m.state()
+        >>> meta["kind"], meta["n_features"], sorted(tensors)[:2]
+        ('ppca', '5', ['W_', 'explained_variance_'])
+        >>> np.array_equal(PPCA.from_state(tensors, meta).transform(x), m.transform(x))
+        True
+        """
         self._check_fitted()
         meta = {
             "kind": self.kind,

@@ -116,6 +116,22 @@ class DeepExponentialFamily(SVIFactorModel):
     References
     ----------
     Ranganath, R., Tang, L., Charlin, L. & Blei, D. M. (2015). Deep exponential families. AISTATS.
+
+    Examples
+    --------
+    Two layers on counts, and the Normal observation layer for real-valued data (short fits; the default
+    ``max_steps`` is larger):
+
+    >>> from deconf.models import DeepExponentialFamily
+    >>> from deconf.testing import poisson_factor_data, ppca_data
+    >>> counts = poisson_factor_data(200, 6, 2, seed=0).x
+    >>> deep = DeepExponentialFamily(2, layers=(1,), max_steps=30, progress=False).fit(counts, seed=0)
+    >>> deep.widths, deep.transform(counts).shape
+    ((2, 1), (200, 2))
+    >>> x = ppca_data(200, 6, 2, seed=0).x
+    >>> real = DeepExponentialFamily(2, likelihood="normal", max_steps=30, progress=False).fit(x, seed=0)
+    >>> real.posterior_mean(x).shape
+    (200, 2)
     """
 
     kind = "def"

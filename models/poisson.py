@@ -89,8 +89,15 @@ def quantile_counts(
 
     Examples
     --------
-    >>> counts, edges = quantile_counts(x_train, n_bins=10)      # doctest: +SKIP
-    >>> new_counts, _ = quantile_counts(x_new, edges=edges)        # doctest: +SKIP
+    >>> import numpy as np
+    >>> from deconf.models import quantile_counts
+    >>> x = np.random.default_rng(0).normal(size=(100, 3))
+    >>> counts, edges = quantile_counts(x[:80], n_bins=4)      # edges learned on the training rows
+    >>> counts.shape, edges.shape, np.unique(counts).tolist()
+    ((80, 3), (3, 3), [0.0, 1.0, 2.0, 3.0])
+    >>> new_counts, _ = quantile_counts(x[80:], edges=edges)   # new rows binned the same way
+    >>> new_counts.shape
+    (20, 3)
     """
     n_bins = _check_bins(n_bins)
     m = None if mask is None else as_mask(mask, tuple(np.shape(x)))
@@ -174,6 +181,23 @@ class PoissonFactorization(SVIFactorModel):
     Gopalan, P., Hofman, J. M. & Blei, D. M. (2015). Scalable recommendation with hierarchical Poisson
     factorization. UAI.
     Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528).
+
+    Examples
+    --------
+    Counts, and real-valued data through the quantile encoding (short fits; the default ``max_steps`` is 3000):
+
+    >>> import numpy as np
+    >>> from deconf.models import PoissonFactorization
+    >>> from deconf.testing import poisson_factor_data, ppca_data
+    >>> counts = poisson_factor_data(200, 6, 2, seed=0).x
+    >>> pf = PoissonFactorization(2, max_steps=30, progress=False).fit(counts, seed=0)
+    >>> z = pf.transform(counts)
+    >>> z.shape, bool((z > 0).all())  # non-negative factors
+    ((200, 2), True)
+    >>> x = ppca_data(200, 6, 2, seed=0).x
+    >>> pfq = PoissonFactorization(2, encode="quantile", n_bins=5, max_steps=30, progress=False).fit(x, seed=0)
+    >>> pfq.net_.edges.shape, pfq.sample_obs(pfq.sample_latent(x, 2), seed=0).shape
+    (torch.Size([6, 4]), (2, 200, 6))
     """
 
     kind = "pf"

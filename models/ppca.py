@@ -67,6 +67,33 @@ class PPCA(FactorModel):
     Bishop, C. M. (2006). Pattern Recognition and Machine Learning, section 12.2.
     Ilin, A. & Raiko, T. (2010). Practical approaches to principal component analysis in the presence of
     missing values. JMLR 11.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deconf.models import PPCA
+    >>> from deconf.testing import ppca_data
+    >>> x, z_true, params = ppca_data(500, 6, 2, seed=0)
+    >>> m = PPCA(latent_dim=2).fit(x)
+    >>> m.components_.shape, m.mean_.shape, m.n_iter_
+    ((2, 6), (6,), 0)
+    >>> m.posterior_mean(x).shape, m.posterior_cov().shape  # the exact posterior: one covariance for all rows
+    ((500, 2), (2, 2))
+    >>> np.allclose(m.get_covariance(), m.components_.T @ m.components_ + m.noise_variance_ * np.eye(6))
+    True
+
+    With ``ddof=1`` the eigenvalues are scikit-learn's ``PCA``'s:
+
+    >>> from sklearn.decomposition import PCA
+    >>> np.allclose(PPCA(2, ddof=1).fit(x).explained_variance_, PCA(2).fit(x).explained_variance_)
+    True
+
+    Missing entries are fitted by EM, and each row's posterior uses its observed entries only:
+
+    >>> mask = np.random.default_rng(0).random(x.shape) > 0.2
+    >>> em = PPCA(2).fit(np.where(mask, x, np.nan), mask=mask)
+    >>> em.n_iter_ > 0, em.posterior_cov(x, mask=mask).shape
+    (True, (500, 2, 2))
     """
 
     kind = "ppca"

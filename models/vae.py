@@ -82,6 +82,19 @@ class VAE(SVIFactorModel):
     Kingma, D. P. & Welling, M. (2014). Auto-encoding variational Bayes. ICLR.
     Rezende, D. J., Mohamed, S. & Wierstra, D. (2014). Stochastic backpropagation and approximate inference in
     deep generative models. ICML.
+
+    Examples
+    --------
+    A short fit on nonlinear data (real fits take more steps; the default ``max_steps`` is 3000):
+
+    >>> from deconf.models import VAE
+    >>> from deconf.testing import nonlinear_data
+    >>> x = nonlinear_data(200, 5, 1, seed=0).x
+    >>> vae = VAE(latent_dim=1, hidden=(16,), max_steps=30, progress=False).fit(x, seed=0)
+    >>> vae.transform(x).shape, vae.n_iter_, len(vae.losses_)
+    ((200, 1), 30, 30)
+    >>> vae.score_samples(x[:10]).shape  # importance-weighted estimates of log p(x_i)
+    (10,)
     """
 
     kind = "vae"
