@@ -1,9 +1,19 @@
 """Posterior predictive checks and model comparison for factor models (Wang & Blei 2019).
 
->>> from deconf.checks import predictive_check, compare                          # doctest: +SKIP
->>> res = predictive_check(PPCA(latent_dim=3), x, seed=0)                        # doctest: +SKIP
->>> res.pvalue, res.calibration, res.heldout_loglik                              # doctest: +SKIP
->>> table = compare(x, models=["ppca", "vae"], latent_dims=[1, 2, 3], seed=0)   # doctest: +SKIP
+:func:`predictive_check` holds out entries, refits the model on the rest and asks whether the held-out entries
+look like draws from the model's posterior predictive; :func:`compare` runs it for several models and latent
+dimensions on the same held-out entries and chooses one by a documented rule (:func:`select`).
+
+>>> from deconf.checks import compare, predictive_check
+>>> from deconf.models import PPCA
+>>> from deconf.testing import ppca_data
+>>> x = ppca_data(300, 8, 3, seed=0).x
+>>> res = predictive_check(PPCA(latent_dim=3), x, num_samples=50, seed=0)
+>>> 0 <= res.pvalue <= 1, 0 <= res.calibration <= 1, res.row_pvalues.shape == res.rows.shape
+(True, True, True)
+>>> table = compare(x, models=["ppca"], latent_dims=[1, 2, 3, 4], num_samples=50, seed=0)
+>>> table.attrs["chosen_model"], table.attrs["chosen_latent_dim"]
+('ppca', 3)
 """
 
 from __future__ import annotations

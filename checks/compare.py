@@ -137,6 +137,17 @@ def compare(
     ----------
     Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528), section 3.2.
     Hastie, T., Tibshirani, R. & Friedman, J. (2009). The Elements of Statistical Learning, 7.10 (one-SE rule).
+
+    Examples
+    --------
+    >>> from deconf.checks import compare
+    >>> from deconf.testing import ppca_data
+    >>> x = ppca_data(300, 8, 3, seed=0).x
+    >>> ds = compare(x, models=["ppca"], latent_dims=[1, 2, 3, 4], num_samples=50, seed=0)
+    >>> dict(ds.sizes), ds.attrs["chosen_model"], ds.attrs["chosen_latent_dim"]
+    ({'model': 1, 'latent_dim': 4}, 'ppca', 3)
+    >>> ds["chosen"].sel(model="ppca").values.tolist()
+    [0, 0, 1, 0]
     """
     seed = check_seed(seed)
     alpha = _check_alpha(alpha)
@@ -231,6 +242,19 @@ def select(ds: xr.Dataset, *, alpha: float = 0.05) -> xr.Dataset:
         ``attrs["selection_note"]``, ``attrs["ranked_data"]`` and ``attrs["unranked_models"]`` (models of other
         data than the ranked one, by the coordinate ``data``; without it every model is of x), and a variable
         ``chosen`` (1 for the chosen fit, else 0).
+
+    Examples
+    --------
+    The rule on a hand-made table: k=2 is within one standard error of the best, so the simpler k=2 is chosen.
+
+    >>> import xarray as xr
+    >>> from deconf.checks import select
+    >>> values = {"heldout_loglik": [[-2.0, -1.05, -1.0]], "heldout_loglik_se": [[0.1, 0.1, 0.1]],
+    ...           "calibration_pvalue": [[0.5, 0.5, 0.5]]}
+    >>> ds = xr.Dataset({k: (("model", "latent_dim"), v) for k, v in values.items()},
+    ...                 coords={"model": ["ppca"], "latent_dim": [1, 2, 3]})
+    >>> select(ds).attrs["chosen_latent_dim"]
+    2
     """
     alpha = _check_alpha(alpha)
     ds = ds.transpose("model", "latent_dim").copy()

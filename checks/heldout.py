@@ -34,7 +34,7 @@ observed ones, estimated with all S + R draws, ``l_i = log 1/(S+R) sum_s exp(sum
 reported per held-out entry, ``sum_i l_i / |H|``, with the delta-method standard error of that ratio over rows.
 A model that can integrate z out exactly gives ``l_i`` itself (``heldout_log_density``; the LGSSM): the Monte
 Carlo average is biased low, and useless when p(x | z) is far narrower than the predictive (a fitted observation
-variance near zero, as EM gives the LGSSM on Hopper: -1.5 nats per entry by 120 draws, +0.67 exactly).
+variance near zero, as EM can give the LGSSM on real data, puts almost every draw's weight at zero).
 
 References
 ----------
@@ -95,6 +95,16 @@ def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int
     -------
     ndarray of bool, shape (n, p)
         True where an entry is held out (the model's ``mask=`` argument, True = observed, is its negation).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deconf.checks import heldout_mask
+    >>> held = heldout_mask((10, 5), 0.2, seed=0)
+    >>> held.shape, int(held.sum()), bool(held.all(1).any())  # 20% of 50 entries; no row is held out whole
+    ((10, 5), 10, False)
+    >>> np.array_equal(held, heldout_mask((10, 5), 0.2, seed=0))
+    True
     """
     n, p = (int(v) for v in shape)
     if n < 1 or p < 2:
@@ -122,6 +132,16 @@ class CheckSummary:
     Attributes are those of :class:`CheckResult` with the same names; ``model`` is the model's kind and
     ``fit_seconds`` the wall time of the check's refit on the observed entries (not of the user's fit).
     ``s["pvalue"]`` also works (the dict of earlier versions); :meth:`to_dict` gives a JSON-able dict.
+
+    Examples
+    --------
+    >>> from deconf.checks import CheckSummary, predictive_check
+    >>> from deconf.testing import ppca_data
+    >>> summary = predictive_check("ppca", ppca_data(200, 5, 1, seed=0).x, num_samples=20, seed=0).summary()
+    >>> summary.model, summary.latent_dim, summary.num_samples, summary["pvalue"] == summary.pvalue
+    ('ppca', 1, 20, True)
+    >>> CheckSummary.from_dict(summary.to_dict()) == summary
+    True
     """
 
     model: str
@@ -198,6 +218,17 @@ class CheckResult:
         The model fitted on the observed entries (a copy; the model passed in is untouched).
     fit_seconds : float
         Wall time of that fit.
+
+    Examples
+    --------
+    >>> from deconf.checks import predictive_check
+    >>> from deconf.models import PPCA
+    >>> from deconf.testing import ppca_data
+    >>> res = predictive_check(PPCA(2), ppca_data(200, 5, 2, seed=0).x, num_samples=30, seed=0)
+    >>> res.num_samples, res.replicated_stat.shape == (30, res.rows.size), res.mask.shape
+    (30, True, (200, 5))
+    >>> res.summary().rejected(alpha=0.05)
+    False
     """
 
     pvalue: float
@@ -278,6 +309,17 @@ class CheckResult:
         against the uniform, ``az.plot_ppc(idata, var_names=["x"])`` the held-out densities. ``az.loo`` runs on
         the log-likelihood, but the posterior never saw the held-out entries, so its importance weights are not
         needed there: the plain held-out estimate is :attr:`heldout_loglik`.
+
+        Examples
+        --------
+        >>> from deconf.checks import predictive_check
+        >>> from deconf.testing import ppca_data
+        >>> res = predictive_check("ppca", ppca_data(100, 4, 1, seed=0).x, num_samples=20, seed=0)
+        >>> idata = res.to_inference_data()
+        >>> sorted(idata.groups())
+        ['log_likelihood', 'observed_data', 'posterior', 'posterior_predictive']
+        >>> dict(idata.posterior["z"].sizes)
+        {'chain': 1, 'draw': 20, 'row': 100, 'latent': 1}
         """
         az = import_arviz()
         hr, hf = np.nonzero(self.mask)
@@ -336,6 +378,20 @@ def discrepancy(model: FactorModel, values: np.ndarray, z_eval: np.ndarray, held
     -------
     ndarray (m,)
         T_i for the m rows with held-out entries, in row order.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deconf.checks import heldout_mask
+    >>> from deconf.checks.heldout import discrepancy
+    >>> from deconf.models import PPCA
+    >>> from deconf.testing import ppca_data
+    >>> x = ppca_data(100, 4, 1, seed=0).x
+    >>> held = heldout_mask(x.shape, 0.25, seed=0)
+    >>> model = PPCA(1).fit(np.where(held, np.nan, x), mask=~held)
+    >>> z_eval = model.sample_latent(x, 10, mask=~held, seed=0)
+    >>> discrepancy(model, x, z_eval, held).shape == (int(held.any(1).sum()),)
+    True
     """
     return _statistic(model, z_eval, heldout)(values)
 
@@ -383,6 +439,17 @@ def heldout_log_predictive(log_probs: np.ndarray, heldout: np.ndarray) -> Heldou
     -------
     HeldoutLogPredictive
         ``row_loglik`` (m,) for the rows with held-out entries, ``per_entry`` and its ``se`` (NaN for one row).
+
+    Examples
+    --------
+    One draw that gives every entry the log density -1: each row's density is the sum over its held-out entries.
+
+    >>> import numpy as np
+    >>> from deconf.checks.heldout import heldout_log_predictive
+    >>> held = np.array([[True, False], [True, True], [False, False]])
+    >>> out = heldout_log_predictive(np.full((1, 3, 2), -1.0), held)
+    >>> out.row_loglik.tolist(), out.per_entry, out.se
+    ([-1.0, -2.0], -1.0, 0.0)
     """
     rows = np.flatnonzero(heldout.any(1))
     hm = heldout[rows].astype(np.float64)  # (m, p)
@@ -448,6 +515,21 @@ def predictive_check(
     References
     ----------
     Wang, Y. & Blei, D. M. (2019). The blessings of multiple causes. JASA 114(528), section 3.2.
+
+    Examples
+    --------
+    Too few latent dimensions predict the held-out entries worse:
+
+    >>> from deconf.checks import predictive_check
+    >>> from deconf.models import PPCA
+    >>> from deconf.testing import ppca_data
+    >>> x = ppca_data(300, 8, 3, seed=0).x
+    >>> small = predictive_check(PPCA(1), x, num_samples=50, seed=0)
+    >>> right = predictive_check(PPCA(3), x, num_samples=50, seed=0)
+    >>> right.heldout_loglik > small.heldout_loglik
+    True
+    >>> int(right.mask.sum()) == round(0.2 * x.size), right.model.latent_dim
+    (True, 3)
     """
     seed = check_seed(seed)
     for name, v in (("num_samples", num_samples), ("num_eval", num_eval)):

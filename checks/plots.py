@@ -78,6 +78,16 @@ def plot_row_pvalues(result: CheckResult, *, ax: Any = None, idata: Any = None) 
     Returns
     -------
     matplotlib Axes
+
+    Examples
+    --------
+    >>> from matplotlib.figure import Figure
+    >>> from deconf.checks import plot_row_pvalues, predictive_check
+    >>> from deconf.testing import ppca_data
+    >>> res = predictive_check("ppca", ppca_data(100, 4, 1, seed=0).x, num_samples=20, seed=0)
+    >>> ax = plot_row_pvalues(res, ax=Figure())  # a Figure: no pyplot, no backend
+    >>> ax.get_xlabel()
+    'per-row p-value  P(T(x_rep) < T(x))'
     """
     az = import_arviz()
     idata = result.to_inference_data() if idata is None else idata
@@ -122,6 +132,16 @@ def plot_heldout_ppc(
     Returns
     -------
     ndarray of matplotlib Axes
+
+    Examples
+    --------
+    >>> from matplotlib.figure import Figure
+    >>> from deconf.checks import plot_heldout_ppc, predictive_check
+    >>> from deconf.testing import ppca_data
+    >>> res = predictive_check("ppca", ppca_data(100, 4, 1, seed=0).x, num_samples=20, seed=0)
+    >>> axes = plot_heldout_ppc(res, features=[0, 1], num_pp_samples=5, axes=Figure())
+    >>> [ax.get_title().split(" (")[0] for ax in axes.ravel()]  # titles also count the held-out entries
+    ['feature 0', 'feature 1']
     """
     az = import_arviz()
     idata = result.to_inference_data() if idata is None else idata
@@ -162,6 +182,17 @@ def plot_compare(ds: xr.Dataset, *, axes: Any = None) -> np.ndarray:
     Returns
     -------
     ndarray of 2 matplotlib Axes
+
+    Examples
+    --------
+    >>> from matplotlib.figure import Figure
+    >>> from deconf.checks import compare, plot_compare
+    >>> from deconf.testing import ppca_data
+    >>> ds = compare(ppca_data(100, 4, 1, seed=0).x, latent_dims=[1, 2], num_samples=20, seed=0)
+    >>> fig = Figure()
+    >>> axes = plot_compare(ds, axes=fig)
+    >>> len(axes), axes[0].get_xlabel()
+    (2, 'latent dimension k')
     """
     axes = _grid(axes, 1, 2, (9, 3.2))
     ax_ll, ax_ks = np.ravel(axes)[:2]

@@ -1,4 +1,16 @@
-"""Factor models for substitute confounders, all Pyro models with a shared contract (:class:`FactorModel`)."""
+"""Factor models for substitute confounders, all Pyro models with a shared contract (:class:`FactorModel`).
+
+Static models of rows x (n, p): :class:`PPCA`, :class:`VAE`, :class:`PoissonFactorization`,
+:class:`DeepExponentialFamily`; sequence models of episodes: :class:`LinearGaussianSSM`, :class:`DeepMarkovModel`.
+:data:`MODELS` maps the names that :func:`deconf.substitute`, :func:`deconf.compare` and saved files use to the
+classes, and :func:`make` builds one by name.
+
+>>> from deconf.models import MODELS, make
+>>> sorted(MODELS)
+['def', 'dmm', 'lgssm', 'pf', 'ppca', 'vae']
+>>> type(make("lgssm", latent_dim=4)).__name__, MODELS["lgssm"].sequential
+('LinearGaussianSSM', True)
+"""
 
 from __future__ import annotations
 
