@@ -16,9 +16,19 @@ reacts too slowly for the unstable plant (``lambda > 1``), ``|s|`` blows up and 
 BC on ``[o_t]`` alone is noisier on the demonstrations but stabilizes the plant.
 
 Reward ``r_t = 1 - min(s_{t+1}^2, 1)``; the episode terminates when ``|s| > s_max`` and is truncated
-after ``max_steps``. No MuJoCo: one step is a few microseconds. With the defaults (20 expert episodes,
-2 x 256 MLP, 30 epochs) the expert returns about 190, BC on ``[o_t]`` about 120 and BC on
-``[o_t, a_{t-1}]`` about 10.
+after ``max_steps``. No MuJoCo: one step is a few microseconds, so the tests of the mask searches run here.
+The expert keeps the plant near 0 for the whole episode; BC on ``[o_t]`` stays up most of the time, and BC on
+``[o_t, a_{t-1}]`` falls early.
+
+>>> import gymnasium as gym
+>>> from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
+>>> from deconf.il.envs import make_env
+>>> from deconf.il.evaluate import evaluate
+>>> expert = evaluate(CopycatExpert(), lambda: gym.make(ENV_ID), 3, seed=0)
+>>> expert.lengths.tolist()  # the expert is never terminated
+[200, 200, 200]
+>>> make_env(ENV_ID, drop_dims=LEAK_DROP_DIMS, prev_action=True).observation_space.shape  # [o_t, a_{t-1}]
+(2,)
 
 References
 ----------
@@ -107,6 +117,14 @@ class CopycatExpert:
     ----------
     plant_gain : float
         Must match the environment's ``plant_gain``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deconf.il.copycat import CopycatExpert
+    >>> actions = CopycatExpert(plant_gain=2.0).predict(np.array([[0.1, 0.3], [-0.2, 0.0]]))
+    >>> actions.shape, np.allclose(actions, [[-0.2], [0.4]])  # -lambda * s_t, whatever the sensor says
+    ((2, 1), True)
     """
 
     def __init__(self, plant_gain: float = 2.0) -> None:

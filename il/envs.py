@@ -11,6 +11,22 @@ References
 ----------
 de Haan, Jayaraman & Levine 2019, "Causal Confusion in Imitation Learning".
 Wang & Blei 2019, "The Blessings of Multiple Causes".
+
+Examples
+--------
+Hopper-v5 with the thigh angle (index 2) hidden and the previous action appended: 10 state dims and 3 actions.
+
+>>> import numpy as np
+>>> from deconf.il.envs import make_env
+>>> env = make_env("Hopper-v5", drop_dims=(2,), prev_action=True)
+>>> env.observation_space.shape
+(13,)
+>>> obs, info = env.reset(seed=0)
+>>> obs[-3:].tolist()  # no previous action yet
+[0.0, 0.0, 0.0]
+>>> obs, reward, terminated, truncated, info = env.step(np.array([0.5, -2.0, 0.0], dtype=np.float32))
+>>> obs[-3:].tolist()  # the action taken, clipped to the action space
+[0.5, -1.0, 0.0]
 """
 
 from __future__ import annotations
@@ -40,7 +56,19 @@ class Substitution(Protocol):
 
 
 def is_sequential(substitution: Any) -> bool:
-    """True when ``substitution``'s z_t depends on the episode's past (it provides ``filter(num_envs)``)."""
+    """True when ``substitution``'s z_t depends on the episode's past (it provides ``filter(num_envs)``).
+
+    Examples
+    --------
+    >>> import deconf
+    >>> from deconf.il.envs import is_sequential
+    >>> from deconf.testing import lgssm_data
+    >>> data = lgssm_data(2, 20, p=3, k=1, seed=0)
+    >>> static = deconf.substitute(data.x, "ppca", 1, check=False)
+    >>> seq = deconf.substitute(data.x, "lgssm", 1, episode_starts=data.episode_starts, check=False, max_iter=3)
+    >>> is_sequential(static), is_sequential(seq)
+    (False, True)
+    """
     return bool(getattr(substitution, "sequential", False))
 
 
@@ -51,6 +79,16 @@ def validate_dims(dims: Sequence[int], n: int) -> tuple[int, ...]:
     ------
     ValueError
         If an index is not an integer, is out of ``range(n)``, is repeated, or all ``n`` dims are given.
+
+    Examples
+    --------
+    >>> from deconf.il.envs import validate_dims
+    >>> validate_dims([3, 2], 11)
+    (2, 3)
+    >>> validate_dims([11], 11)
+    Traceback (most recent call last):
+        ...
+    ValueError: dim 11 out of range for an observation of width 11 (0-based indices)
     """
     out: list[int] = []
     for d in dims:
@@ -79,8 +117,8 @@ def _flat_box(space: spaces.Space, what: str) -> spaces.Box:
 class DropObservationDims(gym.ObservationWrapper):
     """Remove state dims from a flat Box observation.
 
-    Indices are 0-based. The paper (and DESIGN.md) name Hopper dims 1-based: the "2nd" dim is index 1
-    (torso angle), the "3rd" is index 2 (thigh angle), "3rd and 4th" are indices ``(2, 3)``.
+    Indices are 0-based. The paper (de Haan et al. 2019) and the study's tables name Hopper dims 1-based: the
+    "2nd" dim is index 1 (torso angle), the "3rd" is index 2 (thigh angle), "3rd and 4th" are indices ``(2, 3)``.
 
     Parameters
     ----------
@@ -100,6 +138,14 @@ class DropObservationDims(gym.ObservationWrapper):
     ------
     ValueError
         If a dim is out of range, duplicated, or all dims would be dropped.
+
+    Examples
+    --------
+    >>> import gymnasium as gym
+    >>> from deconf.il.envs import DropObservationDims
+    >>> env = DropObservationDims(gym.make("Hopper-v5"), (2, 3))
+    >>> env.observation_space.shape, env.kept_dims[:4]
+    ((9,), (0, 1, 4, 5))
     """
 
     def __init__(self, env: gym.Env, dims: Sequence[int]) -> None:
@@ -126,6 +172,20 @@ class PreviousActionObservation(gym.ObservationWrapper):
     ----------
     env : gymnasium.Env
         Environment with a Box observation (p,) and a Box action (a,).
+
+    Examples
+    --------
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import deconf.il.copycat  # registers deconf/Copycat-v0, a plant without MuJoCo
+    >>> from deconf.il.envs import PreviousActionObservation
+    >>> env = PreviousActionObservation(gym.make("deconf/Copycat-v0"))
+    >>> obs, _ = env.reset(seed=0)
+    >>> obs.shape, float(obs[-1])
+    ((3,), 0.0)
+    >>> obs, *_ = env.step(np.array([0.25], dtype=np.float32))
+    >>> float(obs[-1])
+    0.25
     """
 
     def __init__(self, env: gym.Env) -> None:
@@ -175,6 +235,19 @@ class SubstituteObservation(gym.ObservationWrapper):
     -----
     The new observation is (q + k,) with unbounded ``z`` bounds. A sequential substitution is filtered online:
     its filter is reset with the env, and each observation is one filter step.
+
+    Examples
+    --------
+    A substitution fitted on the kept state (here on stand-in rows of Hopper's width) appends its z:
+
+    >>> import numpy as np
+    >>> import deconf
+    >>> from deconf.il.envs import SubstituteObservation, make_env
+    >>> sub = deconf.substitute(np.random.default_rng(0).normal(size=(50, 10)), "ppca", 2, check=False)
+    >>> env = SubstituteObservation(make_env("Hopper-v5", drop_dims=(2,), prev_action=True), sub, base_dims=range(10))
+    >>> obs, _ = env.reset(seed=0)
+    >>> obs.shape, np.allclose(obs[-2:], sub.transform(obs[None, :10])[0])
+    ((15,), True)
     """
 
     def __init__(self, env: gym.Env, substitution: Substitution,
@@ -236,6 +309,18 @@ class VectorSubstituteObservation(VectorObservationWrapper):
     A sequential substitution's filter is reset with the sub-envs: ``reset(options={"reset_mask": m})`` resets
     and steps only the sub-envs in ``m``; the others keep their filter state and their last z (the vector env
     returns their previous observation unchanged).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> import deconf
+    >>> from deconf.il.envs import VectorSubstituteObservation, make_env
+    >>> from deconf.il.vector_env import LeanVectorEnv
+    >>> sub = deconf.substitute(np.random.default_rng(0).normal(size=(50, 10)), "ppca", 2, check=False)
+    >>> venv = LeanVectorEnv([lambda: make_env("Hopper-v5", drop_dims=(2,), prev_action=True)] * 2)
+    >>> obs, _ = VectorSubstituteObservation(venv, sub, base_dims=range(10)).reset(seed=[0, 1])
+    >>> obs.shape  # two sub-envs, [x, prev_action, z]
+    (2, 15)
     """
 
     def __init__(self, env: VectorEnv, substitution: Substitution, base_dims: Sequence[int] | None = None) -> None:
@@ -280,7 +365,18 @@ class _SpaceOnly(gym.Env):
 def append_z(substitution: Substitution | None, base_dims: Sequence[int] | None = None):
     """A ``wrap_vector`` for :func:`~deconf.il.evaluate.evaluate` and the interventions: ``venv ->
     VectorSubstituteObservation(venv, substitution, base_dims)`` (z for all sub-envs in one batch); None when
-    ``substitution`` is None."""
+    ``substitution`` is None.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> import deconf
+    >>> from deconf.il.envs import append_z
+    >>> sub = deconf.substitute(np.random.default_rng(0).normal(size=(50, 10)), "ppca", 2, check=False)
+    >>> wrap = append_z(sub, range(10))  # e.g. evaluate(policy, make_env_fn, wrap_vector=wrap)
+    >>> callable(wrap), append_z(None) is None
+    (True, True)
+    """
     if substitution is None:
         return None
     return lambda venv: VectorSubstituteObservation(venv, substitution, base_dims)
@@ -312,6 +408,14 @@ def make_env(
     -------
     gymnasium.Env
         Observation of shape (p + a * prev_action + k,).
+
+    Examples
+    --------
+    >>> from deconf.il.envs import make_env
+    >>> make_env("Hopper-v5").observation_space.shape, make_env("Hopper-v5", drop_dims=(1,)).observation_space.shape
+    ((11,), (10,))
+    >>> make_env("Hopper-v5", drop_dims=(2, 3), prev_action=True, max_episode_steps=100).spec.max_episode_steps
+    100
     """
     env = gym.make(env_id, **make_kwargs)
     if drop_dims:

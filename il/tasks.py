@@ -57,6 +57,18 @@ class Task:
         Named hidden-dim settings of the study (``"torso angle hidden": (1,)``), 0-based indices.
     reference_returns : tuple of float or None
         D4RL's (random, expert) returns for normalized scores, or None.
+
+    Examples
+    --------
+    >>> from deconf.il.tasks import Task
+    >>> pendulum = Task("pendulum", "InvertedPendulum-v5", ("x", "theta", "v_x", "v_theta"), positions=(0, 1),
+    ...                 velocities=(2, 3), action_dim=1, dt=0.04, hidden={"pole angle hidden": (1,)})
+    >>> pendulum.obs_dim, pendulum.dims_label((1,)), pendulum.dims_label((0, 1))
+    (4, 'pole angle hidden', 'x + theta hidden')
+    >>> Task("Pendulum", "InvertedPendulum-v5", ("x",), (0,), (), 1)
+    Traceback (most recent call last):
+        ...
+    ValueError: Task name must be a non-empty lower-case identifier, got 'Pendulum'
     """
 
     name: str
@@ -114,7 +126,16 @@ class Task:
         return self.velocities[self.positions.index(dim) + 1]
 
     def normalized_score(self, ret: Any) -> Any:
-        """D4RL-normalized score ``100 (ret - random) / (expert - random)`` (needs ``reference_returns``)."""
+        """D4RL-normalized score ``100 (ret - random) / (expert - random)`` (needs ``reference_returns``).
+
+        Examples
+        --------
+        >>> from deconf.il.tasks import get_task
+        >>> hopper = get_task("hopper")
+        >>> lo, hi = hopper.reference_returns
+        >>> hopper.normalized_score(lo), hopper.normalized_score(hi)
+        (0.0, 100.0)
+        """
         if self.reference_returns is None:
             raise ValueError(f"task {self.name!r} has no reference returns for normalized scores")
         lo, hi = self.reference_returns
@@ -139,7 +160,21 @@ TASKS: dict[str, Task] = {}
 
 
 def register_task(task: Task, *, overwrite: bool = False) -> Task:
-    """Add a task to :data:`TASKS` (e.g. your own robot); its name and gymnasium id must be new unless ``overwrite``."""
+    """Add a task to :data:`TASKS` (e.g. your own robot); its name and gymnasium id must be new unless ``overwrite``.
+
+    Examples
+    --------
+    >>> from deconf.il.tasks import TASKS, Task, get_task, register_task
+    >>> task = register_task(Task("pendulum", "InvertedPendulum-v5", ("x", "theta", "v_x", "v_theta"), (0, 1),
+    ...                           (2, 3), 1, dt=0.04))
+    >>> get_task("InvertedPendulum-v5") is task
+    True
+    >>> register_task(task)
+    Traceback (most recent call last):
+        ...
+    ValueError: a task named 'pendulum' (InvertedPendulum-v5) is already registered; pass overwrite=True
+    >>> del TASKS["pendulum"]  # leave the registry as it was
+    """
     if not isinstance(task, Task):
         raise TypeError(f"task must be a Task, got {type(task).__name__}")
     if not overwrite:

@@ -31,6 +31,27 @@ class LeanVectorEnv(VectorEnv):
     ----------
     envs : list of gymnasium.Env
         The sub-envs (e.g. to read their true state).
+
+    Examples
+    --------
+    The same seeds give the same observations as gymnasium's ``SyncVectorEnv``:
+
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> from gymnasium.vector import AutoresetMode, SyncVectorEnv
+    >>> import deconf.il.copycat  # registers deconf/Copycat-v0
+    >>> from deconf.il.vector_env import LeanVectorEnv
+    >>> fns = [lambda: gym.make("deconf/Copycat-v0")] * 3
+    >>> lean = LeanVectorEnv(fns)
+    >>> sync = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.DISABLED)
+    >>> obs, infos = lean.reset(seed=[0, 1, 2])
+    >>> obs.shape, infos, np.array_equal(obs, sync.reset(seed=[0, 1, 2])[0])
+    ((3, 2), {}, True)
+    >>> actions = np.zeros((3, 1), dtype=np.float32)
+    >>> obs, rewards, terminated, truncated, infos = lean.step(actions)
+    >>> np.array_equal(obs, sync.step(actions)[0]), rewards.shape
+    (True, (3,))
+    >>> obs, _ = lean.reset(seed=[5, None, None], options={"reset_mask": np.array([True, False, False])})
     """
 
     def __init__(self, env_fns: Sequence[Callable[[], gym.Env]]) -> None:
