@@ -8,7 +8,7 @@ configuration trained with one seed), :mod:`~deconf.il.paper.sweep` (resumable e
 >>> from deconf.il.paper.protocol import PROFILES, TABLES, table_cells
 >>> sorted(TABLES), sorted(PROFILES)
 (['1', '2', '3', '4', '5'], ['demo', 'paper', 'paper-v1', 'smoke'])
->>> rows = table_cells("1")  # Table 1's rows: one CellConfig each, named by its key
+>>> rows = table_cells("5")  # Table 5's rows: one CellConfig each, named by its key
 >>> rows[0].key, rows[0].deconfounder
 ('expert', 'expert')
 >>> PROFILES["smoke"].task_record.env_id
