@@ -749,8 +749,10 @@ def _tables(text: str) -> list[str]:
 
 @command(
     "demo",
-    "the main job: Hopper-v5 expert demonstrations, LGSSM deconfounder and its check, robust BC,"
+    "the main job: a robot's expert demonstrations (Hopper-v5 by default), LGSSM deconfounder and its check, robust BC,"
     " graph search by expert query",
+    arg("--task", type=_task_name, default="hopper",
+        help="hopper (default), walker2d or halfcheetah: the robot and its bundled expert"),
     arg("--profile", choices=["demo", "smoke"], default="demo",
         help="demo (about 3 min on 2 cores) or smoke (seconds)"),
     SEED,
@@ -763,7 +765,7 @@ def _demo(args: argparse.Namespace) -> int:
 
     out = _out_dir(args)
     torch.set_num_threads(1)  # the networks are small: one thread is as fast, and immune to a busy second core
-    run_demo(args.profile, seed=args.seed, out_dir=out)
+    run_demo(args.profile, seed=args.seed, out_dir=out, task=args.task)
     return 0
 
 

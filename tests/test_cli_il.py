@@ -67,3 +67,46 @@ def test_the_demo_runs_the_committed_experiments_best_sequence_substitute():
     assert (DEMO_MODEL, DEMO_K) == (choice.best_sequence, choice.latent_dim[choice.best_sequence])
     search = next(c for c in DEMO_CELLS if c.mask_learning)
     assert (search.deconfounder, search.latent_dim, search.mask_mode, search.drop_dims) == (DEMO_MODEL, DEMO_K, "expert", drop)
+
+
+@pytest.fixture
+def walker_standin(tmp_path, monkeypatch):
+    """Walker2d-v5 with a stand-in expert (an untrained actor): the commands' task plumbing, not the expert."""
+    from dataclasses import replace
+
+    import torch
+
+    from deconf.il import tasks
+    from deconf.il.expert import ExpertActor
+
+    torch.manual_seed(0)
+    path = ExpertActor(17, 6).save(tmp_path / "walker_standin.safetensors")
+    monkeypatch.setitem(tasks.TASKS, "walker2d", replace(tasks.TASKS["walker2d"], expert_path=path))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    return path
+
+
+def test_demo_and_experiment_on_another_task(tmp_path, walker_standin, capsys):
+    assert main(["demo", "--task", "walker2d", "--profile", "smoke", "-o", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    assert "expert episodes on Walker2d-v5" in out and "state dim 3 of 17, thigh angle" in out
+    assert "Walker2d-v5 with the thigh angle (state dim 3 of 17) hidden" in out
+    res = tmp_path / "res"
+    args = ["experiment", "--task", "walker2d", "--tables", "2", "--seeds", "1", "--profile", "smoke", "--only",
+            "expert,drop1-none", "--skip", "mask,dagger", "--out", str(res), "--workers", "1"]
+    assert main(args) == 0
+    text = (res / "RESULTS.md").read_text()
+    assert "Table 2: Walker2d-v5, torso angle hidden" in text
+    import xarray as xr
+
+    with xr.open_dataset(res / "results.nc", engine="h5netcdf") as f:
+        assert f.attrs["task"] == "walker2d" and "Walker2d-v5" in f.attrs["title"]
+        assert set(f.config.values.tolist()) == {"expert", "drop1-none", "drop1-none-noprev"}
+    # a Hopper sweep into the Walker2d folder is refused (its cells are another task's)
+    bad = ["experiment", "--task", "hopper", "--tables", "5", "--seeds", "1", "--profile", "smoke", "--only",
+           "expert", "--out", str(res), "--workers", "1"]
+    capsys.readouterr()
+    assert main(bad) == 2
+    assert "holds the 'walker2d' task's cells, not 'hopper'" in capsys.readouterr().err
+    assert main(["experiment", "--task", "walker2d", "--tables", "4"]) == 2
+    assert "task walker2d has tables 1,2; got 4" in capsys.readouterr().err

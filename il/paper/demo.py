@@ -1,5 +1,7 @@
-"""The main job (``make demo`` / ``deconf demo``): the whole pipeline on Hopper-v5 with the bundled expert.
+"""The main job (``make demo`` / ``deconf demo``): the whole pipeline on a robot with its bundled expert.
 
+On Hopper-v5 (the default; ``task=`` or ``deconf demo --task`` for Walker2d-v5 and HalfCheetah-v5, whose index 2 is
+their first thigh joint too):
 bundled expert -> demonstrations (cached Minari dataset) -> drop the 3rd state dim, append the previous
 action -> fit a linear-Gaussian state-space model on the kept state's episodes (z_t = E[Z_t | x_{1:t}], filtered
 online in the environment; k=16, the k the experiments' compare chose) -> robust BC without and with z, and the
@@ -46,15 +48,19 @@ DEMO_CELLS = (
 #: each row's key (what :func:`~deconf.il.paper.report.demo_table` and the figure read) and its name for a reader
 DEMO_KEYS = ("expert", "oracle", "bc", "bc_z", "search")
 DEMO_LABELS = (
-    "expert (the bundled SAC policy)",
+    "expert (the bundled policy)",
     "BC on the full state (nothing hidden)",
     "plain BC",
     "BC + z (z: a state-space model's estimate of the hidden state)",
     "BC on inputs chosen by expert queries",
 )
 REFIT_KEY, REFIT_LABEL = "refit", "BC retrained on the chosen inputs"
-#: what the demo hides (DEMO_CELLS[2].drop_dims, Hopper-v5's observation index 2)
-HIDDEN, HIDDEN_DIMS = "thigh angle", "state dim 3 of 11"
+def _hidden(task: Any) -> tuple[str, str]:
+    """The hidden dim's name for a reader and its place in the observation (DEMO_CELLS[2].drop_dims: observation
+    index 2, the first thigh joint on every bundled robot)."""
+    drop = DEMO_CELLS[2].drop_dims
+    label = task.dims_label(drop).removesuffix(" hidden")
+    return label, f"state dim {drop[0] + 1} of {task.obs_dim}"
 
 
 @contextmanager
@@ -84,7 +90,7 @@ def _fit_and_check(demos: Any, prof: Profile, seed: int) -> Any:
 def _run_cells(indices: list[int], demos: Any, prof: Profile, seed: int, sub: Any = None, progress: bool = False,
                done: Any = None) -> list[tuple[int, CellResult]]:
     """Run ``DEMO_CELLS[i]`` for i in ``indices`` in this process; ``done(i, result)`` after each."""
-    expert = load_expert()
+    expert = load_expert(task=prof.task)
     out = []
     with _one_thread():
         for i in indices:
@@ -117,6 +123,7 @@ def run_demo(
     progress: bool = True,
     echo: Any = print,
     workers: int | None = None,
+    task: str | None = None,
 ) -> dict[str, Any]:
     """Run the demo pipeline and print its table; returns the table rows and file paths.
 
@@ -134,29 +141,36 @@ def run_demo(
         1: everything in this process; 2 (default where there are 2 or more cores): the substitute's fit and
         held-out check (the longest step) and the cells that use it run in a second process while the BC cells
         run here. Every cell uses one torch thread, so the numbers are the same either way.
+    task : str, optional
+        The robot (a name of :data:`deconf.il.tasks.TASKS` with a bundled expert); default: the profile's (Hopper).
     """
     import os
+    from dataclasses import replace
 
     prof = PROFILES[profile] if isinstance(profile, str) else profile
+    if task is not None:
+        prof = replace(prof, task=task)
+    t = prof.task_record
+    hidden, hidden_dims = _hidden(t)
     workers = min(2, os.cpu_count() or 1) if workers is None else workers
     if workers not in (1, 2):
         raise ValueError(f"workers must be 1 or 2; got {workers!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    echo(f"[1/4] demonstrations: {prof.demo_episodes} expert episodes on Hopper-v5 (cached after the first run)")
-    demos = generate_demonstrations(load_expert(), prof.demo_episodes, seed=seed, root=root, progress=progress,
-                                    max_episode_steps=prof.max_episode_steps)
+    echo(f"[1/4] demonstrations: {prof.demo_episodes} expert episodes on {t.env_id} (cached after the first run)")
+    demos = generate_demonstrations(load_expert(task=t), prof.demo_episodes, seed=seed, root=root, progress=progress,
+                                    max_episode_steps=prof.max_episode_steps, env_id=t.env_id)
     echo(f"      {len(demos)} transitions, expert demonstration return {demos.episode_returns.mean():.0f}")
     drop = DEMO_CELLS[2].drop_dims
     where = " (in a second process, while step 3 runs)" if workers == 2 else ""
-    echo(f"[2/4] drop state dim {drop} (the paper's '3rd', thigh angle) and append the previous action;"
+    echo(f"[2/4] drop state dim {drop} ({hidden_dims}, {hidden}) and append the previous action;"
          f" fit {DEMO_MODEL.upper()} (k={DEMO_K}) on the kept state's episodes and check it{where}")
 
     def report_check(chk: Any) -> None:
         echo(f"      held-out predictive check: p-value {chk.pvalue:.3f}, per-row calibration KS {chk.calibration:.3f}"
              f" (p={chk.calibration_pvalue:.2g}), held-out log-lik/entry {chk.heldout_loglik:.3f}")
         if chk.calibration_pvalue < 0.05:
-            echo("      calibration rejected at 0.05: the linear model misses structure of Hopper's (nonlinear)"
+            echo(f"      calibration rejected at 0.05: the linear model misses structure of {t.env_id}'s (nonlinear)"
                  " dynamics; z_t still carries part of the dropped dim (R2 below)")
 
     step3 = ("[3/4] robust BC (tanh output, AdamW, 3-member ensemble) with and without z, and the graph search over"
@@ -192,10 +206,10 @@ def run_demo(
         if res.refit_returns is not None:  # a plain robust BC on exactly the chosen inputs (after the guard)
             rows.append(_row(REFIT_KEY, REFIT_LABEL, res.refit_returns, res.episode_seeds, mask=res.refit_mask,
                              inputs=res.input_names, r2=res.r2_xz, r2_x=res.r2_x, queries=res.expert_queries))
-    table = demo_table(rows, prof, seed, hidden=f"the {HIDDEN}", hidden_dims=HIDDEN_DIMS)
+    table = demo_table(rows, prof, seed, hidden=f"the {hidden}", hidden_dims=hidden_dims, env_id=t.env_id)
     echo("[4/4] results\n" + table)
     (out / "demo_results.md").write_text(table + "\n")
-    title = f"Hopper-v5, {HIDDEN} hidden (seed {seed}, {prof.eval_episodes} episodes)"
+    title = f"{t.env_id}, {hidden} hidden (seed {seed}, {prof.eval_episodes} episodes)"
     png = save_figure(plot_demo(rows, title=title), out / "demo_results.png")
     echo(f"table: {out / 'demo_results.md'}\nfigure (returns and differences to plain BC): {png}")
     return {"rows": rows, "check": chk.to_dict(), "png": str(png), "table": table}

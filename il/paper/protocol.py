@@ -15,7 +15,7 @@ says exactly how it was made.
 from __future__ import annotations
 
 import inspect
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from collections.abc import Sequence
 from typing import Any
 
@@ -111,6 +111,21 @@ class Profile:
         from deconf.il.tasks import get_task
 
         return get_task(self.task)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # a pickled profile carries its task record, so a worker process (spawned, or on a Ray node) knows a task
+        # that was registered (or changed) only in the parent
+        return {**{f.name: getattr(self, f.name) for f in fields(self)}, "_task_record": self.task_record}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        from deconf.il.tasks import TASKS, register_task
+
+        state = dict(state)
+        record = state.pop("_task_record", None)
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
+        if record is not None and TASKS.get(record.name) != record:
+            register_task(record, overwrite=True)
 
     def mask_settings(self, mode: str) -> MaskInterventionConfig:
         """The mask-intervention settings of one mode ("policy" or "expert")."""

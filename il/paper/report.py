@@ -748,7 +748,7 @@ def demo_sentence(rows: list[dict[str, Any]], *, hidden: str = "the thigh angle"
 
 
 def demo_table(rows: list[dict[str, Any]], prof: Any, seed: int, *, hidden: str = "the thigh angle",
-               hidden_dims: str = "state dim 3 of 11") -> str:
+               hidden_dims: str = "state dim 3 of 11", env_id: str = "Hopper-v5") -> str:
     """The demo's markdown table, one row per policy (``rows`` from :func:`~deconf.il.paper.demo.run_demo`), ending
     with one sentence of what it shows (:func:`demo_sentence`).
 
@@ -757,7 +757,7 @@ def demo_table(rows: list[dict[str, Any]], prof: Any, seed: int, *, hidden: str 
     """
     r2_x = next((r["r2_x"] for r in rows if np.isfinite(r.get("r2_x", np.nan))), float("nan"))
     lines = [
-        f"Hopper-v5 with {hidden} ({hidden_dims}) hidden from the learner, which also gets its previous action as "
+        f"{env_id} with {hidden} ({hidden_dims}) hidden from the learner, which also gets its previous action as "
         f"an input; the expert and the full-state BC see everything. One training seed ({seed}); every row is "
         f"evaluated on the same {prof.eval_episodes} episodes: mean return and 95% t-interval. "
         f"R\u00b2 (rows that read z): held-out R\u00b2 of {hidden} from [kept state, z] (from the kept state alone: "
