@@ -3,6 +3,8 @@
 * :class:`RandomProjection`: k random projections of the standardized x_t (does z help more than extra inputs?).
 * :class:`HistoryStack`: lagged frames of the kept state, ``[x_{t-l_1}, ..., x_{t-l_H}]`` (frame stacking, no
   actions): the obvious alternative to a sequence model's filtered z_t, which summarises the same past.
+* :class:`PhysicsControl`: the integral of each hidden position's own velocity column, a control that knows the
+  physics (the limit a learned z is measured against).
 
 Both follow the substitution interface of :mod:`deconf.il.envs` (``latent_dim``, ``transform``); the history
 stack is *sequential* like a sequence model's substitution (``transform(x, episode_starts=...)`` and an online
@@ -121,3 +123,44 @@ class HistoryFilter:
         self._frames[fresh] = x[fresh][:, None]  # padding: the first frame repeated
         self._fresh[go] = False
         return self._frames[:, self._lags].reshape(self.num_envs, -1)
+
+
+class PhysicsControl:
+    """The physics control: z_t = the trapezoid integral of each hidden position's own velocity column.
+
+    **A control that knows the physics, never the method**: it is told which observed column is the velocity of
+    which hidden dim (:meth:`deconf.il.tasks.Task.velocity_of`), which no substitute confounder is. Tables show it
+    to say how far a learned z is from the limit, and whether BC with a near-perfect z reaches the oracle. Sequential
+    like a sequence model's substitution (``transform(x, episode_starts=...)`` and an online ``filter(num_envs)``;
+    :mod:`deconf.il.physics_control` computes both).
+
+    Parameters
+    ----------
+    task : str or Task
+        The robot (:func:`deconf.il.tasks.get_task`): its observation layout and step length ``dt``.
+    hidden : sequence of int
+        The hidden dims (0-based, of the full observation); each needs its velocity observed.
+    """
+
+    sequential = True
+
+    def __init__(self, task: Any, hidden: Sequence[int]) -> None:
+        from deconf.il.physics_control import velocity_columns
+        from deconf.il.tasks import get_task
+
+        self.task = get_task(task)
+        self.hidden = tuple(int(h) for h in hidden)
+        self.columns = velocity_columns(self.task, self.hidden)
+        self.latent_dim = len(self.columns)
+
+    def transform(self, x: Any, *, episode_starts: Any = None) -> np.ndarray:
+        """z for the rows of stacked episodes of the kept state, (n, p) -> (n, len(hidden))."""
+        from deconf.il.physics_control import velocity_integral
+
+        return velocity_integral(x, self.columns, episode_starts=episode_starts, dt=self.task.dt)
+
+    def filter(self, num_envs: int = 1) -> Any:
+        """The online version over ``num_envs`` parallel episodes (``reset(env_mask)``, ``step(x, env_mask)``)."""
+        from deconf.il.physics_control import VelocityIntegralFilter
+
+        return VelocityIntegralFilter(self.columns, num_envs, dt=self.task.dt)

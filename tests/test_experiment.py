@@ -8,7 +8,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,12 +32,13 @@ CHOICES = {d: Choices({"ppca": 2, "vae": 1, "pf": 4, "def": 1, "lgssm": 8, "dmm"
 
 def test_tables_have_the_v2_rows():
     t1 = [c.key for c in table_cells("1", CHOICES)]
-    for key in ("expert", "oracle", "drop2-none", "drop2-none-noprev", "drop2-history", "drop2-ppca2", "drop2-ppca1", "drop2-vae1",
+    for key in ("expert", "oracle", "drop2-none", "drop2-none-noprev", "drop2-history", "drop2-physics", "drop2-ppca2",
+                "drop2-ppca1", "drop2-vae1",
                 "drop2-pf4", "drop2-pf1", "drop2-def1", "drop2-lgssm8", "drop2-dmm16", "drop2-random1", "drop2-random8",
                 "drop2-none-mask", "drop2-none-maskexp", "drop2-ppca2-mask", "drop2-ppca2-maskexp", "drop2-lgssm8-mask",
                 "drop2-lgssm8-maskexp", "drop2-none-dagger"):
         assert key in t1, key
-    assert len(t1) == len(set(t1)) == 22  # k=1 rows only where compare chose k > 1 (vae, def: chosen k is 1)
+    assert len(t1) == len(set(t1)) == 23  # k=1 rows only where compare chose k > 1 (vae, def: chosen k is 1)
     assert {c.drop_dims for c in table_cells("3", CHOICES) if c.deconfounder not in ("expert", "oracle")} == {(2, 3)}
     t4 = [c.key for c in table_cells("4", CHOICES)]
     assert {"full-none-n5", "full-none-maskexp-n10", "drop2-lgssm8-maskexp-n5", "oracle-n10", "drop2-none", "oracle"} <= set(t4)
@@ -47,6 +48,14 @@ def test_tables_have_the_v2_rows():
     assert len(keys) == len(set(keys)) and keys.count("expert") == 1 and keys.count("drop2-none") == 1
     with pytest.raises(ValueError, match="unknown table"):
         table_cells("6")
+    # the other robots: the key table in two settings (thigh, torso), the Hopper rules unchanged
+    walker = replace(PROFILES["paper"], task="walker2d")
+    key = [c.key for c in table_cells("2", {(1,): CHOICES[(1,)]}, walker)]
+    assert key == ["expert", "oracle", "drop1-none", "drop1-none-noprev", "drop1-history", "drop1-physics",
+                   "drop1-ppca2", "drop1-vae1", "drop1-lgssm8", "drop1-dmm16", "drop1-random8", "drop1-none-mask",
+                   "drop1-none-maskexp", "drop1-lgssm8-mask", "drop1-lgssm8-maskexp", "drop1-none-dagger"]
+    with pytest.raises(ValueError, match="unknown table '3'"):
+        table_cells("3", CHOICES, walker)
     with pytest.raises(ValueError, match="needs the k choices"):
         table_cells("1")
     with pytest.raises(ValueError, match="latent_dim"):

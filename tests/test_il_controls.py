@@ -108,3 +108,35 @@ def test_single_env_wrapper_resets_the_filter():
     np.testing.assert_allclose(obs[10:], first[:10], rtol=1e-6)  # lag 1 = previous x
     again, _ = env.reset(seed=0)
     np.testing.assert_array_equal(again, first)
+
+
+def test_physics_control_is_the_integral_online_and_offline():
+    from deconf.il.controls import PhysicsControl
+    from deconf.il.envs import make_env
+
+    ctrl = PhysicsControl("hopper", (1,))
+    assert ctrl.sequential and ctrl.latent_dim == 1 and ctrl.columns == (6,)  # obs 7 of the kept 10 columns
+    env = make_env("Hopper-v5", drop_dims=(1,))
+    rows, truth = [], []
+    obs, _ = env.reset(seed=0)
+    for t in range(40):
+        rows.append(obs)
+        truth.append(env.unwrapped._get_obs()[1])
+        obs, *_ = env.step(0.3 * np.sin(0.2 * t + np.arange(3)))
+    x = np.asarray(rows)
+    starts = np.zeros(len(x), bool)
+    starts[[0, 20]] = True
+    z = ctrl.transform(x, episode_starts=starts)
+    f = ctrl.filter(1)
+    online = []
+    for i, row in enumerate(x):
+        if starts[i]:
+            f.reset()
+        online.append(f.step(row[None])[0])
+    np.testing.assert_allclose(np.asarray(online), z)
+    assert z[0, 0] == 0 and z[20, 0] == 0
+    # the integral tracks the hidden torso angle's change within the first episode
+    dtruth = np.asarray(truth[:20]) - truth[0]
+    assert np.max(np.abs(z[:20, 0] - dtruth)) < 0.05 * max(np.ptp(dtruth), 1e-3) + 1e-3
+    with pytest.raises(ValueError, match="has no velocity column"):
+        PhysicsControl("hopper", (6,))

@@ -12,6 +12,8 @@ Deconfounder choices
                 the kept state; filtered online in the environment).
 ``"random"``    control: append k random projections of the standardized x instead of z.
 ``"history"``   control: append lagged frames of the kept state (:class:`~deconf.il.controls.HistoryStack`).
+``"physics"``   control that knows the physics: append the integral of each hidden position's own velocity column
+                (:class:`~deconf.il.controls.PhysicsControl`), the limit a learned z is measured against.
 ``"oracle"``    BC on the full clean observation (nothing dropped, no previous action).
 ``"expert"``    the bundled expert itself.
 
@@ -33,7 +35,7 @@ import numpy as np
 import torch
 
 from deconf.il.bc import train_bc
-from deconf.il.controls import HistoryStack, RandomProjection
+from deconf.il.controls import HistoryStack, PhysicsControl, RandomProjection
 from deconf.il.dagger import dagger
 from deconf.il.demonstrations import Demonstrations
 from deconf.il.envs import append_z, make_env
@@ -157,6 +159,8 @@ def fit_substitute(cell: CellConfig, demos: Demonstrations, profile: Profile, *,
         return RandomProjection(x, cell.latent_dim, seed=seed), {}
     if cell.deconfounder == "history":
         return HistoryStack(x.shape[1]), {}
+    if cell.deconfounder == "physics":
+        return PhysicsControl(profile.task, drop), {}
     return None, {}
 
 

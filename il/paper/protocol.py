@@ -22,7 +22,8 @@ from typing import Any
 from deconf.il.bc import PLAIN_BC, ROBUST_BC, train_bc
 from deconf.il.mask_intervention import MODES, MaskInterventionConfig
 
-DECONFOUNDERS = ("none", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random", "history", "oracle", "expert")
+DECONFOUNDERS = ("none", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random", "history", "physics", "oracle",
+                 "expert")
 
 #: factor-model settings for real-valued Hopper states (PF needs counts; DEF a Normal observation layer)
 HOPPER_MODEL_KWARGS: dict[str, dict[str, Any]] = {
@@ -272,7 +273,8 @@ class CellConfig:
         if self.deconfounder in ("expert", "oracle"):
             return {"expert": "expert (SAC)", "oracle": "BC, full clean observation (oracle)" + n}[self.deconfounder]
         dec = {"none": "no deconfounder", "random": f"random projections (k={self.latent_dim})",
-               "history": "history control (frame stack)"}.get(
+               "history": "history control (frame stack)",
+               "physics": "physics control (integral of the hidden dim's velocity; knows the physics)"}.get(
             self.deconfounder, f"{self.deconfounder.upper()} (k={self.latent_dim})"
         )
         how = "DAgger" if self.dagger else "no mask"
@@ -384,7 +386,8 @@ def tables_dims(tables: Sequence[str], task: Any = "hopper") -> list[tuple[int, 
 def _main_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
     k = ch.latent_dim
     rows = [CellConfig(deconfounder="expert"), CellConfig(deconfounder="oracle"),
-            CellConfig(drop, "none"), CellConfig(drop, "none", prev_action=False), CellConfig(drop, "history")]
+            CellConfig(drop, "none"), CellConfig(drop, "none", prev_action=False), CellConfig(drop, "history"),
+            CellConfig(drop, "physics")]
     for m in STATIC_MODELS:
         rows.append(CellConfig(drop, m, k[m]))
         if k[m] != 1:
@@ -410,13 +413,15 @@ def task_models(task: Any = "hopper") -> tuple[tuple[str, ...], tuple[str, ...]]
 
 def key_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
     """The key table of a robot (previous action appended): expert; oracle BC; plain BC; plain BC without the
-    previous action; the history control; BC + PPCA z and BC + VAE z and BC + LGSSM z and BC + DMM z at compare's
+    previous action; the history control; the physics control (:class:`~deconf.il.controls.PhysicsControl`, a
+    control that knows the physics); BC + PPCA z and BC + VAE z and BC + LGSSM z and BC + DMM z at compare's
     k; the random control at the best sequence model's k; the guarded mask search in both modes on plain inputs
     and on the best sequence z; DAgger at the expert-query budget."""
     k = ch.latent_dim
     k_seq = k[ch.best_sequence]
     rows = [CellConfig(deconfounder="expert"), CellConfig(deconfounder="oracle"),
-            CellConfig(drop, "none"), CellConfig(drop, "none", prev_action=False), CellConfig(drop, "history")]
+            CellConfig(drop, "none"), CellConfig(drop, "none", prev_action=False), CellConfig(drop, "history"),
+            CellConfig(drop, "physics")]
     rows += [CellConfig(drop, m, k[m]) for m in (*KEY_STATIC_MODELS, *SEQUENCE_MODELS)]
     rows.append(CellConfig(drop, "random", k_seq))
     for dec, kk in (("none", 0), (ch.best_sequence, k_seq)):
@@ -430,7 +435,8 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
     """The rows of one table, in display order.
 
     Tables 1-3 (one dropped-dims setting each, previous action appended): expert; oracle BC; plain BC; plain BC
-    without the previous action (what a mask search that drops it should match); the history control; z from PPCA, VAE, PF and DEF (k chosen by compare, and k=1); z from the LGSSM and DMM (k
+    without the previous action (what a mask search that drops it should match); the history control; the physics
+    control (the integral of each hidden dim's own velocity: a control that knows the physics); z from PPCA, VAE, PF and DEF (k chosen by compare, and k=1); z from the LGSSM and DMM (k
     chosen); random projections (k=1 and the best sequence model's k); mask learning by policy execution and by
     expert query (each with a refit) on plain BC, the best static and the best sequence z; DAgger at the
     expert-query budget. Table 4: for each count of ``profile.demo_counts``, plain BC, the remedy (mask learning by
