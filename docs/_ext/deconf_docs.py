@@ -1,10 +1,10 @@
 """Pages generated when the site is built: the API reference and the results pages.
 
-* **API reference** (``api/generated/``): one page per public module. A module with ``__all__`` (``deconf``,
-  ``deconf.models``, ``deconf.checks``, ``deconf.io``, ``deconf.testing``) gets a summary table and the full
-  autodoc entry of each name it exports; a package without one (``deconf.il``, ``deconf.il.paper``) gets a table
-  of its modules and a page per module (``automodule`` with its public members). A new public name or module
-  appears without editing the docs.
+* **API reference** (``api/generated/``): one page per public module (``deconf``, ``deconf.models``,
+  ``deconf.checks``, ``deconf.io``, ``deconf.testing``, and each module of ``deconf.il`` and ``deconf.il.paper``,
+  whose package pages list their modules): the module's docstring, a summary table of its public names (its
+  ``__all__``, else the public names its source defines) and the full autodoc entry of each. A new public name
+  or module appears without editing the docs.
 * **Results** (``results/``): one page per committed ``results/<name>/RESULTS.md`` of the repository, its figures
   copied next to it, and an index. A new results folder appears at the next build.
 
@@ -14,12 +14,14 @@ no longer exist (a results folder removed) are deleted.
 
 from __future__ import annotations
 
+import ast
 import importlib
 import inspect
 import pkgutil
 import re
 import shutil
 import textwrap
+import types
 from html import escape
 from pathlib import Path
 from typing import Any
@@ -92,9 +94,9 @@ def _attribute_docs(module: str) -> dict[str, str]:
 def _kind(obj: Any) -> str:
     if inspect.isclass(obj):
         return "exception" if issubclass(obj, BaseException) else "class"
-    if callable(obj):
+    if inspect.isroutine(obj):
         return "function"
-    return "data"
+    return "data"  # constants, and type aliases such as ``tuple[tuple[int, ...], ...]``
 
 
 def _table(rows: list[tuple[str, str]]) -> str:
@@ -104,10 +106,30 @@ def _table(rows: list[tuple[str, str]]) -> str:
     return "\n".join(out) + "\n"
 
 
+def public_names(mod: Any) -> list[str]:
+    """A module's public names: its ``__all__``, else what its source defines or assigns at the top level
+    (classes, functions, constants), in source order, without the ``_private`` ones."""
+    if hasattr(mod, "__all__"):
+        return [n for n in mod.__all__ if n not in SKIP_NAMES]
+    names: list[str] = []
+    for node in ast.parse(inspect.getsource(mod)).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.append(node.name)
+        elif isinstance(node, ast.Assign):
+            names += [t.id for t in node.targets if isinstance(t, ast.Name)]
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            names.append(node.target.id)
+    return [n for n in dict.fromkeys(names) if not n.startswith("_") and hasattr(mod, n)]
+
+
+#: a constant whose value takes more than this many characters is shown without it (a registry, a table)
+MAX_VALUE_CHARS = 80
+
+
 def named_module_page(modname: str) -> str:
-    """One module's page: its docstring, a table of ``__all__``, and each name's full entry."""
+    """One module's page: its docstring, a table of its public names, and each name's full entry."""
     mod = importlib.import_module(modname)
-    names = [n for n in getattr(mod, "__all__", ()) if n not in SKIP_NAMES]
+    names = public_names(mod)
     data_docs = _attribute_docs(modname)
     rows, entries = [], []
     for name in names:
@@ -117,7 +139,12 @@ def named_module_page(modname: str) -> str:
         if kind == "data":
             doc = data_docs.get(name) or _attribute_docs(getattr(obj, "__module__", modname)).get(name, "")
             rows.append((f":py:data:`~{target}`", _summary(doc)))
-            entries.append(f".. autodata:: {target}\n   :no-value:\n")
+            if isinstance(obj, types.GenericAlias):  # autodoc cannot document one (it tries a signature)
+                entries.append(f".. py:data:: {target}\n   :value: {obj!r}\n\n"
+                               + textwrap.indent(doc or "A type alias.", "   ") + "\n")
+                continue
+            long = len(repr(obj)) > MAX_VALUE_CHARS or "\n" in repr(obj)
+            entries.append(f".. autodata:: {target}\n" + ("   :no-value:\n" if long else ""))
         elif kind in ("class", "exception"):
             rows.append((f":py:class:`~{target}`", _summary(inspect.getdoc(obj))))
             entries.append(f".. auto{kind}:: {target}\n   :members:\n   :show-inheritance:\n")
@@ -177,19 +204,13 @@ def package_page(pkgname: str) -> str:
     ])
 
 
-def module_page(modname: str) -> str:
-    """A module of a package: its docstring and every public member defined in it."""
-    return "\n".join([_title(f"``{modname}``"),
-                      f".. automodule:: {modname}\n   :members:\n   :undoc-members:\n   :show-inheritance:\n"])
-
-
 def api_pages(out: Path, written: set[Path]) -> None:
     for modname in NAMED_MODULES:
         _write(out / f"{modname}.rst", named_module_page(modname), written)
     for pkgname in PACKAGES:
         _write(out / f"{pkgname}.rst", package_page(pkgname), written)
         for modname in _submodules(pkgname):
-            _write(out / f"{modname}.rst", module_page(modname), written)
+            _write(out / f"{modname}.rst", named_module_page(modname), written)
     _write(out / CLI_FRAGMENT, cli_fragment(), written)
 
 
