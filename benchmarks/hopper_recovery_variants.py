@@ -94,6 +94,8 @@ def run_variant(name: str, drop: tuple[int, ...], seed: int, demos: Any) -> dict
             max_abs_eig_A=float(np.abs(np.linalg.eigvals(model.A_)).max()),
             min_r_over_var=float((model.r_ / x[train].var(0)).min()),
         )
+        if getattr(model, "B_", None) is not None:  # the state's own dynamics are A + B C (x_{t-1} ~ C z_{t-1})
+            row["max_abs_eig_A_plus_BC"] = float(np.abs(np.linalg.eigvals(model.A_ + model.B_ @ model.C_)).max())
     return row
 
 
@@ -109,6 +111,43 @@ def fixed_rows(drop_name: str, demos: Any) -> list[dict[str, Any]]:
         dict(variant="x_t alone", drop=drop_name, seed=None, r2=readout_r2(x, y, train)),
         dict(variant="physics control", drop=drop_name, seed=None, r2=readout_r2(np.c_[x, z], y, train)),
     ]
+
+
+def var_gain_rows(drop_name: str, demos: Any, lags: tuple[int, ...] = (1, 2, 5, 20)) -> list[dict[str, Any]]:
+    """How much the likelihood can reward the hidden angle: held-out Gaussian log-likelihood per row of a
+    least-squares VAR(L) of the kept dims (x_t on x_{t-1..t-L}), and its gain when the true hidden angle at t-1,
+    or the integrals (from reset) of all six observed velocity columns at t-1, are added as regressors."""
+    from deconf.il.physics_control import velocity_integral
+
+    drop = DROPS[drop_name]
+    x, y = demos.states(drop), demos.dropped_states(drop)
+    starts, train = demos.episode_starts, demos.episode_ids < TRAIN_EPISODES
+    time_index = np.arange(len(x)) - np.repeat(np.flatnonzero(starts), np.diff(np.append(np.flatnonzero(starts), len(x))))
+    vel = [j for j in range(x.shape[1]) if x.shape[1] - j <= 6]  # the last six kept columns are the velocities
+
+    def lag(a: np.ndarray, k: int) -> np.ndarray:
+        out = np.zeros_like(a)
+        out[k:] = a[:-k]
+        return out
+
+    integrals = lag(velocity_integral(x, vel, episode_starts=starts), 1)
+    rows = []
+    for L in lags:
+        ok = time_index >= L
+        tr, te = ok & train, ok & ~train
+        base = np.concatenate([lag(x, j) for j in range(1, L + 1)], 1)
+
+        def loglik(features: np.ndarray) -> float:
+            a = np.c_[features, np.ones(len(features))]
+            coef, *_ = np.linalg.lstsq(a[tr], x[tr], rcond=None)
+            resid = x[te] - a[te] @ coef
+            return float(-0.5 * np.linalg.slogdet(np.cov(resid.T))[1] - 0.5 * x.shape[1] * (1 + np.log(2 * np.pi)))
+
+        ll = loglik(base)
+        rows.append(dict(variant=f"diag VAR({L})", drop=drop_name, seed=None, r2=None, heldout_ll=ll,
+                         gain_true_angle=loglik(np.c_[base, lag(y, 1)]) - ll,
+                         gain_velocity_integrals=loglik(np.c_[base, integrals]) - ll))  # fmt: skip
+    return rows
 
 
 def load_rows(path: Path = JSONL) -> list[dict[str, Any]]:
@@ -129,10 +168,12 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         f" episodes {TRAIN_EPISODES}-24. The physics control is the trapezoid integral of the hidden dim's own"
         " velocity column: a control that knows the physics, not a method.",
         "",
-        "| variant | what | drop | seed | R^2 hidden dim | held-out loglik / row | EM iters | max abs eig A"
+        "| variant | what | drop | seed | R^2 hidden dim | held-out loglik / row | EM iters | max abs eig A (inputs: A + BC)"
         " | min r / var | fit s (wall / CPU) |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
+    diag = [r for r in rows if r["variant"].startswith("diag")]
+    rows = [r for r in rows if not r["variant"].startswith("diag")]
     order = {n: i for i, n in enumerate(["x_t alone", "physics control", *VARIANTS])}
     rows = sorted(rows, key=lambda r: (r["drop"], order.get(r["variant"], 99), r["seed"] if r["seed"] is not None else -1))
     for r in rows:
@@ -140,13 +181,57 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         drop = f"{r['drop']} {DROPS[r['drop']]}"
         fmt = lambda key, spec: format(r[key], spec) if r.get(key) is not None else ""  # noqa: E731
         fit = f"{r['fit_s']:.0f} / {r['cpu_s']:.0f}" if r.get("fit_s") is not None else ""
+        if r.get("params", {}).get("inputs"):  # A alone is not the state's dynamics there
+            r = {**r, "max_abs_eig_A": r.get("max_abs_eig_A_plus_BC")}
         seed = "" if r["seed"] is None else str(r["seed"])
         lines.append(
             f"| {r['variant']} | {what} | {drop} | {seed} | {' / '.join(f'{v:.4f}' for v in r['r2'])} |"
             f" {fmt('heldout_ll', '.3f')} | {fmt('n_iter', 'd')} | {fmt('max_abs_eig_A', '.5f')} |"
             f" {fmt('min_r_over_var', '.1e')} | {fit} |"
         )
+    if diag:
+        lines += [
+            "",
+            "## What the likelihood can pay for the hidden angle",
+            "",
+            "Least-squares VAR(L) of the kept dims fitted on the training episodes; held-out Gaussian log-likelihood"
+            " per row (residual covariance of the held-out rows) and its gain, in nats per row, when the true hidden"
+            " angle at t-1 or the integrals of all six observed velocity columns at t-1 are added as regressors.",
+            "",
+            "| drop | model | held-out loglik / row | + true hidden angle | + integrals of all velocity columns |",
+            "|---|---|---:|---:|---:|",
+        ]
+        for r in sorted(diag, key=lambda r: (r["drop"], int(r["variant"][9:-1]))):
+            lines.append(f"| {r['drop']} {DROPS[r['drop']]} | {r['variant'][5:]} | {r['heldout_ll']:.3f} |"
+                         f" +{r['gain_true_angle']:.4f} | +{r['gain_velocity_integrals']:.4f} |")  # fmt: skip
+    lines += ["", NOTES]
     return "\n".join(lines) + "\n"
+
+
+#: fixed text of RECOVERY.md (what the rows above show; the scratch measurements named as such)
+NOTES = """## Reading the rows
+
+- The LGSSM fits are deterministic: the subspace start uses the seed only for directions beyond the rank of its
+  windows, which these k do not reach, so seeds 0 and 1 give the same fit bit for bit (the lagged26 2nd-dim rows).
+- `inputs="lagged"` (`LinearGaussianSSM(26, inputs="lagged")`: 16 plain states + one unit-root integrator per
+  observed column) carries the torso angle (R^2 0.989 >= the 0.97 target) and most of the thigh angle (0.960 < 0.99),
+  against 0.84 / 0.68 for the default LGSSM(16) and 0.85 / 0.83 for a plain LGSSM(26) of the same state size.
+- The likelihood does not prefer it at equal state size: the plain LGSSM(26) has the higher held-out
+  log-likelihood (29.63 / 29.77 against 29.32 / 29.53 nats per row; it even stopped at max_iter). Above the default
+  LGSSM(16) (28.68 / 28.73) it is preferred. Why: the VAR table shows the hidden angle is worth only +0.03-0.04
+  nats per row once a few lags are known, while more lags are worth far more (VAR(2) -> VAR(20): +1.4); a plain
+  state spends its dimensions on short-lag dynamics, the integrators spend ten of them on integrals of which one
+  or two matter. A held-out log-likelihood (`compare`) therefore ranks the plain LGSSM(26) above the model that
+  recovers more.
+- Scratch measurements of this session (not rerun by this script): continuing EM from the start of lagged26
+  (the plain fit + integrators, likelihood unchanged) the thigh angle's R^2 fell 0.999 -> 0.997 -> 0.985 -> 0.980
+  after 0 / 40 / 110 / 140 iterations while the held-out log-likelihood rose 28.73 -> 29.17 -> 29.32 -> 29.36:
+  EM leaks the integrator away because the likelihood pays more for other uses of that state. An EM started
+  from states that include the true hidden angle (CVA states + the angle, a diagnostic that knows the answer) lost
+  it too (R^2 0.86 torso / 0.90 thigh after 300 iterations). In the default LGSSM(16) the true hidden angle at
+  t-1 explains 0-1.1% of the one-step innovations' variance per column (+0.005 / +0.011 nats per row), and EM
+  drives every r_j to 1e-8..1e-3 of var(x_j): z_t copies x_t, so k - p states are left for memory.
+"""
 
 
 def write_table() -> None:
@@ -172,7 +257,7 @@ def main() -> None:
             f.write(json.dumps(row) + "\n")
 
     for drop_name in args.drops:
-        for row in fixed_rows(drop_name, demos):
+        for row in fixed_rows(drop_name, demos) + var_gain_rows(drop_name, demos):
             if (row["variant"], drop_name, None) not in done:
                 append(row)
         for name in args.variants:

@@ -5,6 +5,10 @@ Generative model (Shumway & Stoffer 1982; Ghahramani & Hinton 1996; Bishop, PRML
     z_1 ~ N(m0, V0),    z_t = A z_{t-1} + w_t,  w_t ~ N(0, Q),
     x_t = C z_t + d + v_t,  v_t ~ N(0, diag(r)).
 
+With ``inputs="lagged"`` the previous row drives the state, z_t = A z_{t-1} + B x_{t-1} + b + w_t (t >= 2), and
+a missing input entry is integrated out exactly in the filter (:func:`_filter_inputs`); EM starts from a plain
+fit plus one unit-root integrator per observed column (:func:`_with_integrators`).
+
 Everything is exact. The substitute confounder of row t is the filtered mean E[z_t | x_{1:t, obs}]; its
 covariance, the smoothed moments, the one-step predictive densities (which sum to each episode's
 log-likelihood) and the EM statistics all come from one Kalman recursion batched over episodes.
