@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 from tqdm.auto import tqdm
 
 from deconf.il.validation import (check_array, check_choice, check_columns, check_flag, check_int, check_number,
@@ -149,9 +150,10 @@ class BCPolicy(nn.Module):
         """The first (or only) member network."""
         return self.nets[0]
 
-    def members_forward(self, x: torch.Tensor, mask: torch.Tensor | None = None,
-                        noise_std: float = 0.0, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Each member's actions (M, n, a) for raw inputs ``x`` (n, d) (training uses this)."""
+    def network_input(self, x: torch.Tensor, mask: torch.Tensor | None = None, noise_std: float = 0.0,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """The input (n, w) every member network reads, for raw inputs ``x`` (n, d): the used columns,
+        standardized, with optional training noise, and for a graph-conditioned policy ``[x * G, G]`` (w = 2d')."""
         if not isinstance(x, torch.Tensor):
             raise TypeError(f"calling a BCPolicy takes a torch tensor, got {type(x).__name__}; use "
                             "policy.predict(inputs) for numpy arrays")
@@ -165,8 +167,17 @@ class BCPolicy(nn.Module):
             h = torch.cat([h * m, m], dim=-1)
         elif mask is not None:
             raise ValueError("mask given to a policy that is not graph-conditioned")
-        out = self.net(h)[None] if self.members == 1 else torch.stack([net(h) for net in self.nets])
+        return h
+
+    def squash(self, out: torch.Tensor) -> torch.Tensor:
+        """The output layer's bound: ``action_scale * tanh(out)`` for a tanh output, else ``out`` unchanged."""
         return self.action_scale * torch.tanh(out) if self.output == "tanh" else out
+
+    def members_forward(self, x: torch.Tensor, mask: torch.Tensor | None = None,
+                        noise_std: float = 0.0, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Each member's actions (M, n, a) for raw inputs ``x`` (n, d) (training uses this)."""
+        h = self.network_input(x, mask, noise_std, generator)
+        return self.squash(self.net(h)[None] if self.members == 1 else torch.stack([net(h) for net in self.nets]))
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Actions (n, a) for raw inputs ``x`` (n, d) and a mask (d',) or (n, d') (all ones if None)."""
@@ -267,6 +278,124 @@ def load_policy(path: str | Path) -> BCPolicy:
     return pol.eval()
 
 
+class StackedMembers:
+    """The M member networks of a :class:`BCPolicy`, stacked for one batched forward and backward per minibatch.
+
+    Layer l's M weight matrices are stacked into one leaf tensor (M, out, in) (the members' own layout) and
+    the biases into (M, out). The first layer, whose input every member shares, runs member by member
+    (``F.linear``, the arithmetic of the members' own ``nn.Linear``); every later layer is one
+    ``torch.baddbmm`` over the stack instead of M matrix products, and the optimizer updates 2L stacked
+    tensors instead of 2LM. :meth:`write_back` copies the stacked values into the policy's members.
+
+    Whether this is the sequential members' arithmetic to the last bit depends on the host's matrix kernels
+    (a batched product may block its sums differently from M single ones, for some shapes):
+    :func:`train_bc` checks it per shape with :func:`batched_is_exact` and falls back to the members one by
+    one where it is not.
+
+    Parameters
+    ----------
+    policy : BCPolicy
+        With ``members >= 1``; its members' current values are the starting point.
+    """
+
+    def __init__(self, policy: BCPolicy) -> None:
+        self.policy = policy
+        self.linears = [[m for m in net if isinstance(m, nn.Linear)] for net in policy.nets]
+        with torch.no_grad():
+            self.weights = [torch.stack([lin[i].weight for lin in self.linears]).requires_grad_()
+                            for i in range(len(self.linears[0]))]
+            self.biases = [torch.stack([lin[i].bias for lin in self.linears]).requires_grad_()
+                           for i in range(len(self.linears[0]))]
+
+    def parameters(self) -> list[torch.Tensor]:
+        """The stacked leaves: weight and bias of each layer (2L tensors)."""
+        return [t for pair in zip(self.weights, self.biases) for t in pair]
+
+    def members_forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, noise_std: float = 0.0,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+        """Each member's actions (M, n, a), as :meth:`BCPolicy.members_forward`."""
+        h = self.policy.network_input(x, mask, noise_std, generator)
+        w, b = self.weights[0], self.biases[0]
+        h = torch.stack([F.linear(h, w[m], b[m]) for m in range(len(w))])
+        for w, b in zip(self.weights[1:], self.biases[1:]):
+            h = torch.baddbmm(b[:, None], torch.relu(h), w.transpose(1, 2))
+        return self.policy.squash(h)
+
+    @torch.no_grad()
+    def write_back(self) -> None:
+        """Copy the stacked values into the policy's member networks."""
+        for m, lins in enumerate(self.linears):
+            for lin, w, b in zip(lins, self.weights, self.biases):
+                lin.weight.copy_(w[m])
+                lin.bias.copy_(b[m])
+
+
+def _train_step(model: BCPolicy | StackedMembers, opt: torch.optim.Optimizer, xb: torch.Tensor, yb: torch.Tensor,
+                mask: torch.Tensor | None, members: int, input_noise: float,
+                gen: torch.Generator) -> torch.Tensor:
+    """One optimizer step on a minibatch; returns each member's MSE on it (M,), detached."""
+    if members == 1 and input_noise == 0:
+        out = model(xb, mask)
+        loss = torch.mean((out - yb) ** 2)
+        out = out[None]
+    else:
+        out = model.members_forward(xb, mask, input_noise, gen)
+        loss = torch.mean((out - yb) ** 2) * members
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return ((out.detach() - yb) ** 2).mean((1, 2))
+
+
+#: :func:`batched_is_exact`'s answers in this process, by shapes and settings
+_EXACT: dict[tuple, bool] = {}
+
+
+def batched_is_exact(policy: BCPolicy, batch_sizes: Sequence[int], optimizer: str, lr: float,
+                     weight_decay: float) -> bool:
+    """Whether :class:`StackedMembers` trains members of ``policy``'s shapes bit for bit as the members one by one.
+
+    Runs one optimizer step per batch size (random data, fresh networks of the same widths, the same optimizer
+    settings) both ways and compares every weight with ``torch.equal``; the answer is cached per shapes, settings,
+    thread count and default dtype. A batched product and M single ones either run the same kernel (identical
+    for all data) or block their sums differently (different in the last bits for almost any data), so random
+    data decides it.
+
+    Parameters
+    ----------
+    policy : BCPolicy
+        Supplies the shapes: network input width, hidden widths, action width, output layer and M.
+    batch_sizes : sequence of int
+        The minibatch sizes of the fit (the full one and the last, partial one).
+    optimizer : {"adam", "adamw"}
+    lr, weight_decay : float
+    """
+    width = policy.net[0].in_features
+    sizes = tuple(int(b) for b in batch_sizes)
+    key = (width, policy.hidden, policy.action_dim, policy.output, policy.members, sizes, optimizer, float(lr),
+           float(weight_decay), torch.get_num_threads(), str(torch.get_default_dtype()))
+    if key not in _EXACT:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)
+            one_by_one = BCPolicy(width, policy.action_dim, policy.hidden, output=policy.output,
+                                  members=policy.members)
+        stacked = StackedMembers(copy.deepcopy(one_by_one))
+        gen = torch.Generator().manual_seed(0)
+        x = torch.randn(sum(sizes), width, generator=gen)
+        y = torch.randn(sum(sizes), policy.action_dim, generator=gen)
+        opt_cls = torch.optim.AdamW if optimizer == "adamw" else torch.optim.Adam
+        for model, params in ((one_by_one, list(one_by_one.parameters())), (stacked, stacked.parameters())):
+            opt = opt_cls(params, lr=lr, weight_decay=weight_decay)
+            start = 0
+            for b in sizes:
+                _train_step(model, opt, x[start:start + b], y[start:start + b], None, policy.members, 0.0, gen)
+                start += b
+        stacked.write_back()
+        _EXACT[key] = all(torch.equal(p, q) for p, q in zip(one_by_one.parameters(),
+                                                              stacked.policy.parameters()))
+    return _EXACT[key]
+
+
 def _validation_split(episode_ids: np.ndarray, val_frac: float, seed: int) -> np.ndarray:
     """(n,) bool, True for the rows of ``ceil(val_frac * E)`` held-out episodes (chosen by ``seed``)."""
     eps = np.unique(episode_ids)
@@ -289,6 +418,8 @@ def _check_train_args(inputs: np.ndarray, actions: np.ndarray, args: dict) -> tu
     check_seed(args["seed"])
     for flag in ("graph_conditioned", "progress", "robust"):
         check_flag(args[flag], flag)
+    if args["batched"] is not None:
+        check_flag(args["batched"], "batched")
     if args["weight_decay"] is not None:
         check_number(args["weight_decay"], "weight_decay", minimum=0.0)
     if args["output"] is not None:
@@ -329,6 +460,7 @@ def train_bc(
     episode_ids: np.ndarray | None = None,
     groups: Sequence[Sequence[int]] | None = None,
     columns: Sequence[int] | None = None,
+    batched: bool | None = None,
 ) -> BCPolicy:
     """Fit a BC policy by minibatch Adam(W) on the mean squared error to the expert actions.
 
@@ -375,11 +507,21 @@ def train_bc(
     columns : sequence of int, optional
         Train on these input columns only (the policy still takes all d columns): a plain BC on a
         chosen graph (:func:`refit_bc`).
+    batched : bool, optional
+        How an ensemble (M > 1) is trained: ``True`` stacks the members into one batched network
+        (:class:`StackedMembers`: one ``baddbmm`` per layer after the first, one optimizer update of the stacked
+        tensors), ``False`` runs them one by one, and ``None`` (default) stacks them where that gives the one-by-one
+        numbers bit for bit (:func:`batched_is_exact`, checked once per shape on this host; the case for the
+        study's Hopper policies here) and otherwise runs them one by one. Forced with ``True`` on shapes where the
+        check fails, the members' rounding differs in the last bits and so their trajectories drift apart (the
+        same recipe, the same numbers in distribution, not the same numbers). Single networks ignore it.
 
     Returns
     -------
     BCPolicy
-        In eval mode, with ``input_mean`` / ``input_std`` from ``inputs`` (std floored at 1e-6 -> 1).
+        In eval mode, with ``input_mean`` / ``input_std`` from ``inputs`` (std floored at 1e-6 -> 1), and
+        ``train_losses_`` (epochs, M): each member's training MSE per epoch (mean over the epoch's minibatches,
+        weighted by their rows, measured before each step).
 
     Raises
     ------
@@ -425,19 +567,27 @@ def train_bc(
     train_idx = torch.as_tensor(np.flatnonzero(~val))
     xv, yv = x[torch.as_tensor(val)], y[torch.as_tensor(val)]
     gen = torch.Generator().manual_seed(seed + 1)
+    n_train = len(train_idx)
+    sizes = [min(batch_size, n_train)] + ([n_train % batch_size] if n_train > batch_size and n_train % batch_size else [])
+    stacked = None
+    if members > 1 and (batched or (batched is None and batched_is_exact(
+            policy, sizes, preset["optimizer"], lr, preset["weight_decay"]))):
+        stacked = StackedMembers(policy)
+    model = policy if stacked is None else stacked
     opt_cls = torch.optim.AdamW if preset["optimizer"] == "adamw" else torch.optim.Adam
-    opt = opt_cls(policy.parameters(), lr=lr, weight_decay=preset["weight_decay"])
+    opt = opt_cls(list(policy.parameters()) if stacked is None else stacked.parameters(), lr=lr,
+                  weight_decay=preset["weight_decay"])
     n_groups = len(policy.groups) if policy.groups is not None else dm
     expand = None
     if policy.groups is not None:
         expand = torch.zeros(n_groups, dm)
         for k, cols in enumerate(policy.groups):
             expand[k, list(cols)] = 1.0
-    best, best_loss, val_losses = None, float("inf"), []
-    n_train = len(train_idx)
+    best, best_loss, val_losses, train_losses = None, float("inf"), [], []
     policy.train()
     for _ in tqdm(range(epochs), desc="BC", disable=not progress, leave=False):
         perm = train_idx[torch.randperm(n_train, generator=gen)]
+        epoch_loss = torch.zeros(members)
         for start in range(0, n_train, batch_size):
             idx = perm[start:start + batch_size]
             mask = None
@@ -445,14 +595,10 @@ def train_bc(
                 mask = torch.bernoulli(torch.full((len(idx), n_groups), 0.5), generator=gen)
                 if expand is not None:
                     mask = mask @ expand
-            if members == 1 and input_noise == 0:
-                loss = torch.mean((policy(x[idx], mask) - y[idx]) ** 2)
-            else:
-                out = policy.members_forward(x[idx], mask, input_noise, gen)
-                loss = torch.mean((out - y[idx]) ** 2) * members
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            epoch_loss += len(idx) * _train_step(model, opt, x[idx], y[idx], mask, members, input_noise, gen)
+        train_losses.append((epoch_loss / n_train).tolist())
+        if stacked is not None:
+            stacked.write_back()
         if val.any():
             with torch.no_grad():
                 vl = float(torch.mean((policy(xv) - yv) ** 2))
@@ -462,6 +608,7 @@ def train_bc(
     if best is not None:
         policy.load_state_dict(best)
     policy.val_losses_ = np.asarray(val_losses)
+    policy.train_losses_ = np.asarray(train_losses)
     return policy.eval()
 
 
