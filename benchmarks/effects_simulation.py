@@ -1,22 +1,23 @@
 """The deconfounder's effects on simulated data with known truth (issue 29): RMSE and coverage over 20 datasets.
 
-Runs :func:`deconf.effects.simulation_study` in parts, each written to ``OUT/<part>.nc`` as it finishes (a part
-already there is not run again), then merges them into ``OUT/results.nc``, ``OUT/results.json`` and the markdown
-tables ``OUT/RESULTS.md`` (:func:`deconf.effects.study_table`).
+Runs :func:`deconf.effects.simulation_study` one dataset at a time; each job (part, dataset) is written to
+``OUT/parts/<part>-<dataset>.nc`` when it finishes, so a run resumes where it stopped and several processes share the
+jobs (a job being run is marked by a ``.lock`` file). When every job is done, the parts are merged into
+``OUT/results.nc``, ``OUT/results.json`` and the markdown tables ``OUT/RESULTS.md``
+(:func:`deconf.effects.study_table`).
 
 Parts (n = 5000 rows, m = 50 causes, k = 2; :data:`PARTS`):
 
 - ``identified``: binomial causes through a logit link (Wang & Blei's GWAS simulation), 20 datasets, substitutes
-  from the VAE (the project's model that fits these causes best) and exact PPCA; the check on the first 3;
+  from the VAE (of the project's models the one that fits these causes) and exact PPCA; the check on datasets 0-1;
 - ``counterexample``: linear-Gaussian causes (D'Amour 2019), 20 datasets, exact PPCA;
-- ``counterexample_vae``: the same datasets 0-4 with the VAE (a flexible model escapes the collinearity by
+- ``counterexample_vae``: the same datasets 0-2 with the VAE (a flexible model escapes the collinearity through
   its approximation error alone);
-- ``single_cause``: the identified setting plus a confounder of cause 0 alone, 5 datasets, the VAE.
+- ``single_cause``: the identified setting plus a confounder of cause 0 alone, datasets 0-2, the VAE.
 
-Usage: ``python benchmarks/effects_simulation.py [--out results/effects] [--parts identified,counterexample,...]
-[--fast]`` (``--fast``: 2 datasets of n = 1500, m = 20, a short VAE fit; a minute or two). Run the parts in
-two processes to use two cores, e.g. ``--parts identified`` beside ``--parts counterexample,counterexample_vae,
-single_cause``; the last one to finish (or ``--assemble``) writes the merged files.
+Usage: ``python benchmarks/effects_simulation.py [--out results/effects] [--parts identified,...] [--fast]``
+(``--fast``: 2 datasets of n = 1500, m = 20 per part and a short VAE fit, into ``OUT/fast``). Start it twice to
+use two cores; the process that finishes the last job writes the merged files (or run it with ``--assemble``).
 """
 
 from __future__ import annotations
@@ -28,64 +29,77 @@ import sys
 import time
 from pathlib import Path
 
-#: part -> simulation_study keyword arguments (on top of n, m, k and the VAE settings)
+#: part -> simulation_study keyword arguments (on top of n, m, k and the VAE settings) and its datasets
 PARTS: dict[str, dict] = {
-    "identified": {"settings": ("identified",), "n_datasets": 20, "substitutes": ("vae", "ppca"), "n_checked": 3},
-    "counterexample": {"settings": ("counterexample",), "n_datasets": 20, "substitutes": ("ppca",), "n_checked": 0},
-    "counterexample_vae": {"settings": ("counterexample",), "n_datasets": 5, "substitutes": ("vae",),
-                           "n_checked": 0},
-    "single_cause": {"settings": ("single_cause",), "n_datasets": 5, "substitutes": ("vae",), "n_checked": 0},
+    "identified": {"settings": ("identified",), "datasets": 20, "substitutes": ("vae", "ppca"), "n_checked": 2},
+    "counterexample": {"settings": ("counterexample",), "datasets": 20, "substitutes": ("ppca",), "n_checked": 0},
+    "counterexample_vae": {"settings": ("counterexample",), "datasets": 3, "substitutes": ("vae",), "n_checked": 0},
+    "single_cause": {"settings": ("single_cause",), "datasets": 3, "substitutes": ("vae",), "n_checked": 0},
 }
 FULL = {"n": 5000, "m": 50, "k": 2, "model_kwargs": {"vae": {"progress": False}}}
 FAST = {"n": 1500, "m": 20, "k": 2, "model_kwargs": {"vae": {"max_steps": 800, "progress": False}}}
 
 
-def run_part(name: str, out: Path, fast: bool = False) -> Path:
-    """Run one part (unless ``OUT/<name>.nc`` exists) and return its file."""
+def jobs(parts: list[str], fast: bool) -> list[tuple[str, int]]:
+    """(part, dataset) pairs, dataset by dataset across the parts (so every part has results early)."""
+    most = max(PARTS[p]["datasets"] for p in parts)
+    count = {p: min(PARTS[p]["datasets"], 2) if fast else PARTS[p]["datasets"] for p in parts}
+    return [(p, d) for d in range(most) for p in parts if d < count[p]]
+
+
+def run_job(part: str, d: int, out: Path, fast: bool = False) -> Path | None:
+    """Run one dataset of one part unless it is done or taken; returns its file (None when taken)."""
     from deconf.effects import simulation_study
 
-    path = out / f"{name}.nc"
+    folder = out / "parts"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{part}-{d}.nc"
+    lock = path.with_suffix(".lock")
     if path.exists():
         return path
-    kwargs = {**PARTS[name], **(FAST if fast else FULL)}
-    if fast:
-        kwargs["n_datasets"] = min(kwargs["n_datasets"], 2)
-        kwargs["n_checked"] = min(kwargs["n_checked"], 1)
-    t0 = time.perf_counter()
-    ds = simulation_study(**kwargs, seed=0, progress=True)
-    ds.attrs["part"] = name
-    ds.attrs["seconds"] = time.perf_counter() - t0
-    tmp = path.with_name(path.name + ".tmp")
-    ds.to_netcdf(tmp)
-    os.replace(tmp, path)
-    print(f"{name}: {ds.attrs['seconds']:.0f} s -> {path}", flush=True)
+    try:
+        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return None
+    try:
+        spec = {k: v for k, v in PARTS[part].items() if k != "datasets"}
+        t0 = time.perf_counter()
+        ds = simulation_study(**spec, **(FAST if fast else FULL), datasets=[d], seed=0, progress=True)
+        ds.attrs = {"part": part, "seconds": time.perf_counter() - t0}
+        tmp = path.with_name(path.name + ".tmp")
+        ds.to_netcdf(tmp)
+        os.replace(tmp, path)
+        print(f"{part} dataset {d}: {ds.attrs['seconds']:.0f} s -> {path}", flush=True)
+    finally:
+        lock.unlink(missing_ok=True)
     return path
 
 
-def assemble(out: Path) -> str | None:
-    """Merge the finished parts into results.nc, results.json and RESULTS.md; None if a part is missing."""
+def assemble(out: Path, fast: bool = False) -> str | None:
+    """Merge the finished jobs into results.nc, results.json and RESULTS.md; None while a job is missing."""
     import numpy as np
     import xarray as xr
 
     from deconf.effects import study_table
 
-    paths = [out / f"{p}.nc" for p in PARTS]
+    todo = jobs(list(PARTS), fast)
+    paths = [out / "parts" / f"{p}-{d}.nc" for p, d in todo]
     if not all(p.exists() for p in paths):
         return None
     parts = [xr.load_dataset(p) for p in paths]
-    seconds = {d.attrs["part"]: round(float(d.attrs["seconds"]), 1) for d in parts}
+    seconds: dict[str, float] = {}
     for d in parts:
+        seconds[d.attrs["part"]] = round(seconds.get(d.attrs["part"], 0.0) + float(d.attrs["seconds"]), 1)
         d.attrs = {}
     ds = xr.merge(parts, compat="no_conflicts", join="outer")
     order = ["naive", "oracle", "exact", "vae", "vae draws", "ppca", "ppca draws"]
     ds = ds.sel(setting=[s for s in ("identified", "counterexample", "single_cause") if s in ds["setting"].values],
                 estimator=[e for e in order if e in ds["estimator"].values])
-    first = parts[0]
-    ds.attrs.update({"n": int(FULL["n"]), "m": int(FULL["m"]), "k": int(FULL["k"]),
+    size = FAST if fast else FULL
+    ds.attrs.update({"n": int(size["n"]), "m": int(size["m"]), "k": int(size["k"]),
                      "parts": json.dumps({k: {kk: list(v) if isinstance(v, tuple) else v for kk, v in p.items()}
                                           for k, p in PARTS.items()}),
                      "seconds": json.dumps(seconds)})
-    del first
     tmp = out / "results.nc.tmp"
     ds.to_netcdf(tmp)
     os.replace(tmp, out / "results.nc")
@@ -102,11 +116,14 @@ def assemble(out: Path) -> str | None:
                     "refused": int(np.nansum(c["refused"].values)),
                     "datasets": int(np.isfinite(c["refused"].values).sum()),
                 }
-    (out / "results.json").write_text(json.dumps({"summary": summary, "seconds": seconds}, indent=1) + "\n")
+    datasets = {p: int(PARTS[p]["datasets"]) for p in PARTS}
+    (out / "results.json").write_text(json.dumps({"summary": summary, "datasets": datasets, "seconds": seconds},
+                                                 indent=1) + "\n")
     text = (
         "# The deconfounder's effects on simulated data (issue 29)\n\n"
-        f"`python benchmarks/effects_simulation.py` (n = {FULL['n']}, m = {FULL['m']} causes, k = {FULL['k']}; "
-        "datasets 0.. of each setting with seed = dataset; wall time per part in results.json). "
+        f"`python benchmarks/effects_simulation.py` (n = {size['n']}, m = {size['m']} causes, k = {size['k']}; "
+        "dataset d of each setting has seed d; the datasets per part and the wall time per part (CPU shared with "
+        "other jobs) are in results.json). "
         "RMSE over the m effects, mean ± standard error over datasets; coverage: the mean fraction of true "
         "effects inside the 95% intervals; refused: designs refused as collinear; check passed: calibration "
         "p-value >= 0.05 (the check runs on the first datasets only). Estimators: naive (causes only), oracle "
@@ -128,21 +145,24 @@ def main(argv: list[str]) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("results/effects"))
     p.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated parts of {', '.join(PARTS)}")
-    p.add_argument("--fast", action="store_true", help="2 small datasets per part (a smoke run)")
-    p.add_argument("--assemble", action="store_true", help="only merge the finished parts")
+    p.add_argument("--fast", action="store_true", help="2 small datasets per part (a smoke run), into OUT/fast")
+    p.add_argument("--assemble", action="store_true", help="only merge the finished jobs")
     args = p.parse_args(argv)
+    parts = [q.strip() for q in args.parts.split(",") if q.strip()]
+    unknown = [q for q in parts if q not in PARTS]
+    if unknown:
+        p.error(f"unknown parts {unknown}; parts: {', '.join(PARTS)}")
     import torch
 
     torch.set_num_threads(1)
-    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / "fast" if args.fast else args.out
+    out.mkdir(parents=True, exist_ok=True)
     if not args.assemble:
-        for name in [q.strip() for q in args.parts.split(",") if q.strip()]:
-            if name not in PARTS:
-                p.error(f"unknown part {name!r}; parts: {', '.join(PARTS)}")
-            run_part(name, args.out, fast=args.fast)
-    text = assemble(args.out)
-    print(text if text is not None else "parts still missing: " + ", ".join(
-        q for q in PARTS if not (args.out / f"{q}.nc").exists()))
+        for part, d in jobs(parts, args.fast):
+            run_job(part, d, out, fast=args.fast)
+    text = assemble(out, fast=args.fast)
+    missing = [f"{q}-{d}" for q, d in jobs(list(PARTS), args.fast) if not (out / "parts" / f"{q}-{d}.nc").exists()]
+    print(text if text is not None else "jobs not finished yet (or running elsewhere): " + ", ".join(missing))
 
 
 if __name__ == "__main__":

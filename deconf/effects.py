@@ -51,7 +51,7 @@ _SEPARATION_INFO = 1e-7
 
 
 class CollinearDesignError(ValueError):
-    """The outcome model's design [causes, Ẑ] (or the causes alone) is collinear: the effects named are not identified.
+    """The design [causes, Ẑ] (or the causes alone) of the outcome model is collinear: effects not identified.
 
     Attributes
     ----------
@@ -106,6 +106,8 @@ class EffectEstimates:
         The substitution used; ``substitution.check`` is its predictive check (None if it was not run).
     outcome_model : str
         "linear", "logistic" or the estimator's repr.
+    scale : str
+        What an effect changes: "outcome" (E[y]) or "log-odds" (logistic models and binary classifiers).
     level : float
         Coverage of the intervals.
     n_draws : int
@@ -129,6 +131,7 @@ class EffectEstimates:
     cause_names: tuple[str, ...]
     substitution: Any = field(repr=False)
     outcome_model: str = "linear"
+    scale: str = "outcome"
     level: float = 0.95
     n_draws: int = 0
     seed: int = 0
@@ -168,10 +171,12 @@ class EffectEstimates:
         }
         data = {k: (("cause", "bound") if k.endswith("interval") else ("cause",), getattr(self, k), {"description": d})
                 for k, d in desc.items()}
-        data["latent_r2"] = ("latent", self.latent_r2, {"description": "R^2 of each latent of E[Z | causes] on the causes"})
+        data["latent_r2"] = ("latent", self.latent_r2,
+                             {"description": "R^2 of each latent of E[Z | causes] on the causes"})
         attrs: dict[str, Any] = {
             "model": str(self.substitution.model.kind), "latent_dim": self.latent_dim,
-            "outcome_model": self.outcome_model, "level": float(self.level), "n_draws": int(self.n_draws),
+            "outcome_model": self.outcome_model, "scale": self.scale, "level": float(self.level),
+            "n_draws": int(self.n_draws),
             "seed": int(self.seed), "n_rows": int(self.substitution.z_values.shape[0]),
         }
         if self.check is not None:
@@ -222,9 +227,7 @@ class EffectEstimates:
         ax.axvline(0.0, color="0.8", lw=0.8, zorder=0)
         ax.set_yticks(pos, list(self.cause_names), fontsize=7 if m > 20 else 9)
         ax.set_ylim(-0.8, m - 0.2)
-        unit = "log-odds" if self.outcome_model in ("logistic",) or "Classifier" in self.outcome_model or \
-            "Logistic" in self.outcome_model else "outcome"
-        ax.set_xlabel(f"effect per unit of the cause ({unit})")
+        ax.set_xlabel(f"effect per unit of the cause ({self.scale})")
         title = f"{self.substitution.model.kind} k={self.latent_dim}"
         if self.check is not None:
             title += (f": check p-value {self.check.pvalue:.2f}, KS p {self.check.calibration_pvalue:.2g}"
@@ -270,12 +273,14 @@ def _cause_matrix(causes: Any, cause_names: Sequence[str] | None) -> tuple[np.nd
     m = a.shape[1]
     if cause_names is not None:
         if isinstance(cause_names, str) or len(cause_names) != m:
-            raise ValueError(f"cause_names must be a sequence of {m} names (one per column of causes); got {cause_names!r}")
+            raise ValueError(f"cause_names must be a sequence of {m} names (one per column of causes); "
+                             f"got {cause_names!r}")
         names = [str(c) for c in cause_names]
     if names is None:
         names = [f"cause_{j}" for j in range(m)]
     if len(set(names)) != m:
-        raise ValueError(f"cause names must be distinct; got duplicates {sorted({c for c in names if names.count(c) > 1})}")
+        twice = sorted({c for c in names if names.count(c) > 1})
+        raise ValueError(f"cause names must be distinct; got duplicates {twice}")
     return a, tuple(names)
 
 
@@ -357,7 +362,8 @@ def _check_causes(a: np.ndarray, names: tuple[str, ...]) -> None:
     if resid.min() < COLLINEAR_TOL:
         involved = [names[j] for j in _dependent_columns(lam, vec, COLLINEAR_TOL)] or [names[int(np.argmin(resid))]]
         raise CollinearDesignError(
-            f"the causes are collinear: {_list_names(involved, m)} are (almost) exact linear combinations of each other "
+            f"the causes are collinear: {_list_names(involved, m)} are (almost) exact linear combinations of each "
+            "other "
             f"(smallest 1 - R² {resid.min():.2g}); their effects are not identified: drop or combine them",
             causes=involved)
 
@@ -391,10 +397,10 @@ def _check_design(a_std: np.ndarray, z: np.ndarray, names: tuple[str, ...], kind
             raise CollinearDesignError(f"the causes are collinear: {_list_names(causes, m)}", causes=causes)
         linear = " (exact PPCA's E[Z | causes] is always affine in the causes)" if kind == "ppca" else ""
         raise CollinearDesignError(
-            f"the design [causes, Ẑ] is collinear: Ẑ (latent {', '.join(map(str, latents))}) is a linear function of the "
-            f"causes (R² {max(r2[latents]):.8f}){linear}, so the deconfounded effects of {_list_names(causes, m)} are "
-            "not identified (D'Amour 2019). Use a nonlinear factor model whose check passes (vae, pf, def), or report "
-            "only the naive effects", causes=causes, latents=latents)
+            f"the design [causes, Ẑ] is collinear: Ẑ (latent {', '.join(map(str, latents))}) is a linear function of "
+            f"the causes (R² {max(r2[latents]):.8f}){linear}, so the deconfounded effects of "
+            f"{_list_names(causes, m)} are not identified (D'Amour 2019). Use a nonlinear factor model whose check "
+            "passes (vae, pf, def), or report only the naive effects", causes=causes, latents=latents)
     return r2
 
 
@@ -515,7 +521,8 @@ class _Outcome:
         return _Fit(coef.ravel(), None)
 
 
-def _bootstrap_cov(outcome: _Outcome, x: np.ndarray, y: np.ndarray, n_boot: int, rng: np.random.Generator) -> np.ndarray:
+def _bootstrap_cov(outcome: _Outcome, x: np.ndarray, y: np.ndarray, n_boot: int,
+                   rng: np.random.Generator) -> np.ndarray:
     """Covariance of the coefficients over ``n_boot`` row resamples (x held as given)."""
     n = x.shape[0]
     coefs = []
@@ -561,7 +568,8 @@ def estimate_effects(
         The outcome: real-valued for "linear", 0/1 (or booleans) for "logistic" and classifiers.
     model : str or FactorModel
         Static factor model for the causes: "ppca", "vae", "pf", "def" or an instance (see
-        :func:`deconf.substitute`). Ignored when ``substitution`` is given.
+        :func:`deconf.substitute`; an instance is refitted with ``latent_dim``, or with the k that ``deconf.compare``
+        chooses when ``latent_dim`` is None). Ignored when ``substitution`` is given.
     latent_dim : int, optional
         k. None: chosen among ``latent_dims`` by :func:`deconf.compare`'s rule (calibration not rejected, then the
         smallest k within one standard error of the best held-out log-likelihood); the table is kept as
@@ -712,7 +720,8 @@ def estimate_effects(
         naive=naive, deconfounded=beta, interval=np.column_stack([beta - q * se, beta + q * se]), std_error=se,
         outcome_se=outcome_se, latent_se=np.sqrt(latent_var), draws_mean=draws_mean, naive_se=naive_se,
         naive_interval=np.column_stack([naive - q * naive_se, naive + q * naive_se]), latent_r2=r2,
-        cause_names=names, substitution=substitution, outcome_model=out.name, level=float(level),
+        cause_names=names, substitution=substitution, outcome_model=out.name,
+        scale="log-odds" if out.binary else "outcome", level=float(level),
         n_draws=int(n_draws), seed=seed, selection=selection,
     )
 
@@ -759,13 +768,15 @@ def _given_substitution(sub: Any, n: int, latent_dim: int | None) -> Any:
     from deconf.substitute import Substitution
 
     if not isinstance(sub, Substitution):
-        raise TypeError(f"substitution must be a deconf.Substitution (from deconf.substitute); got {type(sub).__name__}")
+        raise TypeError("substitution must be a deconf.Substitution (from deconf.substitute); "
+                        f"got {type(sub).__name__}")
     if sub.sequential:
         raise ValueError("substitution comes from a sequence model; the effects need a static factor model")
     if sub.z_values.shape[0] != n:
         raise ValueError(f"substitution has {sub.z_values.shape[0]} rows but causes has {n}; fit it on these rows")
     if latent_dim is not None and latent_dim != sub.latent_dim:
-        raise ValueError(f"latent_dim={latent_dim} conflicts with the substitution's k={sub.latent_dim}; omit latent_dim")
+        raise ValueError(f"latent_dim={latent_dim} conflicts with the substitution's k={sub.latent_dim}; "
+                         "omit latent_dim")
     return sub
 
 
@@ -942,6 +953,7 @@ def simulation_study(
     n: int = 5000,
     m: int = 50,
     k: int = 2,
+    datasets: Sequence[int] | None = None,
     substitutes: Sequence[str] = ("vae", "ppca"),
     model_kwargs: dict[str, dict[str, Any]] | None = None,
     n_checked: int | None = None,
@@ -963,13 +975,15 @@ def simulation_study(
         Keys of :data:`STUDY_SETTINGS`.
     n_datasets, n, m, k : int
         Datasets per setting and their size.
+    datasets : sequence of int, optional
+        Which datasets to run (their indices d; default ``range(n_datasets)``), so a study can be split into jobs.
     substitutes : sequence of str
         Factor models fitted to the causes of each dataset.
     model_kwargs : dict, optional
         Hyperparameters per factor model, e.g. ``{"vae": {"max_steps": 1000}}``.
     n_checked : int, optional
-        Run the predictive check of the substitutes on the first ``n_checked`` datasets of each setting (default:
-        all; 0: none). A design refused as collinear is not checked.
+        Run the predictive check of the substitutes on the datasets d < ``n_checked`` (default: all; 0: none). A
+        design refused as collinear is not checked.
     n_draws : int
         Posterior draws of Z per estimate.
     seed : int
@@ -984,7 +998,8 @@ def simulation_study(
         causes), ``coverage`` (fraction of the causes whose true effect is in the 95% interval; NaN without an
         interval), ``refused`` (1 when the design was refused as collinear), ``rmse_other`` (causes 1 .. m-1),
         ``cause0_error``, ``cause0_z`` (in standard errors) and ``cause0_covered`` (cause 0 is the single-cause
-        confounder's), ``max_latent_r2``; over ``setting``, ``estimator`` and ``dataset``: ``check_pvalue``, ``check_calibration_pvalue``, ``fit_seconds``.
+        confounder's), ``max_latent_r2``; over ``setting``, ``estimator`` and ``dataset``: ``check_pvalue``,
+        ``check_calibration_pvalue``, ``fit_seconds``.
         :func:`study_table` turns it into a markdown table.
 
     References
@@ -1006,12 +1021,13 @@ def simulation_study(
     subs = list(substitutes)
     methods = ["naive", "oracle", "exact"] + subs + [f"{s} draws" for s in subs]
     outcomes = list(STUDY_OUTCOMES)
-    shape = (len(settings), len(outcomes), len(methods), n_datasets)
+    index = list(range(n_datasets)) if datasets is None else [int(d) for d in datasets]
+    shape = (len(settings), len(outcomes), len(methods), len(index))
     metric = {v: np.full(shape, np.nan) for v in ("rmse", "coverage", "refused", "rmse_other", "cause0_error",
                                                   "cause0_z", "cause0_covered", "max_latent_r2")}
-    fit_shape = (len(settings), len(methods), n_datasets)
+    fit_shape = (len(settings), len(methods), len(index))
     fits = {v: np.full(fit_shape, np.nan) for v in ("check_pvalue", "check_calibration_pvalue", "fit_seconds")}
-    checked = n_datasets if n_checked is None else int(n_checked)
+    checked = max(index) + 1 if n_checked is None else int(n_checked)
     kwargs = model_kwargs or {}
 
     def score(i: int, o: int, method: str, d: int, est: np.ndarray, lo: Any, hi: Any, se: Any, truth: np.ndarray,
@@ -1031,15 +1047,16 @@ def simulation_study(
     q = statistics.NormalDist().inv_cdf(0.975)
     for i, setting in enumerate(settings):
         spec = STUDY_SETTINGS[setting]
-        for d in range(n_datasets):
+        for d, data_index in enumerate(index):
             t0 = time.perf_counter()
-            sims = {o: simulate_effects(n, m, k, outcome=o, seed=seed + d, **spec) for o in outcomes}
+            sims = {o: simulate_effects(n, m, k, outcome=o, seed=seed + data_index, **spec) for o in outcomes}
             a = sims["linear"].causes
             exact = exact_posterior_mean(sims["linear"], spec["causes"])
             fitted = {}
             for s in subs:
                 t = time.perf_counter()
-                fitted[s] = substitute(a, model=s, latent_dim=k, check=False, seed=seed + d, **kwargs.get(s, {}))
+                fitted[s] = substitute(a, model=s, latent_dim=k, check=False, seed=seed + data_index,
+                                       **kwargs.get(s, {}))
                 fits["fit_seconds"][i, methods.index(s), d] = time.perf_counter() - t
             for o, (outcome, kind) in enumerate(STUDY_OUTCOMES.items()):
                 sim = sims[outcome]
@@ -1060,7 +1077,7 @@ def simulation_study(
                     j = methods.index(s)
                     try:
                         r = estimate_effects(a, sim.outcome, substitution=fitted[s], outcome_model=kind,
-                                             n_draws=n_draws, seed=seed + d)
+                                             n_draws=n_draws, seed=seed + data_index)
                     except CollinearDesignError:
                         metric["refused"][i, o, j, d] = metric["refused"][i, o, methods.index(f"{s} draws"), d] = 1.0
                         continue
@@ -1068,19 +1085,19 @@ def simulation_study(
                     score(i, o, s, d, r.deconfounded, r.interval[:, 0], r.interval[:, 1], r.std_error, sim.effects, r2)
                     if n_draws:
                         score(i, o, f"{s} draws", d, r.draws_mean, None, None, None, sim.effects, r2)
-            if d < checked:
+            if data_index < checked:
                 from deconf.checks import predictive_check
 
                 for s in subs:
                     j = methods.index(s)
                     if metric["refused"][i, 0, j, d] == 1.0:
                         continue
-                    c = predictive_check(fitted[s].model, a, seed=seed + d).summary()
+                    c = predictive_check(fitted[s].model, a, seed=seed + data_index).summary()
                     fits["check_pvalue"][i, j, d] = c.pvalue
                     fits["check_calibration_pvalue"][i, j, d] = c.calibration_pvalue
             if progress:
                 row = ", ".join(f"{meth} {metric['rmse'][i, 0, methods.index(meth), d]:.4f}" for meth in methods)
-                print(f"{setting} dataset {d}: linear-outcome RMSE {row} ({time.perf_counter() - t0:.0f} s)",
+                print(f"{setting} dataset {data_index}: linear-outcome RMSE {row} ({time.perf_counter() - t0:.0f} s)",
                       flush=True)
 
     dims = ("setting", "outcome", "estimator", "dataset")
@@ -1101,8 +1118,8 @@ def simulation_study(
     data.update({v: (("setting", "estimator", "dataset"), a_, {"description": desc[v]}) for v, a_ in fits.items()})
     return xr.Dataset(
         data,
-        coords={"setting": list(settings), "outcome": outcomes, "estimator": methods, "dataset": np.arange(n_datasets)},
-        attrs={"n": n, "m": m, "k": k, "n_draws": n_draws, "seed": seed, "n_checked": min(checked, n_datasets),
+        coords={"setting": list(settings), "outcome": outcomes, "estimator": methods, "dataset": index},
+        attrs={"n": n, "m": m, "k": k, "n_draws": n_draws, "seed": seed, "n_checked": checked,
                "substitutes": ", ".join(subs),
                "settings": json.dumps({s: STUDY_SETTINGS[s] for s in settings})},
     )
@@ -1112,7 +1129,7 @@ def study_table(ds: Any) -> str:
     """Markdown tables of :func:`simulation_study`'s result.
 
     Per setting, outcome and estimator: the mean RMSE over the datasets (± its standard error), the ratio to the
-    naive RMSE, the mean coverage of the 95% intervals, how many designs were refused as collinear, and how often
+    naive RMSE (on the same datasets), the mean coverage of the 95% intervals, how many designs were refused as collinear, and how often
     the substitute's check passed (calibration p-value >= 0.05). For the ``single_cause`` setting also cause 0's
     mean error, how often its interval covered the truth, and the other causes' RMSE.
     """
@@ -1126,24 +1143,27 @@ def study_table(ds: Any) -> str:
 
     lines = ["| setting | outcome | estimator | RMSE | / naive | coverage | refused | check passed |",
              "|---|---|---|---|---|---|---|---|"]
-    single = ["| outcome | estimator | cause 0: error | cause 0: covered | other causes: RMSE |", "|---|---|---|---|---|"]
+    single = ["| outcome | estimator | cause 0: error | cause 0: covered | other causes: RMSE |",
+              "|---|---|---|---|---|"]
     for setting in ds["setting"].values:
         for outcome in ds["outcome"].values:
             cell = ds.sel(setting=setting, outcome=outcome)
-            naive = float(np.nanmean(cell["rmse"].sel(estimator="naive").values))
+            naive = cell["rmse"].sel(estimator="naive").values
             for est in ds["estimator"].values:
                 c = cell.sel(estimator=est)
                 rmse = c["rmse"].values
                 if not np.isfinite(c["refused"].values).any():
                     continue  # not run in this setting
-                ratio = f"{np.nanmean(rmse) / naive:.2f}" if np.isfinite(rmse).any() else "—"
+                ok = np.isfinite(rmse)  # the ratio over the datasets this estimator ran on
+                ratio = f"{np.mean(rmse[ok]) / np.mean(naive[ok]):.2f}" if ok.any() else "—"
                 cov = c["coverage"].values
                 cov = f"{np.nanmean(cov):.1%}" if np.isfinite(cov).any() else "—"
                 refused = f"{int(np.nansum(c['refused'].values))}/{int(np.isfinite(c['refused'].values).sum())}"
                 chk = ds["check_calibration_pvalue"].sel(setting=setting, estimator=est).values
                 chk = chk[np.isfinite(chk)]
                 chk = f"{int((chk >= 0.05).sum())}/{chk.size}" if chk.size else "—"
-                lines.append(f"| {setting} | {outcome} | {est} | {mean_se(rmse)} | {ratio} | {cov} | {refused} | {chk} |")
+                lines.append(f"| {setting} | {outcome} | {est} | {mean_se(rmse)} | {ratio} | {cov} | {refused} "
+                             f"| {chk} |")
                 if setting == "single_cause":
                     covered = c["cause0_covered"].values
                     covered = f"{np.nanmean(covered):.0%}" if np.isfinite(covered).any() else "—"
