@@ -1,7 +1,7 @@
 """File formats, and nothing else: typed, versioned safetensors files and the CLI's data matrices.
 
 This module imports no other deconf module; the objects that are saved know how to turn themselves into
-tensors and metadata (:meth:`deconf.Substitution.save`, :func:`deconf.substitute.save_model`,
+tensors and metadata (:meth:`deconf.Substitution.save`, :func:`deconf.save_model`,
 :meth:`deconf.il.bc.BCPolicy.save`, :meth:`deconf.il.expert.ExpertActor.save`) and back, and
 :func:`deconf.load` (in :mod:`deconf.substitute`) creates them.
 
