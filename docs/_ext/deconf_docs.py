@@ -319,8 +319,6 @@ def results_pages(out: Path, written: set[Path], root: Path = REPO / "results") 
 #: docstrings that are not yet valid reStructuredText, shown as written (a literal block) until their module is
 #: fixed, so the build stays strict for everything else; object (module.qualname) -> what is wrong
 VERBATIM: dict[str, str] = {
-    "deconf.il.paper.cell": "the 'Deconfounder choices' list continues lines with an indent docutils reads as a "
-                            "block quote",
     "deconf.models.dmm": "the underline of the section 'Fitting (windows with the GRU run from the episode start)' "
                          "is shorter than its title",
     "deconf.models.lgssm.LinearGaussianSSM": "the type ``ndarray (n_iter_,)`` of ``loglik_`` reads ``n_iter_`` "

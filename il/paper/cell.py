@@ -6,16 +6,24 @@ so the demo, the experiment sweep and the tests run the same code.
 
 Deconfounder choices
 --------------------
-``"none"``      BC on the confounded input ``[x, prev_action]``.
-``"ppca" | "vae" | "pf" | "def"``  append z = E[Z | x] from that factor model (fitted on the kept state x).
-``"lgssm" | "dmm"``  append the filtered z_t = E[Z_t | x_{1:t}] of a sequence model (fitted on the episodes of
-                the kept state; filtered online in the environment).
-``"random"``    control: append k random projections of the standardized x instead of z.
-``"history"``   control: append lagged frames of the kept state (:class:`~deconf.il.controls.HistoryStack`).
-``"physics"``   control that knows the physics: append the integral of each hidden position's own velocity column
-                (:class:`~deconf.il.controls.PhysicsControl`), the limit a learned z is measured against.
-``"oracle"``    BC on the full clean observation (nothing dropped, no previous action).
-``"expert"``    the bundled expert itself.
+``"none"``
+    BC on the confounded input ``[x, prev_action]``.
+``"ppca"``, ``"vae"``, ``"pf"``, ``"def"``
+    Append z = E[Z | x] from that factor model (fitted on the kept state x).
+``"lgssm"``, ``"dmm"``
+    Append the filtered z_t = E[Z_t | x_{1:t}] of a sequence model (fitted on the episodes of the kept state;
+    filtered online in the environment).
+``"random"``
+    Control: append k random projections of the standardized x instead of z.
+``"history"``
+    Control: append lagged frames of the kept state (:class:`~deconf.il.controls.HistoryStack`).
+``"physics"``
+    Control that knows the physics: append the integral of each hidden position's own velocity column
+    (:class:`~deconf.il.controls.PhysicsControl`), the limit a learned z is measured against.
+``"oracle"``
+    BC on the full clean observation (nothing dropped, no previous action).
+``"expert"``
+    The task's bundled expert itself.
 
 References
 ----------
