@@ -54,7 +54,7 @@ class DaggerResult:
 
 def _check_dagger_args(expert: Any, make_env_fn: Any, inputs: Any, actions: Any, iterations: Any,
                        episodes_per_iteration: Any, expert_labels: Any, seed: Any, train_kwargs: Any,
-                       wrap_vector: Any, state_fn: Any, progress: Any) -> None:
+                       wrap_vector: Any, state_fn: Any, progress: Any, fit: Any) -> None:
     """Every :func:`dagger` argument, checked before the first fit (the data again by :func:`train_bc`)."""
     import inspect
 
@@ -83,6 +83,7 @@ def _check_dagger_args(expert: Any, make_env_fn: Any, inputs: Any, actions: Any,
     check_callable(wrap_vector, "wrap_vector", allow_none=True)
     check_callable(state_fn, "state_fn")
     check_flag(progress, "progress")
+    check_callable(fit, "fit")
 
 
 def dagger(
@@ -99,6 +100,7 @@ def dagger(
     wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None,
     state_fn: Callable[[gym.Env], np.ndarray] = true_state,
     progress: bool = False,
+    fit: Callable[..., BCPolicy] = train_bc,
 ) -> DaggerResult:
     """Dataset aggregation with the expert's labels on the learner's own states.
 
@@ -127,6 +129,12 @@ def dagger(
         Reads a sub-env's true full observation.
     progress : bool
         tqdm bar over rounds.
+    fit : callable
+        Trains each round's policy, called as ``fit(inputs, actions, **train_kwargs, seed=seed, progress=False)``;
+        default :func:`~deconf.il.bc.train_bc`. Round 0 fits the demonstrations alone and is given ``inputs`` and
+        ``actions`` as passed, so a memo of ``train_bc`` (:func:`deconf.il.paper.cell.shared_bc`) shares it with a
+        plain BC of the same data and settings (the same fit bit for bit: train_bc reads its data as float32
+        either way).
 
     Returns
     -------
@@ -135,7 +143,7 @@ def dagger(
     Raises
     ------
     TypeError
-        If ``expert``, ``make_env_fn``, ``wrap_vector`` or ``state_fn`` is not callable, a count or seed is not an
+        If ``expert``, ``make_env_fn``, ``wrap_vector``, ``state_fn`` or ``fit`` is not callable, a count or seed is not an
         integer, or ``train_kwargs`` is not a dict.
     ValueError
         For data :func:`~deconf.il.bc.train_bc` cannot use, a count below 1, fewer ``expert_labels`` than
@@ -144,7 +152,7 @@ def dagger(
         no demonstration episode).
     """
     _check_dagger_args(expert, make_env_fn, inputs, actions, iterations, episodes_per_iteration, expert_labels, seed,
-                       train_kwargs, wrap_vector, state_fn, progress)
+                       train_kwargs, wrap_vector, state_fn, progress, fit)
     kw = {"robust": True, **(train_kwargs or {}), "seed": seed, "progress": False}
     kw.pop("episode_ids", None)
     kw.pop("val_frac", None)  # aggregated rows have no demonstration episode ids
@@ -152,12 +160,12 @@ def dagger(
     T, E = int(iterations), int(episodes_per_iteration)
     returns, per_round = np.zeros((T, E)), np.zeros(T, dtype=np.int64)
     for t in tqdm(range(T), desc="DAgger", disable=not progress, leave=False):
-        policy = train_bc(np.concatenate(x), np.concatenate(y), **kw)
+        policy = fit(inputs, actions, **kw) if t == 0 else fit(np.concatenate(x), np.concatenate(y), **kw)
         lab = collect_expert_labels(policy, make_env_fn, expert, E, seed=1_000_000 + 1000 * seed + 100 * t,
                                     max_labels=expert_labels // max(T, 1), wrap_vector=wrap_vector,
                                     state_fn=state_fn)
         x.append(lab.inputs.astype(np.float32))
         y.append(lab.expert_actions.astype(np.float32))
         returns[t], per_round[t] = lab.returns, lab.expert_queries
-    policy = train_bc(np.concatenate(x), np.concatenate(y), **kw)
+    policy = fit(np.concatenate(x), np.concatenate(y), **kw)
     return DaggerResult(policy, returns, per_round, int(per_round.sum()), T * E)

@@ -83,3 +83,31 @@ def test_batched_must_be_a_flag():
     x, y = _data(n=50)
     with pytest.raises(TypeError, match="batched must be True or False"):
         train_bc(x, y, epochs=1, batched="yes", progress=False)
+
+
+def test_dagger_fits_through_fit_and_round_zero_is_a_plain_bc_of_the_demonstrations(copycat_demos):
+    """DAgger's round 0 is given the demonstrations as passed, so a train_bc memo can share it with plain BC; it is
+    the fit of the float32 copies DAgger used to pass, bit for bit, and the result does not depend on ``fit``."""
+    from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
+    from deconf.il.dagger import dagger
+    from deconf.il.envs import make_env
+
+    x, y = copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True), copycat_demos.actions
+    seen = []
+
+    def fit(inputs, actions, **kw):
+        seen.append(inputs)
+        return train_bc(inputs, actions, **kw)
+
+    kw = {"epochs": 2, "hidden": (32, 32)}
+    run = {"iterations": 1, "episodes_per_iteration": 2, "expert_labels": 60, "seed": 0, "train_kwargs": kw}
+    env = lambda: make_env(ENV_ID, drop_dims=LEAK_DROP_DIMS, prev_action=True)  # noqa: E731
+    ours = dagger(CopycatExpert(), env, x, y, fit=fit, **run)
+    assert seen[0] is x and len(seen) == 2
+    fit_kw = {"robust": True, "seed": 0, "progress": False, **kw}
+    as_before = train_bc(np.concatenate([np.asarray(x, np.float32)]), np.concatenate([np.asarray(y, np.float32)]),
+                         **fit_kw)
+    assert _equal(train_bc(x, y, **fit_kw), as_before)
+    assert _equal(ours.policy, dagger(CopycatExpert(), env, x, y, **run).policy)
+    with pytest.raises(TypeError, match="fit must be callable"):
+        dagger(CopycatExpert(), env, x, y, fit=None, **run)
