@@ -72,7 +72,7 @@ def is_sequential(substitution: Any) -> bool:
     return bool(getattr(substitution, "sequential", False))
 
 
-def validate_dims(dims: Sequence[int], n: int) -> tuple[int, ...]:
+def validate_dims(dims: Sequence[int], n: int, name: str = "dims") -> tuple[int, ...]:
     """Check a collection of 0-based dim indices against a width ``n``; return them sorted.
 
     Raises
@@ -90,15 +90,17 @@ def validate_dims(dims: Sequence[int], n: int) -> tuple[int, ...]:
         ...
     ValueError: dim 11 out of range for an observation of width 11 (0-based indices)
     """
+    if isinstance(dims, (str, bytes)) or not hasattr(dims, "__iter__"):
+        raise ValueError(f"{name} must be a sequence of integers, got {dims!r}")
     out: list[int] = []
     for d in dims:
         if isinstance(d, bool) or not isinstance(d, (int, np.integer)):
-            raise ValueError(f"dims must be integers, got {d!r}")
+            raise ValueError(f"{name} must be integers, got {d!r}")
         if not 0 <= int(d) < n:
             raise ValueError(f"dim {d} out of range for an observation of width {n} (0-based indices)")
         out.append(int(d))
     if len(set(out)) != len(out):
-        raise ValueError(f"duplicate dims in {tuple(dims)}")
+        raise ValueError(f"duplicate {name} in {tuple(dims)}")
     if n > 0 and len(out) == n:
         raise ValueError(f"cannot drop all {n} observation dims")
     return tuple(sorted(out))
@@ -252,6 +254,7 @@ class SubstituteObservation(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env, substitution: Substitution,
                  base_dims: Sequence[int] | None = None) -> None:
+        _check_substitution(substitution)
         super().__init__(env)
         box = _flat_box(env.observation_space, "observation_space")
         q = box.shape[0]
@@ -362,6 +365,17 @@ class _SpaceOnly(gym.Env):
         self.action_space = spaces.Discrete(1)
 
 
+def _check_substitution(substitution: Any, name: str = "substitution") -> None:
+    """A substitution needs ``transform``; a sequential one also ``filter`` (None passes)."""
+    if substitution is None:
+        return
+    if not callable(getattr(substitution, "transform", None)):
+        raise TypeError(f"{name} must have a transform(x) method (e.g. a deconf.Substitution), "
+                        f"got {type(substitution).__name__}")
+    if is_sequential(substitution) and not callable(getattr(substitution, "filter", None)):
+        raise TypeError(f"{name} is sequential but has no filter(num_envs) method for online use")
+
+
 def append_z(substitution: Substitution | None, base_dims: Sequence[int] | None = None):
     """A ``wrap_vector`` for :func:`~deconf.il.evaluate.evaluate` and the interventions: ``venv ->
     VectorSubstituteObservation(venv, substitution, base_dims)`` (z for all sub-envs in one batch); None when
@@ -379,6 +393,11 @@ def append_z(substitution: Substitution | None, base_dims: Sequence[int] | None 
     """
     if substitution is None:
         return None
+    _check_substitution(substitution)
+    if base_dims is not None:
+        base_dims = list(base_dims)
+        if any(isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0 for d in base_dims):
+            raise ValueError(f"base_dims must be non-negative integers, got {base_dims!r}")
     return lambda venv: VectorSubstituteObservation(venv, substitution, base_dims)
 
 
@@ -417,8 +436,14 @@ def make_env(
     >>> make_env("Hopper-v5", drop_dims=(2, 3), prev_action=True, max_episode_steps=100).spec.max_episode_steps
     100
     """
+    if not isinstance(env_id, str) or not env_id:
+        raise TypeError(f"env_id must be a gymnasium id (a non-empty str), got {env_id!r}")
+    if not isinstance(prev_action, (bool, np.bool_)):
+        raise TypeError(f"prev_action must be True or False, got {prev_action!r}")
+    _check_substitution(substitution)
     env = gym.make(env_id, **make_kwargs)
     if drop_dims:
+        validate_dims(drop_dims, env.observation_space.shape[0], "drop_dims")
         env = DropObservationDims(env, drop_dims)
     p = env.observation_space.shape[0]
     if prev_action:

@@ -1,0 +1,55 @@
+"""Argument checks of deconf.il's env wrappers and expert functions: one clear error naming the argument."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deconf.il.envs import (DropObservationDims, PreviousActionObservation, SubstituteObservation, append_z,
+                            make_env, validate_dims)
+from deconf.il.expert import ExpertActor, load_expert, train_expert
+
+
+class _Static:
+    latent_dim = 1
+
+    def transform(self, x):
+        return np.zeros((len(x), 1))
+
+
+class _SequentialWithoutFilter(_Static):
+    sequential = True
+
+
+@pytest.mark.parametrize("call, exc, match", [
+    (lambda: make_env(3), TypeError, "env_id must be a gymnasium id"),
+    (lambda: make_env(""), TypeError, "env_id must be a gymnasium id"),
+    (lambda: make_env("Hopper-v5", drop_dims=(11,)), ValueError, "dim 11 out of range"),
+    (lambda: make_env("Hopper-v5", drop_dims=(1.5,)), ValueError, "drop_dims must be integers"),
+    (lambda: make_env("Hopper-v5", drop_dims="2"), ValueError, "drop_dims must be a sequence of integers"),
+    (lambda: make_env("Hopper-v5", drop_dims=(2, 2)), ValueError, "duplicate drop_dims"),
+    (lambda: make_env("Hopper-v5", drop_dims=tuple(range(11))), ValueError, "cannot drop all 11"),
+    (lambda: make_env("Hopper-v5", prev_action="yes"), TypeError, "prev_action must be True or False"),
+    (lambda: make_env("Hopper-v5", substitution=3), TypeError, "substitution must have a transform"),
+    (lambda: make_env("Hopper-v5", substitution=_SequentialWithoutFilter()), TypeError, "no filter"),
+    (lambda: SubstituteObservation(make_env("Hopper-v5"), object()), TypeError, "substitution must have"),
+    (lambda: append_z(5), TypeError, "substitution must have a transform"),
+    (lambda: append_z(_Static(), base_dims=[-1]), ValueError, "base_dims must be non-negative integers"),
+    (lambda: validate_dims(5, 11), ValueError, "dims must be a sequence of integers"),
+    (lambda: DropObservationDims(make_env("Hopper-v5"), (True,)), ValueError, "dims must be integers"),
+    (lambda: PreviousActionObservation(3), TypeError, "gymnasium.Env"),
+    (lambda: load_expert(task="ant"), ValueError, "unknown task 'ant'"),
+    (lambda: train_expert(algo="ppo"), ValueError, "algo must be 'sac' or 'tqc'"),
+    (lambda: train_expert(total_timesteps=0), ValueError, "total_timesteps must be a positive int"),
+    (lambda: train_expert(checkpoint_every=True), ValueError, "checkpoint_every must be a positive int"),
+])
+def test_bad_arguments_get_one_clear_error(call, exc, match):
+    with pytest.raises(exc, match=match):
+        call()
+
+
+def test_good_arguments_still_work():
+    env = make_env("Hopper-v5", drop_dims=np.array([2]), prev_action=np.bool_(True), substitution=_Static())
+    assert env.observation_space.shape == (10 + 3 + 1,)
+    assert append_z(None) is None and callable(append_z(_Static(), base_dims=range(3)))
+    assert isinstance(load_expert(), ExpertActor)
