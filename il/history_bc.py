@@ -143,12 +143,8 @@ class History:
     def env_fn(self, env_id: str, **make_kwargs: Any) -> Callable[[], gym.Env]:
         """A ``make_env_fn`` for :func:`~deconf.il.evaluate.evaluate`: the env with the kept columns only (the
         frames are stacked by :meth:`wrap_vector`)."""
-        def build() -> gym.Env:
-            env = gym.make(env_id, **make_kwargs)
-            drop = self.drop_dims(env.observation_space.shape[0])
-            env.close()
-            return make_env(env_id, drop_dims=drop, **make_kwargs)
-        return build
+        drop = self.drop_dims(_obs_dim(env_id, make_kwargs))
+        return lambda: make_env(env_id, drop_dims=drop, **make_kwargs)
 
     def wrap_vector(self) -> Callable[[VectorEnv], VectorEnv] | None:
         """A ``wrap_vector`` for :func:`~deconf.il.evaluate.evaluate` that appends the past frames of every
@@ -163,11 +159,23 @@ class History:
 
     def make_env(self, env_id: str, **make_kwargs: Any) -> gym.Env:
         """One gymnasium env whose observation is the policy input (W p,), frames stacked online."""
-        probe = gym.make(env_id, **make_kwargs)
-        q = probe.observation_space.shape[0]
-        probe.close()
+        q = _obs_dim(env_id, make_kwargs)
         drop = self.drop_dims(q)
         return make_env(env_id, drop_dims=drop, substitution=self.stack(q - len(drop)), **make_kwargs)
+
+
+def _obs_dim(env_id: str, make_kwargs: dict[str, Any]) -> int:
+    """The width of ``env_id``'s flat Box observation."""
+    if not isinstance(env_id, str) or not env_id:
+        raise TypeError(f"env_id must be a gymnasium id (str); got {env_id!r}")
+    env = gym.make(env_id, **make_kwargs)
+    try:
+        shape = env.observation_space.shape
+    finally:
+        env.close()
+    if shape is None or len(shape) != 1:
+        raise TypeError(f"{env_id} has a {env.observation_space} observation; History needs a flat Box")
+    return int(shape[0])
 
 
 # ------------------------------------------------------------------------------------------------ BC-SO, BC-OH
@@ -428,7 +436,7 @@ def check_training_data(inputs: Any, actions: Any, prev_actions: Any | None = No
     return tensors[0], tensors[1], (tensors[2] if prev_actions is not None else None)
 
 
-def train_encoder_policy(x: torch.Tensor, y: torch.Tensor, settings: EncoderBCSettings, *, seed: int,
+def train_encoder_policy(inputs: Any, actions: Any, settings: EncoderBCSettings, *, seed: int,
                          regularizer: Callable[[EncoderPolicy], Regularizer] | None = None,
                          progress: bool = False, desc: str = "BC") -> EncoderPolicy:
     """Fit an :class:`EncoderPolicy` by minibatch AdamW on the MSE to the expert actions, plus a regularizer.
@@ -440,9 +448,9 @@ def train_encoder_policy(x: torch.Tensor, y: torch.Tensor, settings: EncoderBCSe
 
     Parameters
     ----------
-    x : torch.Tensor of shape (n, d)
-        History inputs (checked by the caller, :func:`check_training_data`).
-    y : torch.Tensor of shape (n, a)
+    inputs : array-like of shape (n, d)
+        History inputs (:meth:`History.inputs`).
+    actions : array-like of shape (n, a)
         Expert actions.
     settings : EncoderBCSettings
     seed : int
@@ -457,8 +465,17 @@ def train_encoder_policy(x: torch.Tensor, y: torch.Tensor, settings: EncoderBCSe
     -------
     EncoderPolicy
         In eval mode.
+
+    Raises
+    ------
+    TypeError, ValueError
+        As :func:`check_training_data`, or for settings that are not an :class:`EncoderBCSettings`.
     """
+    if not isinstance(settings, EncoderBCSettings):
+        raise TypeError(f"settings must be an EncoderBCSettings (or a method's subclass); got "
+                        f"{type(settings).__name__}")
     seed = check_seed(seed)
+    x, y, _ = check_training_data(inputs, actions)
     n, d = x.shape
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
