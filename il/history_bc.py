@@ -369,8 +369,8 @@ class EncoderBCSettings:
     Attributes
     ----------
     epochs, batch_size, lr
-        50 epochs of shuffled minibatches of 256 at lr 1e-3 (``train_bc``'s defaults; the papers' codes run
-        300k (FCA, batch 64) and 500k (PALR, batch 1024) steps, 50-4000x our budget on 30k transitions).
+        50 epochs of shuffled minibatches of 256 at lr 1e-3 (``train_bc``'s defaults: 5,900 steps on 30k
+        transitions; the papers' codes run 300k steps of 64 (FCA, 51x ours) and 500k of 1024 (PALR, 85x)).
     weight_decay : float
         AdamW's decoupled weight decay (1e-4, the robust recipe).
     members : int
