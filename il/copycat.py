@@ -72,6 +72,15 @@ class CopycatEnv(gym.Env):
 
     def __init__(self, plant_gain: float = 2.0, rho: float = 0.995, disturbance_std: float = 0.2,
                  sensor_std: float = 0.1, max_steps: int = 200, s_max: float = 1.0) -> None:
+        for name, v, lo, lo_open in (("plant_gain", plant_gain, 0.0, True), ("disturbance_std", disturbance_std, 0.0, False),
+                                     ("sensor_std", sensor_std, 0.0, False), ("s_max", s_max, 0.0, True)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or (
+                    v <= lo if lo_open else v < lo):
+                raise ValueError(f"{name} must be a finite number {'>' if lo_open else '>='} {lo}; got {v!r}")
+        if isinstance(rho, bool) or not isinstance(rho, (int, float, np.number)) or not 0 <= rho < 1:
+            raise ValueError(f"rho must be a number in [0, 1); got {rho!r}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer; got {max_steps!r}")
         self.plant_gain, self.rho = float(plant_gain), float(rho)
         self.disturbance_std, self.sensor_std = float(disturbance_std), float(sensor_std)
         self.max_steps, self.s_max = int(max_steps), float(s_max)

@@ -55,7 +55,16 @@ class LeanVectorEnv(VectorEnv):
     """
 
     def __init__(self, env_fns: Sequence[Callable[[], gym.Env]]) -> None:
-        self.envs = [fn() for fn in env_fns]
+        fns = list(env_fns) if not callable(env_fns) else None
+        if not fns or not all(callable(fn) for fn in fns):
+            raise TypeError("env_fns must be a non-empty sequence of callables that make an env")
+        self.envs = [fn() for fn in fns]
+        bad = [i for i, e in enumerate(self.envs) if not isinstance(e, gym.Env)]
+        if bad:
+            raise TypeError(f"env_fns[{bad[0]}] returned {type(self.envs[bad[0]]).__name__}, not a gymnasium.Env")
+        if any(e.observation_space != self.envs[0].observation_space or e.action_space != self.envs[0].action_space
+               for e in self.envs[1:]):
+            raise ValueError("env_fns must make envs with one observation space and one action space")
         self.num_envs = len(self.envs)
         first = self.envs[0]
         self.single_observation_space, self.single_action_space = first.observation_space, first.action_space

@@ -53,3 +53,33 @@ def test_good_arguments_still_work():
     assert env.observation_space.shape == (10 + 3 + 1,)
     assert append_z(None) is None and callable(append_z(_Static(), base_dims=range(3)))
     assert isinstance(load_expert(), ExpertActor)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"plant_gain": 0}, "plant_gain must be a finite number > 0"),
+    ({"rho": 1.0}, r"rho must be a number in \[0, 1\)"),
+    ({"disturbance_std": -1}, "disturbance_std must be a finite number >= 0"),
+    ({"sensor_std": float("nan")}, "sensor_std must be a finite number"),
+    ({"max_steps": 0}, "max_steps must be a positive integer"),
+    ({"s_max": True}, "s_max must be a finite number"),
+])
+def test_copycat_env_arguments(kwargs, match):
+    from deconf.il.copycat import CopycatEnv
+
+    with pytest.raises(ValueError, match=match):
+        CopycatEnv(**kwargs)
+
+
+def test_lean_vector_env_arguments():
+    import gymnasium as gym
+
+    from deconf.il.vector_env import LeanVectorEnv
+
+    with pytest.raises(TypeError, match="non-empty sequence of callables"):
+        LeanVectorEnv([])
+    with pytest.raises(TypeError, match="non-empty sequence of callables"):
+        LeanVectorEnv(lambda: gym.make("Hopper-v5"))
+    with pytest.raises(TypeError, match=r"env_fns\[0\] returned int"):
+        LeanVectorEnv([lambda: 3])
+    with pytest.raises(ValueError, match="one observation space"):
+        LeanVectorEnv([lambda: gym.make("Hopper-v5"), lambda: gym.make("Walker2d-v5")])
