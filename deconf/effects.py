@@ -415,12 +415,11 @@ def _ols(x: np.ndarray, y: np.ndarray) -> _Fit:
     d, _, sd = _standardize(x)
     n, q = d.shape
     dd = np.column_stack([np.ones(n), d])
-    qm, r = np.linalg.qr(dd)
-    beta = np.linalg.solve(r, qm.T @ y)
+    # normal equations on standardized columns: well conditioned once the design passed the collinearity check
+    bread = np.linalg.inv(dd.T @ dd)
+    beta = bread @ (dd.T @ y)
     e = y - dd @ beta
-    rinv = np.linalg.solve(r, np.eye(q + 1))
-    bread = rinv @ rinv.T
-    meat = (dd * e[:, None] ** 2).T @ dd
+    meat = dd.T @ (dd * (e**2)[:, None])
     cov = bread @ meat @ bread * n / max(n - q - 1, 1)
     return _Fit(beta[1:] / sd, cov[1:, 1:] / np.outer(sd, sd))
 
@@ -449,7 +448,7 @@ def _logistic(x: np.ndarray, y: np.ndarray, *, max_iter: int = 100) -> _Fit:
         eta = dd @ beta
         p = expit(eta)
         w = p * (1 - p)
-        hess = (dd * w[:, None]).T @ dd
+        hess = dd.T @ (dd * w[:, None])
         grad = dd.T @ (y - p)
         try:
             step = np.linalg.solve(hess, grad)
@@ -468,7 +467,7 @@ def _logistic(x: np.ndarray, y: np.ndarray, *, max_iter: int = 100) -> _Fit:
             break
     eta = dd @ beta
     p = expit(eta)
-    hess = (dd * (p * (1 - p))[:, None]).T @ dd
+    hess = dd.T @ (dd * (p * (1 - p))[:, None])
     # (quasi-)separation: the likelihood keeps rising along a direction in which every row is fitted with
     # probability 0 or 1, so Newton does not settle, or the information along it vanishes
     info = np.linalg.eigvalsh(hess / n)[0]
@@ -479,7 +478,7 @@ def _logistic(x: np.ndarray, y: np.ndarray, *, max_iter: int = 100) -> _Fit:
             "maximum-likelihood effects do not exist; use fewer causes or a penalized model, e.g. "
             "outcome_model=sklearn.linear_model.LogisticRegression(C=1.0)")
     hinv = np.linalg.inv(hess)
-    meat = (dd * ((y - p) ** 2)[:, None]).T @ dd
+    meat = dd.T @ (dd * ((y - p) ** 2)[:, None])
     cov = hinv @ meat @ hinv * n / max(n - q - 1, 1)
     return _Fit(beta[1:] / sd, cov[1:, 1:] / np.outer(sd, sd))
 
