@@ -50,7 +50,7 @@ def test_public_api_end_to_end(demos, pendulum):
     from deconf.il.evaluate import evaluate
     from deconf.il.mask_intervention import MaskInterventionConfig, mask_intervention
 
-    assert demos.observations.shape[1] == pendulum.obs_dim and np.all(demos.episode_returns() == 120)
+    assert demos.observations.shape[1] == pendulum.obs_dim and np.all(demos.episode_returns == 120)
     x = demos.states(HIDE)
     env_fn = lambda: make_env(ENV_ID, drop_dims=HIDE, prev_action=True, max_episode_steps=120)  # noqa: E731
     expert_res = evaluate(pd_expert, lambda: make_env(ENV_ID, max_episode_steps=120), 2, seed=100)
@@ -79,6 +79,9 @@ def test_public_api_end_to_end(demos, pendulum):
     wrap = append_z(seq, range(3))
 
     def refit(graph):
+        if not graph.any():  # a graph that keeps no input: the mean action (as the study's cells do)
+            mean = demos.actions.mean(0)
+            return lambda obs: np.broadcast_to(mean, (len(obs), len(mean)))
         return train_bc(inputs, demos.actions, epochs=2, seed=0, columns=np.flatnonzero(graph).tolist(),
                         progress=False).predict
 
@@ -87,7 +90,7 @@ def test_public_api_end_to_end(demos, pendulum):
                                      eval_episodes=1, guard_episodes=1, guard_labels=30)
         out = mask_intervention(gc, env_fn, cfg, seed=0, progress=False, wrap_vector=wrap, groups=groups,
                                 expert=pd_expert if mode == "expert" else None, refit=refit)
-        assert out.mask.shape == (3,) and out.refit_policy is not None
+        assert out.mask.shape == (inputs.shape[1],) and out.group_mask.shape == (3,) and out.refit_policy is not None
         assert (out.expert_queries > 0) == (mode == "expert")
     dag = dagger(pd_expert, env_fn, inputs, demos.actions, iterations=2, episodes_per_iteration=1, expert_labels=80,
                  seed=0, train_kwargs={"epochs": 2}, wrap_vector=wrap)
