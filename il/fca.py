@@ -6,12 +6,16 @@ an adversary ``D`` to predict the previous expert action from the embedding *and
 ``D([phi_t, a_t]) ~ a_{t-1}``. Conditioning on the target ``a_t`` means the adversary only scores what ``phi_t``
 knows about ``a_{t-1}`` beyond ``a_t`` itself, the copycat shortcut, not the information that any good policy
 needs. The encoder and head imitate and fool the adversary, a min-max game played by alternating updates on each
-minibatch (the authors' code): first one adversary step on ``MSE(D([phi, a_t]), a_{t-1})`` with ``phi`` fixed,
-then one policy step on
+minibatch: first ``adversary_steps`` adversary steps on ``MSE(D([phi, a_t]), a_{t-1})`` with ``phi`` fixed, then
+one policy step on
 
 .. math::
 
-    \\mathrm{MSE}(F(\\phi_t), a_t) - \\lambda_{adv}\\, \\mathrm{MSE}(D([\\phi_t, a_t]), a_{t-1}).
+    \\mathrm{MSE}(F(\\phi_t), a_t) - \\lambda_{adv}\\, \\mathrm{MSE}(D([\\phi_t, a_t]), a_{t-1})
+        + \\beta\\, \\tfrac{1}{2} \\textstyle\\sum_{i \\in \\text{batch}} \\lVert \\phi_i \\rVert^2 .
+
+The last term, an information bottleneck on the embedding, keeps the game bounded: the adversary's error is
+unbounded above, and without it the encoder wins by blowing the embedding up.
 
 Hyperparameters (:class:`FCASettings`) and where they come from. From the authors' code
 (AlvinWen428/fighting-copycat-agents: ``imitation_learning/models/gan_model``, ``factory.py``): adversary weight
@@ -19,11 +23,17 @@ Hyperparameters (:class:`FCASettings`) and where they come from. From the author
 (``discriminator_lr=4e-4`` against ``learning_rate=2e-4``), Adam betas (0.5, 0.999) for the adversary, encoder
 ``3 x 300`` LeakyReLU(0.2) to a 100-dim embedding, head and adversary ``LeakyReLU -> Linear(300) -> LeakyReLU ->
 Linear``, the squared error to the previous action a_{t-1} (zeros on an episode's first row). From PALR's
-reimplementation of FCA (KAIST-AILab/palr, ``train.py``: ``inner_steps = 5``): 5 adversary steps per policy step.
-The authors' code takes one, at a policy learning rate 5x below ours; with one step at ours the game diverged on
-:class:`~deconf.il.toys.ActuatorLeakEnv` (the encoder outran the adversary and the BC error grew to 10x the action
-variance on 2 of 3 seeds), and so did weight 2.0 with 5 steps. Our choices: no BatchNorm in the encoder (the code
-has one after each hidden layer), the robust BC recipe of :mod:`deconf.il.history_bc` (tanh-bounded output,
+reimplementation of FCA (KAIST-AILab/palr, ``train.py`` and ``imitation/fca.py``), the FCA of the benchmark we
+follow: 5 adversary steps per policy step (``inner_steps = 5``) and the bottleneck ``beta = 0.01`` on the
+minibatch *sum* (``info_bottleneck_loss_coef``, ``0.5 * (h ** 2).sum()``). The authors' code takes one adversary
+step, at a policy learning rate 5x below ours, and no bottleneck (it keeps the checkpoint with the best
+validation loss, which stops before a divergence). What we measured without them: with one step the game diverged
+on :class:`~deconf.il.toys.ActuatorLeakEnv` (the BC error grew to 10x the action variance on 2 of 3 seeds), as did
+weight 2.0 with 5 steps; with 5 steps but no bottleneck, on positions-only Hopper-v5 (W = 2, 30k transitions) the
+embedding norm grew from 6 to 1e6 within 10 epochs, the BC error to 1.1 (3.5x the action variance) and the return
+to 7-50; with the bottleneck the BC error fell steadily to 0.018 over 50 epochs. (The bottleneck is on the sum, so
+its pull grows with the minibatch: 256 rows here, 1024 in PALR's code.) Our choices: no BatchNorm in the encoder
+(the code has one after each hidden layer), the robust BC recipe of :mod:`deconf.il.history_bc` (tanh-bounded output,
 AdamW 1e-4 for the policy, a 3-member ensemble, each member with its own adversary), ``train_bc``'s 50 epochs of
 minibatches of 256 at lr 1e-3 (adversary 2e-3) instead of 300k steps of 64 at 2e-4 with early stopping and
 learning-rate decay on a validation loss, and squared errors averaged over action columns (the code sums them; the
@@ -63,6 +73,8 @@ class FCASettings(EncoderBCSettings):
         Adversary steps per policy step (5, PALR's reimplementation of FCA).
     adversary_hidden : tuple of int
         (300,).
+    embedding_penalty : float
+        ``beta`` of the bottleneck ``beta * 0.5 * sum_i ||phi_i||^2`` over the minibatch (0.01).
     encoder_hidden, embedding_dim, head_hidden
         (300, 300, 300), 100, (300,).
     epochs, batch_size, lr, weight_decay, members
@@ -76,12 +88,14 @@ class FCASettings(EncoderBCSettings):
     adversary_lr: float = 2e-3
     adversary_steps: int = 5
     adversary_hidden: tuple[int, ...] = (300,)
+    embedding_penalty: float = 0.01
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_number(self.adversary_weight, "adversary_weight", minimum=0.0)
         check_number(self.adversary_lr, "adversary_lr", minimum=0.0, strict=True)
         check_int(self.adversary_steps, "adversary_steps", minimum=1)
+        check_number(self.embedding_penalty, "embedding_penalty", minimum=0.0)
         object.__setattr__(self, "adversary_hidden", check_widths(self.adversary_hidden, "adversary_hidden",
                                                                   allow_empty=True))
 
@@ -109,7 +123,8 @@ class _Adversaries:
             self.opts[member].step()
 
     def penalty(self, member: int, phi: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        return -self.settings.adversary_weight * self._error(member, phi, idx)
+        s = self.settings
+        return -s.adversary_weight * self._error(member, phi, idx) + s.embedding_penalty * 0.5 * (phi * phi).sum()
 
 
 def train_fca(inputs: Any, actions: Any, prev_actions: Any, settings: FCASettings | None = None, *, seed: int,

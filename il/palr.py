@@ -33,7 +33,7 @@ with the best evaluation return (which selects on the environment).
 What we measured on :class:`~deconf.il.toys.ActuatorLeakEnv` (40 expert episodes, W = 2, one member, 5 training
 seeds x 20 episodes; expert 96, BC on the clean sensor alone about 65): BC-OH 20.6 (10 epochs) / 33.5 (20), PALR
 27.1 / 28.7, PALR with ``regularize="action"`` and weight 1 40.4 / 48.7 (every seed above BC-OH's mean), FCA
-51.0 / 64.6. The embedding penalty is escapable: with a fixed bandwidth the encoder can shrink ``phi`` (and the
+51.3 / 57.2. The embedding penalty is escapable: with a fixed bandwidth the encoder can shrink ``phi`` (and the
 head scale back up) and the kernel stops seeing the leak; on the toy the median squared distance between
 embeddings fell from 3.9 to 0.04 over 20 epochs and the penalty from 0.14 to 0.005 while the BC error stayed put,
 and the policy's linear weight on the leaked actuator channel fell only from 1.13 to 0.92-1.04 (FCA's: 0.1-0.3).

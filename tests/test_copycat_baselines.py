@@ -73,7 +73,8 @@ def test_bc_oh_beats_bc_so_when_the_history_reveals_the_velocity(velocity_demos)
 
 def test_fca_and_palr_action_penalty_beat_bc_oh_on_the_actuator_leak(leak_demos):
     """Two effort readings give the previous action, BC-OH copies it and loses the unstable plant. Measured over
-    5 seeds at 10 epochs: BC-OH 20.6, FCA 51.0, PALR (action penalty, weight 1) 40.4 (of the expert's 96)."""
+    5 seeds at 10 epochs: BC-OH 20.6, FCA 51.3, PALR (action penalty, weight 1) 40.4 (of the expert's 96); on
+    seeds 0-2 19.5, 48.1 and 41.0."""
     h = History(2, ACTUATOR_LEAK_COLUMNS)
     x, a, prev = h.inputs(leak_demos), leak_demos.actions, leak_demos.prev_actions
     oh = _returns(lambda s: train_history_bc(x, a, HistoryBCSettings(epochs=10), seed=s), h, ACTUATOR_LEAK_ID)
