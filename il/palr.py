@@ -30,13 +30,14 @@ mean, AdamW 1e-4, a 3-member ensemble each with its own penalty), ``train_bc``'s
 at lr 1e-3 instead of 500k Adam steps of 1024 at lr 3e-4, and the last iterate instead of the code's checkpoint
 with the best evaluation return (which selects on the environment).
 
-What we measured on :class:`~deconf.il.toys.ActuatorLeakEnv` (40 expert episodes, W = 2, one member, 5 training
-seeds x 20 episodes; expert 96, BC on the clean sensor alone about 65): BC-OH 20.6 (10 epochs) / 33.5 (20), PALR
-27.1 / 28.7, PALR with ``regularize="action"`` and weight 1 40.4 / 48.7 (every seed above BC-OH's mean), FCA
-51.3 / 57.2. The embedding penalty is escapable: with a fixed bandwidth the encoder can shrink ``phi`` (and the
-head scale back up) and the kernel stops seeing the leak; on the toy the median squared distance between
-embeddings fell from 3.9 to 0.04 over 20 epochs and the penalty from 0.14 to 0.005 while the BC error stayed put,
-and the policy's linear weight on the leaked actuator channel fell only from 1.13 to 0.92-1.04 (FCA's: 0.1-0.3).
+What we measured on :class:`~deconf.il.toys.ActuatorLeakEnv` (40 expert episodes, W = 2, one member for PALR and
+FCA and the robust 3-member BC for BC-OH, 5 training seeds x 20 episodes; expert 96, BC on the clean sensor alone
+about 65): BC-OH 20.6 (10 epochs) / 33.5 (20), PALR 27.1 / 28.7, PALR with ``regularize="action"`` and weight 1
+40.4 / 48.7 (every seed above BC-OH's mean), FCA 51.3 / 57.2. The embedding penalty is escapable: with a fixed
+bandwidth the encoder can shrink ``phi`` (and the head scale back up) and the kernel stops seeing the leak; on the
+toy the median squared distance between embeddings fell from 3.9 to 0.04 over 20 epochs and the penalty from 0.14
+to 0.005 while the BC error stayed put, and the policy's linear weight on the leaked actuator channel (1.16 in the
+expert's data, 1.08-1.13 for BC-OH on 2 x 64) fell only to 0.92-1.04, against 0.50-0.55 for FCA (20 epochs, seeds 0, 1).
 
 References
 ----------
