@@ -12,7 +12,7 @@ one policy step on
 .. math::
 
     \\mathrm{MSE}(F(\\phi_t), a_t) - \\lambda_{adv}\\, \\mathrm{MSE}(D([\\phi_t, a_t]), a_{t-1})
-        + \\beta\\, \\tfrac{1}{2} \\textstyle\\sum_{i \\in \\text{batch}} \\lVert \\phi_i \\rVert^2 .
+        + \\beta\\, \\tfrac{1}{2} \\sum_{i \\in \\text{batch}} \\lVert \\phi_i \\rVert^2 .
 
 The last term, an information bottleneck on the embedding, keeps the game bounded: the adversary's error is
 unbounded above, and without it the encoder wins by blowing the embedding up.
