@@ -8,9 +8,9 @@ trapezoid rule, ``z_0 = 0`` at each episode's first row and
     z_t = z_{t-1} + dt (v_t + v_{t-1}) / 2,
 
 from the column the task record says holds the velocity (:meth:`deconf.il.tasks.Task.velocity_of`). It is the
-limit a substitute confounder learned without physics can be compared with: on the bundled Hopper expert's 25
-demonstrations (readout fitted on 20 episodes, scored on 5) [x_t, integral] predicts the hidden torso angle with
-R^2 0.996 and the thigh angle with 0.999 (``results/sequence/RECOVERY.md``). Tables must label it as a control.
+limit a substitute confounder learned without physics can be compared with: on Hopper [x_t, integral] predicts
+a hidden angle almost exactly (the held-out R^2 is in ``results/sequence/RECOVERY.md``). Tables must label it as
+a control.
 
 :func:`velocity_integral` is the offline version over stacked episodes; :class:`VelocityIntegralFilter` gives the
 same numbers one step at a time over ``num_envs`` parallel episodes (the ``OnlineFilter`` protocol of

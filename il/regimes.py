@@ -1,4 +1,4 @@
-"""Regimes where the previous action can confuse behavioral cloning (the copycat problem), issue 12.
+"""Regimes where the previous action can confuse behavioral cloning (the copycat problem).
 
 On plain Hopper-v5 the previous action is a harmless extra input to BC. The copycat literature (Wen et al.
 2020; de Haan et al. 2019) gets confusion when ``a_{t-1}`` predicts ``a_t`` better than the observed state
@@ -18,28 +18,30 @@ A :class:`Regime` bundles the settings: :meth:`Regime.make_env` builds the learn
 if the regime is) and whose ``actions`` are the actions actually applied (held ones included), so
 ``Demonstrations.inputs(drop_dims, prev_action=True)`` has the same columns as ``Regime.make_env(...)``.
 
-The confusing regime (measured with ``benchmarks/confusing_regime.py``; robust BC, 20 training seeds x the
-same 10 evaluation episodes, reset seeds 10_000..10_009; paired difference ``without - with`` over seeds):
-
-=========================================  ======  ================  ================  ============================
-regime                                     expert  BC without prev.  BC with prev.     without - with [95% t CI]
-=========================================  ======  ================  ================  ============================
-:data:`FEW_DEMOS` (plain, 2 demos)         3188    3023 (min 2524)   2166 (min 442)    857 [277, 1437], 27% of expert
-:data:`COPYCAT` (fs 1, hold 4, 2 demos)    12765   9271 (min 1791)   7132 (min 1612)   2139 [-906, 5183], 16/20 > 0
-=========================================  ======  ================  ================  ============================
-
-In both the BC without the previous action is the oracle BC (full clean state). With the previous action the
-policy collapses on about half the seeds and is harmless on the others (FEW_DEMOS: below 85% of the expert on
-9/20 seeds with it, 2/20 without; median paired difference 40, so the mean gap is carried by the collapses); with 5 demonstrations it is harmless (plain Hopper: 3381 / 3387; the held-action
-regime -3%, 1 seed x 5 episodes). The held action makes the shortcut exact on 75% of the rows but also makes BC
-without the previous action collapse on some seeds, so its interval covers 0.
+:data:`FEW_DEMOS` (plain Hopper-v5 with 2 demonstrations) is the regime the study uses for its confusing-regime
+table; :data:`COPYCAT` holds the expert's actions for 4 steps at frame skip 1, the classic copycat set-up.
+``benchmarks/confusing_regime.py`` measures both (BC with and without the previous action, paired over training
+seeds); the measured returns are on the remedies results page (``results/remedies/RESULTS.md``).
 
 Example
 -------
->>> from deconf.il.regimes import FEW_DEMOS, generate_regime_demonstrations
->>> demos = generate_regime_demonstrations(load_expert(), FEW_DEMOS)          # doctest: +SKIP
->>> pol = train_bc(demos.inputs(prev_action=True), demos.actions, robust=True)  # doctest: +SKIP
->>> evaluate(pol, lambda: FEW_DEMOS.make_env(prev_action=True), 10, seed=10_000)  # doctest: +SKIP
+Two short demonstrations with the expert's action held for 4 steps, and the learner's environment:
+
+>>> import numpy as np
+>>> from deconf.il.expert import load_expert
+>>> from deconf.il.regimes import Regime, generate_regime_demonstrations
+>>> regime = Regime(repeat=4, max_episode_steps=12, n_demos=2)
+>>> demos = generate_regime_demonstrations(load_expert(), regime)
+>>> demos.observations.shape, demos.actions.shape
+((24, 11), (24, 3))
+>>> bool((demos.actions[1:4] == demos.actions[0]).all())      # held between decision steps
+True
+>>> demos.inputs(prev_action=True).shape                       # [x, previous applied action]
+(24, 14)
+>>> env = regime.make_env(prev_action=True)
+>>> env.observation_space.shape
+(14,)
+>>> env.close()
 """
 
 from __future__ import annotations
@@ -283,7 +285,7 @@ class Regime:
 #: The confusing regime: plain Hopper-v5 (frame_skip 4, clean full state) with 2 demonstrations.
 FEW_DEMOS = Regime(n_demos=2)
 #: The held-action copycat regime: frame_skip 1, the expert's action held 4 steps (its training rate), 4000-step
-#: episodes, 2 demonstrations (confusing in 16/20 seeds, but BC without the previous action collapses too).
+#: episodes, 2 demonstrations.
 COPYCAT = Regime(frame_skip=1, repeat=4, max_episode_steps=4000, n_demos=2)
 
 
@@ -342,8 +344,8 @@ def generate_regime_demonstrations(expert: Any, regime: Regime, n_episodes: int 
     -------
     Demonstrations
         ``observations``: what the learner observes (full width; ``dropped_dims`` = the regime's), ``actions``:
-        the applied actions, so ``prev_actions`` equals the learner env's previous-action columns. Not cached
-        (a 1000-step episode takes about a second).
+        the applied actions, so ``prev_actions`` equals the learner env's previous-action columns. Not cached:
+        the episodes are rolled out on every call.
     """
     check_policy(expert, "expert")
     if not isinstance(regime, Regime):

@@ -24,8 +24,8 @@ combiner needs a Python loop over time steps inside the ELBO (1000-step Hopper e
 x_{t+1:} by construction (tested). The price is a guide that is mean-field over time given x; the true filtering
 distribution p(z_t | x_{1:t}) is a function of x_{1:t} alone, which is what q(z_t | h_t) is asked to match.
 
-Fitting (windows with the GRU run from the episode start)
---------------------------------------------------------
+Fitting: windows, with the GRU run from the episode start
+---------------------------------------------------------
 Episodes are cut into windows of ``window_len`` steps (the last one of an episode padded and masked). Each SVI step
 takes a minibatch of windows; for a window starting at step s > 1 the GRU state h_{s-1} is computed exactly from
 the episode start with the current parameters but without gradient (truncated backpropagation through time), and
@@ -33,34 +33,30 @@ z_{s-1} ~ q(z_{s-1} | h_{s-1}) enters the window's first transition term. Becaus
 of the windows' ELBOs is exactly the ELBO of the whole episodes, so each step's objective is an unbiased
 estimate of the full-data ELBO; only the GRU's gradient is truncated at window starts. In Pyro terms z_{s-1} is
 the site ``"z_prev"``, drawn by the guide, read by the model, and masked out of both log-densities.
-Measured on Hopper (25 episodes of 1000 steps, 1 thread): a full-episode step costs ~0.19 s in the GRU alone
-(its backward is bound by the per-time-step overhead, so it does not shrink with the batch), a step over
-100-step windows ~0.02 s plus the no-gradient prefix. Fitted with :func:`deconf.models.svi.run_svi` and Pyro's
-uncompiled ``Trace_ELBO`` (prefix lengths vary from step to step, so the structure is not static; the few Pyro
-sites cost ~1 ms per step next to the GRU).
+Windows are what makes a step cheap: a full-episode step is bound by the GRU's per-time-step overhead in its
+backward pass, which does not shrink with the batch, while a step over short windows pays it only for the window
+(plus the no-gradient prefix). Fitted with :func:`deconf.models.svi.run_svi` and Pyro's uncompiled
+``Trace_ELBO`` (prefix lengths vary from step to step, so the structure is not static; the few Pyro sites cost
+little next to the GRU).
 
 Warm-up: observation overshooting, then the ELBO
 ------------------------------------------------
 The ELBO alone lets z_t be little more than a code of x_t: on expert Hopper demonstrations with a joint angle
-dropped, the GRU state h_t linearly predicts the hidden angle (R^2 0.96-0.98) but z_t = loc(h_t) kept little of it
-(R^2 of [x_t, z_t] 0.72-0.90 at k = 4-16, and swinging from step to step while the ELBO improved). A hidden
-integrator of observed rates is what a latent needs to predict *several* steps ahead, so the first
-``warmup * max_steps`` SVI steps maximise the ELBO plus w times an observation-overshooting term (the multi-step
-prediction terms of Hafner et al. 2019, with the transition's mean as the rollout)::
+dropped, the GRU state h_t linearly predicts the hidden angle well but z_t = loc(h_t) keeps much less of it
+(and what it keeps swings from step to step while the ELBO improves). A hidden integrator of observed rates is
+what a latent needs to predict *several* steps ahead, so the first ``warmup * max_steps`` SVI steps maximise the
+ELBO plus w times an observation-overshooting term (the multi-step prediction terms of Hafner et al. 2019, with
+the transition's mean as the rollout)::
 
     (1 / D) sum_{d=1..D} sum_t log p(x_{t+d} | z_t rolled forward d steps by the mean of the transition),
 
 z_t ~ q(z_t | h_t) the guide's draw, D = ``overshoot``, w falling linearly from 1 to 0 over the warm-up. This
 is only an optimisation schedule: the remaining steps maximise the ELBO itself (a
 fresh :func:`run_svi` call, so Adam restarts and the convergence rule applies there only), and the fitted model
-and guide are the plain ones above. ``overshoot=0`` fits the ELBO from the first step. Measured on Hopper
-(``benchmarks/hopper_recovery.py``, 25 episodes, k = 16, 1000 steps, ~2 min CPU): R^2 of [x_t, z_t] for the 3rd
-dim 0.87 (ELBO only, seed 0) -> 0.92 / 0.88 (warm-up over half the steps, seeds 0 / 1); for the 2nd dim
-0.90 -> 0.88 / 0.88. Annealing over *all* the steps (``warmup=1``: no ELBO-only phase, so no early stop) gives
-0.924 / 0.903 (3rd) and 0.898 / 0.913 (2nd) at the same cost, and 0.928 / 0.901 (3rd), 0.908 / 0.916 (2nd) with
-``max_steps=2000`` (twice the cost); D = 25 with ``warmup=1`` gave 0.900 (2nd, seed 0) at 1.8x the cost. It is not the default because it costs likelihood: on
-the synthetic sequences of ``tests/test_dmm.py`` the held-out score falls from 0.29 to 0.92 nats/row below the
-true model's, so ``compare`` would rank it lower; recovery and likelihood pull apart here.
+and guide are the plain ones above. ``overshoot=0`` fits the ELBO from the first step. Annealing over *all* the
+steps (``warmup=1``: no ELBO-only phase) recovers a hidden Hopper angle best, but it is not the default because
+it costs likelihood, so ``compare`` would rank it lower: recovery and likelihood pull apart here. The measured
+R^2 of each variant (``benchmarks/hopper_recovery.py``) is in ``results/sequence/RESULTS.md``.
 
 Sites: ``"z"`` (b, L, k) with event shape (L, k) under ``plate("data")`` over episodes (or windows);
 ``"obs"`` (b, L, p) with event shape (L, p); ``"z_prev"`` (b, k), z_{s-1} before each window, in both model and

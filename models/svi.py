@@ -7,8 +7,8 @@ one model cannot change another (tested in ``tests/test_models_contract.py``).
 
 Speed
 -----
-A Pyro step pays a fixed Python cost (effect handlers, traces, plates, distribution objects) of about 1 ms,
-a third of a VAE step at batch 256. VAE and PF therefore use :class:`CompiledTrace_ELBO`, Pyro's
+A Pyro step pays a fixed Python cost (effect handlers, traces, plates, distribution objects) that is a large
+share of a small model's step. VAE and PF therefore use :class:`CompiledTrace_ELBO`, Pyro's
 ``JitTrace_ELBO`` (same single-sample estimator as ``Trace_ELBO``, same numbers for the same random draws):
 the model and guide are traced once per fit by ``torch.jit.trace`` and every later step runs the traced
 graph, with no Python-level Pyro work. To make that possible, :func:`run_svi`
@@ -19,11 +19,12 @@ graph, with no Python-level Pyro work. To make that possible, :func:`run_svi`
 - passes the data, mask and minibatch indices as positional tensors (inputs of the compiled graph) and
   draws one ``randperm`` per epoch rather than two per step inside the plates;
 - runs the graph unoptimised (``torch.jit.optimized_execution(False)``): the profiling executor's passes
-  cost ~0.15 s per fit and gain nothing for these small CPU graphs; tracing costs ~15 ms per fit.
+  cost more per fit than they gain for these small CPU graphs; tracing is paid once per fit.
 
 DEF keeps the uncompiled ``TraceMeanField_ELBO``: with ``JitTraceMeanField_ELBO`` it failed the DEF recovery
 test of ``tests/test_models_svi.py`` (a different random stream; not investigated further).
-``benchmarks/bench_svi.py`` times the VAE step against a plain torch loop of the same networks.
+``benchmarks/bench_svi.py`` times the VAE step against a plain torch loop of the same networks (``make bench``;
+the measured ratios are in ``benchmarks/results.json``).
 
 :class:`SVIFactorModel` is the shared base of the three SVI models: it builds the module, runs the engine,
 saves/loads the module's ``state_dict`` as plain tensors, and estimates ``score_samples`` by importance

@@ -163,7 +163,7 @@ def named_module_page(modname: str) -> str:
     if inner:  # what each module of the package is about (its names are documented above)
         parts.append(_title("Modules", "-"))
         for sub in inner:
-            # a module shadowed by a function of the same name (deconf.substitute, deconf.checks.compare) is
+            # a module shadowed by a function of the same name (deconf.checks.compare) is
             # shown, not indexed: the name belongs to the function
             shadowed = getattr(mod, sub.rpartition(".")[2], None) is not importlib.import_module(sub)
             parts += [_title(f"``{sub}``", "~"),
@@ -319,8 +319,6 @@ def results_pages(out: Path, written: set[Path], root: Path = REPO / "results") 
 #: docstrings that are not yet valid reStructuredText, shown as written (a literal block) until their module is
 #: fixed, so the build stays strict for everything else; object (module.qualname) -> what is wrong
 VERBATIM: dict[str, str] = {
-    "deconf.models.dmm": "the underline of the section 'Fitting (windows with the GRU run from the episode start)' "
-                         "is shorter than its title",
     "deconf.models.lgssm.LinearGaussianSSM": "the type ``ndarray (n_iter_,)`` of ``loglik_`` reads ``n_iter_`` "
                                              "as a link target",
 }
