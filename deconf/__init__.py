@@ -21,18 +21,15 @@ line, not a traceback.
 
 from __future__ import annotations
 
-import sys
-import types
-
 __version__ = "0.1.0"
 __all__ = ["substitute", "Substitution", "compare", "load", "save_model", "estimate_effects", "EffectEstimates",
            "__version__"]
 
 _LAZY = {
-    "substitute": "deconf.substitute",
-    "Substitution": "deconf.substitute",
-    "load": "deconf.substitute",
-    "save_model": "deconf.substitute",
+    "substitute": "deconf._substitute",
+    "Substitution": "deconf._substitute",
+    "load": "deconf._substitute",
+    "save_model": "deconf._substitute",
     "compare": "deconf.checks",
     "estimate_effects": "deconf.effects",
     "EffectEstimates": "deconf.effects",
@@ -52,13 +49,3 @@ def __getattr__(name: str):
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
 
-
-class _Package(types.ModuleType):
-    def __setattr__(self, name: str, value: object) -> None:
-        # importing the submodule ``deconf.substitute`` must not shadow the function ``deconf.substitute``
-        if name == "substitute" and isinstance(value, types.ModuleType):
-            value = value.substitute
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package

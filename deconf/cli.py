@@ -307,7 +307,7 @@ def _load_x(args: argparse.Namespace, *, standardize: bool = True) -> Any:
     x = load_matrix(args.data, args.var, without=column)
     fit_x = x
     if getattr(args, "standardize", False):
-        from deconf.substitute import Standardization
+        from deconf._substitute import Standardization
 
         fit_x = Standardization.fit(x).apply(x, args.data.name)
     with warnings.catch_warnings():  # the fit itself warns about degenerate shapes

@@ -730,7 +730,7 @@ def _fit_substitution(a: np.ndarray, model: Any, latent_dim: int | None, latent_
     """deconf.substitute on the causes (unchecked: the caller checks once the design is known to be identified),
     with k chosen by deconf.compare when ``latent_dim`` is None."""
     from deconf.models import MODELS, FactorModel
-    from deconf.substitute import Standardization, substitute
+    from deconf._substitute import Standardization, substitute
 
     kind = model.kind if isinstance(model, FactorModel) else model
     if not isinstance(kind, str) or kind not in MODELS:
@@ -764,7 +764,7 @@ def _fit_rows(sub: Any) -> np.ndarray:
 
 
 def _given_substitution(sub: Any, n: int, latent_dim: int | None) -> Any:
-    from deconf.substitute import Substitution
+    from deconf._substitute import Substitution
 
     if not isinstance(sub, Substitution):
         raise TypeError("substitution must be a deconf.Substitution (from deconf.substitute); "
@@ -1011,7 +1011,7 @@ def simulation_study(
     import xarray as xr
 
     from deconf.models.validation import check_seed
-    from deconf.substitute import substitute
+    from deconf._substitute import substitute
 
     seed = check_seed(seed)
     unknown = [s for s in settings if s not in STUDY_SETTINGS]

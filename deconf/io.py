@@ -3,7 +3,7 @@
 This module imports no other deconf module; the objects that are saved know how to turn themselves into
 tensors and metadata (:meth:`deconf.Substitution.save`, :func:`deconf.save_model`,
 :meth:`deconf.il.bc.BCPolicy.save`, :meth:`deconf.il.expert.ExpertActor.save`) and back, and
-:func:`deconf.load` (in :mod:`deconf.substitute`) creates them.
+:func:`deconf.load` creates them.
 
 A deconf file is a safetensors file (tensors, never pickle) whose string metadata holds a ``format`` tag
 (``"deconf"``), a ``format_version``, the object ``type`` (``"model"``, ``"substitution"``, ``"bc_policy"``,

@@ -15,7 +15,7 @@ import pytest
 
 MODULES = [
     "deconf",
-    "deconf.substitute",
+    "deconf._substitute",
     "deconf.io",
     "deconf.testing",
     "deconf.models",
@@ -40,7 +40,7 @@ FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 
 def _module(name: str):
     importlib.import_module(name)
-    return sys.modules[name]  # deconf.substitute and deconf.checks.compare are also the names of functions
+    return sys.modules[name]  # deconf.checks.compare is also the name of a function
 
 
 @pytest.mark.parametrize("name", MODULES)

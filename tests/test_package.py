@@ -47,6 +47,23 @@ def test_models_import_only_torch_and_pyro(tmp_path):
     subprocess.run([sys.executable, "-c", code], cwd=tmp_path, check=True)
 
 
+def test_public_names_are_the_functions_whatever_is_imported_first(tmp_path):
+    """``deconf.substitute`` is the function, defined in a private module that no attribute of ``deconf``
+    shadows (as scikit-learn's ``_pca.py`` and ``PCA``), whether or not that module was imported before."""
+    code = (
+        "import inspect, deconf\n"
+        "import deconf._substitute, deconf.effects, deconf.checks\n"
+        "assert inspect.isfunction(deconf.substitute), deconf.substitute\n"
+        "assert deconf.substitute.__module__ == 'deconf._substitute', deconf.substitute.__module__\n"
+        "assert deconf.load is deconf._substitute.load and deconf.Substitution is deconf._substitute.Substitution\n"
+        "assert deconf.compare is deconf.checks.compare and inspect.isfunction(deconf.compare)\n"
+        "missing = [n for n in deconf.__all__ if not hasattr(deconf, n)]\n"
+        "assert not missing, missing\n"
+        "assert type(deconf) is type(inspect)  # a plain module: nothing patches the package\n"
+    )
+    subprocess.run([sys.executable, "-c", code], cwd=tmp_path, check=True)
+
+
 # ---------------------------------------------------------------------------------------------- import graph
 def _package_dirs() -> dict[str, Path]:
     """Package name -> folder, from pyproject's ``package-dir`` (deconf -> deconf/, deconf.models -> models/, ...)."""
@@ -163,7 +180,7 @@ def test_io_is_format_only():
     """``deconf.io`` (file formats) imports no other project module; the objects it stores import it."""
     graph = import_graph()
     assert graph["deconf.io"] == set(), graph["deconf.io"]
-    assert "deconf.io" in graph["deconf.substitute"] and "deconf.io" in graph["deconf.il.bc"]
+    assert "deconf.io" in graph["deconf._substitute"] and "deconf.io" in graph["deconf.il.bc"]
 
 
 def test_cycle_finder_finds_cycles():

@@ -1,4 +1,7 @@
-"""``deconf.substitute``: fit a factor model to the observed causes and return the substitute confounder.
+"""Fit a factor model to the observed causes and return the substitute confounder (:func:`deconf.substitute`).
+
+A private module whose names ``deconf`` exports (as scikit-learn's ``_pca.py`` defines ``PCA``), so no module
+shadows the function ``deconf.substitute``.
 
 The deconfounder (Wang & Blei 2019) fits a factor model to the multiple causes x and uses the posterior
 mean z = E[Z | x] as a substitute for unobserved confounders; downstream models take [x, z].
