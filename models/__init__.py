@@ -26,8 +26,10 @@ from .poisson import PoissonFactorization, quantile_counts
 from .ppca import PPCA
 from .vae import VAE
 
-#: registry: name used by ``deconf.substitute(model=...)`` and saved files -> class
-MODELS: dict[str, type[FactorModel]] = {m.kind: m for m in (PPCA, VAE, PoissonFactorization, DeepExponentialFamily, DeepMarkovModel, LinearGaussianSSM)}
+#: registry: name used by ``deconf.substitute(model=...)`` and saved files -> class; the static models, then
+#: the sequence ones (``cls.sequential``), in the order the study's tables list them
+MODELS: dict[str, type[FactorModel]] = {m.kind: m for m in (PPCA, VAE, PoissonFactorization, DeepExponentialFamily,
+                                                             LinearGaussianSSM, DeepMarkovModel)}
 
 
 def make(model: str | FactorModel, **params: Any) -> FactorModel:

@@ -65,6 +65,16 @@ def test_tables_have_the_v2_rows():
     assert CellConfig((2,), "none").fit_key is None and CellConfig((2,), "lgssm", 8, demos=5).fit_key == "drop2-lgssm8-n5"
 
 
+def test_the_study_models_come_from_the_registry_in_the_tables_order():
+    from deconf.il.paper.protocol import DECONFOUNDERS, SEQUENCE_MODELS, STATIC_MODELS
+    from deconf.models import MODELS
+
+    assert STATIC_MODELS == ("ppca", "vae", "pf", "def") and SEQUENCE_MODELS == ("lgssm", "dmm")  # the v2 order
+    assert (*STATIC_MODELS, *SEQUENCE_MODELS) == tuple(MODELS)
+    assert all(MODELS[m].sequential for m in SEQUENCE_MODELS) and not any(MODELS[m].sequential for m in STATIC_MODELS)
+    assert set(MODELS) <= set(DECONFOUNDERS)
+
+
 def test_protocol_record_resolves_every_bc_setting():
     rec = protocol_record(PROFILES["paper"], ["1"], CHOICES)
     assert rec["bc"]["robust"] is True and rec["bc"]["members"] == 3 and rec["bc"]["output"] == "tanh"

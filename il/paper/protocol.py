@@ -21,9 +21,9 @@ from typing import Any
 
 from deconf.il.bc import PLAIN_BC, ROBUST_BC, train_bc
 from deconf.il.mask_intervention import MODES, MaskInterventionConfig
+from deconf.models import MODELS
 
-DECONFOUNDERS = ("none", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random", "history", "physics", "oracle",
-                 "expert")
+DECONFOUNDERS = ("none", *MODELS, "random", "history", "physics", "oracle", "expert")
 
 #: factor-model settings for real-valued Hopper states (PF needs counts; DEF a Normal observation layer)
 HOPPER_MODEL_KWARGS: dict[str, dict[str, Any]] = {
@@ -300,8 +300,9 @@ def eval_seed(seed: int) -> int:
     return 10_000 * (int(seed) + 1)
 
 
-STATIC_MODELS = ("ppca", "vae", "pf", "def")
-SEQUENCE_MODELS = ("lgssm", "dmm")
+#: the study's factor models, from the registry (:data:`deconf.models.MODELS`, in its order)
+STATIC_MODELS = tuple(m for m, cls in MODELS.items() if not cls.sequential)
+SEQUENCE_MODELS = tuple(m for m, cls in MODELS.items() if cls.sequential)
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from deconf.il.paper.protocol import PAPER, Table
+from deconf.il.paper.protocol import PAPER, SEQUENCE_MODELS, STATIC_MODELS, Table
 
 
 def _tables_of(res: xr.Dataset) -> dict[str, Table]:
@@ -181,7 +181,7 @@ def markdown_summary(res: xr.Dataset) -> str:
     on plain / best static / best sequence z, DAgger): mean over seeds [95% CI] and the seeds done; mask rows give
     the conditioned policy and its refit. The README's summary table."""
 
-    from deconf.il.paper.protocol import STATIC_MODELS, SEQUENCE_MODELS, Choices
+    from deconf.il.paper.protocol import Choices
 
     TABLES = _tables_of(res)
     record = json.loads(res.attrs.get("protocol", "{}"))
@@ -206,7 +206,6 @@ def markdown_summary(res: xr.Dataset) -> str:
     def drop(t: str) -> str:
         return "drop" + "_".join(map(str, TABLES[t].drop_dims))
 
-    names = {"ppca": "PPCA", "vae": "VAE", "pf": "PF", "def": "DEF", "lgssm": "LGSSM", "dmm": "DMM"}
     roles: list[tuple[str, Any, bool]] = [("expert", lambda t: "expert", False),
                                           ("oracle BC (full clean state)", lambda t: "oracle", False),
                                           ("plain BC", lambda t: f"{drop(t)}-none", False),
@@ -214,7 +213,7 @@ def markdown_summary(res: xr.Dataset) -> str:
                                            False),
                                           ("history control", lambda t: f"{drop(t)}-history", False)]
     for m in (*STATIC_MODELS, *SEQUENCE_MODELS):
-        roles.append((f"{names[m]} z (chosen k)",
+        roles.append((f"{m.upper()} z (chosen k)",
                       lambda t, m=m: f"{drop(t)}-{m}{choices[TABLES[t].drop_dims].latent_dim.get(m, 0)}", False))
     roles.append(("random projection (k=1)", lambda t: f"{drop(t)}-random1", False))
     def random_at_sequence_k(t: str) -> str:
@@ -237,8 +236,8 @@ def markdown_summary(res: xr.Dataset) -> str:
     out = ["| row | " + " | ".join(head) + " |", "|---|" + "---:|" * len(tables)]
     for name, key, refit in roles:
         out.append(f"| {name} | " + " | ".join(cell(key(t), refit) for t in tables) + " |")
-    best = {t: (lambda ch: f"{names[ch.best_static]} k={ch.latent_dim[ch.best_static]}, "
-                           f"{names[ch.best_sequence]} k={ch.latent_dim[ch.best_sequence]}")(choices[TABLES[t].drop_dims])
+    best = {t: (lambda ch: f"{ch.best_static.upper()} k={ch.latent_dim[ch.best_static]}, "
+                           f"{ch.best_sequence.upper()} k={ch.latent_dim[ch.best_sequence]}")(choices[TABLES[t].drop_dims])
             for t in tables}
     out.append("| (best static, best sequence model) | " + " | ".join(best[t] for t in tables) + " |")
     return "\n".join(out)
@@ -408,10 +407,10 @@ def paired_differences(res: xr.Dataset, table: str) -> list[dict[str, Any]]:
             add(f"{label[r]}, refit - plain BC without the previous action", refits[r], means[nop], (r, nop))
         if mask[r] and np.isfinite(refits[r]).any():  # the conditioned policy against a plain BC at its graph
             add(f"{label[r]}: conditioned - refit", means[r], refits[r], (r, r))
-        if dec[r] in ("lgssm", "dmm") and not mask[r] and (drop[r], demos[r]) in hist:
+        if dec[r] in SEQUENCE_MODELS and not mask[r] and (drop[r], demos[r]) in hist:
             h = hist[(drop[r], demos[r])]
             add(f"{label[r]} - history control", means[r], means[h], (r, h))
-        if dec[r] in ("ppca", "vae", "pf", "def", "lgssm", "dmm") and not mask[r]:
+        if dec[r] in (*STATIC_MODELS, *SEQUENCE_MODELS) and not mask[r]:
             ctl = rand.get((drop[r], demos[r], k[r])) or rand.get((drop[r], demos[r], 1))
             if ctl is not None:
                 add(f"{label[r]} - {label[ctl].split(',')[0]}", means[r], means[ctl], (r, ctl))
@@ -535,7 +534,7 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
     summ = summarize(res)
     dec, mask, drop = _attr(res, "deconfounder", ""), _attr(res, "mask_learning", 0), _attr(res, "drop_dims", "")
     k = _attr(res, "latent_dim", 0)
-    order = ["history", "ppca", "vae", "pf", "def", "lgssm", "dmm", "random"]
+    order = ["history", *STATIC_MODELS, *SEQUENCE_MODELS, "random"]
     TABLES = _tables_of(res)
     table_order = [",".join(map(str, TABLES[t].drop_dims)) for t in sorted(TABLES) if TABLES[t].drop_dims is not None]
     settings = sorted({drop[c] for c in dec if drop[c] and dec[c] in order},
@@ -550,7 +549,7 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
             cand = [c for c in dec if dec[c] == m and drop[c] == d and not mask[c]]
             cand.sort(key=lambda c: -k[c])  # the chosen (largest) k of the row set
             vals.append(float(summ.r2_xz.sel(config=cand[0])) if cand else np.nan)
-        color = "C1" if m in ("lgssm", "dmm") else ("0.5" if m in ("history", "random") else "C0")
+        color = "C1" if m in SEQUENCE_MODELS else ("0.5" if m in ("history", "random") else "C0")
         ax.bar(np.arange(len(settings)) + (i - len(order) / 2) * width, vals, width, color=color, edgecolor="k", lw=0.3)
         for j, v in enumerate(vals):
             if np.isfinite(v):
