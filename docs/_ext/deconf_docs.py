@@ -302,9 +302,9 @@ def results_index(entries: list[tuple[str, str]]) -> str:
         # Results
 
         Every folder of the repository's `results/` that holds a `RESULTS.md` has a page here, made when the site
-        is built: the tables as `deconf report` wrote them from the folder's `results.nc`, and its figures. To
-        rewrite a folder's report from its results file, run `deconf report results/<name>/results.nc -o
-        results/<name>`; see [the study](../guide/study.md).
+        is built: its tables and figures, as `deconf report` wrote them from the folder's `results.nc`, or from the
+        benchmark scripts it names. To rewrite a study folder's report from its results file, run
+        `deconf report results/<name>/results.nc -o results/<name>`; see [the study](../guide/study.md).
 
         """) + listing + "\n\n```{toctree}\n:hidden:\n\n" + toc + "\n```\n"
 
