@@ -1,0 +1,605 @@
+"""Kalman filter and Rauch-Tung-Striebel smoother of a linear-Gaussian state-space model, batched over episodes.
+
+The recursions behind :class:`~deconf.models.lgssm.LinearGaussianSSM` (which fits the parameters by EM), per
+episode::
+
+    z_1 ~ N(m0, V0),    z_t = A z_{t-1} (+ B x_{t-1} + b) + w_t,  w_t ~ N(0, Q),
+    x_t = C z_t + d + v_t,  v_t ~ N(0, diag(r)).
+
+Everything is exact, also with missing entries: the filtered and smoothed moments, the one-step predictive
+densities (which sum to each episode's log-likelihood) and the covariance sums of the EM statistics.
+
+Implementation
+--------------
+- **Information-form update.** With m_t the row's observed entries, the posterior precision is
+  P_{t|t}^{-1} = P_{t|t-1}^{-1} + C^T diag(m_t / r) C and the gain K_t = P_{t|t} C^T diag(m_t / r), so missing
+  entries are handled exactly with (k, k) algebra only, whatever p is (Roweis & Ghahramani 1999, eq. 7-8 in
+  information form). The one-step predictive log-density follows from the determinant lemma and Woodbury:
+  log det S = sum_obs log r + log det P_{t|t-1} + log det P_{t|t}^{-1}, and
+  e^T S^{-1} e = sum_obs e^2 / r - b^T (m_{t|t} - m_{t|t-1}) with e = x - C m_{t|t-1} - d, b = C^T diag(m/r) e.
+- **Covariance schedule.** Without missing entries the covariances and gains depend only on the time index,
+  not on the data: :class:`_Schedule` computes them once per time step (shared by every episode and by the
+  online filter) and stops at the steady state, when P_{t+1|t} stops changing (relative change below 1e-14;
+  later steps reuse the last gain). Only the means are then batched over episodes: three small matrix
+  products per time step. With missing entries the covariances are per row, batched over episodes.
+- **One update for offline and online.** :func:`_innovation` and :func:`_correct` are the mean update of the
+  offline filter and of :class:`KalmanFilter` (``LinearGaussianSSM.filter``), and both read the same schedule,
+  so the two agree to rounding (a shared gain is one ``addmm``; envs at different time indices use a batched
+  ``baddbmm``, which may differ in the last bit).
+- **Episodes** are cells (T_max, B, ...) time-major, in order of decreasing length, so the episodes still
+  running at time t are a prefix of the batch (no work on padding). When all episodes have the same length
+  the cells are a strided view of the caller's rows (no copy in or out).
+- **Inputs.** With ``B`` (``inputs="lagged"``) a missing input entry is integrated out exactly in the
+  prediction step (:func:`_filter_inputs`).
+- **Smoother.** Without a mask the smoothed covariances depend only on (t, episode length): one backward
+  recursion per distinct length, which also reaches a steady state in the middle of long episodes. With a
+  mask the per-row filtered and smoothed covariances (N, k, k) are kept in memory.
+
+References
+----------
+Rauch, H. E., Tung, F. & Striebel, C. T. (1965). Maximum likelihood estimates of linear dynamic systems.
+AIAA Journal 3(8).
+Roweis, S. & Ghahramani, Z. (1999). A unifying review of linear Gaussian models. Neural Computation 11(2).
+Bishop, C. M. (2006). Pattern Recognition and Machine Learning, section 13.3.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from .sequence import Episodes
+
+_LOG_2PI = math.log(2 * math.pi)
+#: relative change of P_{t+1|t} below which the covariance schedule is taken as converged
+_STEADY_TOL = 1e-14
+
+
+class _Theta(NamedTuple):
+    """Parameters as float64 tensors: A (k, k), C (p, k), d (p,), r (p,), Q (k, k), m0 (k,), V0 (k, k); with
+    ``inputs="lagged"`` also B (k, p) and b (k,) of the input-driven transition (None otherwise)."""
+
+    A: torch.Tensor
+    C: torch.Tensor
+    d: torch.Tensor
+    r: torch.Tensor
+    Q: torch.Tensor
+    m0: torch.Tensor
+    V0: torch.Tensor
+    B: torch.Tensor | None = None
+    b: torch.Tensor | None = None
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The fields that hold a tensor (the saved ones)."""
+        return tuple(n for n in self._fields if getattr(self, n) is not None)
+
+
+
+# ---------------------------------------------------------------------- the shared Kalman algebra
+def _sym(m: torch.Tensor) -> torch.Tensor:
+    return 0.5 * (m + m.mT)
+
+
+def _logdet_chol(chol: torch.Tensor) -> torch.Tensor:
+    return 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+
+def _update_cov(pp: torch.Tensor, w: torch.Tensor, c: torch.Tensor, *, logdet: bool = True) -> tuple[torch.Tensor, ...]:
+    """Information-form covariance update (batched over leading dims).
+
+    Parameters
+    ----------
+    pp : (..., k, k)
+        Predicted covariance P_{t|t-1}.
+    w : (..., p)
+        Observation weights m_t / r (0 for a missing entry).
+    c : (p, k)
+
+    Returns
+    -------
+    pf : (..., k, k)
+        Filtered covariance P_{t|t} = (P_{t|t-1}^{-1} + C^T diag(w) C)^{-1}.
+    gain : (..., k, p)
+        K_t = P_{t|t} C^T diag(w).
+    logdet : (...), only when ``logdet``
+        log det P_{t|t-1} + log det P_{t|t}^{-1} (= log det S_t - sum_obs log r).
+    """
+    # Cholesky reads one triangle and cholesky_inverse returns a symmetric matrix: no symmetrising needed
+    lp = torch.linalg.cholesky(pp)
+    cw = c * w[..., :, None]  # (..., p, k)
+    lj = torch.linalg.cholesky(torch.cholesky_inverse(lp) + cw.mT @ c)
+    pf = torch.cholesky_inverse(lj)
+    if not logdet:
+        return pf, pf @ cw.mT
+    return pf, pf @ cw.mT, _logdet_chol(lp) + _logdet_chol(lj)
+
+
+def _predict_cov(pf: torch.Tensor, th: _Theta) -> torch.Tensor:
+    """P_{t+1|t} = A P_{t|t} A^T + Q."""
+    return _sym(th.A @ pf @ th.A.T + th.Q)
+
+
+def _correct(mp: torch.Tensor, e: torch.Tensor, gain: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean update m_{t|t} = m_{t|t-1} + K_t e_t: mp (n, k), e (n, p), gain (k, p) shared or (n, k, p) per row."""
+    if gain.ndim == 2:
+        return torch.addmm(mp, e, gain.T, out=out)
+    res = torch.baddbmm(mp[:, :, None], gain, e[:, :, None])[:, :, 0]
+    if out is None:
+        return res
+    return out.copy_(res)
+
+
+def _innovation(
+    mp: torch.Tensor, x: torch.Tensor, d: torch.Tensor, neg_ct: torch.Tensor, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    """e_t = x_t - C m_{t|t-1} - d: mp (n, k), x (n, p), neg_ct = -C^T (k, p)."""
+    return torch.addmm(x, mp, neg_ct, out=out).sub_(d)
+
+
+class _Schedule:
+    """Covariances and gains of the filter without missing entries, per time index, up to the steady state.
+
+    Entry t holds P_{t|t-1} (``pp``), P_{t|t} (``pf``), the gain K_t (``gain``), the log-det term of
+    :func:`_update_cov` (``logdet``) and the RTS gain J_t = P_{t|t} A^T P_{t+1|t}^{-1} (``rts``), stacked along
+    the first axis. ``index(t)`` maps any time index to its entry (the last one once converged).
+    """
+
+    _names = ("pp", "pf", "gain", "logdet", "rts")
+
+    def __init__(self, th: _Theta) -> None:
+        self.th = th
+        self.w = 1.0 / th.r
+        self.converged = False
+        self._lists: dict[str, list[torch.Tensor]] = {n: [] for n in self._names}
+        self._stacked: dict[str, torch.Tensor] = {}
+        self._next_pp = th.V0
+
+    def __len__(self) -> int:
+        return len(self._lists["pf"])
+
+    def extend(self, t_max: int) -> None:
+        """Compute the entries of time indices 0 .. t_max - 1 (or up to the steady state)."""
+        th = self.th
+        while not self.converged and len(self) < t_max:
+            pp = self._next_pp
+            pf, gain, logdet = _update_cov(pp, self.w, th.C)
+            nxt = _predict_cov(pf, th)
+            rts = torch.cholesky_solve(th.A @ pf, torch.linalg.cholesky(nxt)).T  # P_{t|t} A^T P_{t+1|t}^{-1}
+            for name, v in zip(self._names, (pp, pf, gain, logdet, rts)):
+                self._lists[name].append(v)
+            self._stacked = {}
+            self._next_pp = nxt
+            self.converged = float((nxt - pp).abs().max()) <= _STEADY_TOL * float(pp.abs().max())
+
+    def get(self, name: str) -> torch.Tensor:
+        """The stacked entries of ``name`` (one of ``pp, pf, gain, logdet, rts``): (len, ...)."""
+        if name not in self._stacked:
+            self._stacked[name] = torch.stack(self._lists[name])
+        return self._stacked[name]
+
+    def index(self, t: Any) -> Any:
+        """Entry of time index ``t`` (int or int array)."""
+        return np.minimum(t, len(self) - 1)
+
+
+# ---------------------------------------------------------------------- episodes as a time-major batch
+class _Batch:
+    """Episodes as cells (T_max, B, ...), time-major, in order of decreasing length; the padding is zero.
+
+    When all episodes have the same length the cells are a strided view of the rows themselves (no copy);
+    otherwise rows are copied in and out through a flat index ``pos`` (row -> t * B + slot).
+    """
+
+    def __init__(self, ep: Episodes) -> None:
+        lengths = ep.lengths
+        t_max, nb = int(lengths.max()), len(lengths)
+        self.ep = ep
+        self.equal = bool((lengths == t_max).all())
+        order = np.argsort(-lengths, kind="stable")
+        self.lengths = lengths[order]  # (B,) decreasing
+        if self.equal:
+            self.pos = None
+        else:
+            slot_of = np.empty_like(order)
+            slot_of[order] = np.arange(nb)
+            self.pos = torch.as_tensor(ep.time * nb + slot_of[ep.episode])
+        self.x = self.to_cells(ep.x)  # (T, B, p)
+        self.obs = None if ep.mask is None else self.to_cells(ep.mask.to(ep.x.dtype))  # (T, B, p) 0/1
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return int(self.lengths[0]), len(self.lengths)
+
+    @property
+    def active(self) -> np.ndarray:
+        """(T,) number of episodes still running at each time index."""
+        return (self.lengths[None, :] > np.arange(self.shape[0])[:, None]).sum(1)
+
+    @property
+    def time(self) -> torch.Tensor:
+        """(N,) time index of each row."""
+        return torch.as_tensor(self.ep.time)
+
+    def empty(self, *tail: int) -> torch.Tensor:
+        """Uninitialised cells (T, B, *tail) laid out like the rows (zero padding)."""
+        t_max, nb = self.shape
+        if self.equal:
+            return torch.empty((nb, t_max, *tail), dtype=self.ep.x.dtype).transpose(0, 1)
+        return torch.zeros((t_max, nb, *tail), dtype=self.ep.x.dtype)
+
+    def to_cells(self, values: torch.Tensor) -> torch.Tensor:
+        """Rows (N, ...) -> cells (T, B, ...)."""
+        t_max, nb = self.shape
+        if self.equal:
+            return values.reshape(nb, t_max, *values.shape[1:]).transpose(0, 1)
+        out = torch.zeros((t_max * nb, *values.shape[1:]), dtype=values.dtype)
+        out.index_copy_(0, self.pos, values)
+        return out.reshape(t_max, nb, *values.shape[1:])
+
+    def rows(self, values: torch.Tensor) -> torch.Tensor:
+        """Cells (T, B, ...) -> rows (N, ...) in the caller's order (a view when the layout allows)."""
+        if self.equal:
+            return values.transpose(0, 1).reshape(-1, *values.shape[2:])
+        return values.reshape(-1, *values.shape[2:]).index_select(0, self.pos)
+
+
+# ---------------------------------------------------------------------- filter and smoother
+@dataclass
+class _Filtered:
+    mf: torch.Tensor  # (T, B, k) filtered means
+    e: torch.Tensor  # (T, B, p) innovations
+    pf: torch.Tensor  # (T, B, k, k) per row (mask) or (T, 1, k, k) shared (no mask)
+    logdet: torch.Tensor  # (T, B) or (T, 1)
+    sched: _Schedule | None
+    # with inputs only: predicted means m_{t|t-1} (T, B, k); with inputs and a mask also the per-row effective
+    # transitions A_t (T, B, k, k) and predicted covariances P_{t|t-1} (T, B, k, k) (entry 0 unused / V0)
+    mp: torch.Tensor | None = None
+    trans: torch.Tensor | None = None
+    pp: torch.Tensor | None = None
+
+
+def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True) -> _Filtered:
+    """Kalman filter over a batch of episodes (exact; information-form update with a mask).
+
+    ``keep_e=False`` keeps only the last step's innovations (``e`` is then (B, p); the means need no more).
+    """
+    if th.B is not None:
+        return _filter_inputs(th, b, sched)
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    dt = b.x.dtype
+    neg_ct, a_t, d = -th.C.T.contiguous(), th.A.T.contiguous(), th.d
+    mf = b.empty(k)
+    e = b.empty(p) if keep_e else torch.empty((nb, p), dtype=dt)
+    mf_t, x_t = mf.unbind(0), b.x.unbind(0)  # per-step views: no indexing inside the loops
+    e_t = e.unbind(0) if keep_e else [e] * t_max
+    active = b.active
+    m0 = th.m0.expand(nb, k)
+    if b.obs is None:
+        if sched is None:
+            sched = _Schedule(th)
+        sched.extend(t_max)
+        gain_l = sched.get("gain").unbind(0)
+        gains = [gain_l[i] for i in sched.index(np.arange(t_max))]
+        mp = m0
+        for t in range(t_max):
+            n = int(active[t])
+            if n == nb:
+                if t > 0:
+                    mp = torch.mm(mf_t[t - 1], a_t)
+                _correct(mp, _innovation(mp, x_t[t], d, neg_ct, out=e_t[t]), gains[t], out=mf_t[t])
+            else:
+                mp = mf_t[t - 1][:n] @ a_t
+                _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gains[t], out=mf_t[t][:n])
+        idx = torch.as_tensor(sched.index(np.arange(t_max)))
+        return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
+    w = b.obs / th.r
+    pf = torch.eye(k, dtype=dt).repeat(t_max, nb, 1, 1)  # the padding stays PD
+    for t in range(t_max):
+        n = int(active[t])
+        if t == 0:
+            mp, pp = m0[:n], th.V0.expand(n, k, k)
+        else:
+            mp, pp = mf_t[t - 1][:n] @ a_t, _predict_cov(pf[t - 1, :n], th)
+        pf[t, :n], gain = _update_cov(pp, w[t, :n], th.C, logdet=False)
+        _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gain, out=mf_t[t][:n])
+    # log det P_{t|t-1} - log det P_{t|t} for all cells at once (padding cells are dropped by _loglik)
+    pp = torch.cat([th.V0.expand(1, nb, k, k), _predict_cov(pf[:-1], th)])
+    logdet = _logdet_chol(torch.linalg.cholesky(pp)) - _logdet_chol(torch.linalg.cholesky(pf))
+    return _Filtered(mf, e, pf, logdet, None)
+
+
+def _predict_mean(th: _Theta, mf: torch.Tensor, x_prev: torch.Tensor, a_t: torch.Tensor, b_t: torch.Tensor,
+                  out: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """m_{t|t-1} = A m_{t-1|t-1} + B x_{t-1} + b (inputs, no missing entries): mf (n, k), x_prev (n, p)."""
+    return torch.addmm(th.b, mf, a_t, out=out).addmm_(x_prev, b_t)
+
+
+def _filter_inputs(th: _Theta, b: _Batch, sched: _Schedule | None = None) -> _Filtered:
+    """Kalman filter of the input-driven model z_t = A z_{t-1} + B x_{t-1} + b + w_t (exact, also with a mask).
+
+    Without a mask the inputs only shift the means: the covariance schedule is that of (A, C, r, Q, V0). With
+    a mask a missing input entry x_{t-1,j} = (C z_{t-1} + d)_j + v_{t-1,j} is integrated out exactly: v_{t-1,j}
+    is independent of z_{t-1} and of every observed entry, so the prediction step uses the per-row transition
+    A_t = A + B diag(1 - m_{t-1}) C, the input B (m_{t-1} x_{t-1} + (1 - m_{t-1}) d) + b and the noise
+    Q + B diag((1 - m_{t-1}) r) B^T.
+    """
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    dt = b.x.dtype
+    neg_ct, d = -th.C.T.contiguous(), th.d
+    a_t, b_t = th.A.T.contiguous(), th.B.T.contiguous()
+    mf, mp, e = b.empty(k), b.empty(k), b.empty(p)
+    active = b.active
+    mp[0] = th.m0
+    if b.obs is None:
+        if sched is None:
+            sched = _Schedule(th)
+        sched.extend(t_max)
+        gain_l = sched.get("gain").unbind(0)
+        gains = [gain_l[i] for i in sched.index(np.arange(t_max))]
+        for t in range(t_max):
+            n = int(active[t])
+            if t > 0:
+                _predict_mean(th, mf[t - 1, :n], b.x[t - 1, :n], a_t, b_t, out=mp[t, :n])
+            _correct(mp[t, :n], _innovation(mp[t, :n], b.x[t, :n], d, neg_ct, out=e[t, :n]), gains[t], out=mf[t, :n])
+        idx = torch.as_tensor(sched.index(np.arange(t_max)))
+        return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched, mp=mp)
+    w = b.obs / th.r
+    eye = torch.eye(k, dtype=dt)
+    pf = eye.repeat(t_max, nb, 1, 1)  # the padding stays PD
+    pp = eye.repeat(t_max, nb, 1, 1)
+    trans = th.A.expand(t_max, nb, k, k).clone()
+    pp[0] = th.V0
+    for t in range(t_max):
+        n = int(active[t])
+        if t > 0:
+            miss = 1.0 - b.obs[t - 1, :n]  # (n, p)
+            bm = th.B * miss[:, None, :]  # B diag(1 - m) (n, k, p)
+            trans[t, :n] = th.A + bm @ th.C
+            u = b.obs[t - 1, :n] * b.x[t - 1, :n] + miss * d
+            mp[t, :n] = (trans[t, :n] @ mf[t - 1, :n, :, None])[..., 0] + u @ th.B.T + th.b
+            pp[t, :n] = _sym(trans[t, :n] @ pf[t - 1, :n] @ trans[t, :n].mT + th.Q + (bm * th.r) @ th.B.T)
+        pf[t, :n], gain = _update_cov(pp[t, :n], w[t, :n], th.C, logdet=False)
+        _correct(mp[t, :n], _innovation(mp[t, :n], b.x[t, :n], d, neg_ct, out=e[t, :n]), gain, out=mf[t, :n])
+    logdet = _logdet_chol(torch.linalg.cholesky(pp)) - _logdet_chol(torch.linalg.cholesky(pf))
+    return _Filtered(mf, e, pf, logdet, None, mp=mp, trans=trans, pp=pp)
+
+
+def _loglik(th: _Theta, b: _Batch, f: _Filtered) -> torch.Tensor:
+    """One-step predictive log N(x_t,obs; C m_{t|t-1} + d, S_t) per (t, slot): (T, B); padding is 0."""
+    t_max, nb, p = b.x.shape
+    if f.mp is not None:
+        mp = f.mp
+    else:
+        mp = torch.empty_like(f.mf)
+        mp[0] = th.m0
+        mp[1:] = f.mf[:-1] @ th.A.T
+    obs = torch.ones_like(b.x) if b.obs is None else b.obs
+    we = obs * f.e / th.r
+    quad = (we * f.e).sum(-1) - ((we @ th.C) * (f.mf - mp)).sum(-1)
+    n_obs = obs.sum(-1)
+    ll = -0.5 * (n_obs * _LOG_2PI + obs @ th.r.log() + f.logdet + quad)
+    live = torch.as_tensor(b.lengths[None, :] > np.arange(t_max)[:, None])
+    return torch.where(live, ll, torch.zeros((), dtype=ll.dtype))
+
+
+@dataclass
+class _Smoothed:
+    ms: torch.Tensor  # (T, B, k) smoothed means
+    # covariance sums over rows (the mean parts are added from ms by the caller)
+    s_all: torch.Tensor  # (p, k, k) sum_t m_tj Ps_t (per feature; every feature alike without a mask)
+    s_prev: torch.Tensor  # (k, k) sum over rows with a successor of Ps_t
+    s_next: torch.Tensor  # (k, k) sum over rows t >= 1 of Ps_t
+    s_cross: torch.Tensor  # (k, k) sum over rows t >= 1 of Cov(z_t, z_{t-1})
+    s_first: torch.Tensor  # (k, k) sum over episodes of Ps_1
+    ps: torch.Tensor | None  # (T, B, k, k) per-row smoothed covariances, when asked for
+
+
+def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _Smoothed:
+    """Rauch-Tung-Striebel smoother (PRML 13.100-13.102) and the covariance sums of the EM statistics.
+
+    The means are batched over episodes. Without a mask the covariances do not depend on the data: the
+    smoothed ones depend only on (t, episode length), so they are computed once per distinct length
+    (:func:`_smooth_cov_shared`) and weighted by its count. With a mask they are batched per episode.
+    """
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    dt = b.x.dtype
+    active = b.active
+    if b.obs is None:
+        sched = f.sched
+        idx = sched.index(np.arange(t_max))
+        rts_l = sched.get("rts").unbind(0)
+        rts_at = [rts_l[i] for i in idx]
+    elif f.trans is not None:  # inputs and a mask: per-row transitions A_{t+1} and predictions P_{t+1|t}
+        pp_next = f.pp[1:]
+        rts = torch.cholesky_solve(f.trans[1:] @ f.pf[:-1], torch.linalg.cholesky(pp_next)).mT
+        rts_at = rts.unbind(0)
+    else:
+        pp_next = _predict_cov(f.pf[:-1], th)  # P_{t+1|t} of every row with a successor (padding stays PD)
+        rts = torch.cholesky_solve(th.A @ f.pf[:-1], torch.linalg.cholesky(pp_next)).mT  # (T-1, B, k, k)
+        rts_at = rts.unbind(0)
+    # means: m_{t|T} = m_{t|t} + J_t (m_{t+1|T} - m_{t+1|t}), for the episodes that go on after t
+    ms = f.mf.clone()
+    mp_next = f.mf @ th.A.T if f.mp is None else torch.cat([f.mp[1:], f.mp[:1]])  # entry t: m_{t+1|t}
+    ms_t, mp_t = ms.unbind(0), mp_next.unbind(0)
+    for t in range(t_max - 2, -1, -1):
+        n = int(active[t + 1])
+        full = n == nb
+        dm = ms_t[t + 1] - mp_t[t] if full else ms_t[t + 1][:n] - mp_t[t][:n]
+        out = ms_t[t] if full else ms_t[t][:n]
+        j = rts_at[t]
+        if j.ndim == 2:
+            out.addmm_(dm, j.T)
+        else:
+            out += (j[:n] @ dm[:, :, None])[:, :, 0]
+    zero = torch.zeros((k, k), dtype=dt)
+    s_prev, s_next, s_cross, s_first = zero.clone(), zero.clone(), zero.clone(), zero.clone()
+    keep = torch.zeros((t_max, nb, k, k), dtype=dt) if keep_cov else None
+    if b.obs is None:
+        s_all = zero.clone()
+        lengths, counts = np.unique(b.lengths, return_counts=True)
+        for length, count in zip(lengths, counts):
+            ps, cross = _smooth_cov_shared(f.sched, int(length))
+            s_all += count * ps.sum(0)
+            s_prev += count * ps[:-1].sum(0)
+            s_next += count * ps[1:].sum(0)
+            s_cross += count * cross.sum(0)
+            s_first += count * ps[0]
+            if keep is not None:
+                keep[:length, torch.as_tensor(b.lengths == length)] = ps[:, None]
+        return _Smoothed(ms, s_all.expand(p, k, k), s_prev, s_next, s_cross, s_first, keep)
+    ps = f.pf.clone()  # becomes P_{t|T}; an episode's last row keeps P_{t|t}
+    cross = torch.zeros((t_max - 1, nb, k, k), dtype=dt)  # Cov(z_{t+1}, z_t | all)
+    for t in range(t_max - 2, -1, -1):
+        n = int(active[t + 1])
+        j, nxt = rts_at[t][:n], ps[t + 1, :n]
+        cross[t, :n] = nxt @ j.mT
+        ps[t, :n] = _sym(f.pf[t, :n] + j @ (nxt - pp_next[t, :n]) @ j.mT)
+    tt = np.arange(t_max)[:, None]
+    row = torch.as_tensor(b.lengths[None, :] > tt, dtype=dt)  # (T, B): cell holds a row
+    cont = torch.as_tensor(b.lengths[None, :] > tt + 1, dtype=dt)  # ... that has a successor
+    s_all = torch.einsum("tbp,tbkl->pkl", b.obs, ps)
+    s_prev = torch.einsum("tb,tbkl->kl", cont, ps)
+    s_next = torch.einsum("tb,tbkl->kl", row[1:], ps[1:])
+    s_cross = torch.einsum("tb,tbkl->kl", cont[:-1], cross)
+    s_first = ps[0].sum(0)
+    if keep is not None:
+        keep = ps * row[:, :, None, None]
+    return _Smoothed(ms, s_all, s_prev, s_next, s_cross, s_first, keep)
+
+
+def _smooth_cov_shared(sched: _Schedule, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Smoothed covariances P_{t|T} (T, k, k) and Cov(z_{t+1}, z_t | all) (T-1, k, k) of an episode of length T
+    without missing entries (they depend only on T).
+
+    Where the schedule is at its steady state the backward recursion converges too; once two consecutive
+    P_{t|T} agree to ``_STEADY_TOL`` the rest of the steady stretch is filled with that value.
+    """
+    k = sched.th.A.shape[0]
+    dt = sched.th.A.dtype
+    idx = sched.index(np.arange(length + 1))
+    pf_l, pp_l, rts_l = (sched.get(n).unbind(0) for n in ("pf", "pp", "rts"))
+    last = len(sched) - 1 if sched.converged else length  # time indices >= last share one schedule entry
+    ps = torch.empty((length, k, k), dtype=dt)
+    cross = torch.empty((max(length - 1, 0), k, k), dtype=dt)
+    ps_t, cross_t = ps.unbind(0), cross.unbind(0)
+    ps_t[length - 1].copy_(pf_l[idx[length - 1]])
+    t = length - 2
+    while t >= 0:
+        j, nxt = rts_l[idx[t]], ps_t[t + 1]
+        torch.mm(nxt, j.T, out=cross_t[t])
+        torch.addmm(pf_l[idx[t]], j, (nxt - pp_l[idx[t + 1]]) @ j.T, out=ps_t[t])
+        if t > last and (t - length) % 8 == 0 and float((ps_t[t] - nxt).abs().max()) <= _STEADY_TOL * float(nxt.abs().max()):
+            ps[last:t] = ps_t[t]
+            cross[last:t] = cross_t[t]
+            t = last
+        t -= 1
+    ps = _sym(ps)
+    return ps, cross
+
+
+class KalmanFilter:
+    """Online Kalman filter over ``num_envs`` parallel episodes (an :class:`~deconf.models.sequence.OnlineFilter`).
+
+    Each env keeps its filtered mean and its time index; its covariance is the model's covariance schedule at
+    that index (without missing entries the covariance does not depend on the data), so a step is a few
+    batched (num_envs, k) products. After ``reset`` an env is at the prior: ``mean`` m0, ``cov`` V0.
+    The numbers equal ``model.posterior_mean`` row by row (same update function, same schedule).
+
+    Parameters
+    ----------
+    model : LinearGaussianSSM
+        A fitted model.
+    num_envs : int
+        Number of parallel episodes.
+    """
+
+    def __init__(self, model: Any, num_envs: int = 1) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer; got {num_envs!r}")
+        self.num_envs = int(num_envs)
+        self._th = model._theta
+        self._sched = model._sched
+        self._p = model.n_features_in_
+        self._neg_ct = -self._th.C.T.contiguous()
+        self._a_t = self._th.A.T.contiguous()
+        self._mf = self._th.m0.expand(self.num_envs, -1).clone()
+        self._t = np.zeros(self.num_envs, dtype=np.int64)  # steps taken in the current episode
+        # inputs="lagged": the previous row of each env, the input of the next prediction
+        self._x_prev = None if self._th.B is None else torch.zeros((self.num_envs, self._p), dtype=self._th.A.dtype)
+
+    def reset(self, env_mask: np.ndarray | None = None) -> None:
+        """Start new episodes in the envs where ``env_mask`` (num_envs,) is True (all when omitted)."""
+        if env_mask is None:
+            self._t[:] = 0
+            return
+        m = np.asarray(env_mask)
+        if m.shape != (self.num_envs,):
+            raise ValueError(f"env_mask must have shape ({self.num_envs},); got {m.shape}")
+        self._t[m.astype(bool)] = 0
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Current E[z_t | x_{1:t}] per env, (num_envs, k); m0 right after a reset."""
+        first = torch.as_tensor(self._t == 0)
+        return torch.where(first[:, None], self._th.m0, self._mf).numpy().copy()
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Current covariance per env, (num_envs, k, k); V0 right after a reset."""
+        out = self._th.V0.expand(self.num_envs, *self._th.V0.shape).clone()
+        live = self._t > 0
+        if live.any():
+            self._sched.extend(int(self._t.max()))
+            out[torch.as_tensor(live)] = self._sched.get("pf")[torch.as_tensor(self._sched.index(self._t[live] - 1))]
+        return out.numpy()
+
+    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
+        """Observe x_t (num_envs, p), fully observed; return E[z_t | x_{1:t}] (num_envs, k).
+
+        With ``env_mask`` (num_envs,) only those envs advance (their rows of ``x`` are read); the others keep
+        their state and return their current mean.
+        """
+        xt = torch.as_tensor(np.asarray(x, dtype=np.float64))
+        if xt.shape != (self.num_envs, self._p):
+            raise ValueError(f"x must have shape ({self.num_envs}, {self._p}); got {tuple(xt.shape)}")
+        if env_mask is not None:
+            go = np.asarray(env_mask)
+            if go.shape != (self.num_envs,) or go.dtype != bool:
+                raise ValueError(f"env_mask must be a bool array of shape ({self.num_envs},); got {go.dtype} {go.shape}")
+            if not go.all():
+                keep, t_keep = self._mf.clone(), self._t.copy()
+                x_keep = None if self._x_prev is None else self._x_prev.clone()
+                self.step(torch.where(torch.as_tensor(go)[:, None], xt, torch.zeros(())).numpy())
+                self._mf[~go], self._t[~go] = keep[~go], t_keep[~go]
+                if x_keep is not None:
+                    self._x_prev[~go] = x_keep[~go]
+                return self._mf.numpy().copy()
+        if not math.isfinite(float(xt.sum())) and not bool(torch.isfinite(xt).all()):
+            raise ValueError("x contains NaN or inf; the online filter needs complete observations.")
+        th, t, sched = self._th, self._t, self._sched
+        t_min, t_max = int(t.min()), int(t.max())
+        if not sched.converged:
+            sched.extend(t_max + 1)
+        if self._x_prev is None:
+            mp = self._mf @ self._a_t
+        else:
+            mp = _predict_mean(th, self._mf, self._x_prev, self._a_t, th.B.T.contiguous())
+            self._x_prev = xt.clone()
+        if t_min == 0:
+            mp[torch.as_tensor(t == 0)] = th.m0
+        last = len(sched) - 1
+        if t_min >= last or t_min == t_max:  # every env at one schedule entry: one shared gain
+            gain = sched.get("gain")[min(t_min, last)]
+        else:
+            gain = sched.get("gain")[torch.as_tensor(sched.index(t))]
+        self._mf = _correct(mp, _innovation(mp, xt, th.d, self._neg_ct), gain)
+        t += 1
+        return self._mf.numpy().copy()
