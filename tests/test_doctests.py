@@ -33,6 +33,7 @@ MODULES = [
     "deconf.il.tasks",
     "deconf.il.vector_env",
     "deconf.il.copycat",
+    "deconf.il.regimes",
     "deconf.il.paper",
 ]
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE

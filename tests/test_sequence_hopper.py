@@ -1,8 +1,8 @@
 """Sequence substitutes on the bundled expert's Hopper-v5 demonstrations: z_t carries what x_t lacks.
 
 Held-out (by episode, the last 5 of 25) R² of a linear readout of a dropped dim from [x_t, z_t]; z_t filtered. The
-full table (both models, k in {4, 8, 16}, both drops, seeds) is ``benchmarks/hopper_recovery.py``'s; the README
-quotes it. These tests pin what was measured there (the LGSSM's defaults; the DMM in the setting that meets the
+full table (both models, k in {4, 8, 16}, both drops, seeds) is ``benchmarks/hopper_recovery.py``'s;
+``results/sequence/RESULTS.md`` quotes it. These tests pin what was measured there (the LGSSM's defaults; the DMM in the setting that meets the
 issue's 0.9 for the 2nd dim).
 """
 
