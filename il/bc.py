@@ -28,7 +28,9 @@ from __future__ import annotations
 import copy
 import json
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,15 +38,140 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
-from deconf.il.validation import (check_array, check_choice, check_columns, check_flag, check_int, check_number,
-                                  check_seed)
+from deconf.il.validation import (check_array, check_choice, check_columns, check_flag, check_hidden, check_int,
+                                  check_number, check_seed)
 
 Groups = tuple[tuple[int, ...], ...]
 
-#: The settings ``robust=True`` fills in (any of them can still be overridden by keyword).
-ROBUST_BC = {"output": "tanh", "optimizer": "adamw", "weight_decay": 1e-4, "members": 3}
-#: The settings of the original plain BC (``robust=False``).
-PLAIN_BC = {"output": "linear", "optimizer": "adam", "weight_decay": 0.0, "members": 1}
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """The BC recipe: every training setting of :func:`train_bc`, passed whole (``train_bc(x, y, config)``).
+
+    The defaults are the original plain BC; :meth:`robust` is the robust recipe. Per-call arguments (the data,
+    ``seed``, ``graph_conditioned``, ``groups``, ``columns``, ``episode_ids``, ``progress``) are not part of it.
+
+    Attributes
+    ----------
+    epochs : int
+        Passes over the training rows (shuffled minibatches, the last partial batch kept).
+    batch_size : int
+        Rows per minibatch.
+    lr : float
+        Adam(W) learning rate.
+    hidden : tuple of int
+        Hidden widths of each member network (ReLU), default 2 x 256.
+    weight_decay : float
+        The optimizer's weight decay.
+    output : {"linear", "tanh"}
+        Output layer; the tanh bound per action column (a,) is ``max(1, max |actions|)``.
+    optimizer : {"adam", "adamw"}
+        Adam (``weight_decay`` is an L2 penalty) or AdamW (decoupled decay).
+    members : int
+        Ensemble size M (members differ in their initialization only; the action is their mean).
+    input_noise : float
+        Std of Gaussian noise added to the standardized inputs during training.
+    val_frac : float
+        If > 0, the fraction of demonstration episodes held out for checkpoint selection (needs
+        ``episode_ids``).
+    batched : bool or None
+        How an ensemble is trained: stacked (True), one by one (False), or stacked where that is exact (None).
+
+    Raises
+    ------
+    TypeError
+        For a count that is not an integer, a number that is not a number, ``hidden`` that is not a sequence
+        of integers, or ``batched`` that is not True, False or None.
+    ValueError
+        For a count below 1 (``epochs``, ``batch_size``, ``members``, a hidden width), a non-positive ``lr``, a
+        negative ``weight_decay`` or ``input_noise``, ``val_frac`` outside [0, 1), or an unknown ``output`` /
+        ``optimizer``. Each message names the field.
+
+    Examples
+    --------
+    >>> from deconf.il.bc import BCConfig
+    >>> BCConfig.robust(epochs=30).members, BCConfig.robust().output, BCConfig().optimizer
+    (3, 'tanh', 'adam')
+    >>> BCConfig.from_kwargs(robust=True, members=1) == BCConfig.robust(members=1)
+    True
+    >>> BCConfig(epochs=0)
+    Traceback (most recent call last):
+        ...
+    ValueError: epochs must be at least 1; got 0
+    """
+
+    epochs: int = 50
+    batch_size: int = 256
+    lr: float = 1e-3
+    hidden: tuple[int, ...] = (256, 256)
+    weight_decay: float = 0.0
+    output: str = "linear"
+    optimizer: str = "adam"
+    members: int = 1
+    input_noise: float = 0.0
+    val_frac: float = 0.0
+    batched: bool | None = None
+
+    def __post_init__(self) -> None:
+        # every field checked here, once (the checks of deconf.il.validation); counts and widths stored as ints
+        for name in ("epochs", "batch_size"):
+            object.__setattr__(self, name, check_int(getattr(self, name), name, minimum=1))
+        check_number(self.lr, "lr", minimum=0.0, strict=True)
+        object.__setattr__(self, "hidden", check_hidden(self.hidden))
+        check_number(self.weight_decay, "weight_decay", minimum=0.0)
+        check_choice(self.output, "output", ("linear", "tanh"))
+        check_choice(self.optimizer, "optimizer", ("adam", "adamw"))
+        object.__setattr__(self, "members", check_int(self.members, "members", minimum=1))
+        check_number(self.input_noise, "input_noise", minimum=0.0)
+        check_number(self.val_frac, "val_frac", minimum=0.0, maximum=1.0, strict_max=True)
+        if self.batched is not None:
+            object.__setattr__(self, "batched", check_flag(self.batched, "batched"))
+
+    @classmethod
+    def robust(cls, **overrides: Any) -> "BCConfig":
+        """The robust recipe: a 3-member ensemble of tanh-squashed MLPs trained by AdamW with weight decay 1e-4
+        (any field can be overridden, e.g. ``BCConfig.robust(epochs=30)``)."""
+        return cls(**{"output": "tanh", "optimizer": "adamw", "weight_decay": 1e-4, "members": 3, **overrides})
+
+    @classmethod
+    def from_kwargs(cls, config: "BCConfig | None" = None, *, robust: bool | None = None,
+                    **settings: Any) -> "BCConfig":
+        """The config that :func:`train_bc`'s keyword arguments describe: ``config`` (default: the plain recipe,
+        or :meth:`robust` with ``robust=True``) with every setting that is not None applied.
+
+        Raises
+        ------
+        TypeError
+            For a setting :class:`BCConfig` does not have, a ``config`` that is not a BCConfig, or a ``robust``
+            that is not True/False.
+        ValueError
+            For both ``config`` and ``robust``, or a setting the fields refuse.
+        """
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(settings) - names)
+        if unknown:
+            raise TypeError(f"BC has no setting {', '.join(unknown)}; the settings are {', '.join(sorted(names))}")
+        if robust is not None:
+            check_flag(robust, "robust")
+        given = {k: v for k, v in settings.items() if v is not None}
+        if config is None:
+            return cls.robust(**given) if robust else cls(**given)
+        if not isinstance(config, BCConfig):
+            raise TypeError(f"config must be a BCConfig; got {type(config).__name__}")
+        if robust is not None:
+            raise ValueError("give config or robust, not both (BCConfig.robust() is the robust recipe)")
+        return replace(config, **given) if given else config
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a dict (``hidden`` a tuple)."""
+        return asdict(self)
+
+
+#: The robust recipe (:meth:`BCConfig.robust`).
+ROBUST_BC = BCConfig.robust()
+#: The original plain BC (``BCConfig()``).
+PLAIN_BC = BCConfig()
 
 
 def validate_groups(groups: Sequence[Sequence[int]], d: int) -> Groups:
@@ -117,15 +244,8 @@ class BCPolicy(nn.Module):
         check_choice(output, "output", ("linear", "tanh"))
         check_int(members, "members", minimum=1)
         check_flag(graph_conditioned, "graph_conditioned")
-        if isinstance(hidden, (str, bytes, int, np.integer)) or not hasattr(hidden, "__iter__"):
-            raise TypeError(f"hidden must be a tuple of positive integers (layer widths); got {hidden!r}")
-        for h in hidden:
-            if isinstance(h, (bool, np.bool_)) or not isinstance(h, (int, np.integer)):
-                raise TypeError(f"hidden must hold positive integers (layer widths); got {hidden!r}")
-            if h < 1:
-                raise ValueError(f"hidden must hold positive integers (layer widths); got {hidden!r}")
         self.input_dim, self.action_dim = int(input_dim), int(action_dim)
-        self.hidden, self.graph_conditioned = tuple(int(h) for h in hidden), bool(graph_conditioned)
+        self.hidden, self.graph_conditioned = check_hidden(hidden), bool(graph_conditioned)
         self.output, self.members = output, int(members)
         self.columns = None if columns is None else check_columns(columns, "columns", self.input_dim)
         width_in = self.input_dim if self.columns is None else len(self.columns)
@@ -406,30 +526,20 @@ def _validation_split(episode_ids: np.ndarray, val_frac: float, seed: int) -> np
     return np.isin(episode_ids, val)
 
 
+#: the :func:`train_bc` arguments that are not part of the recipe (:class:`BCConfig`): the data and this fit's own
+PER_CALL = ("seed", "graph_conditioned", "progress", "episode_ids", "groups", "columns")
+
+
 def _check_train_args(inputs: np.ndarray, actions: np.ndarray, args: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Every :func:`train_bc` argument, checked before anything is computed; returns the data as numpy arrays."""
+    """The data and the per-call :func:`train_bc` arguments, checked before anything is computed (the recipe's
+    fields were checked by :class:`BCConfig`); returns the data as numpy arrays."""
     x = check_array(inputs, "inputs", min_rows=2)
     y = check_array(actions, "actions", min_rows=2)
     if len(x) != len(y):
         raise ValueError(f"inputs and actions must have the same number of rows; got {len(x)} and {len(y)}")
-    check_int(args["epochs"], "epochs", minimum=1)
-    check_int(args["batch_size"], "batch_size", minimum=1)
-    check_number(args["lr"], "lr", minimum=0.0, strict=True)
     check_seed(args["seed"])
-    for flag in ("graph_conditioned", "progress", "robust"):
+    for flag in ("graph_conditioned", "progress"):
         check_flag(args[flag], flag)
-    if args["batched"] is not None:
-        check_flag(args["batched"], "batched")
-    if args["weight_decay"] is not None:
-        check_number(args["weight_decay"], "weight_decay", minimum=0.0)
-    if args["output"] is not None:
-        check_choice(args["output"], "output", ("linear", "tanh"))
-    if args["optimizer"] is not None:
-        check_choice(args["optimizer"], "optimizer", ("adam", "adamw"))
-    if args["members"] is not None:
-        check_int(args["members"], "members", minimum=1)
-    check_number(args["input_noise"], "input_noise", minimum=0.0)
-    check_number(args["val_frac"], "val_frac", minimum=0.0, maximum=1.0, strict_max=True)
     if args["episode_ids"] is not None:
         ids = check_array(args["episode_ids"], "episode_ids", ndim=1, integer=True)
         if len(ids) != len(x):
@@ -442,21 +552,22 @@ def _check_train_args(inputs: np.ndarray, actions: np.ndarray, args: dict) -> tu
 def train_bc(
     inputs: np.ndarray,
     actions: np.ndarray,
+    config: BCConfig | None = None,
     *,
-    epochs: int = 50,
-    batch_size: int = 256,
-    lr: float = 1e-3,
-    hidden: tuple[int, ...] = (256, 256),
+    epochs: int | None = None,
+    batch_size: int | None = None,
+    lr: float | None = None,
+    hidden: tuple[int, ...] | None = None,
     weight_decay: float | None = None,
     seed: int = 0,
     graph_conditioned: bool = False,
     progress: bool = True,
-    robust: bool = False,
+    robust: bool | None = None,
     output: str | None = None,
     optimizer: str | None = None,
     members: int | None = None,
-    input_noise: float = 0.0,
-    val_frac: float = 0.0,
+    input_noise: float | None = None,
+    val_frac: float | None = None,
     episode_ids: np.ndarray | None = None,
     groups: Sequence[Sequence[int]] | None = None,
     columns: Sequence[int] | None = None,
@@ -464,14 +575,20 @@ def train_bc(
 ) -> BCPolicy:
     """Fit a BC policy by minibatch Adam(W) on the mean squared error to the expert actions.
 
+    The recipe is a :class:`BCConfig`, passed whole (``train_bc(x, y, BCConfig.robust())``) or described by
+    keyword arguments (``train_bc(x, y, robust=True, epochs=30)``); a keyword given with a ``config`` overrides
+    that field (:meth:`BCConfig.from_kwargs`). A recipe keyword left at None keeps the config's value.
+
     Parameters
     ----------
     inputs : array-like of shape (n, d)
         Policy inputs, e.g. ``Demonstrations.inputs(...)``.
     actions : array-like of shape (n, a)
         Expert actions.
+    config : BCConfig, optional
+        The recipe (default: ``BCConfig()``, the plain one, or ``BCConfig.robust()`` with ``robust``).
     epochs, batch_size, lr
-        Optimization settings (shuffled minibatches, the last partial batch kept).
+        Optimization settings (shuffled minibatches, the last partial batch kept; default 50, 256, 1e-3).
     hidden : tuple of int
         Hidden widths (default 2 x 256 ReLU).
     weight_decay : float, optional
@@ -482,9 +599,9 @@ def train_bc(
         Train with masks ``G ~ Bernoulli(0.5)`` of shape (batch, d), resampled every batch.
     progress : bool
         Show a tqdm bar over epochs.
-    robust : bool
-        Use the robust recipe :data:`ROBUST_BC` (3-member tanh ensemble, AdamW 1e-4) for every setting
-        not given.
+    robust : bool, optional
+        Start from the robust recipe :meth:`BCConfig.robust` (3-member tanh ensemble, AdamW 1e-4) instead of
+        the plain one (not with ``config``).
     output : {"linear", "tanh"}, optional
         Output layer (default: linear, tanh with ``robust``). The tanh bound per action column is
         ``max(1, max |actions|)`` (1 for Hopper's [-1, 1] actions).
@@ -493,12 +610,12 @@ def train_bc(
     members : int, optional
         Ensemble size (default 1, 3 with ``robust``). Members differ in their initialization only (same
         minibatches; member 0 follows exactly the single network's trajectory); the action is their mean.
-    input_noise : float
-        Std of Gaussian noise added to the standardized inputs during training (noise injection).
-    val_frac : float
+    input_noise : float, optional
+        Std of Gaussian noise added to the standardized inputs during training (noise injection; default 0).
+    val_frac : float, optional
         If > 0, hold out this fraction of the demonstration episodes (needs ``episode_ids``), compute
         their MSE after every epoch and return the checkpoint with the lowest one (early stopping by
-        checkpoint selection). The policy's ``val_losses_`` attribute holds the curve.
+        checkpoint selection; default 0). The policy's ``val_losses_`` attribute holds the curve.
     episode_ids : array-like of shape (n,), optional
         Episode of each row, for ``val_frac``.
     groups : sequence of sequence of int, optional
@@ -510,11 +627,11 @@ def train_bc(
     batched : bool, optional
         How an ensemble (M > 1) is trained: ``True`` stacks the members into one batched network
         (:class:`StackedMembers`: one ``baddbmm`` per layer after the first, one optimizer update of the stacked
-        tensors), ``False`` runs them one by one, and ``None`` (default) stacks them where that gives the one-by-one
-        numbers bit for bit (:func:`batched_is_exact`, checked once per shape on this host; the case for the
-        study's Hopper policies here) and otherwise runs them one by one. Forced with ``True`` on shapes where the
-        check fails, the members' rounding differs in the last bits and so their trajectories drift apart (the
-        same recipe, the same numbers in distribution, not the same numbers). Single networks ignore it.
+        tensors), ``False`` runs them one by one, and ``None`` (the config's default) stacks them where that gives
+        the one-by-one numbers bit for bit (:func:`batched_is_exact`, checked once per shape on this host; the case
+        for the study's Hopper policies here) and otherwise runs them one by one. Forced with ``True`` on shapes
+        where the check fails, the members' rounding differs in the last bits and so their trajectories drift apart
+        (the same recipe, the same numbers in distribution, not the same numbers). Single networks ignore it.
 
     Returns
     -------
@@ -531,16 +648,24 @@ def train_bc(
         For data that is not 2-D, has fewer than 2 rows, NaN or inf, or rows that do not match; a count below 1
         (``epochs``, ``batch_size``, ``members``), a non-positive ``lr``, a negative ``weight_decay`` or
         ``input_noise``, ``val_frac`` outside [0, 1), an unknown ``output`` / ``optimizer``, ``columns`` out of
-        range or repeated, ``groups`` that do not partition the columns. Each message names the argument.
+        range or repeated, ``groups`` that do not partition the columns, both ``config`` and ``robust``. Each
+        message names the argument.
     """
     x_in, y_in = _check_train_args(inputs, actions, locals())  # locals() holds the parameters only, here
+    cfg = BCConfig.from_kwargs(config, robust=robust, epochs=epochs, batch_size=batch_size, lr=lr, hidden=hidden,
+                               weight_decay=weight_decay, output=output, optimizer=optimizer, members=members,
+                               input_noise=input_noise, val_frac=val_frac, batched=batched)
+    return _fit(x_in, y_in, cfg, seed=seed, graph_conditioned=graph_conditioned, progress=progress,
+                episode_ids=episode_ids, groups=groups, columns=columns)
+
+
+def _fit(x_in: np.ndarray, y_in: np.ndarray, cfg: BCConfig, *, seed: int, graph_conditioned: bool, progress: bool,
+         episode_ids: np.ndarray | None, groups: Sequence[Sequence[int]] | None,
+         columns: Sequence[int] | None) -> BCPolicy:
+    """:func:`train_bc` on checked data and a checked recipe."""
     seed = int(seed)  # a numpy integer too (torch.Generator takes Python ints only)
-    preset = {**(ROBUST_BC if robust else PLAIN_BC)}
-    for key, val in (("output", output), ("optimizer", optimizer), ("weight_decay", weight_decay),
-                     ("members", members)):
-        if val is not None:
-            preset[key] = val
-    members = int(preset["members"])
+    epochs, batch_size, lr, hidden = cfg.epochs, cfg.batch_size, cfg.lr, cfg.hidden
+    input_noise, val_frac, batched, members = cfg.input_noise, cfg.val_frac, cfg.batched, cfg.members
     x = torch.as_tensor(x_in, dtype=torch.float32)
     y = torch.as_tensor(y_in, dtype=torch.float32)
     for name, raw, t in (("inputs", x_in, x), ("actions", y_in, y)):
@@ -550,14 +675,14 @@ def train_bc(
     n, d = x.shape
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        policy = BCPolicy(d, y.shape[1], hidden, graph_conditioned=graph_conditioned, output=preset["output"],
+        policy = BCPolicy(d, y.shape[1], hidden, graph_conditioned=graph_conditioned, output=cfg.output,
                           members=members, columns=columns, groups=groups)
     dm = policy.mask_dim
     xs = x if columns is None else x[:, list(policy.columns)]
     std = xs.std(0)
     policy.input_mean.copy_(xs.mean(0))
     policy.input_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
-    if preset["output"] == "tanh":
+    if cfg.output == "tanh":
         policy.action_scale.copy_(torch.clamp(y.abs().max(0).values, min=1.0))
     val = np.zeros(n, dtype=bool)
     if val_frac > 0:
@@ -571,12 +696,12 @@ def train_bc(
     sizes = [min(batch_size, n_train)] + ([n_train % batch_size] if n_train > batch_size and n_train % batch_size else [])
     stacked = None
     if members > 1 and (batched or (batched is None and batched_is_exact(
-            policy, sizes, preset["optimizer"], lr, preset["weight_decay"]))):
+            policy, sizes, cfg.optimizer, lr, cfg.weight_decay))):
         stacked = StackedMembers(policy)
     model = policy if stacked is None else stacked
-    opt_cls = torch.optim.AdamW if preset["optimizer"] == "adamw" else torch.optim.Adam
+    opt_cls = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
     opt = opt_cls(list(policy.parameters()) if stacked is None else stacked.parameters(), lr=lr,
-                  weight_decay=preset["weight_decay"])
+                  weight_decay=cfg.weight_decay)
     n_groups = len(policy.groups) if policy.groups is not None else dm
     expand = None
     if policy.groups is not None:
@@ -612,8 +737,8 @@ def train_bc(
     return policy.eval()
 
 
-def refit_bc(inputs: np.ndarray, actions: np.ndarray, mask: np.ndarray, *, robust: bool = True,
-             **kwargs) -> BCPolicy:
+def refit_bc(inputs: np.ndarray, actions: np.ndarray, mask: np.ndarray, config: BCConfig | None = None, *,
+             robust: bool | None = None, **kwargs) -> BCPolicy:
     """A plain (by default robust) BC on exactly the inputs a chosen graph keeps.
 
     Parameters
@@ -622,8 +747,11 @@ def refit_bc(inputs: np.ndarray, actions: np.ndarray, mask: np.ndarray, *, robus
     actions : array-like of shape (n, a)
     mask : array-like of shape (d,)
         The chosen per-input graph (e.g. ``MaskResult.mask``); columns with a 0 are not used.
-    robust : bool
-        Passed to :func:`train_bc`, as are ``kwargs`` (``epochs``, ``seed``, ``progress``, ...).
+    config : BCConfig, optional
+        The recipe (default: the robust one, :meth:`BCConfig.robust`).
+    robust : bool, optional
+        Passed to :func:`train_bc` (True when no ``config`` is given), as are ``kwargs`` (``epochs``, ``seed``,
+        ``progress``, ...).
 
     Returns
     -------
@@ -638,4 +766,6 @@ def refit_bc(inputs: np.ndarray, actions: np.ndarray, mask: np.ndarray, *, robus
     cols = np.flatnonzero(m > 0)
     if len(cols) == 0:
         raise ValueError("mask keeps no input: the chosen graph must keep at least one column")
-    return train_bc(inputs, actions, robust=robust, columns=cols.tolist(), **kwargs)
+    if config is None and robust is None:
+        robust = True
+    return train_bc(inputs, actions, config, robust=robust, columns=cols.tolist(), **kwargs)

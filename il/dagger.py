@@ -14,7 +14,7 @@ Online Learning" (DAgger, with beta = 0: the learner always drives).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import gymnasium as gym
@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium.vector import VectorEnv
 from tqdm.auto import tqdm
 
-from deconf.il.bc import BCPolicy, train_bc
+from deconf.il.bc import BCConfig, BCPolicy, train_bc
 from deconf.il.expert_labels import collect_expert_labels, true_state
 from deconf.il.validation import check_array, check_callable, check_flag, check_int, check_policy, check_seed
 
@@ -50,6 +50,9 @@ class DaggerResult:
     labels_per_round: np.ndarray
     expert_queries: int
     episodes: int
+
+
+_RECIPE = {f.name for f in fields(BCConfig)}
 
 
 def _check_dagger_args(expert: Any, make_env_fn: Any, inputs: Any, actions: Any, iterations: Any,
@@ -97,6 +100,7 @@ def dagger(
     expert_labels: int = 2000,
     seed: int = 0,
     train_kwargs: dict[str, Any] | None = None,
+    config: BCConfig | None = None,
     wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None,
     state_fn: Callable[[gym.Env], np.ndarray] = true_state,
     progress: bool = False,
@@ -122,7 +126,11 @@ def dagger(
         Seeds BC and the episodes (round t's episodes start at ``reset(seed=seed * 1000 + 100 * t + e)``
         offset by 10**6, away from demonstration seeds).
     train_kwargs : dict, optional
-        Passed to :func:`~deconf.il.bc.train_bc` (default ``{"robust": True}``).
+        Passed to :func:`~deconf.il.bc.train_bc`; its recipe settings (``epochs``, ``robust``, ...) override
+        ``config``'s fields.
+    config : BCConfig, optional
+        The recipe of every round's fit (default :meth:`BCConfig.robust() <deconf.il.bc.BCConfig.robust>`); each
+        fit gets it whole, as ``config=``, with ``val_frac`` 0.
     wrap_vector : callable, optional
         Wraps the vector env (e.g. appends z for all sub-envs in one batch), as in :func:`~deconf.il.evaluate.evaluate`.
     state_fn : callable
@@ -130,7 +138,8 @@ def dagger(
     progress : bool
         tqdm bar over rounds.
     fit : callable
-        Trains each round's policy, called as ``fit(inputs, actions, **train_kwargs, seed=seed, progress=False)``;
+        Trains each round's policy, called as ``fit(inputs, actions, config=recipe, **rest, seed=seed,
+        progress=False)`` (``rest``: the settings of ``train_kwargs`` that are not the recipe's);
         default :func:`~deconf.il.bc.train_bc`. Round 0 fits the demonstrations alone and is given ``inputs`` and
         ``actions`` as passed, so a memo of ``train_bc`` (:func:`deconf.il.paper.cell.shared_bc`) shares it with a
         plain BC of the same data and settings (the same fit bit for bit: train_bc reads its data as float32
@@ -153,9 +162,13 @@ def dagger(
     """
     _check_dagger_args(expert, make_env_fn, inputs, actions, iterations, episodes_per_iteration, expert_labels, seed,
                        train_kwargs, wrap_vector, state_fn, progress, fit)
-    kw = {"robust": True, **(train_kwargs or {}), "seed": seed, "progress": False}
-    kw.pop("episode_ids", None)
-    kw.pop("val_frac", None)  # aggregated rows have no demonstration episode ids
+    rest = dict(train_kwargs or {})
+    rest.pop("episode_ids", None)
+    base, robust = rest.pop("config", config), rest.pop("robust", None)
+    recipe = BCConfig.from_kwargs(base, robust=True if base is None and robust is None else robust,
+                                  **{k: rest.pop(k) for k in list(rest) if k in _RECIPE})
+    recipe = replace(recipe, val_frac=0.0)  # aggregated rows have no demonstration episode ids
+    kw = {**rest, "config": recipe, "seed": seed, "progress": False}
     x, y = [np.asarray(inputs, dtype=np.float32)], [np.asarray(actions, dtype=np.float32)]
     T, E = int(iterations), int(episodes_per_iteration)
     returns, per_round = np.zeros((T, E)), np.zeros(T, dtype=np.int64)

@@ -17,7 +17,7 @@ import numpy as np
 from deconf.models.validation import check_seed, to_numpy
 
 __all__ = ["check_seed", "check_int", "check_number", "check_flag", "check_choice", "check_callable",
-           "check_policy", "check_array", "check_columns", "check_actions"]
+           "check_policy", "check_array", "check_columns", "check_actions", "check_hidden"]
 
 
 def check_int(value: Any, name: str, *, minimum: int | None = None, allow_none: bool = False) -> int | None:
@@ -52,6 +52,18 @@ def check_flag(value: Any, name: str) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise TypeError(f"{name} must be True or False; got {value!r} ({type(value).__name__})")
     return bool(value)
+
+
+def check_hidden(value: Any, name: str = "hidden") -> tuple[int, ...]:
+    """Hidden layer widths: a sequence of positive integers, returned as a tuple of ints."""
+    if isinstance(value, (str, bytes, int, np.integer)) or not hasattr(value, "__iter__"):
+        raise TypeError(f"{name} must be a tuple of positive integers (layer widths); got {value!r}")
+    for h in value:
+        if isinstance(h, (bool, np.bool_)) or not isinstance(h, (int, np.integer)):
+            raise TypeError(f"{name} must hold positive integers (layer widths); got {value!r}")
+        if h < 1:
+            raise ValueError(f"{name} must hold positive integers (layer widths); got {value!r}")
+    return tuple(int(h) for h in value)
 
 
 def check_choice(value: Any, name: str, choices: Sequence[str]) -> str:

@@ -129,3 +129,26 @@ def test_save_load_v2_fields_and_v1_files(tmp_path, data):
                         "hidden": "[8]", "graph_conditioned": "false"})
     v1 = load_policy(tmp_path / "v1.safetensors")
     np.testing.assert_array_equal(v1.predict(x[:4]), old.eval().predict(x[:4]))
+
+
+def test_a_bc_config_passed_whole_is_the_keywords_bit_for_bit():
+    """``train_bc(x, y, BCConfig.robust(...))`` trains the very policy the keywords describe; keywords override
+    a config's fields; the fields are checked once, in BCConfig, with the keywords' messages."""
+    from deconf.il.bc import ROBUST_BC, BCConfig
+
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(120, 3)), rng.uniform(-1, 1, size=(120, 2))
+    kw = {"epochs": 2, "hidden": (16,), "seed": 1, "progress": False}
+    by_keywords = train_bc(x, y, robust=True, **kw)
+    by_config = train_bc(x, y, BCConfig.robust(epochs=2, hidden=(16,)), seed=1, progress=False)
+    np.testing.assert_array_equal(by_keywords.predict(x), by_config.predict(x))
+    override = train_bc(x, y, config=BCConfig.robust(epochs=5, hidden=(16,)), epochs=2, seed=1, progress=False)
+    np.testing.assert_array_equal(override.predict(x), by_config.predict(x))
+    assert ROBUST_BC == BCConfig.robust() and (ROBUST_BC.members, ROBUST_BC.output) == (3, "tanh")
+    assert BCConfig(hidden=[8, np.int64(4)]).hidden == (8, 4)
+    with pytest.raises(ValueError, match="epochs must be at least 1"):
+        BCConfig(epochs=0)
+    with pytest.raises(ValueError, match="config or robust, not both"):
+        train_bc(x, y, BCConfig(), robust=True)
+    with pytest.raises(TypeError, match="no setting epoch"):
+        BCConfig.from_kwargs(epoch=3)

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from deconf.il.bc import train_bc
+from deconf.il.bc import BCConfig, train_bc
 from deconf.il.controls import HistoryStack, PhysicsControl, RandomProjection
 from deconf.il.dagger import dagger
 from deconf.il.demonstrations import Demonstrations
@@ -184,7 +184,8 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
            n_state: int, n_prev: int, seed: int, expert: Any, progress: bool) -> tuple[Any, dict[str, Any]]:
     """Train the cell's policy (BC, DAgger, or a graph-conditioned BC and its mask search); returns the action
     function and what the training recorded (curve, mask, budgets, refit returns)."""
-    bc = {"epochs": profile.bc_epochs, "seed": seed, "progress": progress, **profile.bc}
+    config = profile.bc_config()
+    bc = {"seed": seed, "progress": progress}
     # curves of every cell have the profile's iteration count (NaN-padded), so cells stack in one results file
     T = max([profile.mask.iterations] + [profile.mask_settings(m).iterations for m in profile.mask_modes])
     out: dict[str, Any] = {"curve": np.full(T, np.nan), "mask": ""}
@@ -195,20 +196,19 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
         guard_labels = 2 * budget.guard_labels if budget.guard_episodes > 0 and profile.refit else 0
         dag = dagger(expert, env_fn, inputs, actions, iterations=budget.iterations,
                      episodes_per_iteration=budget.episodes_per_iteration,
-                     expert_labels=budget.expert_labels + guard_labels, seed=seed,
-                     train_kwargs={k: v for k, v in bc.items() if k not in ("seed", "progress")}, wrap_vector=wrap)
+                     expert_labels=budget.expert_labels + guard_labels, seed=seed, config=config, wrap_vector=wrap)
         out.update(expert_queries=int(dag.expert_queries), episodes_used=int(dag.episodes))
         return dag.policy.predict, out
     if not cell.mask_learning:
-        return shared_bc(inputs, actions, **bc).predict, out
+        return shared_bc(inputs, actions, config, **bc).predict, out
     groups = _input_groups(n_state, n_prev, inputs.shape[1]) if profile.mask_groups else None
-    policy = shared_bc(inputs, actions, graph_conditioned=True, groups=groups, **bc)
+    policy = shared_bc(inputs, actions, config, graph_conditioned=True, groups=groups, **bc)
     if cell.mask_mode == "expert" and expert is None:
         raise ValueError("an expert-query mask search needs the expert (expert=)")
 
     def refit(graph: np.ndarray) -> Any:
         if graph.any():  # refit_bc's plain BC on the kept columns (through the memo: all columns = plain BC)
-            return shared_bc(inputs, actions, columns=np.flatnonzero(graph).tolist(), **{"robust": False, **bc}).predict
+            return shared_bc(inputs, actions, config, columns=np.flatnonzero(graph).tolist(), **bc).predict
         mean_action = actions.mean(0)  # a graph that keeps no input: the best such policy is the mean action
         return lambda obs: np.broadcast_to(mean_action, (len(obs), len(mean_action)))
 
@@ -233,11 +233,9 @@ BC_MEMO_SIZE = 6
 
 
 def _bc_key(inputs: Any, actions: Any, kwargs: dict[str, Any]) -> str | None:
-    """A digest of everything :func:`train_bc` reads: the data (bytes, shapes, dtypes), every setting with the
-    defaults filled in, and torch's thread count and default dtype. None when a setting is not plain data
-    (then the fit is not shared)."""
-    import inspect
-
+    """A digest of everything :func:`train_bc` reads: the data (bytes, shapes, dtypes), the resolved recipe
+    (:class:`~deconf.il.bc.BCConfig`), the per-call settings with their defaults filled in, and torch's thread
+    count and default dtype. None when a setting is not plain data (then the fit is not shared)."""
     def digest(a: Any) -> str:
         a = np.ascontiguousarray(a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else a)
         if a.dtype.kind not in "biuf":
@@ -251,31 +249,36 @@ def _bc_key(inputs: Any, actions: Any, kwargs: dict[str, Any]) -> str | None:
             return o.item()
         raise TypeError(f"cannot key a {type(o).__name__}")
 
+    kw = dict(kwargs)
+    per_call = {"seed": 0, "graph_conditioned": False, "episode_ids": None, "groups": None, "columns": None}
+    call = {k: kw.pop(k, default) for k, default in per_call.items()}
+    kw.pop("progress", None)
     try:
-        bound = inspect.signature(train_bc).bind(inputs, actions, **kwargs)
-    except TypeError:
+        recipe = BCConfig.from_kwargs(kw.pop("config", None), robust=kw.pop("robust", None), **kw)
+    except (TypeError, ValueError):
         return None  # train_bc will raise its own error
-    bound.apply_defaults()
-    kw = {k: v for k, v in bound.arguments.items() if k not in ("inputs", "actions", "progress")}
-    cols = kw.get("columns")
+    cols = call["columns"]
     if cols is not None and list(np.asarray(cols).tolist()) == list(range(np.shape(inputs)[1])):
-        kw["columns"] = None  # a refit on all columns is plain BC bit for bit (tested)
+        call["columns"] = None  # a refit on all columns is plain BC bit for bit (tested)
     try:
-        text = json.dumps([digest(np.asarray(inputs)), digest(np.asarray(actions)), kw, torch.get_num_threads(),
-                           str(torch.get_default_dtype())], sort_keys=True, default=plain)
+        text = json.dumps([digest(np.asarray(inputs)), digest(np.asarray(actions)), recipe.to_dict(), call,
+                           torch.get_num_threads(), str(torch.get_default_dtype())], sort_keys=True, default=plain)
     except (TypeError, ValueError):
         return None
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def shared_bc(inputs: np.ndarray, actions: np.ndarray, **kwargs: Any) -> Any:
+def shared_bc(inputs: np.ndarray, actions: np.ndarray, config: BCConfig | None = None, **kwargs: Any) -> Any:
     """:func:`~deconf.il.bc.train_bc`, memoized in this process.
 
     ``train_bc`` is a pure function of its arguments (it seeds its own generators and leaves the global RNG
     alone), so cells of one seed that train the same network share one fit: plain BC, the guard's refit on all
-    inputs (in both mask modes), and the graph-conditioned policy of both mask modes. The policies are returned
-    in eval mode and only ever read. Keeps the last :data:`BC_MEMO_SIZE` policies.
+    inputs (in both mask modes), and the graph-conditioned policy of both mask modes. Fits are keyed by the
+    resolved recipe, so a :class:`~deconf.il.bc.BCConfig` and the keywords that describe it share one. The
+    policies are returned in eval mode and only ever read. Keeps the last :data:`BC_MEMO_SIZE` policies.
     """
+    if config is not None:
+        kwargs = {**kwargs, "config": config}
     key = _bc_key(inputs, actions, kwargs)
     if key is None:
         return train_bc(inputs, actions, **kwargs)

@@ -14,12 +14,11 @@ says exactly how it was made.
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import asdict, dataclass, field, fields, replace
 from collections.abc import Sequence
 from typing import Any
 
-from deconf.il.bc import PLAIN_BC, ROBUST_BC, train_bc
+from deconf.il.bc import BCConfig
 from deconf.il.mask_intervention import MODES, MaskInterventionConfig
 from deconf.models import MODELS
 
@@ -62,7 +61,8 @@ class Profile:
     model_kwargs : dict
         Extra hyperparameters per factor model (e.g. fewer SVI steps in the smoke profile).
     bc : dict
-        Extra :func:`~deconf.il.bc.train_bc` settings for every BC in the cell (e.g. ``{"robust": True}``).
+        Fields of the BC recipe that differ from the plain :class:`~deconf.il.bc.BCConfig` (e.g.
+        ``{"robust": True}``: the robust recipe); :meth:`bc_config` builds the recipe every BC in the cell uses.
     mask_groups : bool
         Search (and train the graph-conditioned policy) over three input groups, kept state | previous action
         | z, instead of per input.
@@ -137,14 +137,15 @@ class Profile:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def bc_config(self) -> BCConfig:
+        """The BC recipe of every BC in this profile's cells: ``bc_epochs`` and ``bc`` applied to the plain (or,
+        with ``bc["robust"]``, the robust) :class:`~deconf.il.bc.BCConfig`."""
+        return BCConfig.from_kwargs(**{"epochs": self.bc_epochs, **self.bc})
+
     def bc_settings(self) -> dict[str, Any]:
-        """Every :func:`~deconf.il.bc.train_bc` setting of this profile's BC (the function's defaults with the
-        profile's ``bc_epochs`` and ``bc`` applied); per-call arguments (data, seed, graph) excluded."""
-        per_call = {"inputs", "actions", "seed", "progress", "graph_conditioned", "groups", "columns", "episode_ids"}
-        sig = inspect.signature(train_bc).parameters
-        out = {**{n: p.default for n, p in sig.items() if n not in per_call}, "epochs": self.bc_epochs, **self.bc}
-        preset = ROBUST_BC if out["robust"] else PLAIN_BC  # what train_bc fills in for settings left at None
-        return {**out, **{k: v for k, v in preset.items() if out.get(k) is None}}
+        """Every setting of this profile's BC recipe (:meth:`bc_config`) and whether it started from the robust
+        one, as a dict (what a results file records)."""
+        return {**self.bc_config().to_dict(), "robust": bool(self.bc.get("robust", False))}
 
     def model_settings(self, model: str) -> dict[str, Any]:
         """Keyword arguments of the factor model ``model`` in this profile (Hopper defaults + profile overrides)."""
