@@ -135,8 +135,13 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
         if not self.is_fitted:
             raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call .fit(x) first.")
 
-    def _prepare(self, x: Any, mask: Any = None, *, fitting: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Validate (x, mask) and return tensors in the model's dtype (and the hyperparameters when fitting)."""
+    def _prepare(
+        self, x: Any, mask: Any = None, *, fitting: bool = False, name: str = "x"
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Validate (x, mask) and return tensors in the model's dtype (and the hyperparameters when fitting).
+
+        After fitting, ``x`` must have the ``n_features_in_`` columns the model was fitted on (scikit-learn's
+        ``validate_data(reset=False)`` check, with its wording); ``name`` is the argument named in the errors."""
         if fitting:
             self._check_params()
         else:
@@ -146,20 +151,22 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
         m = None
         if mask is not None:
             if len(shape) != 2:
-                raise ValueError(f"x must be 2-D of shape (n_samples, n_features); got shape {shape}")
+                raise ValueError(f"{name} must be 2-D of shape (n_samples, n_features); got shape {shape}")
             m = as_mask(mask, shape)
             if bool(m.all()):
                 m = None
         t = as_data(
             x,
+            name,
             dtype=self.dtype,
             mask=m,
             min_rows=2 if fitting else 1,
             n_features=None if fitting else self.n_features_in_,
+            owner=type(self).__name__,
         )
         if fitting:  # a sequence model's state may be wider than an observation (k >= p)
             check_latent_dim(self.latent_dim, None if self.sequential else t.shape[1])
-            check_fit_data(t, mask=m)
+            check_fit_data(t, name, mask=m)
         return t, m
 
     def fit(self, X: Any, y: Any = None, *, mask: Any = None, seed: int = 0) -> "FactorModel":
@@ -180,7 +187,7 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
         self
         """
         seed = check_seed(seed)
-        t, m = self._prepare(X, mask, fitting=True)
+        t, m = self._prepare(X, mask, fitting=True, name="X")
         self._fit(t, m, seed=seed)
         self.n_features_in_ = int(t.shape[1])
         self._x_train = (t, m)
@@ -192,13 +199,16 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
     # ------------------------------------------------------------------ posterior
     def posterior_mean(self, x: Any, *, mask: Any = None) -> np.ndarray:
         """E[z | x_obs] for each row: array-like (n, p) -> (n, k)."""
-        t, m = self._prepare(x, mask)
-        with torch.no_grad():
-            return self._posterior_mean(t, m).double().numpy()
+        return self._posterior_mean_of(x, mask, "x")
 
     def transform(self, X: Any) -> np.ndarray:
         """Alias of :meth:`posterior_mean` (scikit-learn naming): (n, p) -> (n, k)."""
-        return self.posterior_mean(X)
+        return self._posterior_mean_of(X, None, "X")
+
+    def _posterior_mean_of(self, x: Any, mask: Any, name: str) -> np.ndarray:
+        t, m = self._prepare(x, mask, name=name)
+        with torch.no_grad():
+            return self._posterior_mean(t, m).double().numpy()
 
     def sample_latent(self, x: Any, num_samples: int, *, mask: Any = None, seed: int = 0) -> np.ndarray:
         """Draws from (an approximation of) p(z | x_obs): (n, p) -> (s, n, k)."""
@@ -290,13 +300,16 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
 
     def score_samples(self, x: Any, *, mask: Any = None) -> np.ndarray:
         """Per-row log p(x_i,obs): (n, p) -> (n,). Exact for PPCA; an estimate for the SVI models."""
-        t, m = self._prepare(x, mask)
-        with torch.no_grad():
-            return self._score_samples(t, m).double().numpy()
+        return self._score_samples_of(x, mask, "x")
 
     def score(self, X: Any, y: Any = None, *, mask: Any = None) -> float:
         """Mean per-row log-likelihood of ``X`` (``y`` is ignored); what ``GridSearchCV`` maximises by default."""
-        return float(np.mean(self.score_samples(X, mask=mask)))
+        return float(np.mean(self._score_samples_of(X, mask, "X")))
+
+    def _score_samples_of(self, x: Any, mask: Any, name: str) -> np.ndarray:
+        t, m = self._prepare(x, mask, name=name)
+        with torch.no_grad():
+            return self._score_samples(t, m).double().numpy()
 
     @abstractmethod
     def _posterior_mean(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor: ...

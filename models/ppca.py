@@ -258,14 +258,18 @@ class PPCA(FactorModel):
 
     def posterior_mean(self, x: Any, *, mask: Any = None) -> np.ndarray:
         """Exact posterior mean M^{-1} W^T (x - mu): (n, p) -> (n, k)."""
+        return super().posterior_mean(x, mask=mask)
+
+    def _posterior_mean_of(self, x: Any, mask: Any, name: str) -> np.ndarray:
         if mask is not None or not self.is_fitted:
-            return super().posterior_mean(x, mask=mask)
+            return super()._posterior_mean_of(x, mask, name)
         # Fast path: a NaN/inf entry of x makes its row of x @ A non-finite (inf * 0 = NaN), so checking
         # the small output replaces a pass over x. Exact zeros in W could hide one, so then check x too.
-        t = as_data(x, dtype=self.dtype, min_rows=1, n_features=self.n_features_in_, check_finite=False)
+        kw = {"min_rows": 1, "n_features": self.n_features_in_, "owner": type(self).__name__}
+        t = as_data(x, name, dtype=self.dtype, check_finite=False, **kw)
         z = self._posterior(t, None)[0]
         if not bool(torch.isfinite(z.sum())) or bool((self._W == 0).any()):
-            as_data(t, min_rows=1, n_features=self.n_features_in_)
+            as_data(t, name, **kw)
         return z.numpy()
 
     def _posterior_mean(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:

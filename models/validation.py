@@ -35,8 +35,13 @@ def as_data(
     n_features: int | None = None,
     check_finite: bool = True,
     mask_hint: bool = True,
+    owner: str = "the model",
 ) -> torch.Tensor:
     """Validate a data matrix and return it as a 2-D floating tensor.
+
+    The shape errors use scikit-learn's wording (``check_array`` and ``validate_data``: "Reshape your data",
+    "0 feature(s) (shape=(12, 0)) while a minimum of 2 is required", "X has 3 features, but PPCA is expecting
+    4 features as input"), so its ``check_estimator`` recognises them; NaN, inf and overflow get deconf's own.
 
     Parameters
     ----------
@@ -55,31 +60,43 @@ def as_data(
     mask_hint : bool
         Whether the NaN error suggests ``mask=``: True for the models' own methods, which take it; False for
         callers that need complete rows (``deconf.substitute``, ``transform``, ``compare``, the CLI).
+    owner : str
+        What was fitted on ``n_features`` columns, for the width error (a model's class name).
 
     Raises
     ------
     TypeError
-        For non-numeric data (strings, objects, booleans).
+        For non-numeric data (strings, booleans, objects that are not all numbers).
     ValueError
-        For wrong ndim, too few rows or columns, a width mismatch, NaN or inf.
+        For complex numbers, wrong ndim, too few rows or columns, a width mismatch, NaN or inf.
     """
     arr = to_numpy(x, name)
+    if arr.dtype.kind == "O":  # numbers stored as objects (a pandas frame of mixed dtypes) are numbers
+        arr = _object_numbers(arr, name)
+    if arr.dtype.kind == "c":
+        raise ValueError(f"Complex data not supported: {name} must hold real numbers; got dtype {arr.dtype}.")
     if arr.dtype.kind not in "fiu":
         raise TypeError(
             f"{name} must hold real numbers; got dtype {arr.dtype}. Convert it first, e.g. np.asarray({name}, dtype=float)."
         )
     if arr.ndim != 2:
-        hint = " Use x.reshape(-1, 1) for a single feature or x[None, :] for a single row." if arr.ndim == 1 else ""
+        hint = (f" Reshape your data: {name}.reshape(-1, 1) for a single feature or {name}.reshape(1, -1) for a "
+                "single row." if arr.ndim < 2 else "")
         raise ValueError(f"{name} must be 2-D of shape (n_samples, n_features); got shape {arr.shape}.{hint}")
     n, p = arr.shape
     if n == 0 or p == 0:
-        raise ValueError(f"{name} is empty (shape {arr.shape}); pass at least {min_rows} rows and 2 features.")
+        what, need = ("sample", min_rows) if n == 0 else ("feature", n_features or 2)
+        raise ValueError(f"{name} is empty: found array with 0 {what}(s) (shape={arr.shape}) while a minimum of "
+                         f"{need} is required.")
     if n < min_rows:
-        raise ValueError(f"{name} has {n} row(s); at least {min_rows} are needed.")
+        raise ValueError(f"{name} has {n} sample(s) (shape={arr.shape}) while a minimum of {min_rows} is required: "
+                         f"a factor model needs at least {min_rows} rows.")
     if n_features is None and p < 2:
-        raise ValueError(f"{name} has {p} feature(s); a factor model needs at least 2 columns.")
+        raise ValueError(f"{name} has {p} feature(s) (shape={arr.shape}) while a minimum of 2 is required: a factor "
+                         "model needs at least 2 columns.")
     if n_features is not None and p != n_features:
-        raise ValueError(f"{name} has {p} features but the model was fitted on {n_features}; pass the same columns.")
+        raise ValueError(f"{name} has {p} features, but {owner} is expecting {n_features} features as input (it was "
+                         f"fitted on {n_features}); pass the same columns.")
     if not arr.flags.writeable:  # pandas .values, memory maps: torch would warn (and share read-only memory)
         arr = np.array(arr, dtype=torch.empty((), dtype=dtype).numpy().dtype)
     t = torch.as_tensor(arr, dtype=dtype)
@@ -105,6 +122,19 @@ def as_data(
                    else "drop or impute those rows first.")
             raise ValueError(f"{name} contains NaN or inf in {bad} row(s) (the first is row {first}); {fix}")
     return t
+
+
+def _object_numbers(arr: np.ndarray, name: str) -> np.ndarray:
+    """An object array whose entries are all real numbers, as float64; text, booleans or other objects raise
+    TypeError (a text column fails loudly, as scikit-learn's ``check_array`` does for objects)."""
+    for v in arr.flat:
+        if isinstance(v, (str, bytes, bool, np.bool_)):
+            raise TypeError(f"{name} must hold real numbers; got an object array holding {type(v).__name__} "
+                            f"{v!r}. Convert it first, e.g. np.asarray({name}, dtype=float).")
+    try:
+        return arr.astype(np.float64)
+    except (TypeError, ValueError) as e:  # numpy's "float() argument must be a string or a real number, ..."
+        raise TypeError(f"{name} must hold real numbers; got an object array that is not: {e}.") from None
 
 
 def as_mask(mask: Any, shape: tuple[int, int], name: str = "mask") -> torch.Tensor:

@@ -144,24 +144,36 @@ def test_tags():
         assert not tags.input_tags.positive_only and not tags.input_tags.allow_nan and not tags.input_tags.sparse
 
 
+def test_input_errors_in_scikit_learns_words():
+    """scikit-learn's wording (its checks match it) with deconf's advice; numbers stored as objects are numbers."""
+    x = factor_data(50, 4, 1)
+    m = PPCA(1).fit(x)
+    cases = [
+        (lambda: m.transform(x[:, :3]), ValueError, r"X has 3 features, but PPCA is expecting 4 features as input "
+                                                    r"\(it was fitted on 4\); pass the same columns"),
+        (lambda: m.posterior_mean(x[:, :3]), ValueError, "x has 3 features, but PPCA is expecting 4"),
+        (lambda: m.score(x[:, :3]), ValueError, "X has 3 features, but PPCA"),
+        (lambda: m.transform(x[0]), ValueError, r"Reshape your data: X.reshape\(-1, 1\)"),
+        (lambda: PPCA(1).fit(np.empty((12, 0))), ValueError,
+         r"X is empty: found array with 0 feature\(s\) \(shape=\(12, 0\)\) while a minimum of 2 is required"),
+        (lambda: PPCA(1).fit(np.empty((0, 3))), ValueError, r"0 sample\(s\) \(shape=\(0, 3\)\)"),
+        (lambda: PPCA(1).fit(x[:1]), ValueError, r"1 sample\(s\) .* at least 2 rows"),
+        (lambda: PPCA(1).fit(x[:, :1]), ValueError, r"1 feature\(s\) .* at least 2 columns"),
+        (lambda: PPCA(1).fit(x + 1j), ValueError, "Complex data not supported"),
+        (lambda: PPCA(1).fit(np.array([["1.5", 2.0], [3.0, 4.0]], dtype=object)), TypeError, "holding str '1.5'"),
+        (lambda: PPCA(1).fit(np.array([[True, 2.0], [3.0, 4.0]], dtype=object)), TypeError, "holding bool"),
+        (lambda: PPCA(1).fit(np.array([[{}, 2.0], [3.0, 4.0]], dtype=object)), TypeError, "real numbers"),
+        (lambda: PPCA(1).fit(np.where(np.eye(50, 4) > 0, np.nan, x)), ValueError, "NaN or inf in 4 row"),  # deconf's own
+    ]
+    for call, exc, match in cases:
+        with pytest.raises(exc, match=match):
+            call()
+    np.testing.assert_array_equal(PPCA(1).fit(x.astype(object)).transform(x.astype(object)), m.transform(x))
+
+
 # ---------------------------------------------------------------------------------------------- check_estimator
-#: checks every model fails, on purpose or by design of deconf's input validation
-COMMON_XFAIL = {
-    # our messages name the argument ``x`` ("x has 1 features but the model was fitted on 4"); sklearn's regex
-    # wants "X has 1 features, but <Name> is expecting 4 features as input". The check itself (a ValueError) holds.
-    "check_n_features_in_after_fitting": "deconf's wording of the n_features mismatch (a ValueError all the same)",
-    # complex input raises TypeError ("x must hold real numbers"), sklearn expects a ValueError
-    "check_complex_data": "complex data raises TypeError, not ValueError",
-    # object arrays are rejected on purpose (a CSV with text in a numeric column should fail loudly);
-    # sklearn expects numbers stored as objects to be accepted
-    "check_dtype_object": "object arrays are rejected on purpose (convert with np.asarray(x, dtype=float))",
-    # (12, 0) data raises ValueError "x is empty (shape (12, 0)) ...", not sklearn's "0 feature(s) (shape=...)"
-    "check_estimators_empty_data_messages": "deconf's wording of the empty-data error",
-    # a factor model needs 2 rows: ValueError "x has 1 row(s); at least 2 are needed" (sklearn wants "1 sample")
-    "check_fit2d_1sample": "deconf's wording of the one-row error",
-    # 1-D input raises "x must be 2-D ... Use x.reshape(-1, 1) ..." (sklearn wants "Reshape your data")
-    "check_fit2d_predict1d": "deconf's wording of the 1-D input error",
-}
+#: the checks that cannot apply, each with its reason; every other check passes (deconf's input errors use
+#: scikit-learn's wording where its checks read them: test_input_errors_in_scikit_learns_words)
 XFAIL = {
     # the closed-form fit (no missing entries) runs no EM iteration: n_iter_ == 0 by design (documented)
     PPCA: {"check_transformer_n_iter": "the closed-form fit takes 0 EM iterations (n_iter_ = 0, documented)"},
@@ -176,7 +188,7 @@ SVI_XFAIL = {
 
 
 def expected_failed_checks(estimator: FactorModel) -> dict[str, str]:
-    out = {**COMMON_XFAIL, **XFAIL.get(type(estimator), {})}
+    out = dict(XFAIL.get(type(estimator), {}))
     if not isinstance(estimator, PPCA):
         out.update(SVI_XFAIL)
     return out
