@@ -481,6 +481,169 @@ def _refit_policy(refit: Callable[[np.ndarray], object], mask: np.ndarray) -> ob
     return policy
 
 
+class PolicyExecution:
+    """Scoring by policy execution (de Haan et al. 2019, Algorithm 2): graphs are scored by their episodes' returns.
+
+    Each round's E episodes run side by side (sub-env e runs episode e with graph ``g[e]`` and reset seed
+    ``seed + e``); ``w`` (K,) is the ridge fit of every return so far on its graph (:func:`fit_energy`), and the
+    graph is the mode ``[w_k > 0]`` or, with ``config.parsimony = c > 0``, the sparse mode
+    ``[w_k > c * sd_k]`` (:func:`energy_posterior_sd`).
+
+    Parameters
+    ----------
+    config : MaskInterventionConfig
+    n_groups : int
+        K, the number of searched groups.
+    make_env_fn : callable
+        Builds one environment whose observations are the policy inputs.
+    wrap_vector : callable, optional
+        Wraps the vector env (e.g. appends z), as in :func:`~deconf.il.evaluate.evaluate`.
+
+    Attributes
+    ----------
+    mode : str
+        ``"policy"``.
+    weights : numpy.ndarray of shape (K,)
+        The current energy weights ``w``.
+    group_mode : numpy.ndarray of shape (K,)
+        The current graph over groups (int 0/1).
+    expert_queries : int
+        Always 0.
+    """
+
+    mode = "policy"
+
+    def __init__(self, config: MaskInterventionConfig, n_groups: int, make_env_fn: Callable[[], gym.Env],
+                 wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None) -> None:
+        self.config, self.make_env_fn, self.wrap_vector = config, make_env_fn, wrap_vector
+        self.weights = np.zeros(n_groups)
+        self.group_mode = np.zeros(n_groups, dtype=np.int64)
+        self.expert_queries = 0
+        self._graphs: list[np.ndarray] = []
+        self._returns: list[np.ndarray] = []
+
+    def rollout(self, act: Callable[[np.ndarray], np.ndarray], episodes: int,
+                seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Run ``episodes`` episodes of ``act`` side by side; returns their returns (E,) and reset seeds (E,)."""
+        res = evaluate(act, self.make_env_fn, episodes, seed=seed, num_envs=episodes, wrap_vector=self.wrap_vector)
+        self._returns.append(np.asarray(res.returns, dtype=np.float64))
+        return res.returns, res.seeds
+
+    def update(self, graphs: np.ndarray, probs: np.ndarray, rng: np.random.Generator) -> None:
+        """Refit ``w`` on every (graph, return) pair so far, with the round's graphs (E, K) just rolled out."""
+        self._graphs.append(graphs)
+        g_seen, r_seen = np.concatenate(self._graphs), np.concatenate(self._returns)
+        cfg = self.config
+        self.weights = fit_energy(g_seen, r_seen, ridge_alpha=cfg.ridge_alpha, standardize=cfg.standardize_returns)
+        threshold = 0.0
+        if cfg.parsimony > 0:
+            threshold = cfg.parsimony * energy_posterior_sd(g_seen, r_seen, self.weights, ridge_alpha=cfg.ridge_alpha,
+                                                            standardize=cfg.standardize_returns)
+        self.group_mode = (self.weights > threshold).astype(np.int64)
+
+    def scored(self) -> dict[str, np.ndarray | None]:
+        """The scored graphs and their losses for :class:`MaskResult` (none: returns score the rolled-out graphs)."""
+        return {"graphs": None, "graph_losses": None}
+
+
+class ExpertQuery:
+    """Scoring by expert query: graphs are scored by their imitation loss on expert-labeled visited states.
+
+    Each round's E episodes run under the sampled graphs until ``config.expert_labels // T`` states are labeled
+    by the expert (:func:`~deconf.il.expert_labels.collect_expert_labels`); every scored graph's loss
+    ``L(G) = mean ||pi(x * G, G) - a_expert||^2`` over all labeled states so far (:func:`imitation_losses`) is
+    recomputed. With ``K <= config.exact_max_groups`` all ``2^K`` graphs are scored and the graph is the exact
+    minimizer; otherwise ``config.score_graphs`` graphs sampled per round join the scored set and the graph is the
+    mode of ``w``. ``w`` (K,) is the ridge fit of ``-L`` on the scored graphs.
+
+    Parameters
+    ----------
+    config : MaskInterventionConfig
+    groups : tuple of tuple of int
+        The K searched groups of the d' mask columns.
+    policy : graph-conditioned policy
+        Scored under each graph (``predict(inputs, mask=...)``).
+    make_env_fn : callable
+        Builds one environment whose observations are the policy inputs.
+    expert : policy
+        Maps true full observations (m, p) to actions (m, a).
+    iterations : int
+        T, the rounds the label budget is split over.
+    wrap_vector : callable, optional
+        Wraps the vector env, as in :func:`~deconf.il.evaluate.evaluate`.
+    state_fn : callable, optional
+        Reads a sub-env's true full observation (default :func:`~deconf.il.expert_labels.true_state`).
+
+    Attributes
+    ----------
+    mode : str
+        ``"expert"``.
+    weights : numpy.ndarray of shape (K,)
+        The current energy weights ``w`` (zeros until the first label).
+    group_mode : numpy.ndarray of shape (K,)
+        The current graph over groups (int 0/1).
+    expert_queries : int
+        Expert labels spent so far.
+    graphs, losses : numpy.ndarray of shape (m, K) and (m,)
+        The scored graphs and their current imitation losses.
+    """
+
+    mode = "expert"
+
+    def __init__(self, config: MaskInterventionConfig, groups: Groups, policy: object,
+                 make_env_fn: Callable[[], gym.Env], expert: object, iterations: int,
+                 wrap_vector: Callable[[VectorEnv], VectorEnv] | None = None,
+                 state_fn: Callable[[gym.Env], np.ndarray] | None = None) -> None:
+        from deconf.il.expert_labels import true_state
+
+        K = len(groups)
+        self.config, self.groups, self.policy, self.expert = config, groups, policy, expert
+        self.make_env_fn, self.wrap_vector, self.state_fn = make_env_fn, wrap_vector, state_fn or true_state
+        self.weights = np.zeros(K)
+        self.group_mode = np.zeros(K, dtype=np.int64)
+        self.expert_queries = 0
+        self.exact = K <= config.exact_max_groups
+        self._all = np.array(list(itertools.product([0, 1], repeat=K)), dtype=np.int64) if self.exact else None
+        self.graphs = np.zeros((0, K), dtype=np.int64)
+        self.losses = np.zeros(0)
+        self._per_round = config.expert_labels // max(iterations, 1)
+        self._inputs: list[np.ndarray] = []
+        self._actions: list[np.ndarray] = []
+
+    def rollout(self, act: Callable[[np.ndarray], np.ndarray], episodes: int,
+                seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Roll out ``act`` and label the visited states; returns the episodes' returns (E,) (up to where the label
+        budget stopped them) and reset seeds (E,)."""
+        from deconf.il.expert_labels import collect_expert_labels
+
+        lab = collect_expert_labels(act, self.make_env_fn, self.expert, episodes, seed=seed,
+                                    max_labels=self._per_round, state_fn=self.state_fn, wrap_vector=self.wrap_vector)
+        self.expert_queries += lab.expert_queries
+        self._inputs.append(lab.inputs)
+        self._actions.append(lab.expert_actions)
+        return lab.returns, lab.seeds
+
+    def update(self, graphs: np.ndarray, probs: np.ndarray, rng: np.random.Generator) -> None:
+        """Rescore the graphs on every label so far, with the round's graphs (E, K) and sampling probabilities (K,)."""
+        cfg = self.config
+        x_all, y_all = np.concatenate(self._inputs), np.concatenate(self._actions)
+        if self.exact:
+            self.graphs = self._all
+        else:
+            new = (rng.random((cfg.score_graphs, len(probs))) < probs).astype(np.int64)
+            self.graphs = np.unique(np.concatenate([self.graphs, graphs, new]), axis=0)
+        if len(x_all):
+            self.losses = imitation_losses(self.policy, x_all, y_all, self.graphs, self.groups)
+            self.weights = fit_energy(self.graphs, -self.losses, ridge_alpha=cfg.ridge_alpha,
+                                      standardize=cfg.standardize_returns)
+            self.group_mode = (self.graphs[int(np.argmin(self.losses))] if self.exact
+                               else (self.weights > 0).astype(np.int64))
+
+    def scored(self) -> dict[str, np.ndarray | None]:
+        """The scored graphs and their final imitation losses for :class:`MaskResult`."""
+        return {"graphs": self.graphs, "graph_losses": self.losses}
+
+
 def mask_intervention(
     policy: object,
     make_env_fn: Callable[[], gym.Env],
@@ -565,73 +728,34 @@ def mask_intervention(
     groups = validate_groups(groups, d)
     K = len(groups)
     T, E = config.iterations, config.episodes_per_iteration
-    w = np.zeros(K)
+    scoring: PolicyExecution | ExpertQuery = (
+        PolicyExecution(config, K, make_env_fn, wrap_vector) if mode == "policy"
+        else ExpertQuery(config, groups, policy, make_env_fn, expert, T, wrap_vector, state_fn))
     sampled = np.zeros((T, E, d), dtype=np.int64)
-    sampled_groups = np.zeros((T, E, K), dtype=np.int64)
     returns = np.zeros((T, E))
     seeds = np.zeros((T, E), dtype=np.int64)
     modes = np.zeros((T, d), dtype=np.int64)
     w_hist = np.zeros((T, K))
     mode_returns = np.full(T, np.nan)
     eval_cache: dict[tuple[int, ...], float] = {}
-    # expert mode: labeled data so far and the scored graphs
-    exact = mode == "expert" and K <= config.exact_max_groups
-    all_graphs = np.array(list(itertools.product([0, 1], repeat=K)), dtype=np.int64) if exact else None
-    xs: list[np.ndarray] = []
-    ys: list[np.ndarray] = []
-    scored = np.zeros((0, K), dtype=np.int64)
-    losses = np.zeros(0)
-    queries = 0
-    per_iter = config.expert_labels // max(T, 1)
-    g_mode = np.zeros(K, dtype=np.int64)
     bar = tqdm(range(T), desc=f"mask intervention ({mode})", disable=not progress, leave=False)
     for t in bar:
-        p = 1.0 / (1.0 + np.exp(-w / config.tau))
+        p = 1.0 / (1.0 + np.exp(-scoring.weights / config.tau))
         g = (rng.random((E, K)) < p).astype(np.int64)
         cols = group_masks(g, groups, d)
-        sampled_groups[t] = g
         s = int(rng.integers(2**31 - E))
-        act = _masked(policy, cols.astype(np.float32))
-        if mode == "policy":
-            # one sub-env per episode, so env e always runs episode e with mask g[e] and seed s + e
-            res = evaluate(act, make_env_fn, E, seed=s, num_envs=E, **venv)
-            sampled[t], returns[t], seeds[t] = cols, res.returns, res.seeds
-            g_seen, r_seen = sampled_groups[: t + 1].reshape(-1, K), returns[: t + 1].reshape(-1)
-            w = fit_energy(g_seen, r_seen, ridge_alpha=config.ridge_alpha, standardize=config.standardize_returns)
-            if config.parsimony > 0:
-                sd = energy_posterior_sd(g_seen, r_seen, w, ridge_alpha=config.ridge_alpha,
-                                         standardize=config.standardize_returns)
-                g_mode = (w > config.parsimony * sd).astype(np.int64)
-            else:
-                g_mode = (w > 0).astype(np.int64)
-        else:
-            from deconf.il.expert_labels import collect_expert_labels, true_state
-
-            lab = collect_expert_labels(act, make_env_fn, expert, E, seed=s, max_labels=per_iter,
-                                        state_fn=state_fn or true_state, **venv)
-            sampled[t], returns[t], seeds[t] = cols, lab.returns, lab.seeds
-            queries += lab.expert_queries
-            xs.append(lab.inputs)
-            ys.append(lab.expert_actions)
-            x_all, y_all = np.concatenate(xs), np.concatenate(ys)
-            if exact:
-                scored = all_graphs
-            else:
-                new = (rng.random((config.score_graphs, K)) < p).astype(np.int64)
-                scored = np.unique(np.concatenate([scored, g, new]), axis=0)
-            if len(x_all):
-                losses = imitation_losses(policy, x_all, y_all, scored, groups)
-                w = fit_energy(scored, -losses, ridge_alpha=config.ridge_alpha,
-                               standardize=config.standardize_returns)
-                g_mode = scored[int(np.argmin(losses))] if exact else (w > 0).astype(np.int64)
-        w_hist[t], modes[t] = w, group_masks(g_mode, groups, d)
+        sampled[t] = cols
+        returns[t], seeds[t] = scoring.rollout(_masked(policy, cols.astype(np.float32)), E, s)
+        scoring.update(g, p, rng)
+        w_hist[t], modes[t] = scoring.weights, group_masks(scoring.group_mode, groups, d)
         if config.eval_episodes > 0:
             key = tuple(modes[t].tolist())
             if key not in eval_cache:
                 eval_cache[key] = evaluate(_masked(policy, modes[t].astype(np.float32)), make_env_fn,
                                            config.eval_episodes, seed=config.eval_seed, **venv).mean
             mode_returns[t] = eval_cache[key]
-        bar.set_postfix(mode="".join(map(str, g_mode)))
+        bar.set_postfix(mode="".join(map(str, scoring.group_mode)))
+    w, g_mode, queries = scoring.weights, scoring.group_mode, scoring.expert_queries
     mask = modes[-1].copy() if T else np.zeros(d, dtype=np.int64)
     episodes, refit_mask, refit_policy, guard_scores = T * E, None, None, None
     if refit is not None:
@@ -649,8 +773,6 @@ def mask_intervention(
     return MaskResult(mask=mask, weights=w,
                       sampled_masks=sampled, returns=returns, episode_seeds=seeds, mode_masks=modes,
                       weights_history=w_hist, mode_returns=mode_returns, mode=mode, groups=groups,
-                      group_mask=g_mode.copy(), episodes=episodes, expert_queries=queries,
-                      graphs=scored if mode == "expert" else None,
-                      graph_losses=losses if mode == "expert" else None,
+                      group_mask=g_mode.copy(), episodes=episodes, expert_queries=queries, **scoring.scored(),
                       refit_mask=refit_mask, refit_policy=refit_policy, guard_scores=guard_scores)
 
