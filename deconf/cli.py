@@ -793,8 +793,13 @@ def _demo(args: argparse.Namespace) -> int:
     arg("--no-report", action="store_true", help="skip writing RESULTS.md and figures"),
     arg("--assemble-only", action="store_true",
         help="run nothing: assemble results.nc (and the report) from the cells finished so far, the rest NaN"),
+    arg("--benchmark", choices=["positions-only"], default=None,
+        help="instead of the tables, the copycat benchmark: velocities hidden, 30,000 expert transitions, BC-SO, "
+             "BC-OH, FCA, PALR and deconf's rows (profiles paper or smoke; default --out results/positions/TASK)"),
 )
 def _experiment(args: argparse.Namespace) -> int:
+    if args.benchmark is not None:
+        return _benchmark(args)
     from deconf.il.paper.report import write_report
     from deconf.il.paper.protocol import PROFILES
     from deconf.il.paper.sweep import planned_cells, run_sweep
@@ -833,6 +838,34 @@ def _experiment(args: argparse.Namespace) -> int:
         rep = write_report(path)
         print(rep["markdown"])
         print("wrote " + ", ".join(rep["files"]))
+    return 0
+
+
+def _benchmark(args: argparse.Namespace) -> int:
+    from deconf.il.paper.positions import BENCHMARK_PROFILES, assemble_only, run_benchmark, write_report
+
+    unused = [f for f, v in (("--tables", args.tables), ("--run-seeds", args.run_seeds),
+                             ("--max-seeds", args.max_seeds), ("--skip", args.skip)) if v is not None]
+    if unused:
+        raise CLIError(f"{', '.join(unused)} apply to the tables, not to --benchmark")
+    if args.profile not in BENCHMARK_PROFILES:
+        raise CLIError(f"--benchmark runs with --profile {' or '.join(sorted(BENCHMARK_PROFILES))}; "
+                       f"got {args.profile!r}")
+    if args.out is None:
+        args.out = Path("results") / "positions" / args.task
+    _out_dir(args, "out", "--out")
+    try:
+        if args.assemble_only:
+            path = assemble_only(args.out)
+        else:
+            path = run_benchmark(args.task, seeds=args.seeds, out=args.out, profile=args.profile, only=args.only,
+                                 workers=args.workers, executor=args.executor, address=args.address)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    if not args.no_report:
+        rep = write_report(path)
+        print(rep["markdown"].read_text())
+        print(f"wrote {rep['markdown']}, {rep['figure']}")
     return 0
 
 

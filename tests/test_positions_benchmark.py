@@ -1,0 +1,146 @@
+"""The positions-only copycat benchmark's runner (``deconf experiment --benchmark positions-only``), smoke profile."""
+
+from __future__ import annotations
+
+import json
+import numpy as np
+import pytest
+import xarray as xr
+
+from deconf.il.paper.positions import (
+    BENCHMARK_PROFILES,
+    Row,
+    _demos,
+    assemble_only,
+    benchmark_rows,
+    markdown,
+    paired,
+    run_benchmark,
+    select_rows,
+    substitute_inputs,
+    summarize,
+)
+from deconf.il.tasks import get_task
+
+SMOKE = BENCHMARK_PROFILES["smoke"]
+
+
+def test_rows_keys_and_selection():
+    rows = benchmark_rows((2, 4))
+    keys = [r.key for r in rows]
+    assert len(keys) == len(set(keys))
+    assert {"expert", "oracle", "bc-W1", "bc-W2", "bc-W4", "fca-W4", "palr-W2", "lgssm", "dmm", "mask-W4",
+            "dagger-W2"} <= set(keys)
+    assert all(Row.from_key(r.key) == r for r in rows)
+    assert Row("bc", 1).label == "BC-SO" and Row("mask", 2).fit == "best" and Row("dmm").fit == "dmm"
+    assert [r.key for r in select_rows(rows, "palr")] == ["palr-W2", "palr-W4"]
+    with pytest.raises(ValueError, match="matches no row"):
+        select_rows(rows, "nope")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return _demos(get_task("hopper"), SMOKE, str(tmp_path_factory.mktemp("data")))
+
+
+def test_online_inputs_are_the_training_inputs(demos):
+    """Replaying the first episode's actions in the wrapped positions-only env gives, step by step, the rows the
+    policy was trained on: [o_t, z_t filtered online, o_{t-1}] (a wrong column order or a filter that sees the
+    wrong columns fails here)."""
+    import deconf
+    from deconf.il.vector_env import LeanVectorEnv
+
+    d, _ = demos
+    assert len(d) == SMOKE.transitions
+    task = get_task("hopper")
+    x = d.states(tuple(range(5, d.observations.shape[1])))
+    sub = deconf.substitute(x, "lgssm", 2, episode_starts=d.episode_starts, check=False, seed=0, max_iter=5)
+    inputs, env_fn, wrap = substitute_inputs(Row("mask", 2), d, task, sub, max_episode_steps=SMOKE.max_episode_steps)
+    assert inputs.shape == (len(d), 5 + 2 + 5)
+    venv = wrap(LeanVectorEnv([env_fn]))
+    obs, _ = venv.reset(seed=[int(d.episode_seeds[0])])
+    rows = np.flatnonzero(d.episode_ids == 0)
+    got = [obs[0]]
+    for t in rows[:-1]:
+        obs, *_ = venv.step(d.actions[t][None])
+        got.append(obs[0])
+    np.testing.assert_allclose(np.array(got), inputs[rows], rtol=1e-5, atol=1e-5)
+
+
+def test_smoke_run_resumes_reproduces_and_reports(tmp_path, capsys):
+    kw = dict(profile="smoke", only="bc-W1,bc-W2,palr", root=str(tmp_path / "data"), progress=False)
+    lines: list[str] = []
+    first = run_benchmark("hopper", seeds=1, out=tmp_path / "a", echo=lines.append, **kw)
+    res = xr.open_dataset(first, engine="h5netcdf").load()
+    assert res["returns"].sizes == {"row": len(benchmark_rows(SMOKE.windows)), "seed": 1, "episode": 2}
+    ran = res["returns"].sel(row=["bc-W1", "bc-W2", "palr-W2"]).values
+    assert np.isfinite(ran).all() and np.isnan(res["returns"].sel(row="oracle").values).all()
+    settings = json.loads(res.attrs["settings"])
+    assert settings["palr"]["penalty_weight"] == 10.0 and settings["fca"]["epochs"] == 2
+    # every row is evaluated on the same reset seeds, so differences pair by episode
+    seeds = res["episode_seed"].sel(row=["bc-W1", "palr-W2"], seed=0).values
+    np.testing.assert_array_equal(seeds[0], seeds[1])
+
+    lines.clear()
+    second = run_benchmark("hopper", seeds=2, out=tmp_path / "a", echo=lines.append, **kw)
+    assert any("3 done, 3 to run" in line for line in lines), lines
+    again = xr.open_dataset(second, engine="h5netcdf").load()
+    xr.testing.assert_identical(again["returns"].sel(seed=[0]), res["returns"])
+
+    fresh = run_benchmark("hopper", seeds=1, out=tmp_path / "b", echo=lambda s: None, **kw)
+    np.testing.assert_array_equal(xr.open_dataset(fresh, engine="h5netcdf")["returns"].values, res["returns"].values)
+    np.testing.assert_array_equal(xr.open_dataset(assemble_only(tmp_path / "a"), engine="h5netcdf")["returns"].values,
+                                  again["returns"].values)
+
+    text = markdown(again)
+    assert "| BC-SO |" in text and "PALR, W=2" in text and "Paired differences" not in text  # no deconf row ran
+    with pytest.raises(ValueError, match="profile 'smoke'"):
+        run_benchmark("hopper", seeds=1, out=tmp_path / "a", profile=BENCHMARK_PROFILES["paper"], only="bc-W1",
+                      progress=False, echo=lambda s: None)
+
+
+def _fake(returns: np.ndarray, rows: list[str]) -> xr.Dataset:
+    r, s, e = returns.shape
+    z = np.zeros((r, s))
+    return xr.Dataset({"returns": (("row", "seed", "episode"), returns),
+                       "seconds": (("row", "seed"), z), "fit_seconds": (("row", "seed"), z)},
+                      coords={"row": rows, "label": ("row", rows)},
+                      attrs={"task": "hopper", "env_id": "Hopper-v5", "columns": "[0, 1, 2, 3, 4]",
+                             "settings": json.dumps({"profile": {"transitions": 30, "eval_episodes": e}}),
+                             "choices": "{}", "hosts": "[]"})
+
+
+def test_summary_and_paired_differences_by_hand():
+    rng = np.random.default_rng(0)
+    ret = rng.normal(1000, 100, size=(3, 5, 4))
+    ret[0] += 2000  # the expert row
+    res = _fake(ret, ["expert", "palr-W2", "lgssm"])
+    rows = {r["row"]: r for r in summarize(res)}
+    means = ret.mean(2)
+    assert rows["lgssm"]["return"] == pytest.approx(means[2].mean())
+    assert rows["lgssm"]["percent"] == pytest.approx(100 * means[2].mean() / means[0].mean())
+    lo, hi = get_task("hopper").reference_returns
+    assert rows["palr-W2"]["d4rl"] == pytest.approx(100 * (means[1].mean() - lo) / (hi - lo))
+    d = paired(res, "lgssm", "palr-W2")
+    assert d["n"] == 5 and d["diff"] == pytest.approx((means[2] - means[1]).mean())
+    assert d["lo"] <= d["diff"] <= d["hi"]
+    assert d["d4rl_diff"] == pytest.approx(100 * d["diff"] / (hi - lo))
+    assert "lgssm (deconf's best row) minus each baseline" in markdown(res)
+
+
+def test_cli_refuses_table_flags_and_foreign_profiles(tmp_path, capsys):
+    from deconf.cli import main
+
+    def run(*a: str) -> tuple[int, str]:
+        try:
+            rc = main(["experiment", "--benchmark", "positions-only", "--out", str(tmp_path / "o"), *a])
+        except SystemExit as e:
+            rc = e.code
+        return rc, capsys.readouterr().err
+
+    rc, err = run("--tables", "1")
+    assert rc == 2 and "--tables apply to the tables" in err
+    rc, err = run("--profile", "demo")
+    assert rc == 2 and "--profile paper or smoke" in err
+    rc, err = run("--profile", "smoke", "--assemble-only")
+    assert rc == 2 and "no positions-only benchmark run" in err
