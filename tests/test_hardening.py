@@ -344,7 +344,13 @@ def test_data_argument_that_is_a_folder(tmp_path, capsys):
 def test_sigint_during_startup_prints_no_traceback(tmp_path, x):
     np.save(tmp_path / "x.npy", x)
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    for delay in (0.15, 0.4, 0.8, 1.5):
+    # the handler is installed when main starts: an interrupt inside the interpreter's own start-up, before any
+    # deconf code runs, is Python's. The first delay is just past the time this host takes to reach main (measured
+    # now, so a loaded machine does not move it into the interpreter's start-up); the others land in the imports.
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import deconf.cli"], check=True, env=env, cwd=tmp_path)
+    ready = 1.5 * (time.perf_counter() - t0)
+    for delay in (ready, ready + 0.25, ready + 0.65, ready + 1.35):
         proc = subprocess.Popen([sys.executable, "-m", "deconf.cli", "fit", str(tmp_path / "x.npy"), "-o",
                                  str(tmp_path / "o")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
                                 env=env, cwd=tmp_path)
