@@ -34,7 +34,10 @@ MODULES = [
     "deconf.il.vector_env",
     "deconf.il.copycat",
     "deconf.il.regimes",
+    "deconf.il.bc",
+    "deconf.il.hidden_dims",
     "deconf.il.paper",
+    "deconf.il.paper.protocol",
 ]
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 

@@ -121,20 +121,20 @@ def run_cell(
         res = evaluate(expert, lambda: make_env(env_id, **steps), profile.eval_episodes, seed=ep_seed)
         return CellResult(res.returns, res.seeds, np.full(profile.mask.iterations, np.nan), seconds=time.perf_counter() - t0)
 
-    drop = () if cell.deconfounder == "oracle" else cell.drop_dims
+    drop = cell.hidden
+    kept = drop.kept(demos.observations.shape[1])
     prev = cell.prev_action and cell.deconfounder != "oracle"
     sub, extra = fit_substitute(cell, demos, profile, seed=seed, substitution=substitution)
     if sub is not None and drop:
         extra.update(substitute_r2(sub, demos, drop))
     inputs = demos.inputs(drop, prev_action=prev, substitution=sub)
-    names = _input_names(demos.kept_dims(drop), prev,
-                         getattr(sub, "latent_dim", 0) if sub is not None else 0, demos.actions.shape[1])
+    names = _input_names(kept, prev, getattr(sub, "latent_dim", 0) if sub is not None else 0, demos.actions.shape[1])
 
     def env_fn():  # z is appended for all sub-envs at once by evaluate (append_z)
         return make_env(env_id, drop_dims=drop, prev_action=prev, **steps)
 
-    wrap = append_z(sub, range(len(demos.kept_dims(drop))))
-    act, trained = _train(cell, profile, inputs, demos.actions, env_fn, wrap, n_state=len(demos.kept_dims(drop)),
+    wrap = append_z(sub, range(len(kept)))
+    act, trained = _train(cell, profile, inputs, demos.actions, env_fn, wrap, n_state=len(kept),
                           n_prev=demos.actions.shape[1] if prev else 0, seed=seed, expert=expert, progress=progress)
     extra.update(trained)
     res = evaluate(act, env_fn, profile.eval_episodes, seed=ep_seed, wrap_vector=wrap)
@@ -147,7 +147,7 @@ def fit_substitute(cell: CellConfig, demos: Demonstrations, profile: Profile, *,
 
     ``substitution``, when given, is reused instead of fitting the cell's factor model.
     """
-    drop = () if cell.deconfounder == "oracle" else cell.drop_dims
+    drop = cell.hidden
     x = demos.states(drop)
     if cell.deconfounder in HOPPER_MODEL_KWARGS:
         import deconf

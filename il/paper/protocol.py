@@ -14,11 +14,13 @@ says exactly how it was made.
 
 from __future__ import annotations
 
+import re
 from dataclasses import asdict, dataclass, field, fields, replace
 from collections.abc import Sequence
 from typing import Any
 
 from deconf.il.bc import BCConfig
+from deconf.il.hidden_dims import HiddenDims
 from deconf.il.mask_intervention import MODES, MaskInterventionConfig
 from deconf.models import MODELS
 
@@ -198,13 +200,89 @@ PROFILES: dict[str, Profile] = {
 
 
 @dataclass(frozen=True)
+class CellKey:
+    """The identity of a results row, typed; ``str(key)`` is its stable name (``drop2_3-ppca2-maskexp-noprev-n5``),
+    the ``config`` coordinate of the results files and the name of the cell files, and :meth:`parse` reads it back.
+
+    Attributes
+    ----------
+    deconfounder : str
+        One of :data:`DECONFOUNDERS` (``"expert"`` and ``"oracle"`` name rows without hidden dims).
+    hidden : HiddenDims
+        The hidden dims (named by :attr:`HiddenDims.key <deconf.il.hidden_dims.HiddenDims.key>`).
+    latent_dim : int
+        k, written after the deconfounder when > 0.
+    how : {"", "mask", "maskexp", "dagger"}
+        No mask search, a mask search by policy execution or by expert query, or DAgger.
+    prev_action : bool
+        False adds ``-noprev``.
+    demos : int
+        Demonstration episodes (0: the profile's), ``-n<demos>`` when > 0.
+
+    Examples
+    --------
+    >>> from deconf.il.paper.protocol import CellKey
+    >>> key = CellKey.parse("drop2_3-ppca2-maskexp-noprev-n5")
+    >>> key.hidden.label, key.deconfounder, key.latent_dim, key.how, key.prev_action, key.demos
+    ('3rd+4th', 'ppca', 2, 'maskexp', False, 5)
+    >>> str(key), str(CellKey("oracle", demos=5)), str(CellKey("none", (), how="dagger"))
+    ('drop2_3-ppca2-maskexp-noprev-n5', 'oracle-n5', 'full-none-dagger')
+    """
+
+    deconfounder: str
+    hidden: HiddenDims = HiddenDims(())
+    latent_dim: int = 0
+    how: str = ""
+    prev_action: bool = True
+    demos: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", HiddenDims(self.hidden))
+        if self.how not in ("", "mask", "maskexp", "dagger"):
+            raise ValueError(f"how must be '', 'mask', 'maskexp' or 'dagger'; got {self.how!r}")
+
+    def __str__(self) -> str:
+        n = f"-n{self.demos}" if self.demos else ""
+        if self.deconfounder == "expert":
+            return "expert"
+        if self.deconfounder == "oracle":
+            return "oracle" + n
+        dec = self.deconfounder + (str(self.latent_dim) if self.latent_dim else "")
+        how = f"-{self.how}" if self.how else ""
+        return f"{self.hidden.key}-{dec}{how}{'' if self.prev_action else '-noprev'}{n}"
+
+    @classmethod
+    def parse(cls, text: str) -> "CellKey":
+        """The key named ``text`` (a results file's ``config`` value).
+
+        Raises
+        ------
+        ValueError
+            If ``text`` is not a key's name.
+        """
+        parts = str(text).split("-")
+        demos = int(parts.pop()[1:]) if len(parts) > 1 and re.fullmatch(r"n\d+", parts[-1]) else 0
+        if parts in (["expert"], ["oracle"]):
+            return cls(parts[0], demos=demos)
+        m = re.fullmatch(r"([a-z]+)(\d*)", parts[1]) if len(parts) >= 2 else None
+        if m is None or not (parts[0] == "full" or parts[0].startswith("drop")):
+            raise ValueError(f"{text!r} is not a cell key (e.g. 'drop2-ppca1-mask')")
+        flags = parts[2:]
+        prev = "noprev" not in flags
+        flags = [f for f in flags if f != "noprev"]
+        if len(flags) > 1 or (flags and flags[0] not in ("mask", "maskexp", "dagger")):
+            raise ValueError(f"{text!r} is not a cell key (e.g. 'drop2-ppca1-mask')")
+        return cls(m.group(1), HiddenDims.parse(parts[0]), int(m.group(2) or 0), flags[0] if flags else "", prev, demos)
+
+
+@dataclass(frozen=True)
 class CellConfig:
     """One row of a results table.
 
     Attributes
     ----------
-    drop_dims : tuple of int
-        0-based Hopper state dims hidden from the learner ((2,) = the paper's "3rd").
+    drop_dims : HiddenDims
+        0-based state dims hidden from the learner ((2,) = the paper's "3rd"); any sequence of int is made one.
     deconfounder : str
         One of :data:`DECONFOUNDERS`.
     latent_dim : int
@@ -223,7 +301,7 @@ class CellConfig:
         Demonstration episodes (0: the profile's ``demo_episodes``).
     """
 
-    drop_dims: tuple[int, ...] = (2,)
+    drop_dims: HiddenDims = HiddenDims((2,))
     deconfounder: str = "none"
     latent_dim: int = 0
     mask_learning: bool = False
@@ -243,29 +321,33 @@ class CellConfig:
             raise ValueError(f"deconfounder {self.deconfounder!r} needs latent_dim >= 1")
         if self.demos < 0:
             raise ValueError(f"demos must be >= 0 (0: the profile's count); got {self.demos}")
-        object.__setattr__(self, "drop_dims", tuple(int(d) for d in self.drop_dims))
+        object.__setattr__(self, "drop_dims", HiddenDims(self.drop_dims))
+
+    @property
+    def hidden(self) -> HiddenDims:
+        """The dims this cell's learner does not see: ``drop_dims``, or none for the oracle and the expert."""
+        return HiddenDims(()) if self.deconfounder in ("oracle", "expert") else self.drop_dims
+
+    @property
+    def cell_key(self) -> "CellKey":
+        """The typed :class:`CellKey` of this row (``str`` of it is :attr:`key`)."""
+        if self.deconfounder in ("expert", "oracle"):
+            return CellKey(self.deconfounder, demos=self.demos if self.deconfounder == "oracle" else 0)
+        how = ("mask" + ("exp" if self.mask_mode == "expert" else "")) if self.mask_learning else ""
+        return CellKey(self.deconfounder, self.drop_dims, self.latent_dim, how or ("dagger" if self.dagger else ""),
+                       self.prev_action, self.demos)
 
     @property
     def key(self) -> str:
-        """A short unique name, e.g. ``drop2-ppca1-mask``."""
-        if self.deconfounder == "expert":
-            return "expert"
-        n = f"-n{self.demos}" if self.demos else ""
-        if self.deconfounder == "oracle":
-            return "oracle" + n
-        drop = "drop" + "_".join(str(d) for d in self.drop_dims) if self.drop_dims else "full"
-        dec = self.deconfounder + (str(self.latent_dim) if self.latent_dim else "")
-        how = ("-mask" + ("exp" if self.mask_mode == "expert" else "")) if self.mask_learning else ""
-        how += "-dagger" if self.dagger else ""
-        return f"{drop}-{dec}{how}{'' if self.prev_action else '-noprev'}{n}"
+        """A short unique name, e.g. ``drop2-ppca1-mask`` (the results files' ``config`` coordinate)."""
+        return str(self.cell_key)
 
     @property
     def fit_key(self) -> str | None:
         """Name of the factor-model fit this cell uses (cells with the same fit_key and seed share one), or None."""
         if self.deconfounder not in HOPPER_MODEL_KWARGS:
             return None
-        drop = "drop" + "_".join(str(d) for d in self.drop_dims) if self.drop_dims else "full"
-        return f"{drop}-{self.deconfounder}{self.latent_dim}" + (f"-n{self.demos}" if self.demos else "")
+        return str(replace(self.cell_key, how="", prev_action=True))
 
     @property
     def label(self) -> str:
@@ -311,11 +393,15 @@ class Table:
     """One table: its dropped dims (None: several settings), title, the paper's numbers (by cell key) and a
     one-line question it answers."""
 
-    drop_dims: tuple[int, ...] | None
+    drop_dims: HiddenDims | None
     title: str
     paper: dict[str, float] = field(default_factory=dict)
     question: str = ""
     rows: str = "main"
+
+    def __post_init__(self) -> None:
+        if self.drop_dims is not None:
+            object.__setattr__(self, "drop_dims", HiddenDims(self.drop_dims))
 
 
 #: Tables 1-3 follow de Haan et al. (2019), Hopper with the previous action appended (the paper's numbers are
@@ -346,7 +432,7 @@ def task_tables(task: Any = "hopper") -> dict[str, Table]:
     t = get_task(task)
     if t.name == "hopper":
         return TABLES
-    return {n: Table(d, f"Table {n}: {t.env_id}, {t.dims_label(d)}",
+    return {n: Table(d, f"Table {n}: {t.env_id}, {HiddenDims(d).describe(t)}",
                      question="does z or the guarded mask search recover BC with the rules tuned on Hopper?",
                      rows="key") for n, d in ROBOT_DROPS.items()}
 
@@ -379,7 +465,7 @@ def tables_dims(tables: Sequence[str], task: Any = "hopper") -> list[tuple[int, 
     for t in tables:
         if t not in tabs:
             raise ValueError(f"unknown table {t!r}; choose from {sorted(tabs)}")
-        for d in [tabs[t].drop_dims] if tabs[t].drop_dims else ([(2,)] if t == "4" else []):
+        for d in [tabs[t].drop_dims] if tabs[t].drop_dims else ([HiddenDims((2,))] if t == "4" else []):
             if d not in need:
                 need.append(d)
     return need
@@ -490,7 +576,7 @@ def protocol_record(profile: Profile, tables: Sequence[str] = (),
         "bc": profile.bc_settings(),
         "models": {m: profile.model_settings(m) for m in HOPPER_MODEL_KWARGS},
         "seed_rules": SEED_RULES,
-        "choices": {",".join(map(str, d)): c.to_dict() for d, c in (choices or {}).items()},
+        "choices": {HiddenDims(d).coord: c.to_dict() for d, c in (choices or {}).items()},
         "tables": {t: {"drop_dims": tabs[t].drop_dims, "title": tabs[t].title, "question": tabs[t].question,
                        "rows": [c.key for c in table_cells(t, choices, profile)], "paper": tabs[t].paper}
                    for t in tables},

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from deconf.il.hidden_dims import HiddenDims
 from deconf.il.paper.protocol import PAPER, SEQUENCE_MODELS, STATIC_MODELS, Table
 
 
@@ -204,7 +205,7 @@ def markdown_summary(res: xr.Dataset) -> str:
         return out + f" ({int(s.n_seeds)})"
 
     def drop(t: str) -> str:
-        return "drop" + "_".join(map(str, TABLES[t].drop_dims))
+        return TABLES[t].drop_dims.key
 
     roles: list[tuple[str, Any, bool]] = [("expert", lambda t: "expert", False),
                                           ("oracle BC (full clean state)", lambda t: "oracle", False),
@@ -524,8 +525,7 @@ def _default_demos(res: xr.Dataset) -> int:
 
 def _dims_name(drop_dims: str) -> str:
     """A results file's ``drop_dims`` ("2", "2,3"; 0-based) as the tables name them: "3rd", "3rd+4th"."""
-    dims = [int(d) + 1 for d in str(drop_dims).replace("_", ",").split(",") if d.strip()]
-    return "+".join(f"{d}{'st' if d == 1 else 'nd' if d == 2 else 'rd' if d == 3 else 'th'}" for d in dims)
+    return HiddenDims.parse(drop_dims).label
 
 
 def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:

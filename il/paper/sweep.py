@@ -19,6 +19,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import xarray as xr
 
+from deconf.il.hidden_dims import HiddenDims
 from deconf.il.paper.cell import CellResult, choose, fit_substitute, run_cell
 from deconf.il.paper.protocol import (
     PROFILES, CellConfig, Choices, Profile, protocol_record, table_cells, tables_dims,
@@ -94,12 +95,8 @@ def host_id(task: str = "hopper") -> str:
     return "; ".join([cpu, platform.machine(), *libs, f"expert {expert}"])
 
 
-def _dims_name(drop: tuple[int, ...]) -> str:
-    return "drop" + "_".join(map(str, drop))
-
-
 def choices_path(out: Path, drop: tuple[int, ...]) -> Path:
-    return out / "choices" / f"{_dims_name(drop)}.json"
+    return out / "choices" / f"{HiddenDims(drop).key}.json"
 
 
 def fit_path(out: Path, cell: CellConfig, seed: int) -> Path:
@@ -112,7 +109,7 @@ def run_choose(drop: Sequence[int], profile: Profile, out: str, root: str | None
     import torch
 
     torch.set_num_threads(1)
-    drop = tuple(int(d) for d in drop)
+    drop = HiddenDims(drop)
     t0 = time.perf_counter()
     demos, _ = _demos(profile, root)
     ch, static, seq = choose(drop, demos, profile)
@@ -122,7 +119,7 @@ def run_choose(drop: Sequence[int], profile: Profile, out: str, root: str | None
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     tmp.write_text(json.dumps({**ch.to_dict(), "seconds": time.perf_counter() - t0}, indent=1))
     os.replace(tmp, path)
-    return f"{_dims_name(drop)}: k {ch.latent_dim}, best static {ch.best_static}, best sequence {ch.best_sequence}"
+    return f"{drop.key}: k {ch.latent_dim}, best static {ch.best_static}, best sequence {ch.best_sequence}"
 
 
 def load_choices(out: Path, dims: Sequence[tuple[int, ...]]) -> dict[tuple[int, ...], Choices]:
@@ -200,7 +197,7 @@ def run_group(cells_fields: Sequence[dict[str, Any]], seed: int, profile: Profil
     import deconf
 
     torch.set_num_threads(1)
-    cells = [CellConfig(**{**f, "drop_dims": tuple(f["drop_dims"])}) for f in cells_fields]
+    cells = [CellConfig(**f) for f in cells_fields]
     demos, expert = _demos(profile, root, cells[0].demos)
     sub = None
     lines = []
@@ -599,7 +596,7 @@ def stack(out: Path, cells: Sequence[CellConfig], seeds: int, *, tables: Sequenc
         deconfounder=("config", [c.deconfounder for c in cells]),
         latent_dim=("config", [c.latent_dim for c in cells]),
         mask_learning=("config", [int(c.mask_learning) for c in cells]),
-        drop_dims=("config", [",".join(map(str, c.drop_dims)) if c.deconfounder not in ("expert", "oracle") else "" for c in cells]),
+        drop_dims=("config", [c.hidden.coord for c in cells]),
         tables=("config", [in_table[c.key] for c in cells]),
         mask_mode=("config", [c.mask_mode if c.mask_learning else "" for c in cells]),
         dagger=("config", [int(c.dagger) for c in cells]),

@@ -1,0 +1,114 @@
+"""The hidden-dims setting of a study: which observation dims the learner does not see, as one typed value.
+
+A :class:`HiddenDims` is made once (a table's setting, a cell's ``drop_dims``) and every form the study needs is
+derived from it: the dims, the kept dims of an observation, the name in cell keys and file names (``"drop2_3"``),
+the coordinate of a results file (``"2,3"``), the paper's ordinal name (``"3rd+4th"``) and a reader's name from the
+task (:meth:`~deconf.il.tasks.Task.dims_label`).
+
+>>> from deconf.il.hidden_dims import HiddenDims
+>>> h = HiddenDims((2, 3))
+>>> h.dims, h.key, h.coord, h.label
+((2, 3), 'drop2_3', '2,3', '3rd+4th')
+>>> h.kept(11)
+(0, 1, 4, 5, 6, 7, 8, 9, 10)
+>>> HiddenDims.parse("drop2_3") == HiddenDims.parse("2,3") == (2, 3)
+True
+>>> HiddenDims(()).key
+'full'
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+
+class HiddenDims(tuple):
+    """0-based observation dims hidden from the learner, in the order given (a tuple of int, shape (h,)).
+
+    A tuple, so it compares, hashes, pickles, prints and serializes exactly as the plain tuple of its dims (cell
+    configurations, dictionaries keyed by dims and results files keep their form); the other forms are derived.
+
+    Parameters
+    ----------
+    dims : iterable of int
+        Distinct non-negative indices (numpy integers too); ``()`` hides nothing.
+
+    Raises
+    ------
+    TypeError
+        If ``dims`` is a string or holds something other than integers.
+    ValueError
+        For a negative or repeated index.
+    """
+
+    __slots__ = ()
+
+    def __new__(cls, dims: Iterable[int] = ()) -> "HiddenDims":
+        if isinstance(dims, HiddenDims):
+            return dims
+        if isinstance(dims, (str, bytes)) or not hasattr(dims, "__iter__"):
+            raise TypeError(f"hidden dims must be a sequence of integers; got {dims!r}")
+        out = []
+        for d in dims:
+            if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)):
+                raise TypeError(f"hidden dims must be integers; got {d!r} in {dims!r}")
+            if d < 0:
+                raise ValueError(f"hidden dims are 0-based indices >= 0; got {int(d)}")
+            out.append(int(d))
+        if len(set(out)) != len(out):
+            raise ValueError(f"hidden dims repeat an index: {tuple(out)}")
+        return super().__new__(cls, out)
+
+    def __getnewargs__(self) -> tuple[tuple[int, ...]]:
+        return (tuple(self),)
+
+    @classmethod
+    def parse(cls, text: Any) -> "HiddenDims":
+        """From any of its string forms: ``"2,3"`` (a results file's coordinate), ``"drop2_3"`` (a key),
+        ``"2_3"``, ``"full"`` or ``""`` (nothing hidden)."""
+        s = str(text).strip()
+        s = "" if s == "full" else s.removeprefix("drop")
+        return cls(int(d) for d in s.replace("_", ",").split(",") if d.strip())
+
+    @property
+    def dims(self) -> tuple[int, ...]:
+        """The dims as a plain tuple (h,)."""
+        return tuple(self)
+
+    def kept(self, obs_dim: int) -> tuple[int, ...]:
+        """The sorted dims an observation of width ``obs_dim`` keeps, (p - h,) (``new_obs = obs[kept]``).
+
+        Raises
+        ------
+        ValueError
+            If a hidden dim is out of range or every dim is hidden (:func:`~deconf.il.envs.validate_dims`).
+        """
+        from deconf.il.envs import validate_dims
+
+        hidden = validate_dims(self, obs_dim) if self else ()
+        return tuple(i for i in range(obs_dim) if i not in hidden)
+
+    @property
+    def key(self) -> str:
+        """The name in cell keys and file names: ``"drop2_3"``, or ``"full"`` when nothing is hidden."""
+        return "drop" + "_".join(map(str, self)) if self else "full"
+
+    @property
+    def coord(self) -> str:
+        """A results file's ``drop_dims`` coordinate: ``"2,3"`` (``""`` when nothing is hidden)."""
+        return ",".join(map(str, self))
+
+    @property
+    def label(self) -> str:
+        """The paper's 1-based ordinal name: ``"3rd"``, ``"3rd+4th"`` (``""`` when nothing is hidden)."""
+        ordinal = {1: "st", 2: "nd", 3: "rd"}
+        return "+".join(f"{d + 1}{ordinal.get(d + 1, 'th')}" for d in self)
+
+    def describe(self, task: Any = "hopper") -> str:
+        """A reader's name from the task (:meth:`~deconf.il.tasks.Task.dims_label`), e.g. ``"thigh angle hidden"``."""
+        from deconf.il.tasks import get_task
+
+        return get_task(task).dims_label(self.dims)
