@@ -17,6 +17,8 @@ import contextlib
 import hashlib
 import json
 import os
+import shutil
+import tempfile
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
@@ -464,15 +466,28 @@ def generate_demonstrations(
             return load_demonstrations(path)
         buffers = [_rollout(policy, env, seed + i, i)
                    for i in tqdm(range(n_episodes), desc="demonstrations", disable=not progress, leave=False)]
-        with _minari_root(root), warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # minari nags about author/permalink metadata
+        # written under a private folder and moved into place in one rename, so a reader (or a second process
+        # generating the same data, e.g. two sweep workers) never sees a half-written dataset
+        root.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=root))
+        try:
+            with _minari_root(staging), warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # minari nags about author/permalink metadata
+                minari.create_dataset_from_buffers(
+                    cid, buffers, env=env.spec, algorithm_name=type(policy).__name__, author="deconf",
+                    description=f"{n_episodes} deterministic expert episodes, reset seeds {seed}..{seed + n_episodes - 1}",
+                    data_format="hdf5",
+                )
             if overwrite and path.exists():
-                minari.delete_dataset(cid)
-            minari.create_dataset_from_buffers(
-                cid, buffers, env=env.spec, algorithm_name=type(policy).__name__, author="deconf",
-                description=f"{n_episodes} deterministic expert episodes, reset seeds {seed}..{seed + n_episodes - 1}",
-                data_format="hdf5",
-            )
+                shutil.rmtree(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.rename(staging / cid, path)
+            except OSError:
+                if not (path / "data").exists():  # not another writer's identical dataset: a real failure
+                    raise
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     finally:
         env.close()
     return load_demonstrations(path)
