@@ -21,11 +21,14 @@ $(STAMP): pyproject.toml | $(BIN)/python
 demo: $(STAMP)
 	$(BIN)/deconf demo
 
+# the suite runs on TEST_JOBS processes (pytest-xdist), one test file per process at a time (module fixtures are
+# built once); TEST_JOBS=0 runs it in this process
+TEST_JOBS ?= 2
 test: $(STAMP)
-	$(BIN)/pytest -q --durations=15 -m "not long"
+	$(BIN)/pytest -q -n $(TEST_JOBS) --dist loadfile --durations=25 -m "not long"
 
 test-long: $(STAMP)
-	$(BIN)/pytest -q -m long
+	$(BIN)/pytest -q -n $(TEST_JOBS) --dist loadfile -m long
 
 bench: $(STAMP)
 	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/run.py

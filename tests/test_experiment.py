@@ -316,7 +316,8 @@ def sweep_cells_v1() -> list[CellConfig]:
 
 @needs_expert
 @pytest.mark.slow
-@pytest.mark.parametrize(("key", "seed"), [("drop2-none", 0), ("drop1-none", 0), ("drop1-none", 19)])
+@pytest.mark.parametrize(("key", "seed"), [("drop2-none", 0), pytest.param("drop1-none", 0, marks=pytest.mark.long),
+                                           pytest.param("drop1-none", 19, marks=pytest.mark.long)])
 def test_committed_v2_cells_reproduce_bit_for_bit(key, seed, tmp_path, request):
     """`deconf experiment --profile paper` reproduces the committed results: three of its cells (seed 0 of two rows,
     and the last seed of the power stage's plain-BC row with the 2nd dim dropped), rerun from this checkout, give the
