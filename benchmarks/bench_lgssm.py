@@ -1,8 +1,14 @@
-"""LinearGaussianSSM: the Kalman filter over 10^6 rows against a bare torch loop of the same recursion, and EM.
+"""LinearGaussianSSM: the Kalman filter over 10^6 rows against a bare torch loop of the same recursion, EM, and
+the held-out check with missing entries against the route it replaced.
 
 The floor is what any implementation must do: the covariance recursion once per time step (it does not depend
 on the data when nothing is missing) and the batched mean recursion, on data already laid out time-major.
 Ours adds input validation, the row <-> (time, episode) layout and returns numpy.
+
+The held-out check refits the model on the observed entries, so every row has its own covariances: the masked
+route (``deconf.models.kalman._filter_masked`` and ``_smooth_rows``) is timed against the step-at-a-time
+information form it replaced (``kalman._REFERENCE = True``), in the same process, on the study's shape
+(25 episodes of 1000 steps, k = 16, 20% of the entries held out).
 """
 
 from __future__ import annotations
@@ -17,7 +23,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from timing import compare  # noqa: E402
 
-from deconf.models import LinearGaussianSSM  # noqa: E402
+from deconf.checks import predictive_check  # noqa: E402
+from deconf.models import LinearGaussianSSM, kalman  # noqa: E402
 
 
 def _random_ssm(k: int, p: int, seed: int) -> dict[str, np.ndarray]:
@@ -131,7 +138,61 @@ def _run() -> dict:
                    "loglik_per_row": float(fit.loglik_[-1] / len(x)), "true_loglik_per_row": _model(prm).score(x, episode_starts=starts),
                    "torch_threads": torch.get_num_threads()},
     }  # fmt: skip
+    results.update(_masked_check())
     return results
+
+
+def _masked_check(episodes: int = 25, steps: int = 1000, p: int = 10, k: int = 16, iters: int = 5) -> dict:
+    """The held-out check (refit on 80% of the entries, the draws, the exact held-out density) and one masked
+    EM iteration, new route against the reference, interleaved; EM runs a fixed ``iters`` iterations."""
+    prm = _random_ssm(6, p, seed=0)
+    x = _simulate(prm, episodes, steps, seed=2)
+    starts = np.zeros(len(x), dtype=bool)
+    starts[::steps] = True
+    out: dict[str, dict] = {}
+
+    def routed(fn, reference: bool):
+        def run():
+            kalman._REFERENCE = reference
+            try:
+                return fn()
+            finally:
+                kalman._REFERENCE = False
+        return run
+
+    def check():
+        return predictive_check(LinearGaussianSSM(k, max_iter=iters, tol=0.0, progress=False), x, num_samples=20,
+                                seed=0, episode_starts=starts)
+
+    new, ref = routed(check, False)(), routed(check, True)()
+    agree = {n: abs(getattr(new, n) - getattr(ref, n)) / max(abs(getattr(ref, n)), 1e-300)
+             for n in ("pvalue", "calibration", "heldout_loglik")}  # fmt: skip
+    agree["loglik_"] = float(np.abs(new.model.loglik_ - ref.model.loglik_).max() / np.abs(ref.model.loglik_).max())
+    tm = compare({"reference": routed(check, True), "new": routed(check, False)}, repeats=1, warmup=0)
+    out[f"lgssm_masked_check_{episodes}x{steps}_k{k}_speedup"] = {
+        "ratio": tm["reference"] / tm["new"], "target": 5.0, "better": "higher",
+        "detail": {"reference_s": tm["reference"], "new_s": tm["new"], "em_iterations": iters, "num_samples": 20,
+                   "heldout_frac": 0.2, "max_rel_diff_vs_reference": agree, "torch_threads": torch.get_num_threads(),
+                   "reference": "kalman._REFERENCE: information form step at a time, (T, B, k, k) temporaries"},
+    }  # fmt: skip
+    # one EM iteration (filter, log-likelihood, smoother, M-step) on the check's masked rows
+    from deconf.models import lgssm
+
+    model = new.model
+    ep = model._episodes(x, starts, ~new.mask)
+    b = kalman._Batch(ep)
+
+    def em_step():
+        f = kalman._filter(model._theta, b)
+        kalman._loglik(model._theta, b, f)
+        lgssm._m_step(model._theta, b, f, kalman._smooth(model._theta, b, f))
+
+    tm = compare({"reference": routed(em_step, True), "new": routed(em_step, False)}, repeats=3)
+    out[f"lgssm_masked_em_iteration_{episodes}x{steps}_k{k}_speedup"] = {
+        "ratio": tm["reference"] / tm["new"], "target": 5.0, "better": "higher",
+        "detail": {"reference_s": tm["reference"], "new_s": tm["new"], "torch_threads": torch.get_num_threads()},
+    }
+    return out
 
 
 if __name__ == "__main__":

@@ -34,6 +34,15 @@ Implementation
 - **Smoother.** Without a mask the smoothed covariances depend only on (t, episode length): one backward
   recursion per distinct length, which also reaches a steady state in the middle of long episodes. With a
   mask the per-row filtered and smoothed covariances (N, k, k) are kept in memory.
+- **Missing entries, per row.** The covariance recursion does not depend on the data values, only on which
+  entries are observed, but a random held-out mask gives every row its own history of patterns, so the
+  covariances are per row. :func:`_filter_masked` runs the information-form update above in square-root form
+  (two Cholesky factorisations and one triangular solve per row and step, no inverse), and only what feeds
+  the next step stays in the loop over time; the rest (P_{t|t}, log-determinants, gains, the RTS gains of
+  :func:`_smooth_rows`) is done for all cells at once in time blocks of about a megabyte, and the (T, B, k, k)
+  cells are reused across EM iterations (:meth:`_Batch.buffer`): a temporary of that size costs more to map
+  than to fill. :func:`_filter_reference` is the step-at-a-time information form it replaced (the same
+  numbers to rounding), kept for the tests and the benchmark.
 
 References
 ----------
@@ -208,6 +217,7 @@ class _Batch:
             slot_of = np.empty_like(order)
             slot_of[order] = np.arange(nb)
             self.pos = torch.as_tensor(ep.time * nb + slot_of[ep.episode])
+        self._buffers: dict[str, torch.Tensor] = {}
         self.x = self.to_cells(ep.x)  # (T, B, p)
         self.obs = None if ep.mask is None else self.to_cells(ep.mask.to(ep.x.dtype))  # (T, B, p) 0/1
 
@@ -231,6 +241,20 @@ class _Batch:
         if self.equal:
             return torch.empty((nb, t_max, *tail), dtype=self.ep.x.dtype).transpose(0, 1)
         return torch.zeros((t_max, nb, *tail), dtype=self.ep.x.dtype)
+
+    def buffer(self, name: str, *tail: int, eye: bool = False) -> torch.Tensor:
+        """Zeroed cells (T, B, *tail), time-major and contiguous, allocated once per batch and handed out again
+        on the next call with the same ``name`` (EM reuses the filter's and smoother's (T, B, k, k) cells
+        every iteration; a fresh allocation of that size costs more than the arithmetic that fills it). The
+        recursions write only the cells that hold a row, so the padding stays zero (``eye``: the identity, for
+        (k, k) cells that blockwise work factorises or solves with)."""
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape[2:] != tail:
+            buf = torch.zeros((*self.shape, *tail), dtype=self.ep.x.dtype)
+            if eye:
+                buf.diagonal(dim1=-2, dim2=-1).fill_(1.0)
+            self._buffers[name] = buf
+        return buf
 
     def to_cells(self, values: torch.Tensor) -> torch.Tensor:
         """Rows (N, ...) -> cells (T, B, ...)."""
@@ -261,10 +285,12 @@ class _Filtered:
     mp: torch.Tensor | None = None
     trans: torch.Tensor | None = None
     pp: torch.Tensor | None = None
+    # with a mask (no inputs): P_{t|t-1} (``pp``) and its Cholesky factor (T, B, k, k), for the smoother
+    lp: torch.Tensor | None = None
 
 
 def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True) -> _Filtered:
-    """Kalman filter over a batch of episodes (exact; information-form update with a mask).
+    """Kalman filter over a batch of episodes (exact; with a mask, :func:`_filter_masked`).
 
     ``keep_e=False`` keeps only the last step's innovations (``e`` is then (B, p); the means need no more).
     """
@@ -298,6 +324,103 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
                 _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gains[t], out=mf_t[t][:n])
         idx = torch.as_tensor(sched.index(np.arange(t_max)))
         return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
+    return _filter_reference(th, b) if _REFERENCE else _filter_masked(th, b)
+
+
+#: True: the masked filter is :func:`_filter_reference` (and :func:`_smooth` follows it), the route before the
+#: square-root one, for the tests and ``benchmarks/bench_lgssm.py`` to compare against
+_REFERENCE = False
+
+#: bytes of (k, k) cells per time block of the masked route's all-cells-at-once work: blocks stay small enough for
+#: the cache and for the allocator to reuse, where a (T, B, k, k) temporary is mapped (and zeroed) afresh each time
+_CHUNK_BYTES = 1 << 20
+
+
+def _chunks(b: _Batch, k: int) -> list[slice]:
+    """Time blocks of :data:`_CHUNK_BYTES` worth of (k, k) cells."""
+    t_max, nb = b.shape
+    step = max(1, _CHUNK_BYTES // (nb * k * k * 8))
+    return [slice(t0, min(t0 + step, t_max)) for t0 in range(0, t_max, step)]
+
+
+def _filter_masked(th: _Theta, b: _Batch) -> _Filtered:
+    """:func:`_filter` with missing entries (no inputs): per-row covariances in square-root form.
+
+    With P_{t|t-1} = L L^T and G = diag(m_t / r)^{1/2} C L, the update is P_{t|t} = L (I + G^T G)^{-1} L^T
+    = X^T X with X = R^{-1} L^T and R R^T = I + G^T G; log det P_{t|t-1} + log det P_{t|t}^{-1} =
+    log det (I + G^T G), and P_{t+1|t} = (X A^T)^T (X A^T) + Q. So the loop over time carries only L, R and X
+    (two Cholesky factorisations and one triangular solve per row, no inverse). What does not feed the next
+    step is done afterwards for all cells at once, in time blocks: P_{t|t}, the log-determinants, the gains
+    K_t = P_{t|t} C^T diag(m_t / r), and the mean recursion's m_{t|t} = F_t m_{t-1|t-1} + u_t with
+    F_t = (I - K_t C) A and u_t = K_t (x_t - d), one batched product per time step. The numbers are those of
+    the information form (:func:`_filter_reference`) to rounding.
+    """
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    dt = b.x.dtype
+    active = b.active
+    w = b.obs / th.r  # (T, B, p)
+    sw = w.sqrt()
+    a_t = th.A.T.contiguous()
+    lp, rf, xf = b.buffer("lp", k, k, eye=True), b.buffer("rf", k, k, eye=True), b.buffer("xf", k, k, eye=True)
+    cw = b.buffer("cw", p, k)  # diag(m_t / r)^{1/2} C per row
+    for c in _chunks(b, k):
+        torch.mul(sw[c, :, :, None], th.C, out=cw[c])
+    lp[0] = torch.linalg.cholesky(th.V0)
+    info = torch.zeros((2, t_max, nb), dtype=torch.int32)  # Cholesky failures, checked once at the end
+    q, eye = th.Q, torch.eye(k, dtype=dt)
+    # per-step views (no indexing inside the loop); the episodes still running at t are a prefix
+    lp_s, rf_s, xf_s, cw_s, ip_s, ir_s = (v.unbind(0) for v in (lp, rf, xf, cw, info[0], info[1]))
+    for t in range(t_max):
+        n = int(active[t])
+        cut = (lambda v: v) if n == nb else (lambda v: v[:n])
+        lp_t, rf_t, xf_t = cut(lp_s[t]), cut(rf_s[t]), cut(xf_s[t])
+        if t > 0:
+            z = cut(xf_s[t - 1]) @ a_t  # X A^T
+            torch.linalg.cholesky_ex(torch.baddbmm(q, z.mT, z), out=(lp_t, cut(ip_s[t])))
+        g = torch.bmm(cut(cw_s[t]), lp_t)  # (n, p, k)
+        torch.linalg.cholesky_ex(torch.baddbmm(eye, g.mT, g), out=(rf_t, cut(ir_s[t])))
+        torch.linalg.solve_triangular(rf_t, lp_t.mT, upper=False, out=xf_t)
+    if bool(info.any()):
+        raise torch.linalg.LinAlgError("the filter's covariance lost positive definiteness")
+    # all cells at once: P_{t|t}, log-determinants, and the mean recursion's F_t, u_t
+    pf, fm = b.buffer("pf", k, k, eye=True), b.buffer("fm", k, k)
+    logdet = torch.empty((t_max, nb), dtype=dt)
+    um = torch.empty((t_max, nb, k), dtype=dt)
+    ca = th.C @ th.A
+    for c in _chunks(b, k):
+        torch.matmul(xf[c].mT, xf[c], out=pf[c])
+        logdet[c] = _logdet_chol(rf[c])
+        gain = (pf[c] @ th.C.T).mul_(w[c, :, None, :])  # (chunk, B, k, p)
+        torch.sub(th.A, gain @ ca, out=fm[c])
+        um[c] = (gain @ (b.x[c] - th.d)[..., None])[..., 0]
+    mf = b.empty(k)
+    # t = 0 has no transition: m_{1|1} = m0 + K_1 (x_1 - C m0 - d) = u_1 + (I - K_1 C) m0
+    mf[0] = um[0] + th.m0 - ((pf[0] @ th.C.T).mul_(w[0, :, None, :]) @ (th.C @ th.m0))
+    mf_t = mf.unbind(0)
+    for t in range(1, t_max):
+        n = int(active[t])
+        mf_t[t][:n] = torch.baddbmm(um[t, :n, :, None], fm[t, :n], mf_t[t - 1][:n, :, None])[:, :, 0]
+    mp = torch.empty_like(mf)
+    mp[0] = th.m0
+    mp[1:] = mf[:-1] @ a_t
+    e = b.x - mp @ th.C.T - th.d
+    return _Filtered(mf, e, pf, logdet, None, mp=mp, lp=lp)
+
+
+def _filter_reference(th: _Theta, b: _Batch) -> _Filtered:
+    """The masked filter as it was before the square-root update: information form one step at a time, the
+    log-determinants and (in :func:`_smooth`) the predictions and RTS gains recomputed over all cells at once.
+    The same numbers to rounding, several times slower; kept as the reference of the tests and of
+    ``benchmarks/bench_lgssm.py``. Needs a mask and no inputs."""
+    t_max, nb, p = b.x.shape
+    k = th.A.shape[0]
+    dt = b.x.dtype
+    neg_ct, a_t, d = -th.C.T.contiguous(), th.A.T.contiguous(), th.d
+    mf, e = b.empty(k), b.empty(p)
+    mf_t, x_t, e_t = mf.unbind(0), b.x.unbind(0), e.unbind(0)
+    active = b.active
+    m0 = th.m0.expand(nb, k)
     w = b.obs / th.r
     pf = torch.eye(k, dtype=dt).repeat(t_max, nb, 1, 1)  # the padding stays PD
     for t in range(t_max):
@@ -408,6 +531,8 @@ def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _
     smoothed ones depend only on (t, episode length), so they are computed once per distinct length
     (:func:`_smooth_cov_shared`) and weighted by its count. With a mask they are batched per episode.
     """
+    if f.lp is not None:
+        return _smooth_rows(th, b, f, keep_cov=keep_cov)
     t_max, nb, p = b.x.shape
     k = th.A.shape[0]
     dt = b.x.dtype
@@ -462,6 +587,65 @@ def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _
         j, nxt = rts_at[t][:n], ps[t + 1, :n]
         cross[t, :n] = nxt @ j.mT
         ps[t, :n] = _sym(f.pf[t, :n] + j @ (nxt - pp_next[t, :n]) @ j.mT)
+    return _row_sums(b, ms, ps, cross, keep_cov=keep_cov)
+
+
+def _smooth_rows(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _Smoothed:
+    """:func:`_smooth` after :func:`_filter_masked`. For all cells at once (in time blocks): the RTS gain
+    J_t = P_{t|t} A^T P_{t+1|t}^{-1} from the filter's Cholesky factor of P_{t+1|t}, F_t = P_{t|t} - J_t A P_{t|t}
+    and h_t = m_{t|t} - J_t m_{t+1|t}; then the backward loop is m_{t|T} = h_t + J_t m_{t+1|T} and
+    P_{t|T} = F_t + J_t P_{t+1|T} J_t^T with Cov(z_{t+1}, z_t | all) = P_{t+1|T} J_t^T on the way (three batched
+    products per time step). The covariance sums are symmetrised once at the end."""
+    t_max, nb, p = b.x.shape
+    active = b.active
+    pf, lp = f.pf, f.lp
+    k = pf.shape[-1]
+    a_t = th.A.T.contiguous()
+    jt, y = b.buffer("jt", k, k), b.buffer("y", k, k)  # entry t: J_t^T and P_{t|t} A^T (t < T - 1)
+    ms = f.mf.clone()  # an episode's last row keeps m_{t|t} and P_{t|t}
+    hs = torch.empty((t_max, nb, k), dtype=ms.dtype)
+    for c in _chunks(b, k):
+        c = slice(c.start, min(c.stop, t_max - 1))
+        if c.start >= c.stop:
+            continue
+        nxt = slice(c.start + 1, c.stop + 1)
+        torch.matmul(pf[c], a_t, out=y[c])  # P_{t|t} A^T = (A P_{t|t})^T
+        half = torch.linalg.solve_triangular(lp[nxt], y[c].mT, upper=False)
+        torch.linalg.solve_triangular(lp[nxt].mT, half, upper=True, out=jt[c])  # P_{t+1|t}^{-1} A P_{t|t}
+        hs[c] = f.mf[c] - (jt[c].mT @ f.mp[nxt][..., None])[..., 0]
+    ps, cross = b.buffer("ps", k, k), b.buffer("cross", k, k)  # cross entry t: Cov(z_{t+1}, z_t | all)
+    ps[t_max - 1] = pf[t_max - 1]
+    ms_s, hs_s, ps_s, pf_s, cr_s, jt_s, y_s = (v.unbind(0) for v in (ms, hs, ps, pf, cross, jt, y))
+    for t in range(t_max - 2, -1, -1):
+        n, here = int(active[t + 1]), int(active[t])
+        if here > n:  # episodes whose last row is t
+            ps_s[t][n:here] = pf_s[t][n:here]
+        cut = (lambda v: v) if n == nb else (lambda v: v[:n])
+        j, cr = cut(jt_s[t]), cut(cr_s[t])
+        cut(ms_s[t]).copy_(torch.baddbmm(cut(hs_s[t])[:, :, None], j.mT, cut(ms_s[t + 1])[:, :, None])[:, :, 0])
+        torch.matmul(cut(ps_s[t + 1]), j, out=cr)
+        # P_{t|T} = P_{t|t} + J_t (P_{t+1|T} - P_{t+1|t}) J_t^T = P_{t|t} + J_t (Cov(z_{t+1}, z_t) - A P_{t|t})
+        torch.baddbmm(cut(pf_s[t]), j.mT, cr - cut(y_s[t]).mT, out=cut(ps_s[t]))
+    # sums over the cells that hold a row (with a successor, from t >= 1), each symmetrised
+    tt = np.arange(t_max)[:, None]
+    dt = ps.dtype
+    row = torch.as_tensor(b.lengths[None, :] > tt, dtype=dt)  # (T, B)
+    cont = torch.as_tensor(b.lengths[None, :] > tt + 1, dtype=dt)
+    flat = ps.view(t_max * nb, k * k)
+    s_all = (b.obs.reshape(t_max * nb, p).T @ flat).view(p, k, k)
+    s_prev = (cont.reshape(-1) @ flat).view(k, k)
+    s_next = (row[1:].reshape(-1) @ flat[nb:]).view(k, k)
+    s_cross = (cont[:-1].reshape(-1) @ cross[:-1].reshape(-1, k * k)).view(k, k)
+    s_first = ps[0].sum(0)
+    keep = _sym(ps * row[:, :, None, None]) if keep_cov else None
+    return _Smoothed(ms, _sym(s_all), _sym(s_prev), _sym(s_next), s_cross, _sym(s_first), keep)
+
+
+def _row_sums(b: _Batch, ms: torch.Tensor, ps: torch.Tensor, cross: torch.Tensor, *, keep_cov: bool) -> _Smoothed:
+    """The EM statistics' covariance sums from per-row smoothed covariances ps (T, B, k, k) and cross-covariances
+    cross (T - 1, B, k, k) (cells without a row or a successor are ignored)."""
+    t_max = ps.shape[0]
+    dt = ps.dtype
     tt = np.arange(t_max)[:, None]
     row = torch.as_tensor(b.lengths[None, :] > tt, dtype=dt)  # (T, B): cell holds a row
     cont = torch.as_tensor(b.lengths[None, :] > tt + 1, dtype=dt)  # ... that has a successor
@@ -470,8 +654,7 @@ def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _
     s_next = torch.einsum("tb,tbkl->kl", row[1:], ps[1:])
     s_cross = torch.einsum("tb,tbkl->kl", cont[:-1], cross)
     s_first = ps[0].sum(0)
-    if keep is not None:
-        keep = ps * row[:, :, None, None]
+    keep = ps * row[:, :, None, None] if keep_cov else None
     return _Smoothed(ms, s_all, s_prev, s_next, s_cross, s_first, keep)
 
 

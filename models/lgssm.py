@@ -279,8 +279,10 @@ class LinearGaussianSSM(SequenceFactorModel):
         if held.shape != xn.shape:
             raise ValueError(f"heldout must have the shape of x {xn.shape}; got {held.shape}")
         rows = np.flatnonzero(held.any(1))
-        mean = torch.as_tensor(self.posterior_mean(xn, episode_starts=episode_starts, mask=~held)[rows])
-        cov = torch.as_tensor(self.posterior_cov(xn, episode_starts=episode_starts, mask=~held)[rows])
+        with torch.no_grad():
+            b, f = self._run(self._episodes(xn, episode_starts, ~held))  # one filter pass for both moments
+            sel = torch.as_tensor(rows)
+            mean, cov = b.rows(f.mf)[sel], self._filtered_cov(b, f)[sel]
         th = self._theta
         h = torch.as_tensor(held[rows])
         e = torch.where(h, torch.as_tensor(xn[rows]) - mean @ th.C.T - th.d, 0.0)  # (m, p)
