@@ -139,13 +139,10 @@ class Demonstrations:
         if substitution is not None and not callable(getattr(substitution, "transform", None)):
             raise TypeError(f"substitution must have a transform method (e.g. deconf.substitute(...)); got "
                             f"{type(substitution).__name__}")
-        x = self.states(drop_dims)
-        cols = [x]
-        if prev_action:
-            cols.append(self.prev_actions.astype(x.dtype))
-        if substitution is not None:
-            cols.append(np.asarray(self.substitute(substitution, drop_dims), dtype=x.dtype))
-        return np.concatenate(cols, axis=1)
+        from deconf.il.input_layout import InputLayout
+
+        layout = InputLayout(self.observations.shape[1], self.actions.shape[1], self._drop(drop_dims), prev_action)
+        return layout.inputs(self, substitution)
 
 
 def _resolve_root(root: str | Path | None) -> Path:

@@ -440,14 +440,14 @@ def make_env(
         raise TypeError(f"env_id must be a gymnasium id (a non-empty str), got {env_id!r}")
     if not isinstance(prev_action, (bool, np.bool_)):
         raise TypeError(f"prev_action must be True or False, got {prev_action!r}")
+    from deconf.il.input_layout import InputLayout
+
     _check_substitution(substitution)
     env = gym.make(env_id, **make_kwargs)
     if drop_dims:
         validate_dims(drop_dims, env.observation_space.shape[0], "drop_dims")
-        env = DropObservationDims(env, drop_dims)
-    p = env.observation_space.shape[0]
     if prev_action:
-        env = PreviousActionObservation(env)
-    if substitution is not None:
-        env = SubstituteObservation(env, substitution, base_dims=range(p))
-    return env
+        _flat_box(env.action_space, "action_space")  # the wrapper's own error for an action that is not a flat box
+    act = env.action_space.shape
+    layout = InputLayout(env.observation_space.shape[0], int(np.prod(act)) if act else 0, drop_dims, prev_action)
+    return layout.wrap(env, substitution)

@@ -36,6 +36,7 @@ MODULES = [
     "deconf.il.regimes",
     "deconf.il.bc",
     "deconf.il.hidden_dims",
+    "deconf.il.input_layout",
     "deconf.il.paper",
     "deconf.il.paper.protocol",
 ]

@@ -138,3 +138,22 @@ def test_vector_substitution_matches_per_env_wrapper():
         ref = np.stack([e.step(a)[0] for e, a in zip(single, act)])
         np.testing.assert_allclose(obs, ref, rtol=1e-6)
     assert obs.shape == (3, 10 + 3 + 2)
+
+
+def test_one_input_layout_builds_the_env_and_the_demonstration_inputs(copycat_demos):
+    """The layout's env observes exactly the columns its demonstration rows hold, named and grouped by it."""
+    from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS
+    from deconf.il.input_layout import InputLayout
+
+    p, a = copycat_demos.observations.shape[1], copycat_demos.actions.shape[1]
+    layout = InputLayout(p, a, LEAK_DROP_DIMS, prev_action=True)
+    rows = layout.inputs(copycat_demos)
+    np.testing.assert_array_equal(rows, copycat_demos.inputs(LEAK_DROP_DIMS, prev_action=True))
+    env = layout.make_env(ENV_ID)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (layout.width,) == rows.shape[1:] and len(layout.names) == layout.width
+    np.testing.assert_array_equal(obs, rows[0])  # the first row is the reset observation of episode 0 (seed 0)
+    assert [c for g in layout.groups for c in g] == list(range(layout.width)) and len(layout.groups) == 2
+    assert layout.with_latent(LinearSub(layout.state_dim, 2)).groups[-1] == (layout.width, layout.width + 1)
+    with pytest.raises(ValueError, match="prev_actions must have"):
+        layout.assemble(rows[:, :layout.state_dim])

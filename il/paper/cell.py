@@ -46,7 +46,8 @@ from deconf.il.bc import BCConfig, train_bc
 from deconf.il.controls import HistoryStack, PhysicsControl, RandomProjection
 from deconf.il.dagger import dagger
 from deconf.il.demonstrations import Demonstrations
-from deconf.il.envs import append_z, make_env
+from deconf.il.envs import make_env
+from deconf.il.input_layout import InputLayout
 from deconf.il.evaluate import evaluate, heldout_r2
 from deconf.il.mask_intervention import mask_intervention
 from deconf.il.paper.protocol import (
@@ -76,12 +77,6 @@ class CellResult:
     @property
     def mean(self) -> float:
         return float(np.mean(self.returns))
-
-
-def _input_names(kept: tuple[int, ...], prev_action: bool, k: int, act_dim: int) -> list[str]:
-    names = [f"x{d}" for d in kept]
-    names += [f"a_prev{j}" for j in range(act_dim)] if prev_action else []
-    return names + [f"z{j}" for j in range(k)]
 
 
 def run_cell(
@@ -121,24 +116,28 @@ def run_cell(
         res = evaluate(expert, lambda: make_env(env_id, **steps), profile.eval_episodes, seed=ep_seed)
         return CellResult(res.returns, res.seeds, np.full(profile.mask.iterations, np.nan), seconds=time.perf_counter() - t0)
 
-    drop = cell.hidden
-    kept = drop.kept(demos.observations.shape[1])
-    prev = cell.prev_action and cell.deconfounder != "oracle"
     sub, extra = fit_substitute(cell, demos, profile, seed=seed, substitution=substitution)
-    if sub is not None and drop:
-        extra.update(substitute_r2(sub, demos, drop))
-    inputs = demos.inputs(drop, prev_action=prev, substitution=sub)
-    names = _input_names(kept, prev, getattr(sub, "latent_dim", 0) if sub is not None else 0, demos.actions.shape[1])
+    if sub is not None and cell.hidden:
+        extra.update(substitute_r2(sub, demos, cell.hidden))
+    layout = cell_layout(cell, demos).with_latent(sub)
+    inputs = layout.inputs(demos, sub)
 
-    def env_fn():  # z is appended for all sub-envs at once by evaluate (append_z)
-        return make_env(env_id, drop_dims=drop, prev_action=prev, **steps)
+    def env_fn():  # z is appended for all sub-envs at once by evaluate (layout.wrap_vector)
+        return layout.make_env(env_id, **steps)
 
-    wrap = append_z(sub, range(len(kept)))
-    act, trained = _train(cell, profile, inputs, demos.actions, env_fn, wrap, n_state=len(kept),
-                          n_prev=demos.actions.shape[1] if prev else 0, seed=seed, expert=expert, progress=progress)
+    wrap = layout.wrap_vector(sub)
+    act, trained = _train(cell, profile, inputs, demos.actions, env_fn, wrap, layout=layout, seed=seed, expert=expert,
+                          progress=progress)
     extra.update(trained)
     res = evaluate(act, env_fn, profile.eval_episodes, seed=ep_seed, wrap_vector=wrap)
-    return CellResult(res.returns, res.seeds, input_names=",".join(names), seconds=time.perf_counter() - t0, **extra)
+    return CellResult(res.returns, res.seeds, input_names=",".join(layout.names), seconds=time.perf_counter() - t0,
+                      **extra)
+
+
+def cell_layout(cell: CellConfig, demos: Demonstrations) -> InputLayout:
+    """The policy input of a cell before z: its hidden dims and, except for the oracle, the previous action."""
+    prev = cell.prev_action and cell.deconfounder != "oracle"
+    return InputLayout(demos.observations.shape[1], demos.actions.shape[1], cell.hidden, prev)
 
 
 def fit_substitute(cell: CellConfig, demos: Demonstrations, profile: Profile, *, seed: int,
@@ -181,7 +180,7 @@ def substitute_r2(sub: Any, demos: Demonstrations, drop: tuple[int, ...]) -> dic
 
 
 def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.ndarray, env_fn: Any, wrap: Any, *,
-           n_state: int, n_prev: int, seed: int, expert: Any, progress: bool) -> tuple[Any, dict[str, Any]]:
+           layout: InputLayout, seed: int, expert: Any, progress: bool) -> tuple[Any, dict[str, Any]]:
     """Train the cell's policy (BC, DAgger, or a graph-conditioned BC and its mask search); returns the action
     function and what the training recorded (curve, mask, budgets, refit returns)."""
     config = profile.bc_config()
@@ -201,7 +200,7 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
         return dag.policy.predict, out
     if not cell.mask_learning:
         return shared_bc(inputs, actions, config, **bc).predict, out
-    groups = _input_groups(n_state, n_prev, inputs.shape[1]) if profile.mask_groups else None
+    groups = layout.groups if profile.mask_groups else None
     policy = shared_bc(inputs, actions, config, graph_conditioned=True, groups=groups, **bc)
     if cell.mask_mode == "expert" and expert is None:
         raise ValueError("an expert-query mask search needs the expert (expert=)")
@@ -290,12 +289,6 @@ def shared_bc(inputs: np.ndarray, actions: np.ndarray, config: BCConfig | None =
     while len(_BC_MEMO) > BC_MEMO_SIZE:
         _BC_MEMO.popitem(last=False)
     return policy
-
-
-def _input_groups(p: int, a: int, d: int) -> list[list[int]]:
-    """The default graph groups of an input ``[x (p), a_prev (a), z (d - p - a)]``: kept state | previous action | z."""
-    bounds = [0, p, p + a, d]
-    return [list(range(lo, hi)) for lo, hi in zip(bounds, bounds[1:]) if hi > lo]
 
 
 def choose(drop: tuple[int, ...], demos: Demonstrations, profile: Profile, *, seed: int = 0,
