@@ -15,6 +15,7 @@ Haarnoja et al. 2018, "Soft Actor-Critic". Raffin et al. 2021, "Stable-Baselines
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -132,6 +133,18 @@ def _atomic(save, path: Path) -> None:
     written.replace(path)
 
 
+def _refill(model: Any, steps: int) -> None:
+    """Fill ``model``'s (empty) replay buffer with ``steps`` transitions of its own stochastic policy, as
+    SB3 stores them (scaled actions, terminal observations), so training resumes on the loaded policy's data
+    rather than on a few transitions or on uniform random actions (SB3's warm-up)."""
+    model._last_obs = model.env.reset()
+    for _ in range(steps):
+        action, _ = model.predict(model._last_obs, deterministic=False)
+        new_obs, rewards, dones, infos = model.env.step(action)
+        model._store_transition(model.replay_buffer, model.policy.scale_action(action), new_obs, rewards, dones,
+                                infos)
+
+
 def train_expert(
     out: str | Path = EXPERT_PATH,
     *,
@@ -143,6 +156,7 @@ def train_expert(
     checkpoint_every: int = 10_000,
     eval_episodes: int = 5,
     progress_bar: bool = True,
+    refill_steps: int = 10_000,
 ) -> ExpertActor:
     """Train SAC (or TQC from sb3-contrib) on ``env_id`` with stable-baselines3 and export the actor to ``out``.
 
@@ -150,7 +164,9 @@ def train_expert(
     episodes (appended to ``progress.jsonl``), and the SB3 model and replay buffer are saved to
     ``checkpoint_dir`` (written beside and renamed, so a kill mid-write keeps the previous checkpoint); calling
     again with the same ``checkpoint_dir`` resumes from the latest checkpoint, so an interrupted run loses at
-    most ``checkpoint_every`` steps. The SB3 checkpoint is SB3's own zip and pickle format: resume only from
+    most ``checkpoint_every`` steps. The replay buffer is the large part of a checkpoint (hundreds of MB); a
+    checkpoint folder holding only ``sac_latest.zip`` (a few MB, small enough to keep in version control) also
+    resumes: the buffer is refilled with ``refill_steps`` steps of the loaded policy first (a warning says so). The SB3 checkpoint is SB3's own zip and pickle format: resume only from
     checkpoints you wrote; the shipped artifact is the actor's safetensors file.
 
     Parameters
@@ -171,7 +187,8 @@ def train_expert(
             raise ImportError("algo='tqc' needs sb3-contrib: pip install 'deconf[il]'") from e
     else:
         raise ValueError(f"algo must be 'sac' or 'tqc', got {algo!r}")
-    for name, v in (("total_timesteps", total_timesteps), ("checkpoint_every", checkpoint_every)):
+    for name, v in (("total_timesteps", total_timesteps), ("checkpoint_every", checkpoint_every),
+                    ("refill_steps", refill_steps)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be a positive int, got {v!r}")
 
@@ -208,10 +225,15 @@ def train_expert(
             return True
 
     env = gym.make(env_id)
-    if (ckpt / "sac_latest.zip").exists() and (ckpt / "replay_latest.pkl").exists():
+    if (ckpt / "sac_latest.zip").exists():
         model = Algo.load(ckpt / "sac_latest.zip", env=env, device="cpu")
-        model.load_replay_buffer(ckpt / "replay_latest.pkl")
         remaining = max(0, total_timesteps - model.num_timesteps)
+        if (ckpt / "replay_latest.pkl").exists():
+            model.load_replay_buffer(ckpt / "replay_latest.pkl")
+        elif remaining:
+            warnings.warn(f"{ckpt}: a model checkpoint without its replay buffer; refilling the buffer with "
+                          f"{refill_steps} steps of the loaded policy before training resumes", stacklevel=2)
+            _refill(model, refill_steps)
         reset = False
     else:
         model = Algo("MlpPolicy", env, seed=seed, learning_starts=10_000, verbose=0, device="cpu")

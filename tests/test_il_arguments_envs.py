@@ -83,3 +83,26 @@ def test_lean_vector_env_arguments():
         LeanVectorEnv([lambda: 3])
     with pytest.raises(ValueError, match="one observation space"):
         LeanVectorEnv([lambda: gym.make("Hopper-v5"), lambda: gym.make("Walker2d-v5")])
+
+
+def test_train_expert_resumes_from_a_model_checkpoint_without_its_replay_buffer(tmp_path):
+    """A checkpoint folder with only the SB3 model (what fits in version control) resumes: the buffer is refilled
+    by the loaded policy (scaled actions, SB3's layout) and training goes on to the requested steps."""
+    from stable_baselines3 import SAC
+
+    ckpt = tmp_path / "ckpt"
+    kw = dict(env_id="Pendulum-v1", checkpoint_dir=ckpt, checkpoint_every=100, eval_episodes=0, progress_bar=False)
+    train_expert(tmp_path / "a.safetensors", total_timesteps=200, **kw)
+    (ckpt / "replay_latest.pkl").unlink()
+    with pytest.warns(UserWarning, match="without its replay buffer; refilling the buffer with 50 steps"):
+        train_expert(tmp_path / "b.safetensors", total_timesteps=300, refill_steps=50, **kw)
+    model = SAC.load(ckpt / "sac_latest.zip", device="cpu")
+    model.load_replay_buffer(ckpt / "replay_latest.pkl")
+    buf = model.replay_buffer
+    # the refill, then the 100 steps trained but the last (SB3 calls the callback before it stores that step)
+    assert model.num_timesteps == 300 and buf.pos == 50 + 99
+    acts = buf.actions[: buf.pos]
+    assert np.abs(acts).max() <= 1.0 and acts.std() > 0  # scaled to [-1, 1] (Pendulum's bounds are +-2)
+    assert ExpertActor.load(tmp_path / "b.safetensors").predict(np.zeros(3)).shape == (1,)
+    with pytest.raises(ValueError, match="refill_steps must be a positive int"):
+        train_expert(refill_steps=0)
