@@ -103,6 +103,6 @@ def test_train_expert_resumes_from_a_model_checkpoint_without_its_replay_buffer(
     assert model.num_timesteps == 300 and buf.pos == 50 + 99
     acts = buf.actions[: buf.pos]
     assert np.abs(acts).max() <= 1.0 and acts.std() > 0  # scaled to [-1, 1] (Pendulum's bounds are +-2)
-    assert ExpertActor.load(tmp_path / "b.safetensors").predict(np.zeros(3)).shape == (1,)
+    assert load_expert(tmp_path / "b.safetensors").predict(np.zeros(3)).shape == (1,)
     with pytest.raises(ValueError, match="refill_steps must be a positive int"):
         train_expert(refill_steps=0)
