@@ -164,15 +164,16 @@ def _model_kwargs(name: str, items: Sequence[tuple[str | None, str, Any]], *, al
 
 class _RegistryHelp(str):
     """A help text naming the registered models (:data:`deconf.models.MODELS`), filled in only when help is
-    shown, since the registry imports torch: ``{models}`` becomes every name, ``{sequence}`` the sequence models.
-    argparse expands a help text with ``text % params``, which this overrides."""
+    shown, since the registry imports torch: ``{models}`` becomes every name, ``{sequence}`` the sequence models,
+    ``{static}`` the others. argparse expands a help text with ``text % params``, which this overrides."""
 
     def __mod__(self, params: Any) -> str:
         from deconf.models import MODELS
 
         names = ", ".join(MODELS)
         sequence = ", ".join(n for n, c in MODELS.items() if c.sequential)
-        return str.__mod__(str.format(self, models=names, sequence=sequence), params)
+        static = ", ".join(n for n, c in MODELS.items() if not c.sequential)
+        return str.__mod__(str.format(self, models=names, sequence=sequence, static=static), params)
 
 
 # shared arguments
@@ -681,7 +682,8 @@ def _effects_data(args: argparse.Namespace) -> tuple[Any, Any, list[str]]:
     DATA, VAR,
     arg("--outcome", "-y", required=True, metavar="COLUMN",
         help="the outcome: a CSV header name or a 0-based column index; every other column is a cause"),
-    MODEL,
+    arg("--model", "-m", default="ppca", type=str.lower,
+        help=_RegistryHelp("static factor model of the causes: {static} (default: ppca)")),
     arg("--latent-dim", "-k", type=_positive, default=None,
         help="latent dimension k (default: chosen among 1-3 by compare's rule)"),
     arg("--outcome-model", choices=["linear", "logistic"], default="linear",
@@ -695,15 +697,20 @@ def _effects_data(args: argparse.Namespace) -> tuple[Any, Any, list[str]]:
     NO_FIGURES,
 )
 def _effects(args: argparse.Namespace) -> int:
-    from deconf.effects import estimate_effects
+    from deconf.effects import _SeparatedOutcomeError, estimate_effects
 
     staged = _staged_out_dir(args) if args.out_dir is not None else contextlib.nullcontext(None)
     with staged as out:
         kwargs = _model_kwargs(args.model, args.model_arg)
         causes, y, names = _effects_data(args)
-        res = estimate_effects(causes, y, model=args.model, latent_dim=args.latent_dim,
-                               outcome_model=args.outcome_model, n_draws=args.draws, level=args.level,
-                               standardize=args.standardize, cause_names=names, model_kwargs=kwargs, seed=args.seed)
+        try:
+            res = estimate_effects(causes, y, model=args.model, latent_dim=args.latent_dim,
+                                   outcome_model=args.outcome_model, n_draws=args.draws, level=args.level,
+                                   standardize=args.standardize, cause_names=names, model_kwargs=kwargs,
+                                   seed=args.seed)
+        except _SeparatedOutcomeError as e:  # the advice in the command line's terms (it takes no estimator)
+            raise CLIError(f"{e.reason}; use fewer causes, or --outcome-model linear (a linear probability "
+                           "model of the 0/1 outcome)") from None
         chosen = " (chosen by compare's rule)" if args.latent_dim is None else ""
         print(f"{args.model} k={res.latent_dim}{chosen} on {causes.shape[0]} rows x {causes.shape[1]} causes; "
               f"outcome {args.outcome} ({args.outcome_model})")

@@ -67,6 +67,15 @@ class CollinearDesignError(ValueError):
         self.latents = tuple(int(l) for l in latents)
 
 
+class _SeparatedOutcomeError(ValueError):
+    """A separated binary outcome (the logistic MLE does not exist): ``reason`` and the Python API's ``advice``,
+    which the command line replaces with its own options."""
+
+    def __init__(self, reason: str, advice: str) -> None:
+        super().__init__(f"{reason}; {advice}")
+        self.reason = reason
+
+
 # ---------------------------------------------------------------------------------------------- the record
 @dataclass(frozen=True)
 class EffectEstimates:
@@ -472,11 +481,11 @@ def _logistic(x: np.ndarray, y: np.ndarray, *, max_iter: int = 100) -> _Fit:
     # probability 0 or 1, so Newton does not settle, or the information along it vanishes
     info = np.linalg.eigvalsh(hess / n)[0]
     if not converged or not info > _SEPARATION_INFO:
-        raise ValueError(
+        raise _SeparatedOutcomeError(
             "the binary outcome is (almost) perfectly separated by the columns of the outcome model (smallest "
             f"information per row {info:.2g}; fitted log-odds reach {np.max(np.abs(eta)):.3g}): the logistic "
-            "maximum-likelihood effects do not exist; use fewer causes or a penalized model, e.g. "
-            "outcome_model=sklearn.linear_model.LogisticRegression(C=1.0)")
+            "maximum-likelihood effects do not exist",
+            "use fewer causes or a penalized model, e.g. outcome_model=sklearn.linear_model.LogisticRegression(C=1.0)")
     hinv = np.linalg.inv(hess)
     meat = dd.T @ (dd * ((y - p) ** 2)[:, None])
     cov = hinv @ meat @ hinv * n / max(n - q - 1, 1)
@@ -674,6 +683,9 @@ def estimate_effects(
     y = _outcome_vector(outcome, n, out.binary)
     _check_causes(a, names)
 
+    # the naive fit first: a separated (or otherwise unusable) outcome is refused before any factor-model fit, and
+    # adding Ẑ's columns to a separated design leaves it separated
+    naive_fit = out.fit(a, y)
     selection, fitted_here = None, substitution is None
     if substitution is None:
         substitution, selection = _fit_substitution(a, model, latent_dim, latent_dims, standardize,
@@ -695,7 +707,6 @@ def estimate_effects(
         substitution.check = predictive_check(substitution.model, _fit_rows(substitution), seed=seed)
 
     rng = np.random.default_rng(seed)
-    naive_fit = out.fit(a, y)
     deconf_fit = out.fit(np.column_stack([a, z]), y)
     naive_cov = naive_fit.cov if naive_fit.cov is not None else _bootstrap_cov(out, a, y, n_bootstrap, rng)
     deconf_cov = deconf_fit.cov if deconf_fit.cov is not None else _bootstrap_cov(

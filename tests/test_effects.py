@@ -254,3 +254,40 @@ def test_cli_effects(small, tmp_path, capsys):
     ds = xr.load_dataset(out / "effects.nc")
     assert list(ds["cause"].values) == [f"column_{j}" for j in range(1, 7)]
     assert (out / "effects.png").stat().st_size > 0
+
+
+def test_effects_help_lists_only_the_static_models(capsys):
+    """``deconf effects --help`` used to list the sequence models, which the effects refuse."""
+    from deconf.models import MODELS
+
+    with pytest.raises(SystemExit):
+        main(["effects", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    static = [n for n, c in MODELS.items() if not c.sequential]
+    assert f"static factor model of the causes: {', '.join(static)}" in text
+    assert "lgssm" not in text and "dmm" not in text
+
+
+def test_separated_outcome_is_refused_before_the_factor_model_and_the_cli_offers_its_options(tmp_path, capsys,
+                                                                                              monkeypatch):
+    """The naive design's separation is known before any factor-model fit (more columns only separate more), and
+    the command line's advice names what it takes (not a Python estimator)."""
+    import deconf.effects as effects
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(200, 4))
+    y = (a[:, 0] > 0).astype(float)
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fitted the factor model for a separated outcome")
+
+    monkeypatch.setattr(effects, "_fit_substitution", no_fit)
+    with pytest.raises(ValueError, match="separated.*LogisticRegression"):
+        deconf.estimate_effects(a, y, model="vae", outcome_model="logistic")
+    csv = tmp_path / "sep.csv"
+    np.savetxt(csv, np.column_stack([a, y]), delimiter=",", header="a,b,c,d,y", comments="")
+    assert main(["effects", str(csv), "--outcome", "y", "--outcome-model", "logistic", "-m", "vae", "-k", "1",
+                 "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "separated" in err and "--outcome-model linear" in err and "sklearn" not in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
