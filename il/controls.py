@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from deconf.il.validation import check_array, check_int, check_seed
+from deconf.il.validation import check_array, check_columns, check_int, check_seed
 from deconf.models.sequence import as_starts, stack_episodes
 
 
@@ -149,7 +149,8 @@ class PhysicsControl:
         from deconf.il.tasks import get_task
 
         self.task = get_task(task)
-        self.hidden = tuple(int(h) for h in hidden)
+        self.hidden = check_columns(hidden, "hidden", self.task.obs_dim,
+                                    what=f"observation dims of {self.task.name}")
         self.columns = velocity_columns(self.task, self.hidden)
         self.latent_dim = len(self.columns)
 

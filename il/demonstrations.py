@@ -501,6 +501,9 @@ def load_demonstrations(dataset_id_or_path: str | Path, *, root: str | Path | No
     """
     from minari import MinariDataset
 
+    if not isinstance(dataset_id_or_path, (str, os.PathLike)):
+        raise TypeError("dataset_id_or_path must be a Minari id or a path (str or pathlib.Path); got "
+                        f"{type(dataset_id_or_path).__name__}")
     path = Path(dataset_id_or_path).expanduser()
     candidates = [path / "data", path, _resolve_root(root) / str(dataset_id_or_path) / "data"]
     data_path = next((c for c in candidates if (c / "metadata.json").exists()), None)

@@ -33,6 +33,8 @@ from deconf.il.vector_env import LeanVectorEnv
 
 def true_state(env: gym.Env) -> np.ndarray:
     """The full clean observation of a (wrapped) env's current state, for the expert."""
+    if not hasattr(env, "unwrapped"):
+        raise TypeError(f"env must be a gymnasium environment (gymnasium.Env); got {type(env).__name__}")
     base = env.unwrapped
     if hasattr(base, "true_observation"):
         return np.asarray(base.true_observation())

@@ -48,15 +48,16 @@ def velocity_columns(task: Any, hidden: Sequence[int]) -> tuple[int, ...]:
         If a hidden dim has no velocity in the observation, or its velocity is hidden too.
     """
     from .tasks import get_task
+    from .validation import check_columns
 
     t = get_task(task) if isinstance(task, str) else task
-    hidden = tuple(int(h) for h in hidden)
+    hidden = check_columns(hidden, "hidden", t.obs_dim, what=f"observation dims of {t.name}")
     kept = [j for j in range(t.obs_dim) if j not in hidden]
     cols = []
     for h in hidden:
         v = t.velocity_of(h)
         if v is None:
-            raise ValueError(f"dim {h} ({t.obs_names[h] if 0 <= h < t.obs_dim else '?'}) of {t.name} has no velocity column")
+            raise ValueError(f"dim {h} ({t.obs_names[h]}) of {t.name} has no velocity column")
         if v in hidden:
             raise ValueError(f"the velocity of dim {h} (column {v}) is hidden too; the integral needs it observed")
         cols.append(kept.index(v))

@@ -132,8 +132,9 @@ def check_array(x: Any, name: str, *, ndim: int | tuple[int, ...] = 2, min_rows:
     return arr
 
 
-def check_columns(columns: Any, name: str, n: int, *, allow_empty: bool = False) -> tuple[int, ...]:
-    """Distinct integer indices in ``range(n)`` (in the given order)."""
+def check_columns(columns: Any, name: str, n: int, *, allow_empty: bool = False,
+                  what: str = "input columns") -> tuple[int, ...]:
+    """Distinct integer indices in ``range(n)`` (in the given order); ``what`` names the n things indexed."""
     if isinstance(columns, (str, bytes)) or not hasattr(columns, "__iter__"):
         raise TypeError(f"{name} must be a sequence of integers; got {columns!r}")
     out = []
@@ -141,7 +142,7 @@ def check_columns(columns: Any, name: str, n: int, *, allow_empty: bool = False)
         if isinstance(c, (bool, np.bool_)) or not isinstance(c, (int, np.integer)):
             raise TypeError(f"{name} must hold integers; got {c!r} in {columns!r}")
         if not 0 <= c < n:
-            raise ValueError(f"{name}: {int(c)} is out of range for {n} input columns (0-based)")
+            raise ValueError(f"{name}: {int(c)} is out of range for {n} {what} (0-based)")
         out.append(int(c))
     if len(set(out)) != len(out):
         dup = sorted({c for c in out if out.count(c) > 1})

@@ -12,17 +12,20 @@ import torch
 
 import deconf.il.demonstrations as demonstrations
 from deconf.il.bc import BCPolicy, refit_bc, train_bc
-from deconf.il.controls import HistoryFilter, HistoryStack, RandomProjection
+from deconf.il.controls import HistoryFilter, HistoryStack, PhysicsControl, RandomProjection
 from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
 from deconf.il.dagger import dagger
-from deconf.il.demonstrations import Demonstrations, cached_dataset_id, generate_demonstrations
+from deconf.il.demonstrations import (
+    Demonstrations, cached_dataset_id, generate_demonstrations, load_demonstrations,
+)
 from deconf.il.envs import make_env
 from deconf.il.evaluate import EvalResult, evaluate, heldout_r2
-from deconf.il.expert_labels import collect_expert_labels
+from deconf.il.expert_labels import collect_expert_labels, true_state
 from deconf.il.mask_intervention import (
     MaskInterventionConfig, energy_posterior_sd, evaluate_masks, fit_energy, guard_choice, imitation_losses,
     mask_intervention,
 )
+from deconf.il.physics_control import velocity_columns
 from deconf.il.regimes import (
     ActionRepeat, ObservationNoise, Regime, expert_returns, generate_regime_demonstrations, rollout_expert,
 )
@@ -350,7 +353,17 @@ BAD = [
     ("HistoryStack num_features", lambda: HistoryStack(2.5), TypeError, "num_features must be an integer"),
     ("HistoryStack lags", lambda: HistoryStack(2, lags="abc"), ValueError, "lags must be distinct positive integers"),
     ("HistoryFilter num_envs", lambda: HistoryFilter(HistoryStack(2), 0), ValueError, "num_envs must be at least 1"),
+    ("PhysicsControl hidden text", lambda: PhysicsControl("hopper", "2"), TypeError,
+     "hidden must be a sequence of integers"),
+    ("PhysicsControl hidden 1.5", lambda: PhysicsControl("hopper", (1.5,)), TypeError, "hidden must hold integers"),
+    ("PhysicsControl hidden repeated", lambda: PhysicsControl("hopper", (2, 2)), ValueError, "hidden repeats [2]"),
+    ("PhysicsControl hidden empty", lambda: PhysicsControl("hopper", ()), ValueError, "hidden is empty"),
+    ("PhysicsControl hidden range", lambda: PhysicsControl("hopper", (11,)), ValueError,
+     "hidden: 11 is out of range for 11 observation dims of hopper"),
+    ("velocity_columns hidden 1.5", lambda: velocity_columns("hopper", (1.5,)), TypeError, "hidden must hold"),
+    ("true_state env", lambda: true_state("Hopper-v5"), TypeError, "env must be a gymnasium environment"),
     # demonstrations
+    ("load dataset id", lambda: load_demonstrations(5), TypeError, "dataset_id_or_path must be a Minari id or a path"),
     ("generate n_episodes", lambda: generate_demonstrations(_act(3), 0), ValueError, "n_episodes must be at least 1"),
     ("generate seed", lambda: generate_demonstrations(_act(3), 1, seed=-1), ValueError, "seed must be a non-negative"),
     ("generate policy None", lambda: generate_demonstrations(None, 1), TypeError, "policy is required"),
