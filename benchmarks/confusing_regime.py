@@ -1,4 +1,4 @@
-"""Where does the previous action confuse BC on Hopper-v5? Paired BC with vs without it (issue 12).
+"""Where does the previous action confuse BC on Hopper-v5? Paired BC with vs without it.
 
 For each setting, robust BC is trained with and without the previous action for training seeds 0..S-1 and
 evaluated on the same E episodes (reset seeds 10_000..), so the per-seed difference ``without - with`` is

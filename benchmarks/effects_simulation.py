@@ -1,4 +1,4 @@
-"""The deconfounder's effects on simulated data with known truth (issue 29): RMSE and coverage over 20 datasets.
+"""The deconfounder's effects on simulated data with known truth: RMSE and coverage over 20 datasets.
 
 Runs :func:`deconf.effects.simulation_study` one dataset at a time; each job (part, dataset) is written to
 ``OUT/parts/<part>-<dataset>.nc`` when it finishes, so a run resumes where it stopped and several processes share the

@@ -1,10 +1,10 @@
-"""Hopper recovery probe: how well [x_t, z_t] linearly predicts a dropped state dim (issue 9's Hopper target).
+"""Hopper recovery probe: how well [x_t, z_t] linearly predicts a dropped state dim.
 
 On the bundled expert's Hopper-v5 demonstrations (25 episodes, cached), for each dropped dim (the 3rd, thigh
 angle; the 2nd, torso angle), fit a sequence model with its defaults on all 25 episodes' kept dims, take the
 filtered means z_t = E[z_t | x_{1:t}] and report the held-out-by-episode R^2 of a least-squares fit of the dropped
-dim on [x_t, z_t] (``deconf.il.evaluate.heldout_r2``), with the fit's wall and CPU seconds. The issue's bar is
-R^2 >= 0.9 at some k <= 16 (target 0.95); x_t alone gives 0.605 (3rd) and 0.782 (2nd).
+dim on [x_t, z_t] (``deconf.il.evaluate.heldout_r2``), with the fit's wall and CPU seconds. The bar for the
+sequence models is R^2 >= 0.9 at some k <= 16 (target 0.95); x_t alone gives 0.605 (3rd) and 0.782 (2nd).
 
     python benchmarks/hopper_recovery.py                      # lgssm and dmm, k in {4, 8, 16}, both drops
     python benchmarks/hopper_recovery.py --models dmm --ks 16 --seeds 0 1 2 --out /tmp/dmm.jsonl

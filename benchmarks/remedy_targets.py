@@ -1,4 +1,4 @@
-"""Issue 12's pre-registered Hopper targets for mask learning (policy execution and expert query, each with refit).
+"""The pre-registered Hopper targets for mask learning (policy execution and expert query, each with refit).
 
 Settings (robust BC everywhere, previous action appended unless said otherwise, full clean state):
 

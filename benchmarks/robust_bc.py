@@ -1,4 +1,4 @@
-"""Robust BC: plain BC recipes on the full clean Hopper-v5 observation, many training seeds (issue 12).
+"""Robust BC: plain BC recipes on the full clean Hopper-v5 observation, many training seeds.
 
 Every candidate trains on the bundled expert's 25 cached demonstrations with training seeds 0..S-1 and is
 evaluated on the same E episodes (reset seeds 10_000..10_000+E-1) for every seed, so seeds are paired.

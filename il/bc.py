@@ -9,12 +9,10 @@ kept state | previous action | z) one Bernoulli(0.5) is drawn per group and copi
 network only has to represent the ``2^K`` graphs that will be searched. Masked columns are set to the
 training mean (0 after standardization), not to a raw 0.
 
-Robust BC (``robust=True``, measured with ``benchmarks/robust_bc.py``): a 3-member ensemble (mean action)
-of tanh-squashed MLPs (output scaled to the action bound) trained with AdamW weight decay 1e-4. On the
-bundled expert's 25 Hopper-v5 demonstrations (oracle observation, 20 episodes per seed) the plain recipe
-(linear output, Adam) collapsed on seed 3 (906, 28% of the expert) and fell to 1103 on one episode of
-seed 4; tanh + AdamW alone had 10-seed mean 3098 (97% of the expert) but seed 0 at 2529 (79%); the
-ensemble, whose first member is exactly that single network, lifted seed 0 to 3178.
+Robust BC (:meth:`BCConfig.robust`): a 3-member ensemble (mean action) of tanh-squashed MLPs (output scaled to
+the action bound) trained with AdamW weight decay 1e-4. How it compares with the plain recipe (linear output,
+Adam) over many training seeds is measured by ``benchmarks/robust_bc.py``; the numbers are in
+``results/remedies/RESULTS.md`` (section "Robust BC").
 
 References
 ----------

@@ -108,7 +108,7 @@ class LinearGaussianSSM(SequenceFactorModel):
         Mean and covariance of z_1.
     B_, b_ : ndarray (k, p), (k,)
         Input matrix and offset of the transition (``inputs="lagged"`` only; None otherwise).
-    loglik_ : ndarray (n_iter_,)
+    loglik_ : ndarray (``n_iter_``,)
         Training log-likelihood (sum over all rows) before each M-step; the last entry is that of the fitted
         parameters. EM never decreases it.
     n_iter_ : int

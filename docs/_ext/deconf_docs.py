@@ -318,10 +318,7 @@ def results_pages(out: Path, written: set[Path], root: Path = REPO / "results") 
 # ---------------------------------------------------------------------------------------------- docstrings
 #: docstrings that are not yet valid reStructuredText, shown as written (a literal block) until their module is
 #: fixed, so the build stays strict for everything else; object (module.qualname) -> what is wrong
-VERBATIM: dict[str, str] = {
-    "deconf.models.lgssm.LinearGaussianSSM": "the type ``ndarray (n_iter_,)`` of ``loglik_`` reads ``n_iter_`` "
-                                             "as a link target",
-}
+VERBATIM: dict[str, str] = {}
 
 
 def _qualified(obj: Any) -> str:

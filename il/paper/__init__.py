@@ -1,8 +1,10 @@
 """The study: the paper's experiments (de Haan et al. 2019 with substitute confounders), on any registered task.
 
 :mod:`~deconf.il.paper.protocol` (every setting, as frozen records), :mod:`~deconf.il.paper.cell` (one
-configuration trained with one seed), :mod:`~deconf.il.paper.sweep` (resumable executors and persistence),
-:mod:`~deconf.il.paper.report` (tables and figures from a results file) and :mod:`~deconf.il.paper.demo`
+configuration trained with one seed), :mod:`~deconf.il.paper.sweep` (the resumable sweep: which cells run,
+:mod:`~deconf.il.paper.planning`; where, :mod:`~deconf.il.paper.executors`; its files,
+:mod:`~deconf.il.paper.storage`), :mod:`~deconf.il.paper.report` (the report of a results file: its tables,
+:mod:`~deconf.il.paper.tables`, and figures, :mod:`~deconf.il.paper.figures`) and :mod:`~deconf.il.paper.demo`
 (the main job). The library they use lives one level up, in :mod:`deconf.il`.
 
 >>> from deconf.il.paper.protocol import PROFILES, TABLES, table_cells

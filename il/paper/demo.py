@@ -30,8 +30,9 @@ from deconf.il.demonstrations import generate_demonstrations
 from deconf.il.evaluate import EvalResult
 from deconf.il.expert import load_expert
 from deconf.il.paper.cell import CellResult, run_cell
+from deconf.il.paper.figures import plot_demo, save_figure
 from deconf.il.paper.protocol import PROFILES, CellConfig, Profile
-from deconf.il.paper.report import demo_table, plot_demo, save_figure
+from deconf.il.paper.tables import demo_table
 
 #: the substitute of the demo: the exact sequence model at the k the experiments' compare chose; the demo profile
 #: caps EM at 30 iterations (fit and the check's refit alike), which keeps the held-out check (EM with missing
@@ -45,7 +46,7 @@ DEMO_CELLS = (
     CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K),
     CellConfig(drop_dims=(2,), deconfounder=DEMO_MODEL, latent_dim=DEMO_K, mask_learning=True, mask_mode="expert"),
 )
-#: each row's key (what :func:`~deconf.il.paper.report.demo_table` and the figure read) and its name for a reader
+#: each row's key (what :func:`~deconf.il.paper.tables.demo_table` and the figure read) and its name for a reader
 DEMO_KEYS = ("expert", "oracle", "bc", "bc_z", "search")
 DEMO_LABELS = (
     "expert (the bundled policy)",
