@@ -97,14 +97,21 @@ def creation_mode(*, folder: bool = False) -> int:
     return (0o777 if folder else 0o666) & ~mask
 
 
+def _path(path: Any) -> Path:
+    """``path`` as a :class:`~pathlib.Path`; a ``TypeError`` naming the argument for anything but a str or path."""
+    if isinstance(path, bytes) or not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"path must be a file path (str or pathlib.Path); got {path!r} ({type(path).__name__})")
+    return Path(path)
+
+
 def write(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, str], *,
           type: str | None = None) -> Path:
     """Write tensors and string metadata to ``path`` atomically (a temp file, then rename).
 
     ``format``, ``format_version`` and ``checksum`` are set here (any given in ``meta`` are replaced), and
     ``type`` when given (else ``meta`` should hold it). The file gets the permissions of any new file under the
-    umask (:func:`creation_mode`; safetensors itself writes 0600). Raises ``ValueError`` when ``path`` is a folder;
-    nothing is left behind when writing fails.
+    umask (:func:`creation_mode`; safetensors itself writes 0600). Raises ``TypeError`` when ``path`` is not a str
+    or path and ``ValueError`` when it is a folder; nothing is left behind when writing fails.
 
     Examples
     --------
@@ -117,7 +124,7 @@ def write(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, st
     ...     print(path.name, sorted(p.name for p in Path(folder).iterdir()))
     a.safetensors ['a.safetensors']
     """
-    path = Path(path)
+    path = _path(path)
     if path.is_dir():
         raise ValueError(f"{path} is a folder; give a file name such as {path / 'substitution.safetensors'}")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -152,6 +159,8 @@ def read(path: str | Path, *, type: str | Sequence[str] | None = None
 
     Raises
     ------
+    TypeError
+        If ``path`` is not a str or path.
     FileNotFoundError
         If ``path`` does not exist.
     ValueError
@@ -171,7 +180,7 @@ def read(path: str | Path, *, type: str | Sequence[str] | None = None
         ...
     ValueError: .../m.safetensors holds a deconf 'model', not a bc_policy
     """
-    path = Path(path)
+    path = _path(path)
     types = (type,) if isinstance(type, str) else None if type is None else tuple(type)
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {path}")

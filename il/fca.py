@@ -56,7 +56,7 @@ from torch import nn
 
 from deconf.il.history_bc import (EncoderBCSettings, EncoderPolicy, leaky_mlp, check_training_data, check_widths,
                                   train_encoder_policy)
-from deconf.il.validation import check_int, check_number, check_seed
+from deconf.il.validation import check_flag, check_int, check_number, check_seed
 
 
 @dataclass(frozen=True)
@@ -155,7 +155,8 @@ def train_fca(inputs: Any, actions: Any, prev_actions: Any, settings: FCASetting
     Raises
     ------
     TypeError
-        For non-numeric data or settings that are not an :class:`FCASettings`.
+        For non-numeric data, settings that are not an :class:`FCASettings`, no ``prev_actions``, or a ``progress``
+        that is not True/False.
     ValueError
         For data with NaN or inf, fewer than 2 rows, or mismatched rows (the message names the argument).
 
@@ -167,6 +168,10 @@ def train_fca(inputs: Any, actions: Any, prev_actions: Any, settings: FCASetting
     if not isinstance(settings, FCASettings):
         raise TypeError(f"settings must be an FCASettings; got {type(settings).__name__}")
     check_seed(seed)
+    check_flag(progress, "progress")
+    if prev_actions is None:
+        raise TypeError("prev_actions is required: the expert's previous actions (n, a), zeros on an episode's "
+                        "first row (Demonstrations.prev_actions)")
     x, y, prev = check_training_data(inputs, actions, prev_actions)
     reg = None
     if settings.adversary_weight > 0:

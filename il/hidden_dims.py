@@ -68,10 +68,20 @@ class HiddenDims(tuple):
     @classmethod
     def parse(cls, text: Any) -> "HiddenDims":
         """From any of its string forms: ``"2,3"`` (a results file's coordinate), ``"drop2_3"`` (a key),
-        ``"2_3"``, ``"full"`` or ``""`` (nothing hidden)."""
+        ``"2_3"``, ``"full"`` or ``""`` (nothing hidden).
+
+        Raises
+        ------
+        ValueError
+            For text in none of these forms (``"thigh"``, ``"1.5"``, ``"drop-1"``, ``"2,2"``).
+        """
         s = str(text).strip()
         s = "" if s == "full" else s.removeprefix("drop")
-        return cls(int(d) for d in s.replace("_", ",").split(",") if d.strip())
+        try:
+            return cls(int(d) for d in s.replace("_", ",").split(",") if d.strip())
+        except ValueError:  # a part that is not a whole number, or a negative or repeated index
+            raise ValueError(f"text must be a hidden-dims string such as '2,3', 'drop2_3' or 'full'; got {text!r}"
+                             ) from None
 
     @property
     def dims(self) -> tuple[int, ...]:
@@ -83,11 +93,16 @@ class HiddenDims(tuple):
 
         Raises
         ------
+        TypeError
+            If ``obs_dim`` is not an integer.
         ValueError
-            If a hidden dim is out of range or every dim is hidden (:func:`~deconf.il.envs.validate_dims`).
+            If ``obs_dim`` is below 1, a hidden dim is out of range or every dim is hidden
+            (:func:`~deconf.il.envs.validate_dims`).
         """
         from deconf.il.envs import validate_dims
+        from deconf.il.validation import check_int
 
+        check_int(obs_dim, "obs_dim", minimum=1)
         hidden = validate_dims(self, obs_dim) if self else ()
         return tuple(i for i in range(obs_dim) if i not in hidden)
 

@@ -49,7 +49,7 @@ from tqdm.auto import tqdm
 from deconf.il.bc import BCPolicy, train_bc
 from deconf.il.controls import HistoryStack
 from deconf.il.envs import VectorSubstituteObservation, make_env
-from deconf.il.validation import check_array, check_flag, check_int, check_number, check_seed
+from deconf.il.validation import check_array, check_callable, check_flag, check_int, check_number, check_seed
 
 
 def check_widths(value: Any, name: str, *, allow_empty: bool = False) -> tuple[int, ...]:
@@ -316,7 +316,10 @@ class EncoderPolicy(nn.Module):
     @torch.inference_mode()
     def predict(self, inputs: np.ndarray) -> np.ndarray:
         """Actions for history inputs (n, d) -> (n, a), or (d,) -> (a,)."""
-        x = torch.as_tensor(np.asarray(inputs), dtype=torch.float32)
+        arr = np.asarray(inputs)
+        if arr.dtype.kind not in "fiub":
+            raise TypeError(f"inputs must hold real numbers; got dtype {arr.dtype}")
+        x = torch.as_tensor(arr, dtype=torch.float32)
         single = x.ndim == 1
         x = x[None] if single else x
         if x.ndim != 2 or x.shape[-1] != self.input_dim:
@@ -469,12 +472,17 @@ def train_encoder_policy(inputs: Any, actions: Any, settings: EncoderBCSettings,
     Raises
     ------
     TypeError, ValueError
-        As :func:`check_training_data`, or for settings that are not an :class:`EncoderBCSettings`.
+        As :func:`check_training_data`, for settings that are not an :class:`EncoderBCSettings`, a regularizer
+        that is not callable, a progress that is not True/False, or a desc that is not a str.
     """
     if not isinstance(settings, EncoderBCSettings):
         raise TypeError(f"settings must be an EncoderBCSettings (or a method's subclass); got "
                         f"{type(settings).__name__}")
     seed = check_seed(seed)
+    check_callable(regularizer, "regularizer", allow_none=True)
+    check_flag(progress, "progress")
+    if not isinstance(desc, str):
+        raise TypeError(f"desc must be a str (the progress bar's label); got {type(desc).__name__}")
     x, y, _ = check_training_data(inputs, actions)
     n, d = x.shape
     with torch.random.fork_rng(devices=[]):

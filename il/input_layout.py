@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 from deconf.il.hidden_dims import HiddenDims
-from deconf.il.validation import check_flag, check_int
+from deconf.il.validation import check_array, check_flag, check_int
 
 
 @dataclass(frozen=True)
@@ -118,8 +118,23 @@ class InputLayout:
         return tuple(tuple(range(lo, hi)) for lo, hi in zip(bounds, bounds[1:]) if hi > lo)
 
     def with_latent(self, substitution: Any) -> "InputLayout":
-        """The same layout with k from ``substitution`` (its ``latent_dim``; 0 for None)."""
-        return replace(self, latent_dim=0 if substitution is None else int(getattr(substitution, "latent_dim", 0)))
+        """The same layout with k from ``substitution`` (its ``latent_dim``; 0 for None).
+
+        Raises
+        ------
+        TypeError
+            For a substitution without a ``transform`` method or without an integer ``latent_dim``.
+        """
+        if substitution is None:
+            return replace(self, latent_dim=0)
+        if not callable(getattr(substitution, "transform", None)):
+            raise TypeError(f"substitution must have a transform method (a fitted factor model's substitution or a "
+                            f"control); got {type(substitution).__name__}")
+        k = getattr(substitution, "latent_dim", None)
+        if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)):
+            raise TypeError(f"substitution must have an integer latent_dim (the width of its z); "
+                            f"{type(substitution).__name__} has {k!r}")
+        return replace(self, latent_dim=int(k))
 
     def wrap(self, env: gym.Env, substitution: Any = None) -> gym.Env:
         """``env`` (full observations (p,)) wrapped so its observation is this input: the hidden dims dropped
@@ -128,6 +143,8 @@ class InputLayout:
         (:class:`~deconf.il.envs.SubstituteObservation`, reading :attr:`base_dims`)."""
         from deconf.il.envs import DropObservationDims, PreviousActionObservation, SubstituteObservation
 
+        if not isinstance(env, gym.Env):
+            raise TypeError(f"env must be a gymnasium environment (gymnasium.Env); got {type(env).__name__}")
         if self.hidden:
             env = DropObservationDims(env, self.hidden)
         if self.prev_action:
@@ -138,6 +155,8 @@ class InputLayout:
 
     def make_env(self, env_id: str, substitution: Any = None, **make_kwargs: Any) -> gym.Env:
         """:func:`gymnasium.make` ``(env_id, **make_kwargs)`` wrapped by :meth:`wrap` (observation (d,))."""
+        if not isinstance(env_id, str) or not env_id:
+            raise TypeError(f"env_id must be a gymnasium id (str); got {env_id!r}")
         return self.wrap(gym.make(env_id, **make_kwargs), substitution)
 
     def wrap_vector(self, substitution: Any) -> Callable[[Any], Any] | None:
@@ -154,17 +173,26 @@ class InputLayout:
 
         Raises
         ------
+        TypeError
+            For a block that does not hold numbers.
         ValueError
-            If a block this layout has is missing or has the wrong width.
+            If a block this layout has is missing, has the wrong width or another number of rows than ``states``,
+            or holds NaN or inf; if a block this layout does not have is given; if ``states`` is not (n, p').
         """
-        x = np.asarray(states)
+        x = check_array(states, "states", min_rows=0)
         cols = [x]
-        for name, block, width in (("prev_actions", prev_actions, self.prev_dim), ("z", z, self.latent_dim)):
+        for name, block, width, flag in (("prev_actions", prev_actions, self.prev_dim, "prev_action=False"),
+                                         ("z", z, self.latent_dim, "latent_dim=0")):
             if width == 0:
+                if block is not None:
+                    raise ValueError(f"{name} was given but this input layout has no {name} columns ({flag})")
                 continue
-            if block is None or np.shape(block)[-1] != width:
+            if block is None or np.shape(block)[-1:] != (width,):
                 got = "none" if block is None else f"shape {np.shape(block)}"
                 raise ValueError(f"{name} must have {width} columns for this input layout; got {got}")
+            block = check_array(block, name, min_rows=0)
+            if len(block) != len(x):
+                raise ValueError(f"{name} must have one row per row of states ({len(x)}); got {len(block)}")
             cols.append(np.asarray(block, dtype=x.dtype))
         if x.shape[-1] != self.state_dim:
             raise ValueError(f"states must have {self.state_dim} columns (the kept dims); got shape {x.shape}")
@@ -174,6 +202,8 @@ class InputLayout:
         """The demonstrations' input rows (N, d): their kept states, previous actions and z, as the environment
         built by :meth:`wrap` observes them (z of a sequential substitution filtered episode by episode; with
         ``latent_dim = 0``, k is z's width)."""
+        if not callable(getattr(demos, "states", None)) or not callable(getattr(demos, "substitute", None)):
+            raise TypeError(f"demos must be Demonstrations; got {type(demos).__name__}")
         z = None if substitution is None else np.asarray(demos.substitute(substitution, self.hidden))
         layout = self if z is None or self.latent_dim else replace(self, latent_dim=z.shape[-1])
         return layout.assemble(demos.states(self.hidden), demos.prev_actions if self.prev_action else None, z)

@@ -56,11 +56,45 @@ from typing import Any
 import torch
 
 from deconf.il.history_bc import EncoderBCSettings, EncoderPolicy, check_training_data, train_encoder_policy
-from deconf.il.validation import check_choice, check_number, check_seed
+from deconf.il.validation import check_flag, check_choice, check_number, check_seed
+
+
+def _check_tensor(t: Any, name: str) -> torch.Tensor:
+    """A 2-d tensor (n, d) of finite numbers (the HSCIC helpers' data); one error naming the argument."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape (n, d); got {type(t).__name__} "
+                        f"(torch.as_tensor(x) makes one)")
+    if t.ndim != 2:
+        raise ValueError(f"{name} must have shape (n, d); got shape {tuple(t.shape)}")
+    if t.is_complex() or t.dtype == torch.bool:
+        raise TypeError(f"{name} must hold real numbers; got dtype {t.dtype}")
+    if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+    return t
+
+
+def _check_rows(**tensors: torch.Tensor) -> int:
+    rows = {name: t.shape[0] for name, t in tensors.items()}
+    if len(set(rows.values())) > 1:
+        names = list(rows)
+        raise ValueError(f"{', '.join(names[:-1])} and {names[-1]} must have the same number of rows; got "
+                         f"{', '.join(map(str, rows.values()))}")
+    return next(iter(rows.values()))
 
 
 def gaussian_gram(u: torch.Tensor, bandwidth: float) -> torch.Tensor:
-    """``exp(-||u_i - u_j||^2 / bandwidth)``, (n, d) -> (n, n)."""
+    """``exp(-||u_i - u_j||^2 / bandwidth)``, (n, d) -> (n, n).
+
+    Raises
+    ------
+    TypeError, ValueError
+        For ``u`` that is not a 2-d tensor of finite numbers, or a ``bandwidth`` that is not a finite number > 0.
+    """
+    _check_tensor(u, "u")
+    return _gram(u, check_number(bandwidth, "bandwidth", minimum=0.0, strict=True))
+
+
+def _gram(u: torch.Tensor, bandwidth: float) -> torch.Tensor:
     sq = (u * u).sum(1)
     d2 = torch.clamp(sq[:, None] + sq[None, :] - 2.0 * u @ u.T, min=0.0)
     return torch.exp(-d2 / bandwidth)
@@ -68,9 +102,22 @@ def gaussian_gram(u: torch.Tensor, bandwidth: float) -> torch.Tensor:
 
 def hscic_weights(z: torch.Tensor, *, bandwidth: float = 1.0, ridge: float = 1e-5) -> torch.Tensor:
     """The conditional-mean-embedding weights ``W = (K_z + n ridge I)^{-1} K_z`` (n, n), column i is ``w_i``;
-    computed in float64 without a gradient, returned in ``z``'s dtype."""
+    computed in float64 without a gradient, returned in ``z``'s dtype.
+
+    Raises
+    ------
+    TypeError, ValueError
+        For ``z`` that is not a 2-d tensor of finite numbers, or a ``bandwidth`` or ``ridge`` that is not a finite
+        number > 0 (with ``ridge = 0`` the solve is singular whenever two rows of ``z`` coincide).
+    """
+    _check_tensor(z, "z")
+    return _weights(z, check_number(bandwidth, "bandwidth", minimum=0.0, strict=True),
+                    check_number(ridge, "ridge", minimum=0.0, strict=True))
+
+
+def _weights(z: torch.Tensor, bandwidth: float, ridge: float) -> torch.Tensor:
     with torch.no_grad():
-        kz = gaussian_gram(z.double(), bandwidth)
+        kz = _gram(z.double(), bandwidth)
         n = kz.shape[0]
         w = torch.linalg.solve(kz + ridge * n * torch.eye(n, dtype=kz.dtype), kz)
     return w.to(z.dtype)
@@ -98,12 +145,30 @@ def hscic(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, *, bandwidth: float
     torch.Tensor
         A scalar, >= 0 up to rounding; 0 when x and y are independent given z in the sample.
 
+    Raises
+    ------
+    TypeError, ValueError
+        For an argument that is not a 2-d tensor of finite numbers, ``x``, ``y`` and ``z`` with different numbers
+        of rows, ``weights`` that are not (n, n), or a ``bandwidth`` or ``ridge`` that is not a finite number > 0.
+
     References
     ----------
     Park & Muandet 2020, Sec. 5 (HSCIC); Seo et al. 2023, Sec. 4 (its use as PALR's regularizer).
     """
-    w = hscic_weights(z, bandwidth=bandwidth, ridge=ridge) if weights is None else weights
-    kx, ky = gaussian_gram(x, bandwidth), gaussian_gram(y.to(x.dtype), bandwidth)
+    n = _check_rows(x=_check_tensor(x, "x"), y=_check_tensor(y, "y"), z=_check_tensor(z, "z"))
+    bandwidth = check_number(bandwidth, "bandwidth", minimum=0.0, strict=True)
+    ridge = check_number(ridge, "ridge", minimum=0.0, strict=True)
+    if weights is not None:
+        _check_tensor(weights, "weights")
+        if tuple(weights.shape) != (n, n):
+            raise ValueError(f"weights must have shape ({n}, {n}) (hscic_weights of z); got {tuple(weights.shape)}")
+    return _hscic(x, y, z, bandwidth, ridge, weights)
+
+
+def _hscic(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, bandwidth: float, ridge: float,
+           weights: torch.Tensor | None) -> torch.Tensor:
+    w = _weights(z, bandwidth, ridge) if weights is None else weights
+    kx, ky = _gram(x, bandwidth), _gram(y.to(x.dtype), bandwidth)
     kxw, kyw = kx @ w, ky @ w
     term1 = (w * ((kx * ky) @ w)).sum()
     term2 = (w * kxw * kyw).sum()
@@ -163,7 +228,7 @@ class _HSCICPenalty:
     def update(self, member: int, phi: torch.Tensor, idx: torch.Tensor) -> None:
         if member == 0:  # the members share the minibatch, so they share W
             s = self.settings
-            self._weights = (idx, hscic_weights(self.z[idx], bandwidth=s.bandwidth, ridge=s.ridge))
+            self._weights = (idx, _weights(self.z[idx], s.bandwidth, s.ridge))
 
     def penalty(self, member: int, phi: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         s = self.settings
@@ -171,7 +236,7 @@ class _HSCICPenalty:
             raise RuntimeError("PALR's penalty was asked before update() saw this minibatch")
         if s.regularize == "action":
             phi = (self.policy.act(phi, member) - self.a_mean) / self.a_std
-        return s.penalty_weight * hscic(phi, self.y[idx], self.z[idx], bandwidth=s.bandwidth, weights=self._weights[1])
+        return s.penalty_weight * _hscic(phi, self.y[idx], self.z[idx], s.bandwidth, s.ridge, self._weights[1])
 
 
 def train_palr(inputs: Any, actions: Any, prev_actions: Any, settings: PALRSettings | None = None, *, seed: int,
@@ -203,7 +268,8 @@ def train_palr(inputs: Any, actions: Any, prev_actions: Any, settings: PALRSetti
     Raises
     ------
     TypeError
-        For non-numeric data or settings that are not a :class:`PALRSettings`.
+        For non-numeric data, settings that are not a :class:`PALRSettings`, no ``prev_actions``, or a ``progress``
+        that is not True/False.
     ValueError
         For data with NaN or inf, fewer than 2 rows, or mismatched rows (the message names the argument).
 
@@ -215,6 +281,10 @@ def train_palr(inputs: Any, actions: Any, prev_actions: Any, settings: PALRSetti
     if not isinstance(settings, PALRSettings):
         raise TypeError(f"settings must be a PALRSettings; got {type(settings).__name__}")
     check_seed(seed)
+    check_flag(progress, "progress")
+    if prev_actions is None:
+        raise TypeError("prev_actions is required: the expert's previous actions (n, a), zeros on an episode's "
+                        "first row (Demonstrations.prev_actions)")
     x, y, prev = check_training_data(inputs, actions, prev_actions)
     reg = None
     if settings.penalty_weight > 0:

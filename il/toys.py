@@ -40,6 +40,7 @@ import numpy as np
 from gymnasium import spaces
 
 from deconf.il.copycat import CopycatEnv, CopycatExpert
+from deconf.il.validation import check_int, check_number
 
 HIDDEN_VELOCITY_ID = "deconf/HiddenVelocity-v0"
 ACTUATOR_LEAK_ID = "deconf/ActuatorLeak-v0"
@@ -64,14 +65,25 @@ class HiddenVelocityEnv(gym.Env):
         Termination threshold on ``|x|``.
     action_bound : float
         Actions are clipped to ``[-action_bound, action_bound]``.
+
+    Raises
+    ------
+    TypeError
+        For a setting that is not a number (``max_steps``: not an integer).
+    ValueError
+        For a ``dt``, ``x_max`` or ``action_bound`` that is not finite and > 0, a negative or non-finite
+        ``disturbance_std``, or ``max_steps`` below 1.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, dt: float = 0.1, disturbance_std: float = 3.0, max_steps: int = 200, x_max: float = 1.0,
                  action_bound: float = 10.0) -> None:
-        self.dt, self.disturbance_std = float(dt), float(disturbance_std)
-        self.max_steps, self.x_max = int(max_steps), float(x_max)
+        self.dt = check_number(dt, "dt", minimum=0.0, strict=True)
+        self.disturbance_std = check_number(disturbance_std, "disturbance_std", minimum=0.0)
+        self.max_steps = check_int(max_steps, "max_steps", minimum=1)
+        self.x_max = check_number(x_max, "x_max", minimum=0.0, strict=True)
+        action_bound = check_number(action_bound, "action_bound", minimum=0.0, strict=True)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
         self.action_space = spaces.Box(-action_bound, action_bound, shape=(1,), dtype=np.float32)
         self._x = self._v = 0.0
@@ -109,11 +121,23 @@ class PDExpert:
     """
 
     def __init__(self, kp: float = 16.0, kd: float = 8.0) -> None:
-        self.kp, self.kd = float(kp), float(kd)
+        self.kp, self.kd = check_number(kp, "kp"), check_number(kd, "kd")
 
     def predict(self, obs: np.ndarray) -> np.ndarray:
-        """Actions for full observations, (n, 2) -> (n, 1) or (2,) -> (1,)."""
-        obs = np.asarray(obs, dtype=np.float64)
+        """Actions for full observations, (n, 2) -> (n, 1) or (2,) -> (1,).
+
+        Raises
+        ------
+        TypeError, ValueError
+            For observations that are not numbers, or not ``[x, v]`` in their last dim.
+        """
+        obs = np.asarray(obs)
+        if obs.dtype.kind not in "fiub":
+            raise TypeError(f"obs must hold real numbers; got dtype {obs.dtype}")
+        if obs.ndim == 0 or obs.shape[-1] != 2:
+            raise ValueError(f"obs must have 2 columns ([x, v], the full observation of HiddenVelocityEnv); got "
+                             f"shape {obs.shape}")
+        obs = obs.astype(np.float64, copy=False)
         return (-self.kp * obs[..., :1] - self.kd * obs[..., 1:2]).astype(np.float32)
 
 
@@ -135,9 +159,7 @@ class ActuatorLeakEnv(CopycatEnv):
                  s_max: float = 1.0) -> None:
         super().__init__(plant_gain=plant_gain, rho=rho, disturbance_std=disturbance_std, sensor_std=sensor_std,
                          max_steps=max_steps, s_max=s_max)
-        if not 0.0 <= effort_lag < 1.0:
-            raise ValueError(f"effort_lag must be in [0, 1); got {effort_lag!r}")
-        self.effort_lag = float(effort_lag)
+        self.effort_lag = check_number(effort_lag, "effort_lag", minimum=0.0, maximum=1.0, strict_max=True)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
         self._e = 0.0
 
@@ -158,8 +180,11 @@ class ActuatorLeakEnv(CopycatEnv):
 
 def actuator_leak_expert(env_kwargs: dict[str, Any] | None = None) -> CopycatExpert:
     """The dead-beat expert of :class:`ActuatorLeakEnv` (its ``plant_gain`` from ``env_kwargs`` or the default)."""
+    if env_kwargs is not None and not isinstance(env_kwargs, dict):
+        raise TypeError(f"env_kwargs must be a dict of ActuatorLeakEnv arguments or None; got "
+                        f"{type(env_kwargs).__name__}")
     gain = (env_kwargs or {}).get("plant_gain", 2.0)
-    return CopycatExpert(plant_gain=gain)
+    return CopycatExpert(plant_gain=check_number(gain, "env_kwargs['plant_gain']", minimum=0.0, strict=True))
 
 
 for _id, _entry in ((HIDDEN_VELOCITY_ID, "deconf.il.toys:HiddenVelocityEnv"),
