@@ -40,6 +40,8 @@ from gymnasium import spaces
 from gymnasium.vector import VectorEnv, VectorObservationWrapper
 from gymnasium.vector.utils import batch_space
 
+from deconf.il.hidden_dims import validate_dims
+
 
 class Substitution(Protocol):
     """Anything that maps observed rows to substitute confounders (e.g. :class:`deconf.Substitution`).
@@ -70,40 +72,6 @@ def is_sequential(substitution: Any) -> bool:
     (False, True)
     """
     return bool(getattr(substitution, "sequential", False))
-
-
-def validate_dims(dims: Sequence[int], n: int, name: str = "dims") -> tuple[int, ...]:
-    """Check a collection of 0-based dim indices against a width ``n``; return them sorted.
-
-    Raises
-    ------
-    ValueError
-        If an index is not an integer, is out of ``range(n)``, is repeated, or all ``n`` dims are given.
-
-    Examples
-    --------
-    >>> from deconf.il.envs import validate_dims
-    >>> validate_dims([3, 2], 11)
-    (2, 3)
-    >>> validate_dims([11], 11)
-    Traceback (most recent call last):
-        ...
-    ValueError: dim 11 out of range for an observation of width 11 (0-based indices)
-    """
-    if isinstance(dims, (str, bytes)) or not hasattr(dims, "__iter__"):
-        raise ValueError(f"{name} must be a sequence of integers, got {dims!r}")
-    out: list[int] = []
-    for d in dims:
-        if isinstance(d, bool) or not isinstance(d, (int, np.integer)):
-            raise ValueError(f"{name} must be integers, got {d!r}")
-        if not 0 <= int(d) < n:
-            raise ValueError(f"dim {d} out of range for an observation of width {n} (0-based indices)")
-        out.append(int(d))
-    if len(set(out)) != len(out):
-        raise ValueError(f"duplicate {name} in {tuple(dims)}")
-    if n > 0 and len(out) == n:
-        raise ValueError(f"cannot drop all {n} observation dims")
-    return tuple(sorted(out))
 
 
 def _box(low: np.ndarray, high: np.ndarray, dtype: Any) -> spaces.Box:
@@ -440,14 +408,24 @@ def make_env(
         raise TypeError(f"env_id must be a gymnasium id (a non-empty str), got {env_id!r}")
     if not isinstance(prev_action, (bool, np.bool_)):
         raise TypeError(f"prev_action must be True or False, got {prev_action!r}")
-    from deconf.il.input_layout import InputLayout
-
     _check_substitution(substitution)
     env = gym.make(env_id, **make_kwargs)
     if drop_dims:
-        validate_dims(drop_dims, env.observation_space.shape[0], "drop_dims")
+        drop_dims = validate_dims(drop_dims, env.observation_space.shape[0], "drop_dims")
+    return wrap_input(env, drop_dims, prev_action, substitution)
+
+
+def wrap_input(env: gym.Env, hidden: Sequence[int] = (), prev_action: bool = False, substitution: Any = None
+               ) -> gym.Env:
+    """``env`` (full observations (p,)) wrapped to the policy input ``[x, prev_action, z]``: the ``hidden`` dims
+    dropped (:class:`DropObservationDims`), the previous action appended (:class:`PreviousActionObservation`), and
+    with ``substitution`` its z of x (:class:`SubstituteObservation`, reading the p' kept columns). The one place
+    these wrappers are stacked (:func:`make_env` and :meth:`deconf.il.input_layout.InputLayout.wrap` call it)."""
+    if hidden:
+        env = DropObservationDims(env, hidden)
+    p = env.observation_space.shape[0]
     if prev_action:
-        _flat_box(env.action_space, "action_space")  # the wrapper's own error for an action that is not a flat box
-    act = env.action_space.shape
-    layout = InputLayout(env.observation_space.shape[0], int(np.prod(act)) if act else 0, drop_dims, prev_action)
-    return layout.wrap(env, substitution)
+        env = PreviousActionObservation(env)
+    if substitution is not None:
+        env = SubstituteObservation(env, substitution, base_dims=range(p))
+    return env

@@ -19,7 +19,7 @@ True
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -97,9 +97,8 @@ class HiddenDims(tuple):
             If ``obs_dim`` is not an integer.
         ValueError
             If ``obs_dim`` is below 1, a hidden dim is out of range or every dim is hidden
-            (:func:`~deconf.il.envs.validate_dims`).
+            (:func:`validate_dims`).
         """
-        from deconf.il.envs import validate_dims
         from deconf.il.validation import check_int
 
         check_int(obs_dim, "obs_dim", minimum=1)
@@ -127,3 +126,37 @@ class HiddenDims(tuple):
         from deconf.il.tasks import get_task
 
         return get_task(task).dims_label(self.dims)
+
+
+def validate_dims(dims: Sequence[int], n: int, name: str = "dims") -> tuple[int, ...]:
+    """Check a collection of 0-based dim indices against a width ``n``; return them sorted.
+
+    Raises
+    ------
+    ValueError
+        If an index is not an integer, is out of ``range(n)``, is repeated, or all ``n`` dims are given.
+
+    Examples
+    --------
+    >>> from deconf.il.hidden_dims import validate_dims
+    >>> validate_dims([3, 2], 11)
+    (2, 3)
+    >>> validate_dims([11], 11)
+    Traceback (most recent call last):
+        ...
+    ValueError: dim 11 out of range for an observation of width 11 (0-based indices)
+    """
+    if isinstance(dims, (str, bytes)) or not hasattr(dims, "__iter__"):
+        raise ValueError(f"{name} must be a sequence of integers, got {dims!r}")
+    out: list[int] = []
+    for d in dims:
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)):
+            raise ValueError(f"{name} must be integers, got {d!r}")
+        if not 0 <= int(d) < n:
+            raise ValueError(f"dim {d} out of range for an observation of width {n} (0-based indices)")
+        out.append(int(d))
+    if len(set(out)) != len(out):
+        raise ValueError(f"duplicate {name} in {tuple(dims)}")
+    if n > 0 and len(out) == n:
+        raise ValueError(f"cannot drop all {n} observation dims")
+    return tuple(sorted(out))

@@ -141,17 +141,11 @@ class InputLayout:
         (:class:`~deconf.il.envs.DropObservationDims`), the previous action appended
         (:class:`~deconf.il.envs.PreviousActionObservation`), and with ``substitution`` its z of x
         (:class:`~deconf.il.envs.SubstituteObservation`, reading :attr:`base_dims`)."""
-        from deconf.il.envs import DropObservationDims, PreviousActionObservation, SubstituteObservation
+        from deconf.il.envs import wrap_input
 
         if not isinstance(env, gym.Env):
             raise TypeError(f"env must be a gymnasium environment (gymnasium.Env); got {type(env).__name__}")
-        if self.hidden:
-            env = DropObservationDims(env, self.hidden)
-        if self.prev_action:
-            env = PreviousActionObservation(env)
-        if substitution is not None:
-            env = SubstituteObservation(env, substitution, base_dims=self.base_dims)
-        return env
+        return wrap_input(env, self.hidden, self.prev_action, substitution)
 
     def make_env(self, env_id: str, substitution: Any = None, **make_kwargs: Any) -> gym.Env:
         """:func:`gymnasium.make` ``(env_id, **make_kwargs)`` wrapped by :meth:`wrap` (observation (d,))."""
