@@ -175,6 +175,8 @@ def test_results_pages_follow_the_folders(tmp_path: Path) -> None:
     (root / "new" / "curve.png").write_bytes(b"\x89PNG\r\n\x1a\n")
     (root / "new" / "extra.png").write_bytes(b"\x89PNG\r\n\x1a\n")
     (root / "raw").mkdir()  # no RESULTS.md: no page
+    (root / "bench" / "robot").mkdir(parents=True)  # one folder per robot under a benchmark's folder
+    (root / "bench" / "robot" / "RESULTS.md").write_text("# Bench\n\n[the data](results.nc)\n", encoding="utf-8")
     out, written = tmp_path / "pages", set()
     deconf_docs.results_pages(out, written, root)
     page = (out / "new" / "index.md").read_text(encoding="utf-8")
@@ -185,6 +187,9 @@ def test_results_pages_follow_the_folders(tmp_path: Path) -> None:
     assert not (out / "raw").exists()
     index = (out / "index.md").read_text(encoding="utf-8")
     assert "new/index" in index and "raw" not in index
+    nested = (out / "bench" / "robot" / "index.md").read_text(encoding="utf-8")
+    assert nested.startswith("# Results: bench/robot\n") and "`results/bench/robot/results.nc`" in nested
+    assert "bench/robot/index" in index
 
 
 # ---------------------------------------------------------------------------------------------- the browser

@@ -247,14 +247,16 @@ _LINK = re.compile(r"(!?)\[([^\]]*)\]\(([^)\s]+)\)")
 
 
 def results_folders(root: Path = REPO / "results") -> list[Path]:
-    """The folders of ``results/`` that hold a ``RESULTS.md``, by name."""
-    return sorted(p.parent for p in root.glob("*/RESULTS.md"))
+    """The folders under ``results/`` (at any depth, e.g. ``results/positions/hopper``) that hold a ``RESULTS.md``,
+    by path."""
+    return sorted(p.parent for p in root.glob("**/RESULTS.md"))
 
 
-def results_page(folder: Path, out: Path, written: set[Path]) -> str:
+def results_page(folder: Path, out: Path, written: set[Path], name: str | None = None) -> str:
     """The page of one results folder (its RESULTS.md with the title and links made the site's); copies its
-    figures into ``out`` and returns the page's title."""
-    name = folder.name
+    figures into ``out`` and returns the page's title. ``name``: its path under ``results/`` (default: the
+    folder's name)."""
+    name = name or folder.name
     text = (folder / "RESULTS.md").read_text(encoding="utf-8")
     shown: set[str] = set()
 
@@ -268,7 +270,8 @@ def results_page(folder: Path, out: Path, written: set[Path]) -> str:
             _copy(path, out / path.name, written)
             return f"{bang}[{label}]({path.name})"
         # any other file (results.nc, another folder): named, not linked, since the site does not hold it
-        shown_name = path.relative_to(folder.parent.parent) if path.is_relative_to(folder.parent.parent) else target
+        repo = folder.parents[name.count("/") + 1]
+        shown_name = path.relative_to(repo) if path.is_relative_to(repo) else target
         return f"{label} (`{shown_name}`)" if label and label != target else f"`{shown_name}`"
 
     body = _LINK.sub(link, text)
@@ -311,7 +314,10 @@ def results_index(entries: list[tuple[str, str]]) -> str:
 
 def results_pages(out: Path, written: set[Path], root: Path = REPO / "results") -> None:
     """A page per folder of ``root`` that holds a RESULTS.md, and their index, written into ``out``."""
-    entries = [(folder.name, results_page(folder, out / folder.name, written)) for folder in results_folders(root)]
+    entries = []
+    for folder in results_folders(root):
+        name = folder.relative_to(root).as_posix()
+        entries.append((name, results_page(folder, out / name, written, name)))
     _write(out / "index.md", results_index(entries), written)
 
 
