@@ -1,9 +1,11 @@
 """Compare factor models and latent dimensions with the held-out predictive check, and pick one.
 
-Every (model, k) pair is checked on the same held-out entries (one mask per seed), so their held-out
-log-likelihoods are comparable, as long as the models are models of the same data. A Poisson factorization with
-``encode="quantile"`` is a model of the data's quantile bins (counts 0 .. B-1), not of x: its held-out
-log-likelihood is a probability of a bin, PPCA's a density of a real value, and the two numbers do not compare.
+Every (model, k) pair is checked on the same held-out entries (one mask per seed: time-aligned, as
+:func:`~deconf.checks.heldout_mask` draws it with ``episode_starts``, when a sequence model is among them, else
+i.i.d.), so their held-out log-likelihoods are comparable, as long as the models are models of the same data. A
+Poisson factorization with ``encode="quantile"`` is a model of the data's quantile bins (counts 0 .. B-1), not
+of x: its held-out log-likelihood is a probability of a bin, PPCA's a density of a real value, and the two
+numbers do not compare.
 Each model's data is the coordinate ``data`` along ``model`` (``"x"``, or ``"quantile counts (B bins)"``).
 
 Selection rule (:func:`select`)
@@ -128,6 +130,8 @@ def compare(
     xarray.Dataset
         Dimensions ``model`` (names) and ``latent_dim``; variables in :data:`VARIABLES`; the coordinate ``data``
         (model,): what each model's held-out log-likelihood is of (``"x"`` or ``"quantile counts (B bins)"``);
+        the coordinate ``mask_design`` (model,): how the checks held out entries, the same for every model
+        (``"aligned"`` when a sequence model is compared, else ``"iid"``: see :func:`~deconf.checks.heldout_mask`);
         ``attrs`` with ``chosen_model`` (str), ``chosen_latent_dim`` (int), ``selection_rule``, ``alpha``,
         ``seed``, ``heldout_frac``, ``num_samples``, ``selection_note``, ``ranked_data`` and ``unranked_models``
         (only models of one data are ranked: see the module docstring), ``grid_note`` ("" unless the chosen k is
@@ -177,6 +181,8 @@ def compare(
     # one unfitted model per name, before any fit: bad hyperparameters fail now, and each model's data is known
     data = [_data_of(make(m, **kwargs.get(n, {}))) for n, m in zip(names, models)]
 
+    # one mask for every fit: time-aligned when a sequence model is compared (its default), else i.i.d.
+    design = "aligned" if sequential else None
     values = {v: np.full((len(names), len(dims)), np.nan) for v in VARIABLES}
     jobs = [(i, j) for i in range(len(names)) for j in range(len(dims))]
     iterator: Any = jobs
@@ -194,7 +200,7 @@ def compare(
             iterator.set_postfix_str(f"{names[i]} k={dims[j]}")
         res = predictive_check(
             fm, xt, heldout_frac=heldout_frac, num_samples=num_samples, num_eval=num_eval, seed=seed,
-            episode_starts=episode_starts,
+            episode_starts=episode_starts, mask_design=design,
         )
         summary = res.summary()
         for v in VARIABLES:
@@ -206,6 +212,9 @@ def compare(
     )
     ds = ds.assign_coords(data=("model", data, {"description": "what the model's held-out log-likelihood is of; "
                                                                "only models of one data are ranked"}))
+    designs = [design or "iid"] * len(names)
+    ds = ds.assign_coords(mask_design=("model", designs, {"description": "how the check held out entries "
+                                                                         "(see deconf.checks.heldout_mask)"}))
     ds.attrs.update(
         {"alpha": float(alpha), "seed": int(seed), "heldout_frac": float(heldout_frac), "num_samples": int(num_samples),
          "skipped": ", ".join(skipped)}  # static fits with k >= p (left NaN)

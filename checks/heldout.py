@@ -25,6 +25,18 @@ p-values are then uniform whatever S is (the Monte Carlo error of T only costs p
 with the observed ones zeroed, which changes T only by a row constant, and draws the held-out entries with
 replacement, where :func:`heldout_mask` holds out an exact fraction.
 
+The mask of a sequence model is time-aligned by default (``mask_design="aligned"``): entry (episode e, step t,
+column j) is held out iff M[t, j] for one random pattern M shared by the episodes. The argument above needs only
+that the mask be random and independent of the data, which it is, so the check is as valid as with the i.i.d.
+mask; but now every episode running at time t has the same observed entries, so the filter's covariances (and
+the smoother's, the EM statistics', the exact held-out density's) depend only on the time index and the
+episode's length, not on the row: the LGSSM computes them once per time step for all episodes (exact, the same
+numbers as the per-row route to rounding) instead of once per row, which makes its check several times faster.
+``mask_design="iid"`` gives the i.i.d. mask of static models, the one sequence models had before: check results
+computed with it hold out other entries, so their check columns (p-values, calibration, held-out
+log-likelihood) differ from the aligned ones in the Monte Carlo sense, while fits on all rows and z do not
+depend on the check at all.
+
 The mean p-value is a weak test: a misspecified model can give p-values piling up at both 0 and 1 with a mean
 near 1/2. So the result also reports their calibration, the Kolmogorov-Smirnov distance of the ``p_i`` from
 Uniform(0, 1), and its p-value.
@@ -75,11 +87,29 @@ def import_arviz() -> Any:
 _MASK_STREAM = 0x6D61736B
 
 
-def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int = 0) -> np.ndarray:
-    """A random set of held-out entries: exactly ``round(heldout_frac * n * p)`` of them, none emptying a row.
+#: the values of ``predictive_check(mask_design=...)``
+MASK_DESIGNS = ("aligned", "iid")
 
-    Each row first keeps one entry chosen at random; the held-out entries are then drawn uniformly without
-    replacement from the other n (p - 1) entries.
+
+def heldout_mask(
+    shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int = 0, episode_starts: Any = None
+) -> np.ndarray:
+    """A random set of held-out entries: ``round(heldout_frac * n * p)`` of them, none emptying a row.
+
+    Without ``episode_starts`` (the "iid" design, for static models): each row first keeps one entry chosen at
+    random; the held-out entries are then drawn uniformly without replacement from the other n (p - 1) entries,
+    exactly ``round(heldout_frac * n * p)`` of them.
+
+    With ``episode_starts`` (the "aligned" design, for sequence models): the entries are held out per (time
+    index within the episode, column) and the pattern is shared by the episodes, so entry (episode e, step t,
+    column j) is held out iff ``M[t, j]`` for one random (T_max, p) matrix M. Each time index first keeps one
+    column at random; the other cells of M are visited in a random order and each is held out if its weight
+    (the number of episodes running at that time index) still fits in ``round(heldout_frac * n * p)``. The
+    count over the actual rows is then that number, or short of it by fewer entries than there are episodes
+    (when no remaining cell fits; with B episodes of one length the count is a multiple of B, the largest one
+    not above the target). M is random and independent of the data, as the check needs; every episode
+    running at time t has the same observed pattern, so the filter's covariances are shared by the episodes
+    (one recursion per time step, not per row) and the check is exact at a fraction of the cost.
 
     Parameters
     ----------
@@ -90,6 +120,8 @@ def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int
     seed : int
         Seed; the same seed gives the same mask. The stream is tagged, so it is independent of
         ``np.random.default_rng(seed)`` (data simulated with the same seed).
+    episode_starts : bool array-like of shape (n,), optional
+        True on each episode's first row: the time-aligned design above. Omitted: the i.i.d. design.
 
     Returns
     -------
@@ -105,6 +137,17 @@ def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int
     ((10, 5), 10, False)
     >>> np.array_equal(held, heldout_mask((10, 5), 0.2, seed=0))
     True
+
+    Time-aligned: four episodes of 25 steps share one pattern per time index (20% of 500 entries is 100, a
+    multiple of 4, so the count is exact).
+
+    >>> starts = np.zeros(100, dtype=bool)
+    >>> starts[::25] = True
+    >>> held = heldout_mask((100, 5), 0.2, seed=0, episode_starts=starts)
+    >>> int(held.sum()), bool(held.all(1).any())
+    (100, False)
+    >>> all(np.array_equal(held[:25], held[e * 25:(e + 1) * 25]) for e in range(4))
+    True
     """
     n, p = (int(v) for v in shape)
     if n < 1 or p < 2:
@@ -117,11 +160,39 @@ def heldout_mask(shape: tuple[int, int], heldout_frac: float = 0.2, *, seed: int
     if count < 1:
         raise ValueError(f"heldout_frac={heldout_frac} holds out no entry of a {n} x {p} matrix; increase it")
     rng = np.random.default_rng([_MASK_STREAM, int(seed)])
+    if episode_starts is not None:
+        return _aligned_mask(n, p, count, episode_starts, rng)
     keep = rng.integers(p, size=n)
     candidates = np.flatnonzero(np.arange(p)[None, :] != keep[:, None])  # flat indices, n (p - 1) of them
     mask = np.zeros(n * p, dtype=bool)
     mask[rng.choice(candidates, size=count, replace=False)] = True
     return mask.reshape(n, p)
+
+
+def _aligned_mask(n: int, p: int, count: int, episode_starts: Any, rng: np.random.Generator) -> np.ndarray:
+    """:func:`heldout_mask`'s time-aligned design: (n, p) from one (T_max, p) pattern M with about ``count``
+    held-out entries over the rows (see there)."""
+    from deconf.models.sequence import as_starts
+
+    starts = as_starts(episode_starts, n)
+    first = np.flatnonzero(starts)
+    time = np.arange(n) - np.repeat(first, np.diff(np.append(first, n)))  # each row's time index
+    weight = np.bincount(time)  # (T_max,) episodes running at each time index
+    t_max = weight.size
+    keep = rng.integers(p, size=t_max)
+    cells = rng.permutation(np.flatnonzero(np.arange(p)[None, :] != keep[:, None]))  # (t, j) flat, random order
+    w = weight[cells // p]
+    take = np.cumsum(w) <= count  # the prefix that fits (weights are positive)
+    held = np.zeros(t_max * p, dtype=bool)
+    held[cells[take]] = True
+    left = count - int(w[take].sum())
+    for cell, wc in zip(cells[~take], w[~take]):  # fill the rest with cells that still fit
+        if left == 0:
+            break
+        if wc <= left:
+            held[cell] = True
+            left -= int(wc)
+    return held.reshape(t_max, p)[time]
 
 
 @dataclass(frozen=True)
@@ -157,6 +228,8 @@ class CheckSummary:
     num_heldout: int
     fit_seconds: float
     seed: int
+    #: how the entries were held out: "iid" (static models; every check before the aligned design) or "aligned"
+    mask_design: str = "iid"
 
     def to_dict(self) -> dict[str, Any]:
         from dataclasses import asdict
@@ -165,14 +238,16 @@ class CheckSummary:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "CheckSummary":
-        """Rebuild from :meth:`to_dict` (unknown keys ignored); ``ValueError`` if a field is missing."""
-        from dataclasses import fields
+        """Rebuild from :meth:`to_dict` (unknown keys ignored); ``ValueError`` if a field is missing. A summary
+        saved before ``mask_design`` existed gets ``"iid"``, the only design then."""
+        from dataclasses import MISSING, fields
 
         names = [f.name for f in fields(cls)]
-        if not isinstance(d, dict) or any(n not in d for n in names):
-            missing = [n for n in names if not isinstance(d, dict) or n not in d]
+        required = [f.name for f in fields(cls) if f.default is MISSING]
+        if not isinstance(d, dict) or any(n not in d for n in required):
+            missing = [n for n in required if not isinstance(d, dict) or n not in d]
             raise ValueError(f"a check summary needs the fields {missing}")
-        return cls(**{n: d[n] for n in names})
+        return cls(**{n: d[n] for n in names if n in d})
 
     def __getitem__(self, key: str) -> Any:
         try:
@@ -214,6 +289,9 @@ class CheckResult:
         T_i(x) and T_i(x_rep^r).
     mask : ndarray of bool (n, p)
         True where an entry was held out.
+    mask_design : str
+        How: ``"aligned"`` (sequence models: one pattern per time index, shared by the episodes) or ``"iid"``
+        (see :func:`heldout_mask`).
     model : FactorModel
         The model fitted on the observed entries (a copy; the model passed in is untouched).
     fit_seconds : float
@@ -251,6 +329,7 @@ class CheckResult:
     x_heldout: np.ndarray = field(repr=False)  # (h,)
     x_rep: np.ndarray = field(repr=False)  # (R, h)
     loglik: np.ndarray = field(repr=False)  # (R, h) log p(x_ij | z^r_i)
+    mask_design: str = "iid"
 
     @property
     def num_samples(self) -> int:
@@ -273,6 +352,7 @@ class CheckResult:
             "num_heldout": int(self.x_heldout.size),
             "fit_seconds": float(self.fit_seconds),
             "seed": int(self.seed),
+            "mask_design": str(self.mask_design),
         })
 
     def __repr__(self) -> str:
@@ -401,7 +481,15 @@ def _statistic(model: FactorModel, z_eval: np.ndarray, heldout: np.ndarray) -> C
     (:meth:`FactorModel.entry_log_prob`): the check evaluates it for the data and every replicate."""
     hr, hc = np.nonzero(heldout)
     lp_at = model.entry_log_prob(z_eval, hr, hc)
-    return lambda values: _by_row(lp_at(values), heldout).sum(-1).mean(0)
+    rows = np.flatnonzero(heldout.any(1))
+    at = (slice(None), np.searchsorted(rows, hr), hc)
+    cells = np.zeros((z_eval.shape[0], rows.size, heldout.shape[1]))  # :func:`_by_row`'s layout, filled once per call
+
+    def statistic(values: np.ndarray) -> np.ndarray:
+        cells[at] = lp_at(values)  # the held-out entries are rewritten; the others stay zero
+        return cells.sum(-1).mean(0)
+
+    return statistic
 
 
 def _by_row(lp: np.ndarray, heldout: np.ndarray) -> np.ndarray:
@@ -479,6 +567,7 @@ def predictive_check(
     latent_dim: int | None = None,
     progress: bool = False,
     episode_starts: Any = None,
+    mask_design: str | None = None,
 ) -> CheckResult:
     """Held-out posterior predictive check of a factor model (Wang & Blei 2019).
 
@@ -504,7 +593,19 @@ def predictive_check(
     episode_starts : bool array-like of shape (n,), optional
         Sequence models: True on each episode's first row (omitted: one episode). A row's held-out entries are
         then predicted from the filtering posterior p(z_t | x_{1:t, obs}): the observed entries of the past
-        and of the row itself (never the future). Static models ignore it.
+        and of the row itself (never the future). Static models use it only for ``mask_design="aligned"``.
+    mask_design : {"aligned", "iid"}, optional
+        How the entries are held out (:func:`heldout_mask`). ``"aligned"``, the default of sequence models:
+        entry (episode, step t, column j) is held out iff M[t, j] for one random pattern M shared by the
+        episodes. ``"iid"``, the default of static models: entries drawn uniformly over the rows. A static
+        model may take ``"aligned"`` too (with ``episode_starts``; :func:`deconf.checks.compare` does so when
+        it ranks static and sequence models, so that all are checked on the same entries). Both masks are
+        random and independent of the data, so the p-values are uniform under the model either way; the
+        aligned one gives every episode running at time t the same observed pattern, so a sequence model's
+        filter and smoother covariances are computed once per time step rather than per row (the LGSSM's
+        check is exact and several times faster). Checks of sequence models computed before this option
+        (always i.i.d.) hold out other entries: their check columns (p-values, calibration, held-out
+        log-likelihood) differ from today's, while the fits on all rows and z do not depend on the check.
 
     Returns
     -------
@@ -540,16 +641,17 @@ def predictive_check(
     xt = as_data(x, "x", dtype=fm.dtype)
     xn = xt.double().numpy()
     n, p = xn.shape
-    held = heldout_mask((n, p), heldout_frac, seed=seed)
+    design = _mask_design(mask_design, fm)
+    starts = None
+    if fm.sequential or design == "aligned":  # (a static model with the aligned mask, as compare asks for)
+        from deconf.models.sequence import as_starts
+
+        starts = as_starts(episode_starts, n)
+    seq: dict[str, Any] = {"episode_starts": starts} if fm.sequential else {}
+    held = heldout_mask((n, p), heldout_frac, seed=seed, episode_starts=starts if design == "aligned" else None)
     observed = ~held
     s_mask, s_fit, s_eval, s_rep, s_obs, s_ties = (int(v) for v in np.random.SeedSequence(seed).generate_state(6))
     del s_mask  # the mask uses ``seed`` itself, so heldout_mask(shape, frac, seed=seed) reproduces it
-
-    seq: dict[str, Any] = {}
-    if fm.sequential:
-        from deconf.models.sequence import as_starts
-
-        seq["episode_starts"] = as_starts(episode_starts, n)
     start = time.perf_counter()
     fm.fit(xt, mask=observed, seed=s_fit, **seq)
     fit_seconds = time.perf_counter() - start
@@ -602,4 +704,17 @@ def predictive_check(
         x_heldout=xn[hr, hf],
         x_rep=x_rep[:, hr, hf],
         loglik=lp_rep,
+        mask_design=design,
     )
+
+
+def _mask_design(mask_design: Any, fm: FactorModel) -> str:
+    """The check's mask design: the default ("aligned" for sequence models, "iid" for static ones) or the one
+    asked for, validated."""
+    if mask_design is None:
+        return "aligned" if fm.sequential else "iid"
+    if not isinstance(mask_design, str) or mask_design not in MASK_DESIGNS:
+        raise ValueError(
+            f"mask_design must be one of {MASK_DESIGNS} (or None for the model's default); got {mask_design!r}"
+        )
+    return mask_design

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import math
 from abc import ABC, abstractmethod
 from typing import Any, Callable, ClassVar
 
@@ -253,6 +254,13 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
                 names = ("loc", "scale") if isinstance(d, torch.distributions.Normal) else ("rate",)
                 gathered = type(d)(*(getattr(d, k).expand(d.batch_shape)[:, r, c] for k in names))
 
+        normal = None
+        if isinstance(gathered, torch.distributions.Normal):
+            # Normal.log_prob's own arithmetic with its value-free parts computed once (the same numbers, bit for
+            # bit): -(v - loc)^2 / (2 scale^2) - log(scale) - log(sqrt(2 pi))
+            with torch.no_grad():
+                normal = (gathered.loc, 2 * gathered.scale**2, gathered.scale.log(), math.log(math.sqrt(2 * math.pi)))
+
         def log_prob(x: Any) -> np.ndarray:
             t, _ = self._prepare(x)
             if t.shape[0] != n:
@@ -260,6 +268,9 @@ class FactorModel(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimat
             with torch.no_grad():
                 if gathered is None:
                     return self._log_prob_obs(t, zt)[:, r, c].double().numpy()
+                if normal is not None:
+                    loc, two_var, log_scale, const = normal
+                    return (-((self._obs_value(t)[r, c] - loc) ** 2) / two_var - log_scale - const).double().numpy()
                 return gathered.log_prob(self._obs_value(t)[r, c]).double().numpy()
 
         return log_prob

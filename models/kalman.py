@@ -35,7 +35,7 @@ Implementation
   recursion per distinct length, which also reaches a steady state in the middle of long episodes. With a
   mask the per-row filtered and smoothed covariances (N, k, k) are kept in memory.
 - **Missing entries, per row.** The covariance recursion does not depend on the data values, only on which
-  entries are observed, but a random held-out mask gives every row its own history of patterns, so the
+  entries are observed, but an i.i.d. random mask gives every row its own history of patterns, so the
   covariances are per row. :func:`_filter_masked` runs the information-form update above in square-root form
   (two Cholesky factorisations and one triangular solve per row and step, no inverse), and only what feeds
   the next step stays in the loop over time; the rest (P_{t|t}, log-determinants, gains, the RTS gains of
@@ -43,6 +43,13 @@ Implementation
   cells are reused across EM iterations (:meth:`_Batch.buffer`): a temporary of that size costs more to map
   than to fill. :func:`_filter_reference` is the step-at-a-time information form it replaced (the same
   numbers to rounding), kept for the tests and the benchmark.
+- **Missing entries, one pattern per time index.** When every episode running at time t has the same observed
+  entries (:attr:`_Batch.shared`, detected; the held-out check's time-aligned mask), the covariances depend
+  only on t again: :class:`_PatternSchedule` runs the square-root recursion once per time step with the weights
+  w_t = m_t / r, the means are batched as without a mask, and the smoother's covariances come from one
+  backward recursion per distinct episode length (:func:`_smooth_cov_shared`), with the EM statistic s_all
+  weighted by the pattern. Exact: the same numbers as the per-row routes to rounding (``_SHARED = False``
+  turns this route off, for the tests).
 
 References
 ----------
@@ -151,7 +158,8 @@ def _innovation(
 
 
 class _Schedule:
-    """Covariances and gains of the filter without missing entries, per time index, up to the steady state.
+    """Covariances and gains of the filter without missing entries, per time index, up to the steady state
+    (:class:`_PatternSchedule`: with one observed pattern per time index).
 
     Entry t holds P_{t|t-1} (``pp``), P_{t|t} (``pf``), the gain K_t (``gain``), the log-det term of
     :func:`_update_cov` (``logdet``) and the RTS gain J_t = P_{t|t} A^T P_{t+1|t}^{-1} (``rts``), stacked along
@@ -196,6 +204,85 @@ class _Schedule:
         return np.minimum(t, len(self) - 1)
 
 
+def _pattern_recursion(th: _Theta, w: torch.Tensor) -> tuple[np.ndarray, ...]:
+    """The covariance recursion of one observed pattern per time index, weights w (T, p) = m_t / r, in square-root
+    form: with P_{t|t-1} = L L^T and G = diag(w_t)^{1/2} C L, R R^T = I + G^T G and X = R^{-1} L^T give
+    P_{t|t} = X^T X, log det P_{t|t-1} + log det P_{t|t}^{-1} = log det (I + G^T G) and
+    P_{t+1|t} = (X A^T)^T (X A^T) + Q: two Cholesky factorisations and a triangular solve per step.
+
+    Returns L (T + 1, k, k), P_{t|t-1} (T + 1, k, k), R (T, k, k) and X (T, k, k). The loop runs on numpy
+    arrays with LAPACK's ``dpotrf``/``dtrtrs`` called directly: on (k, k) matrices a step is then a few
+    microseconds, where torch's per-call overhead made it several times that (measured at k = 16).
+    """
+    from scipy.linalg import lapack
+
+    t_max = w.shape[0]
+    a, c, q, v0 = (v.numpy() for v in (th.A, th.C, th.Q, th.V0))
+    k = a.shape[0]
+    cw = np.sqrt(w.numpy())[:, :, None] * c  # (T, p, k)
+    lp, pp = np.empty((t_max + 1, k, k)), np.empty((t_max + 1, k, k))
+    rf, xf = np.empty((t_max, k, k)), np.empty((t_max, k, k))
+    eye, a_t = np.eye(k), np.ascontiguousarray(a.T)
+    pp[0] = v0
+    low, info = lapack.dpotrf(v0, lower=1, clean=1)
+    failed = info != 0
+    lp[0] = low
+    for t in range(t_max):
+        g = cw[t] @ low
+        r, info = lapack.dpotrf(eye + g.T @ g, lower=1, clean=1)
+        failed |= info != 0
+        x, info = lapack.dtrtrs(r, low.T, lower=1)
+        z = x @ a_t
+        nxt = z.T @ z + q
+        low, info2 = lapack.dpotrf(nxt, lower=1, clean=1)
+        failed |= info2 != 0
+        rf[t], xf[t], pp[t + 1], lp[t + 1] = r, x, nxt, low
+    if failed:
+        raise torch.linalg.LinAlgError("the filter's covariance lost positive definiteness")
+    return lp, pp, rf, xf
+
+
+class _PatternSchedule(_Schedule):
+    """The :class:`_Schedule` of a mask with one observed pattern per time index (:attr:`_Batch.shared`, the
+    held-out check's time-aligned mask): the same entries, with the weights w_t = m_t / r of time index t, for
+    every t < T (no steady state: the pattern changes with t).
+
+    The recursion is the square-root form of :func:`_filter_masked` on (k, k) matrices
+    (:func:`_pattern_recursion`); P_{t|t}, the gains and the RTS gains (from the next step's factor) are then
+    computed for all t at once. The same numbers as the information form of :func:`_update_cov` to rounding.
+    """
+
+    def __init__(self, th: _Theta, pattern: torch.Tensor) -> None:
+        super().__init__(th)
+        self.pattern = pattern  # (T, p) 0/1
+        self.converged = False
+        t_max = pattern.shape[0]
+        w = pattern / th.r
+        lp, pp, rf, xf = (torch.from_numpy(v) for v in _pattern_recursion(th, w))
+        pf = _sym(xf.mT @ xf)
+        self._stacked = {
+            "pp": _sym(pp[:t_max]),
+            "pf": pf,
+            "gain": (pf @ th.C.T) * w[:, None, :],
+            "logdet": _logdet_chol(rf),
+            "rts": torch.cholesky_solve(th.A @ pf, lp[1:]).mT,  # P_{t|t} A^T P_{t+1|t}^{-1}
+        }
+
+    def __len__(self) -> int:
+        return self.pattern.shape[0]
+
+    def extend(self, t_max: int) -> None:
+        if t_max > len(self):
+            raise ValueError(f"the pattern schedule covers {len(self)} time indices; {t_max} asked for")
+
+    def get(self, name: str) -> torch.Tensor:
+        return self._stacked[name]
+
+    def matches(self, th: _Theta, pattern: torch.Tensor) -> bool:
+        """True when this schedule is that of parameters ``th`` (the same object) and ``pattern``."""
+        return self.th is th and self.pattern.shape == pattern.shape and bool(torch.equal(self.pattern, pattern))
+
+
 # ---------------------------------------------------------------------- episodes as a time-major batch
 class _Batch:
     """Episodes as cells (T_max, B, ...), time-major, in order of decreasing length; the padding is zero.
@@ -220,6 +307,21 @@ class _Batch:
         self._buffers: dict[str, torch.Tensor] = {}
         self.x = self.to_cells(ep.x)  # (T, B, p)
         self.obs = None if ep.mask is None else self.to_cells(ep.mask.to(ep.x.dtype))  # (T, B, p) 0/1
+        self.shared = self._shared_pattern()
+
+    def _shared_pattern(self) -> torch.Tensor | None:
+        """(T, p) 0/1: the observed pattern of each time index when every episode running at that index has the
+        same one (a time-aligned mask, as the held-out check of a sequence model draws it); else None.
+        The episode in slot 0 is the longest, so it runs at every time index."""
+        if self.obs is None:
+            return None
+        t_max, nb = self.shape
+        first = self.obs[:, :1]  # (T, 1, p)
+        if nb == 1:
+            return first[:, 0].contiguous()
+        live = torch.as_tensor(self.lengths[None, :] > np.arange(t_max)[:, None])  # (T, B)
+        same = (self.obs == first).all(-1) | ~live
+        return first[:, 0].contiguous() if bool(same.all()) else None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -277,7 +379,7 @@ class _Batch:
 class _Filtered:
     mf: torch.Tensor  # (T, B, k) filtered means
     e: torch.Tensor  # (T, B, p) innovations
-    pf: torch.Tensor  # (T, B, k, k) per row (mask) or (T, 1, k, k) shared (no mask)
+    pf: torch.Tensor  # (T, B, k, k) per row (mask) or (T, 1, k, k) shared (no mask, or one pattern per time index)
     logdet: torch.Tensor  # (T, B) or (T, 1)
     sched: _Schedule | None
     # with inputs only: predicted means m_{t|t-1} (T, B, k); with inputs and a mask also the per-row effective
@@ -290,7 +392,10 @@ class _Filtered:
 
 
 def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True) -> _Filtered:
-    """Kalman filter over a batch of episodes (exact; with a mask, :func:`_filter_masked`).
+    """Kalman filter over a batch of episodes (exact). Without a mask, or with one observed pattern per time index
+    (:attr:`_Batch.shared`), the covariances come from a schedule shared by the episodes (``sched``: a
+    :class:`_Schedule`, or a :class:`_PatternSchedule` reused when it matches the parameters and pattern);
+    with any other mask, :func:`_filter_masked`.
 
     ``keep_e=False`` keeps only the last step's innovations (``e`` is then (B, p); the means need no more).
     """
@@ -299,6 +404,9 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
     t_max, nb, p = b.x.shape
     k = th.A.shape[0]
     dt = b.x.dtype
+    shared = b.shared is not None and _SHARED and not _REFERENCE
+    if b.obs is not None and not shared:
+        return _filter_reference(th, b) if _REFERENCE else _filter_masked(th, b)
     neg_ct, a_t, d = -th.C.T.contiguous(), th.A.T.contiguous(), th.d
     mf = b.empty(k)
     e = b.empty(p) if keep_e else torch.empty((nb, p), dtype=dt)
@@ -306,30 +414,73 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
     e_t = e.unbind(0) if keep_e else [e] * t_max
     active = b.active
     m0 = th.m0.expand(nb, k)
-    if b.obs is None:
-        if sched is None:
-            sched = _Schedule(th)
-        sched.extend(t_max)
-        gain_l = sched.get("gain").unbind(0)
-        gains = [gain_l[i] for i in sched.index(np.arange(t_max))]
-        mp = m0
-        for t in range(t_max):
-            n = int(active[t])
-            if n == nb:
-                if t > 0:
-                    mp = torch.mm(mf_t[t - 1], a_t)
-                _correct(mp, _innovation(mp, x_t[t], d, neg_ct, out=e_t[t]), gains[t], out=mf_t[t])
-            else:
-                mp = mf_t[t - 1][:n] @ a_t
-                _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gains[t], out=mf_t[t][:n])
-        idx = torch.as_tensor(sched.index(np.arange(t_max)))
-        return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
-    return _filter_reference(th, b) if _REFERENCE else _filter_masked(th, b)
+    # no mask, or one observed pattern per time index: the covariances and gains are shared by the episodes
+    if b.obs is not None:
+        if not (isinstance(sched, _PatternSchedule) and sched.matches(th, b.shared)):
+            sched = _PatternSchedule(th, b.shared)
+        return _filter_pattern(th, b, sched, mf, e if keep_e else None)
+    if sched is None or isinstance(sched, _PatternSchedule):
+        sched = _Schedule(th)
+    sched.extend(t_max)
+    gain_l = sched.get("gain").unbind(0)
+    gains = [gain_l[i] for i in sched.index(np.arange(t_max))]
+    mp = m0
+    for t in range(t_max):
+        n = int(active[t])
+        if n == nb:
+            if t > 0:
+                mp = torch.mm(mf_t[t - 1], a_t)
+            _correct(mp, _innovation(mp, x_t[t], d, neg_ct, out=e_t[t]), gains[t], out=mf_t[t])
+        else:
+            mp = mf_t[t - 1][:n] @ a_t
+            _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gains[t], out=mf_t[t][:n])
+    idx = torch.as_tensor(sched.index(np.arange(t_max)))
+    return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
+
+
+def _filter_pattern(th: _Theta, b: _Batch, sched: "_PatternSchedule", mf: torch.Tensor,
+                    e: torch.Tensor | None) -> _Filtered:  # fmt: skip
+    """The means of :func:`_filter` with one observed pattern per time index (covariances from ``sched``): the
+    recursion m_{t|t} = F_t m_{t-1|t-1} + u_t with F_t = (I - K_t C) A shared by the episodes and
+    u_t = K_t (x_t - d) for all cells at once (one product per time step in the loop, as :func:`_filter_masked`);
+    the innovations afterwards (``e`` None: only the last step's)."""
+    t_max, nb, p = b.x.shape
+    active = b.active
+    gain = sched.get("gain")  # (T, k, p)
+    fm = th.A - gain @ (th.C @ th.A)  # (T, k, k)
+    fm_t = fm.mT.unbind(0)
+    um = torch.matmul(b.x - th.d, gain.mT)  # (T, B, k)
+    # t = 0 has no transition: m_{1|1} = m0 + K_1 (x_1 - C m0 - d) = u_1 + (I - K_1 C) m0
+    mf[0] = um[0] + (th.m0 - gain[0] @ (th.C @ th.m0))
+    mf_t, um_t = mf.unbind(0), um.unbind(0)
+    for t in range(1, t_max):
+        n = int(active[t])
+        if n == nb:
+            torch.addmm(um_t[t], mf_t[t - 1], fm_t[t], out=mf_t[t])
+        else:
+            torch.addmm(um_t[t][:n], mf_t[t - 1][:n], fm_t[t], out=mf_t[t][:n])
+    a_t = th.A.T
+    if e is None:  # the last step's innovations only
+        mp_last = th.m0.expand(nb, -1) if t_max == 1 else mf[t_max - 2] @ a_t
+        e = b.x[t_max - 1] - mp_last @ th.C.T - th.d
+    else:
+        mp = torch.empty_like(mf)
+        mp[0] = th.m0
+        mp[1:] = mf[:-1] @ a_t
+        e.copy_(b.x - mp @ th.C.T - th.d)
+        if not b.equal:  # the padding stays zero, as on the other routes (the means' padding is never written)
+            e.masked_fill_(~torch.as_tensor(b.lengths[None, :] > np.arange(t_max)[:, None])[..., None], 0.0)
+    return _Filtered(mf, e, sched.get("pf")[:, None], sched.get("logdet")[:, None], sched)
 
 
 #: True: the masked filter is :func:`_filter_reference` (and :func:`_smooth` follows it), the route before the
-#: square-root one, for the tests and ``benchmarks/bench_lgssm.py`` to compare against
+#: square-root one, for the tests and ``benchmarks/bench_lgssm.py`` to compare against; it also turns off the
+#: shared-pattern route below (the reference is per row whatever the mask)
 _REFERENCE = False
+
+#: True: a mask with one observed pattern per time index (:attr:`_Batch.shared`) takes the shared-covariance
+#: route (a :class:`_Schedule` with weights m_t / r); False: the per-row route, for the tests to compare against
+_SHARED = True
 
 #: bytes of (k, k) cells per time block of the masked route's all-cells-at-once work: blocks stay small enough for
 #: the cache and for the allocator to reuse, where a (T, B, k, k) temporary is mapped (and zeroed) afresh each time
@@ -527,9 +678,10 @@ class _Smoothed:
 def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _Smoothed:
     """Rauch-Tung-Striebel smoother (PRML 13.100-13.102) and the covariance sums of the EM statistics.
 
-    The means are batched over episodes. Without a mask the covariances do not depend on the data: the
-    smoothed ones depend only on (t, episode length), so they are computed once per distinct length
-    (:func:`_smooth_cov_shared`) and weighted by its count. With a mask they are batched per episode.
+    The means are batched over episodes. Without a mask (or with one pattern per time index) the covariances do
+    not depend on the data: the smoothed ones depend only on (t, episode length), so they are computed once per
+    distinct length (:func:`_smooth_cov_shared`) and weighted by its count. With another mask they are batched
+    per episode.
     """
     if f.lp is not None:
         return _smooth_rows(th, b, f, keep_cov=keep_cov)
@@ -537,7 +689,7 @@ def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _
     k = th.A.shape[0]
     dt = b.x.dtype
     active = b.active
-    if b.obs is None:
+    if f.sched is not None:  # covariances shared per time index (no mask, or one pattern per time index)
         sched = f.sched
         idx = sched.index(np.arange(t_max))
         rts_l = sched.get("rts").unbind(0)
@@ -567,19 +719,24 @@ def _smooth(th: _Theta, b: _Batch, f: _Filtered, *, keep_cov: bool = False) -> _
     zero = torch.zeros((k, k), dtype=dt)
     s_prev, s_next, s_cross, s_first = zero.clone(), zero.clone(), zero.clone(), zero.clone()
     keep = torch.zeros((t_max, nb, k, k), dtype=dt) if keep_cov else None
-    if b.obs is None:
-        s_all = zero.clone()
+    if f.sched is not None:
+        pattern = None if b.obs is None else b.shared  # (T, p): which features each time index observes
+        s_all = zero.clone() if pattern is None else torch.zeros((p, k, k), dtype=dt)
         lengths, counts = np.unique(b.lengths, return_counts=True)
         for length, count in zip(lengths, counts):
             ps, cross = _smooth_cov_shared(f.sched, int(length))
-            s_all += count * ps.sum(0)
+            if pattern is None:
+                s_all += count * ps.sum(0)
+            else:
+                s_all += count * (pattern[:length].T @ ps.reshape(length, k * k)).view(p, k, k)
             s_prev += count * ps[:-1].sum(0)
             s_next += count * ps[1:].sum(0)
             s_cross += count * cross.sum(0)
             s_first += count * ps[0]
             if keep is not None:
                 keep[:length, torch.as_tensor(b.lengths == length)] = ps[:, None]
-        return _Smoothed(ms, s_all.expand(p, k, k), s_prev, s_next, s_cross, s_first, keep)
+        s_all = s_all.expand(p, k, k) if pattern is None else s_all
+        return _Smoothed(ms, s_all, s_prev, s_next, s_cross, s_first, keep)
     ps = f.pf.clone()  # becomes P_{t|T}; an episode's last row keeps P_{t|t}
     cross = torch.zeros((t_max - 1, nb, k, k), dtype=dt)  # Cov(z_{t+1}, z_t | all)
     for t in range(t_max - 2, -1, -1):

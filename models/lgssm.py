@@ -49,7 +49,8 @@ import torch
 from tqdm.auto import tqdm
 
 from .base import expect_shape
-from .kalman import KalmanFilter, _Batch, _filter, _Filtered, _loglik, _Schedule, _smooth, _Smoothed, _sym, _Theta
+from .kalman import (KalmanFilter, _Batch, _filter, _Filtered, _loglik, _PatternSchedule, _Schedule, _smooth, _Smoothed,
+                     _sym, _Theta)
 from .sequence import Episodes, SequenceFactorModel, as_starts
 from .svi import default_progress
 
@@ -175,6 +176,7 @@ class LinearGaussianSSM(SequenceFactorModel):
             th = self._em(_with_integrators(plain, ep, _INTEGRATOR_SCALE), b, history)
         self._theta = th
         self._sched = _Schedule(th)
+        self._pattern_sched = self.__dict__.pop("_last_pattern_sched", None)  # the last E-step's, of ``th``
         self.loglik_ = np.asarray(history)
         self.n_iter_ = len(history)
 
@@ -183,6 +185,7 @@ class LinearGaussianSSM(SequenceFactorModel):
         progress = default_progress() if self.progress is None else bool(self.progress)
         max_iter, tol = int(self.max_iter), float(self.tol)
         start = len(history)
+        self._last_pattern_sched = None
         with tqdm(total=max_iter, desc=type(self).__name__, disable=not progress, leave=False) as bar:
             for it in range(1, max_iter + 1):
                 f = _filter(th, b)
@@ -195,6 +198,8 @@ class LinearGaussianSSM(SequenceFactorModel):
                 if it == max_iter:
                     break
                 th = _m_step(th, b, f, _smooth(th, b, f))
+        if isinstance(f.sched, _PatternSchedule):  # the covariances of a time-aligned mask under the returned th
+            self._last_pattern_sched = f.sched
         return th
 
     # ------------------------------------------------------------------ fitted values
@@ -216,8 +221,14 @@ class LinearGaussianSSM(SequenceFactorModel):
 
     # ------------------------------------------------------------------ posterior
     def _run(self, ep: Episodes, *, keep_e: bool = True) -> tuple[_Batch, _Filtered]:
+        """The filter over episodes. A time-aligned mask's covariances (:class:`~deconf.models.kalman._PatternSchedule`)
+        are kept for the next call with the same mask (the held-out check filters three times with it)."""
         b = _Batch(ep)
-        return b, _filter(self._theta, b, None if ep.mask is not None else self._sched, keep_e=keep_e)
+        sched = self._sched if ep.mask is None else getattr(self, "_pattern_sched", None)
+        f = _filter(self._theta, b, sched, keep_e=keep_e)
+        if isinstance(f.sched, _PatternSchedule):
+            self._pattern_sched = f.sched
+        return b, f
 
     def _posterior_mean(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]
         b, f = self._run(ep, keep_e=False)
@@ -254,6 +265,12 @@ class LinearGaussianSSM(SequenceFactorModel):
     def _sample_latent(self, ep: Episodes, s: int, gen: torch.Generator) -> torch.Tensor:  # type: ignore[override]
         b, f = self._run(ep, keep_e=False)
         mean = b.rows(f.mf)
+        if f.pf.shape[1] == 1 and b.shared is not None and b.equal:  # a time-aligned mask, episodes of one length
+            chol = torch.linalg.cholesky(f.pf[:, 0])  # (T, k, k); rows are episode-major, (B, T) in order
+            t_max, nb = b.shape
+            eps = torch.randn((s, *mean.shape), generator=gen, dtype=mean.dtype)
+            draws = torch.einsum("tkl,sbtl->sbtk", chol, eps.view(s, nb, t_max, -1)).reshape(eps.shape)
+            return draws.add_(mean)
         if f.pf.shape[1] == 1:  # one Cholesky factor per time index
             chol = torch.linalg.cholesky(f.pf[:, 0]).index_select(0, b.time)
         else:
@@ -282,17 +299,26 @@ class LinearGaussianSSM(SequenceFactorModel):
         with torch.no_grad():
             b, f = self._run(self._episodes(xn, episode_starts, ~held))  # one filter pass for both moments
             sel = torch.as_tensor(rows)
-            mean, cov = b.rows(f.mf)[sel], self._filtered_cov(b, f)[sel]
-        th = self._theta
-        h = torch.as_tensor(held[rows])
-        e = torch.where(h, torch.as_tensor(xn[rows]) - mean @ th.C.T - th.d, 0.0)  # (m, p)
-        s = th.C @ cov @ th.C.T + torch.diag(th.r)  # (m, p, p)
-        both = h[:, :, None] & h[:, None, :]
-        eye = torch.eye(s.shape[-1], dtype=s.dtype).expand_as(s)
-        chol = torch.linalg.cholesky(torch.where(both, s, eye))  # observed entries: an identity block, density 1
+            mean = b.rows(f.mf)[sel]
+            th = self._theta
+            h = torch.as_tensor(held[rows])
+            e = torch.where(h, torch.as_tensor(xn[rows]) - mean @ th.C.T - th.d, 0.0)  # (m, p)
+            if f.pf.shape[1] == 1 and b.shared is not None:  # covariances and patterns per time index
+                chol = self._predictive_chol(f.pf[:, 0], b.shared == 0).index_select(0, b.time[sel])
+            else:
+                chol = self._predictive_chol(self._filtered_cov(b, f)[sel], h)
         quad = torch.linalg.solve_triangular(chol, e[..., None], upper=False)[..., 0].square().sum(-1)
         logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
-        return (-0.5 * (quad + logdet + h.sum(-1).to(s.dtype) * np.log(2 * np.pi))).numpy()
+        return (-0.5 * (quad + logdet + h.sum(-1).to(chol.dtype) * np.log(2 * np.pi))).numpy()
+
+    def _predictive_chol(self, cov: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """Cholesky factors of the held-out entries' predictive covariance C P C^T + diag(r) restricted to the
+        held-out entries ``h`` (..., p), with an identity block at the observed ones (density 1): cov (..., k, k)."""
+        th = self._theta
+        s = th.C @ cov @ th.C.T + torch.diag(th.r)  # (..., p, p)
+        both = h[..., :, None] & h[..., None, :]
+        eye = torch.eye(s.shape[-1], dtype=s.dtype).expand_as(s)
+        return torch.linalg.cholesky(torch.where(both, s, eye))
 
     # ------------------------------------------------------------------ emission p(x_t | z_t)
     def _obs_dist(self, z: torch.Tensor) -> dist.Normal:
@@ -418,6 +444,12 @@ class LinearGaussianSSM(SequenceFactorModel):
         return None
 
     # ------------------------------------------------------------------ state
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle without the cached covariances of a time-aligned mask (recomputed when needed)."""
+        state = self.__dict__.copy()
+        state.pop("_pattern_sched", None)
+        return state
+
     def _get_state(self) -> dict[str, torch.Tensor]:
         th = self._theta
         state = {f"{n}_": getattr(th, n) for n in th.names}
@@ -441,6 +473,7 @@ class LinearGaussianSSM(SequenceFactorModel):
         self.loglik_ = expect_shape(tensors, "loglik_", (self.n_iter_,)).double().numpy().copy()
         self._theta = th
         self._sched = _Schedule(th)
+        self._pattern_sched = None
 
 
 # ---------------------------------------------------------------------- EM
@@ -471,6 +504,11 @@ def _m_step(th: _Theta, b: _Batch, f: _Filtered, s: _Smoothed) -> _Theta:
     u = torch.cat([ms, torch.ones(n_rows, 1, dtype=dt)], 1)
     if b.obs is None:
         suu = (u.T @ u).expand(p, k + 1, k + 1).clone()
+    elif b.shared is not None:  # one pattern per time index: sum_t m_tj sum_(episodes at t) u u^T
+        live = torch.as_tensor(b.lengths[None, :] > np.arange(t_max)[:, None], dtype=dt)[..., None]  # (T, B, 1)
+        uc = torch.cat([s.ms, torch.ones((t_max, nb, 1), dtype=dt)], 2) * live  # (T, B, k + 1), padding 0
+        per_t = torch.bmm(uc.mT, uc).reshape(t_max, -1)  # (T, (k + 1)^2)
+        suu = (b.shared.T @ per_t).view(p, k + 1, k + 1)
     else:
         suu = torch.stack([u.T @ (u * obs[:, j, None]) for j in range(p)])
     suu[:, :k, :k] += s.s_all

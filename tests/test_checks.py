@@ -56,6 +56,69 @@ def test_mask_rejects_fractions_that_empty_rows(frac):
         heldout_mask((10, 5), frac, seed=0)
 
 
+def starts_of(lengths):
+    starts = np.zeros(sum(lengths), dtype=bool)
+    starts[np.cumsum([0, *lengths[:-1]])] = True
+    return starts
+
+
+@pytest.mark.parametrize("lengths,p,frac", [([50] * 4, 5, 0.2), ([30, 7, 45, 2, 45], 4, 0.25), ([9, 9, 9], 3, 0.5),
+                                             ([40], 6, 0.3), ([20, 20], 2, 0.5)])  # fmt: skip
+def test_aligned_mask_one_pattern_per_time_index(lengths, p, frac):
+    starts = starts_of(lengths)
+    n = len(starts)
+    m = heldout_mask((n, p), frac, seed=3, episode_starts=starts)
+    assert m.shape == (n, p) and m.dtype == bool
+    assert (~m).any(1).all(), "a row lost all its observed entries"
+    target = round(frac * n * p)
+    assert target - len(lengths) < m.sum() <= target  # exact, or short by fewer entries than episodes
+    if len(set(lengths)) == 1:  # equal lengths: the largest multiple of the episode count not above the target
+        assert m.sum() == len(lengths) * (target // len(lengths))
+    time = np.concatenate([np.arange(t) for t in lengths])
+    for t in range(max(lengths)):  # every episode running at time t has the same pattern
+        assert (m[time == t] == m[time == t][0]).all()
+    np.testing.assert_array_equal(m, heldout_mask((n, p), frac, seed=3, episode_starts=starts))
+    assert not np.array_equal(m, heldout_mask((n, p), frac, seed=4, episode_starts=starts))
+
+
+def test_aligned_mask_is_exact_for_equal_episodes_when_their_count_divides_it():
+    m = heldout_mask((25 * 1000, 10), 0.2, seed=0, episode_starts=starts_of([1000] * 25))
+    assert m.sum() == 50_000
+    per_time = m[:1000].sum(1)  # held-out entries per time index: spread over the episode, not bunched
+    assert abs(per_time[:500].sum() - per_time[500:].sum()) < 200
+
+
+def test_aligned_mask_rejects_bad_episode_starts():
+    with pytest.raises(ValueError, match="episode_starts"):
+        heldout_mask((10, 3), 0.2, seed=0, episode_starts=np.ones(9, bool))
+    with pytest.raises(ValueError, match="length 1"):
+        heldout_mask((10, 3), 0.2, seed=0, episode_starts=np.ones(10, bool))
+
+
+def test_mask_design_defaults_and_validation():
+    x = ppca_data(60, 5, 1, seed=0).x
+    res = predictive_check(PPCA(1), x, num_samples=10, seed=0)
+    assert res.mask_design == "iid" and res.summary().mask_design == "iid"  # static models: unchanged
+    starts = starts_of([30, 30])
+    aligned = predictive_check(PPCA(1), x, num_samples=10, seed=0, mask_design="aligned", episode_starts=starts)
+    np.testing.assert_array_equal(aligned.mask, heldout_mask(x.shape, 0.2, seed=0, episode_starts=starts))
+    assert aligned.summary().mask_design == "aligned"
+    for bad in ("random", "ALIGNED", 1):
+        with pytest.raises(ValueError, match="mask_design must be one of"):
+            predictive_check(PPCA(1), x, num_samples=10, mask_design=bad)
+
+
+def test_a_summary_saved_before_mask_design_reads_as_iid(small_check):
+    from deconf.checks import CheckSummary
+
+    d = small_check.summary().to_dict()
+    d.pop("mask_design")
+    assert CheckSummary.from_dict(d).mask_design == "iid"
+    d.pop("seed")
+    with pytest.raises(ValueError, match="seed"):
+        CheckSummary.from_dict(d)
+
+
 def test_check_uses_the_documented_mask():
     x = ppca_data(60, 5, 1, seed=0).x
     res = predictive_check(PPCA(1), x, heldout_frac=0.3, num_samples=20, seed=4)

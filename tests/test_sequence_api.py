@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import deconf
-from deconf.checks import predictive_check
+from deconf.checks import heldout_mask, predictive_check
 from deconf.testing import lgssm_data
 
 
@@ -68,13 +68,33 @@ def test_substitute_sequence_bad_episode_starts(episodes):
 
 
 def test_sequence_check_is_calibrated_for_the_true_model_and_not_for_a_wrong_one():
-    """Per-row p-values are near uniform when the LGSSM has the true k, clearly not with k=1 (k=4 data)."""
+    """With the time-aligned mask (the default of sequence models), the per-row p-values are near uniform when
+    the LGSSM has the true k (KS test not rejected at level 0.01), clearly not with k=1 on k=4 data (rejected at
+    level 0.001)."""
     x, starts = simulate_lgssm(40, 100, p=8, k=4, seed=1)
     right = predictive_check(deconf.models.MODELS["lgssm"](4), x, num_samples=100, seed=0, episode_starts=starts)
     wrong = predictive_check(deconf.models.MODELS["lgssm"](1), x, num_samples=100, seed=0, episode_starts=starts)
+    assert right.mask_design == wrong.mask_design == "aligned"
+    np.testing.assert_array_equal(right.mask, heldout_mask(x.shape, 0.2, seed=0, episode_starts=starts))
     assert right.calibration < 0.05 and right.calibration_pvalue > 0.01, right
     assert wrong.calibration > right.calibration and wrong.calibration_pvalue < 1e-3, wrong
     assert right.heldout_loglik > wrong.heldout_loglik + 3 * right.heldout_loglik_se
+
+
+def test_sequence_check_with_ragged_episodes_is_calibrated_for_the_true_model():
+    """Episodes of different lengths (the aligned pattern of a time index is shared by the episodes still
+    running): the true model's per-row p-values are near uniform (KS test not rejected at level 0.01), and
+    the i.i.d. design is still available and calibrated too."""
+    data = lgssm_data(40, 100, p=8, k=4, seed=2)
+    lengths = np.random.default_rng(0).integers(40, 101, size=40)
+    time = np.tile(np.arange(100), 40)
+    keep = time < np.repeat(lengths, 100)
+    x, starts = data.x[keep], data.episode_starts[keep]
+    for design in ("aligned", "iid"):
+        res = predictive_check(deconf.models.MODELS["lgssm"](4), x, num_samples=100, seed=0, episode_starts=starts,
+                               mask_design=design)
+        assert res.mask_design == design
+        assert res.calibration_pvalue > 0.01, (design, res)
 
 
 def test_compare_ranks_static_and_sequence_models_together():
