@@ -47,6 +47,8 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "cva_lags20": ("lgssm", dict(latent_dim=16), "default LGSSM, subspace start over 20-step windows (diagnostic)"),
     "lagged14": ("lgssm", dict(latent_dim=14, inputs="lagged"), 'inputs="lagged": 4 plain states + 10 integrators'),
     "lagged26": ("lgssm", dict(latent_dim=26, inputs="lagged"), 'inputs="lagged": 16 plain states + 10 integrators'),
+    "integrators26": ("lgssm", dict(latent_dim=26, inputs="integrators"),
+                      'inputs="integrators": 16 plain states + 10 integrators kept fixed'),
 }
 
 

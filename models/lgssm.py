@@ -7,7 +7,8 @@ Generative model (Shumway & Stoffer 1982; Ghahramani & Hinton 1996; Bishop, PRML
 
 With ``inputs="lagged"`` the previous row drives the state, z_t = A z_{t-1} + B x_{t-1} + b + w_t (t >= 2), and
 a missing input entry is integrated out exactly in the filter (:func:`deconf.models.kalman._filter_inputs`); EM
-starts from a plain fit plus one unit-root integrator per observed column (:func:`_with_integrators`).
+starts from a plain fit plus one unit-root integrator per observed column (:func:`_with_integrators`), which
+``inputs="integrators"`` keeps fixed (only their noise is learned; Q block-diagonal).
 
 Everything is exact. The substitute confounder of row t is the filtered mean E[z_t | x_{1:t, obs}]; its
 covariance, the smoothed moments, the one-step predictive densities (which sum to each episode's
@@ -62,7 +63,7 @@ _INIT_LAGS = 5
 _INTEGRATOR_SCALE = 0.01
 _INTEGRATOR_NOISE = 1e-8
 #: the values of ``LinearGaussianSSM(inputs=...)``
-_INPUTS = (None, "lagged")
+_INPUTS = (None, "lagged", "integrators")
 
 
 # ---------------------------------------------------------------------- the estimator
@@ -79,7 +80,7 @@ class LinearGaussianSSM(SequenceFactorModel):
         Stop when the relative change of the training log-likelihood falls below ``tol``.
     progress : bool or None
         tqdm bar showing the log-likelihood; None shows it only when stderr is a terminal.
-    inputs : None or "lagged"
+    inputs : None, "lagged" or "integrators"
         None (default): the model above. ``"lagged"``: the previous row drives the state,
         z_t = A z_{t-1} + B x_{t-1} + b + w_t (t >= 2; z_1 ~ N(m0, V0)), emission unchanged. Every observed
         column is an input; the model is not told which one matters. Needs ``latent_dim > p``: EM first fits
@@ -92,6 +93,14 @@ class LinearGaussianSSM(SequenceFactorModel):
         while the M-step replaces a missing input by its smoothed prediction (approximate). On Hopper with
         the torso or the thigh angle hidden, this is what carries the angle (the integral of its observed
         velocity) into z_t; see ``results/sequence/RECOVERY.md``.
+        ``"integrators"``: the same model, start and plain stage, but the integrators are kept: in the
+        input-driven stage the integrator states' rows of A stay the identity on themselves (zero on the plain
+        states), their rows of B and b stay those of the start (every column integrated alike; the model is
+        still not told which column matters), and Q is block-diagonal between the plain states and the
+        integrators; EM updates the plain states' rows of A, B, b, the integrators' block of Q and C, d, r, Q's
+        plain block, m0, V0. The M-step stays exact (the transition term separates by block; see
+        :func:`_m_step`), so the log-likelihood still never decreases. EM under ``"lagged"`` leaks the
+        integrators into other uses that the likelihood pays more for; this keeps them.
 
     Attributes
     ----------
@@ -108,7 +117,7 @@ class LinearGaussianSSM(SequenceFactorModel):
     m0_, V0_ : ndarray (k,), (k, k)
         Mean and covariance of z_1.
     B_, b_ : ndarray (k, p), (k,)
-        Input matrix and offset of the transition (``inputs="lagged"`` only; None otherwise).
+        Input matrix and offset of the transition (``inputs="lagged"`` or ``"integrators"``; None otherwise).
     loglik_ : ndarray (``n_iter_``,)
         Training log-likelihood (sum over all rows) before each M-step; the last entry is that of the fitted
         parameters. EM never decreases it.
@@ -169,19 +178,21 @@ class LinearGaussianSSM(SequenceFactorModel):
             p = ep.x.shape[1]
             if int(self.latent_dim) <= p:
                 raise ValueError(
-                    f'inputs="lagged" needs latent_dim > p = {p} (latent_dim - p plain states plus one integrator '
-                    f"per observed column); got latent_dim={self.latent_dim}"
+                    f"inputs={self.inputs!r} needs latent_dim > p = {p} (latent_dim - p plain states plus one "
+                    f"integrator per observed column); got latent_dim={self.latent_dim}"
                 )
             plain = self._em(_initialise(ep, int(self.latent_dim) - p, seed), b, history)
-            th = self._em(_with_integrators(plain, ep, _INTEGRATOR_SCALE), b, history)
+            fixed = p if self.inputs == "integrators" else 0  # the integrators' dynamics stay those of the start
+            th = self._em(_with_integrators(plain, ep, _INTEGRATOR_SCALE), b, history, fixed=fixed)
         self._theta = th
         self._sched = _Schedule(th)
         self._pattern_sched = self.__dict__.pop("_last_pattern_sched", None)  # the last E-step's, of ``th``
         self.loglik_ = np.asarray(history)
         self.n_iter_ = len(history)
 
-    def _em(self, th: _Theta, b: _Batch, history: list[float]) -> _Theta:
-        """Up to ``max_iter`` EM iterations from ``th``; appends each E-step's log-likelihood to ``history``."""
+    def _em(self, th: _Theta, b: _Batch, history: list[float], *, fixed: int = 0) -> _Theta:
+        """Up to ``max_iter`` EM iterations from ``th``; appends each E-step's log-likelihood to ``history``.
+        ``fixed``: the last ``fixed`` states are integrators whose dynamics the M-step keeps (:func:`_m_step`)."""
         progress = default_progress() if self.progress is None else bool(self.progress)
         max_iter, tol = int(self.max_iter), float(self.tol)
         start = len(history)
@@ -197,7 +208,7 @@ class LinearGaussianSSM(SequenceFactorModel):
                     break
                 if it == max_iter:
                     break
-                th = _m_step(th, b, f, _smooth(th, b, f))
+                th = _m_step(th, b, f, _smooth(th, b, f), fixed=fixed)
         if isinstance(f.sched, _PatternSchedule):  # the covariances of a time-aligned mask under the returned th
             self._last_pattern_sched = f.sched
         return th
@@ -477,8 +488,17 @@ class LinearGaussianSSM(SequenceFactorModel):
 
 
 # ---------------------------------------------------------------------- EM
-def _m_step(th: _Theta, b: _Batch, f: _Filtered, s: _Smoothed) -> _Theta:
-    """Closed-form M-step (Ghahramani & Hinton 1996, section 3; PRML 13.110-13.116)."""
+def _m_step(th: _Theta, b: _Batch, f: _Filtered, s: _Smoothed, *, fixed: int = 0) -> _Theta:
+    """Closed-form M-step (Ghahramani & Hinton 1996, section 3; PRML 13.110-13.116).
+
+    ``fixed`` (inputs only): the last ``fixed`` states s are integrators whose transition rows stay those of
+    ``th`` (A: zero on the plain states a, the identity on s; B, b as in ``th``), and Q is block-diagonal
+    between a and s. The transition's expected complete-data log-likelihood then separates,
+    sum_t log N(z_{a,t}; W_a g_{t-1}, Q_aa) + log N(e_t; 0, Q_ss) with g = [z, u, 1] and
+    e_t = s_t - s_{t-1} - B_s u_{t-1} - b_s, so the maximum over the free parameters is exact: W_a and Q_aa by
+    the usual regression of z_{a,t} on g_{t-1} (rows a only), Q_ss = (1/n) sum E[e e^T], computed from e's own
+    smoothed mean and covariance (no cancellation of the large integrator moments); C, d, r, m0, V0 as always.
+    """
     dt = b.x.dtype
     t_max, nb, p = b.x.shape
     k = th.A.shape[0]
@@ -532,10 +552,24 @@ def _m_step(th: _Theta, b: _Batch, f: _Filtered, s: _Smoothed) -> _Theta:
     sgg[:k, :k] += s.s_prev
     szg = z1.T @ g
     szg[:, :k] += s.s_cross
-    coef = torch.linalg.solve(sgg, szg.T).T  # (k, k + p + 1)
-    q = (s11 - coef @ szg.T) / len(cur)
-    a, bmat, bvec = coef[:, :k].contiguous(), coef[:, k : k + p].contiguous(), coef[:, k + p].contiguous()
-    return _Theta(a, c, d, r, _pd(q), m0, _pd(v0), bmat, bvec)
+    if not fixed:
+        coef = torch.linalg.solve(sgg, szg.T).T  # (k, k + p + 1)
+        q = (s11 - coef @ szg.T) / len(cur)
+        a, bmat, bvec = coef[:, :k].contiguous(), coef[:, k : k + p].contiguous(), coef[:, k + p].contiguous()
+        return _Theta(a, c, d, r, _pd(q), m0, _pd(v0), bmat, bvec)
+    k1 = k - fixed
+    coef = torch.linalg.solve(sgg, szg[:k1].T).T  # (k1, k + p + 1): the plain rows
+    q_aa = (s11[:k1, :k1] - coef @ szg[:k1].T) / len(cur)
+    b_s, c_s = th.B[k1:], th.b[k1:]
+    e = z1[:, k1:] - z0[:, k1:] - u0 @ b_s.T - c_s  # (n, fixed) smoothed mean of the integrators' noise
+    cross = s.s_cross[k1:, k1:]
+    q_ss = (e.T @ e + s.s_next[k1:, k1:] + s.s_prev[k1:, k1:] - cross - cross.T) / len(cur)
+    a = torch.zeros((k, k), dtype=dt)
+    a[:k1] = coef[:, :k]
+    a[k1:, k1:] = torch.eye(fixed, dtype=dt)
+    bmat = torch.cat([coef[:, k : k + p], b_s], 0)
+    bvec = torch.cat([coef[:, k + p], c_s])
+    return _Theta(a, c, d, r, torch.block_diag(_pd(q_aa), _pd(q_ss)), m0, _pd(v0), bmat, bvec)
 
 
 def _with_integrators(th: _Theta, ep: Episodes, scale: float) -> _Theta:

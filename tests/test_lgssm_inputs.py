@@ -1,4 +1,4 @@
-"""LinearGaussianSSM(inputs="lagged"): the previous row drives the state (issue 31).
+"""LinearGaussianSSM(inputs="lagged" | "integrators"): the previous row drives the state (issue 31).
 
 Recovery on synthetic data that can fail (a hidden integrator of an observed velocity, weakly expressed in the
 other columns), exactness of the filter and likelihood against joint-Gaussian conditioning (also with missing
@@ -226,6 +226,81 @@ def test_default_model_is_unchanged_by_the_option():
     x, _, s = simulate(TRUE, 2, 30, seed=6)
     fit = LinearGaussianSSM(2, max_iter=3, progress=False).fit(x, episode_starts=s)
     assert fit.B_ is None and "B_" not in fit.state()[0] and "inputs" not in fit.state()[1]["params"]
+
+
+# ---------------------------------------------------------------------- inputs="integrators": the integrators kept
+@pytest.fixture(scope="module")
+def kept():
+    x, z, s = simulate(TRUE, EPISODES, LENGTH, seed=0)
+    n = TRAIN * LENGTH
+    fit = LinearGaussianSSM(4, inputs="integrators", max_iter=40, progress=False)
+    return fit.fit(x[:n], episode_starts=s[:n], seed=0), x, z[:, 1], s, n
+
+
+def test_integrators_recovery_of_the_hidden_integral(kept):
+    fit, x, h, s, n = kept
+    z = fit.posterior_mean(x, episode_starts=s)
+    assert heldout_r2(x, h, n) < 0.6  # measured 0.19
+    assert heldout_r2(np.c_[x, z], h, n) > 0.98  # measured 0.9986
+    # the first integrator state alone (state 1: one plain state, then one per column) carries h up to scale
+    # and offset, as the true model's does (tolerance: R^2 > 0.98; measured 0.9986)
+    assert heldout_r2(z[:, [1]], h, n) > 0.98
+    true = input_ssm(**TRUE)
+    ll_fit = fit.score_samples(x[n:], episode_starts=s[n:]).mean()
+    ll_true = true.score_samples(x[n:], episode_starts=s[n:]).mean()
+    assert ll_true - 0.02 < ll_fit < ll_true + 0.02  # measured 0.006 below
+
+
+def test_integrators_keep_their_dynamics_and_em_is_monotone(kept):
+    fit, x, _, s, n = kept
+    k1, p = 1, 3
+    assert fit.n_iter_ == len(fit.loglik_) > 45  # the plain stage (1 state), then the input-driven one
+    assert (np.diff(fit.loglik_) >= -1e-9 * np.abs(fit.loglik_[1:])).all()
+    # the integrator rows: A = [0, I], B = diag(0.01 / sd_j), b = -0.01 mu_j / sd_j of the training rows, exactly
+    np.testing.assert_array_equal(fit.A_[k1:], np.c_[np.zeros((p, k1)), np.eye(p)])
+    mu, sd = x[:n].mean(0), x[:n].std(0)
+    np.testing.assert_allclose(fit.B_[k1:], np.diag(0.01 / sd), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(fit.b_[k1:], -0.01 * mu / sd, rtol=1e-12)
+    assert (fit.Q_[:k1, k1:] == 0).all() and (fit.Q_[k1:, :k1] == 0).all()  # block-diagonal Q
+    assert np.abs(fit.A_[:k1]).max() > 0 and np.abs(fit.B_[:k1]).max() > 0  # the plain rows are learned
+
+
+def test_integrators_em_is_monotone_with_a_mask_free_start_of_many_states():
+    """A larger model (2 plain states + 3 integrators) on another draw: every iteration's log-likelihood is at
+    least the previous one's, to rounding (relative 1e-9)."""
+    x, _, s = simulate(TRUE, 6, 80, seed=11)
+    fit = LinearGaussianSSM(5, inputs="integrators", max_iter=30, tol=0, progress=False).fit(x, episode_starts=s)
+    assert len(fit.loglik_) == 60
+    assert (np.diff(fit.loglik_) >= -1e-9 * np.abs(fit.loglik_[1:])).all()
+    assert fit.loglik_[-1] > fit.loglik_[30]  # the constrained stage still improves on its start
+
+
+def test_integrators_save_load_round_trip(tmp_path, kept):
+    fit, x, _, s, _ = kept
+    path = tmp_path / "m.safetensors"
+    deconf.save_model(fit, path)
+    back = deconf.load(path)
+    assert back.inputs == "integrators" and repr(back) == repr(fit)
+    assert repr(fit).endswith("inputs='integrators')")
+    for name in ("posterior_mean", "score_samples", "smoothed_mean"):
+        np.testing.assert_array_equal(getattr(back, name)(x, episode_starts=s), getattr(fit, name)(x, episode_starts=s))
+    for name in ("A_", "B_", "b_", "Q_", "C_"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(fit, name))
+
+
+def test_integrators_bad_inputs():
+    x, _, s = simulate(TRUE, 2, 20, seed=5)
+    with pytest.raises(ValueError, match=r"inputs='integrators' needs latent_dim > p = 3"):
+        LinearGaussianSSM(3, inputs="integrators", progress=False).fit(x, episode_starts=s)
+    with pytest.raises(ValueError, match="inputs must be one of"):
+        LinearGaussianSSM(4, inputs="integrator").fit(x, episode_starts=s)
+    fit = LinearGaussianSSM(4, inputs="integrators", max_iter=3, progress=False).fit(x, episode_starts=s)
+    with pytest.raises(ValueError, match="shape"):
+        fit.filter(2).step(x[:2, :2])
+    tensors, meta = fit.state()
+    del tensors["b_"]
+    with pytest.raises(ValueError, match="b_"):
+        LinearGaussianSSM.from_state(tensors, meta)
 
 
 # ---------------------------------------------------------------------- the shared contract
