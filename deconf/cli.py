@@ -761,7 +761,7 @@ def _tables(text: str) -> list[str]:
     arg("--task", type=_task_name, default="hopper",
         help="hopper (default), walker2d or halfcheetah: the robot and its bundled expert"),
     arg("--profile", choices=["demo", "smoke"], default="demo",
-        help="demo (about 3 min on 2 cores) or smoke (seconds)"),
+        help="demo (minutes: 5 to 6 of CPU time, see the README) or smoke (seconds)"),
     SEED,
     arg("--out-dir", "-o", type=Path, default=Path("demo-output"), help="where the table and PNG go (default: demo-output)"),
 )

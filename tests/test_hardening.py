@@ -464,7 +464,7 @@ def test_cli_help_texts_and_defaults():
     with pytest.raises(SystemExit):
         parser.parse_args(["train-expert", "--task", "ant"])
     demo_help = build_parser()._subparsers._group_actions[0].choices["demo"].format_help()
-    assert "10 min" not in demo_help and "about 3 min" in demo_help
+    assert "10 min" not in demo_help and "about 3 min" not in demo_help and "of CPU time" in demo_help
     assert parser.parse_args(["report", "r.nc"]).out_dir is None  # writes nothing unless -o is given
 
 
