@@ -98,6 +98,9 @@ def run_variant(name: str, drop: tuple[int, ...], seed: int, demos: Any) -> dict
         )
         if getattr(model, "B_", None) is not None:  # the state's own dynamics are A + B C (x_{t-1} ~ C z_{t-1})
             row["max_abs_eig_A_plus_BC"] = float(np.abs(np.linalg.eigvals(model.A_ + model.B_ @ model.C_)).max())
+        if params.get("inputs") == "integrators":  # the integrators' learned noise sd per step, in standardized
+            k1 = model.latent_dim - x.shape[1]  # units of the integrated column (the integrator adds 0.01 x_std)
+            row["max_integrator_noise_per_step"] = float((np.sqrt(np.diag(model.Q_)[k1:]) / 0.01).max())
     return row
 
 
@@ -214,17 +217,35 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 NOTES = """## Reading the rows
 
 - The LGSSM fits are deterministic: the subspace start uses the seed only for directions beyond the rank of its
-  windows, which these k do not reach, so seeds 0 and 1 give the same fit bit for bit (the lagged26 2nd-dim rows).
+  windows, which these k do not reach, so seeds 0 and 1 give the same fit bit for bit (the lagged26 2nd-dim rows
+  and all four integrators26 rows).
 - `inputs="lagged"` (`LinearGaussianSSM(26, inputs="lagged")`: 16 plain states + one unit-root integrator per
   observed column) carries the torso angle (R^2 0.989 >= the 0.97 target) and most of the thigh angle (0.960 < 0.99),
   against 0.84 / 0.68 for the default LGSSM(16) and 0.85 / 0.83 for a plain LGSSM(26) of the same state size.
-- The likelihood does not prefer it at equal state size: the plain LGSSM(26) has the higher held-out
-  log-likelihood (29.63 / 29.77 against 29.32 / 29.53 nats per row; it even stopped at max_iter). Above the default
-  LGSSM(16) (28.68 / 28.73) it is preferred. Why: the VAR table shows the hidden angle is worth only +0.03-0.04
-  nats per row once a few lags are known, while more lags are worth far more (VAR(2) -> VAR(20): +1.4); a plain
-  state spends its dimensions on short-lag dynamics, the integrators spend ten of them on integrals of which one
-  or two matter. A held-out log-likelihood (`compare`) therefore ranks the plain LGSSM(26) above the model that
-  recovers more.
+- `inputs="integrators"` (`LinearGaussianSSM(26, inputs="integrators")`: the same start and plain stage, but in
+  the input-driven stage the integrators' rows of A stay [0, I] and their rows of B, b those of the start, 0.01
+  per standardized unit of each column, every column alike, so the model is still not told which column is
+  whose velocity; Q is block-diagonal between the 16 plain states and the 10 integrators; EM learns the plain
+  rows of A, B, b, both blocks of Q, C, d, r, m0, V0) meets both targets: R^2 0.9958 torso / 0.9989 thigh, the
+  physics control's 0.9960 / 0.9989 to three decimals, on seeds 0 and 1. Its M-step is exact: with Q
+  block-diagonal the transition's expected log-likelihood is a sum over the two blocks, the plain rows are the
+  usual regression on [z_{t-1}, x_{t-1}, 1] and the integrators' Q block is the mean smoothed second moment of
+  their residual s_t - s_{t-1} - B_s x_{t-1} - b_s, so EM's log-likelihood never decreases (the tests check it
+  to rounding). Block-diagonal rather than full Q: the start's Q is block-diagonal, a cross-covariance would let
+  the plain states load on the integrators' innovations (another route for the likelihood to repurpose them),
+  and its M-step would regress on an innovation of variance ~1e-8. The integrators' learned noise stays small
+  (largest sd per step 0.055 / 0.043 standardized units of the column, from 0.01 at the start; the field
+  max_integrator_noise_per_step of the seed-1 rows); its input-driven stage, like lagged26's, stopped at max_iter.
+- The likelihood does not prefer the models that recover more. Held-out log-likelihood per row (torso / thigh):
+  plain LGSSM(26) 29.63 / 29.77 (it even stopped at max_iter) > lagged26 29.32 / 29.53 > integrators26
+  29.27 / 29.42 > default LGSSM(16) 28.68 / 28.73. A ranking by held-out log-likelihood (`compare`, the held-out
+  check) therefore puts integrators26 above the default LGSSM(16) but below lagged26 and the plain LGSSM(26):
+  the reverse of their recovery at equal state size. Why: the VAR table shows the hidden angle is worth only
+  +0.03-0.04 nats per row once a few lags are known, while more lags are worth far more (VAR(2) -> VAR(20):
+  +1.4); a plain state spends its dimensions on short-lag dynamics, the integrators spend ten of them on
+  integrals of which one or two matter, and lagged26's EM gains its 0.05 / 0.10 nats per row over
+  integrators26 by leaking the integrators into such uses. Selecting by likelihood cannot find the integrator
+  here; it has to be kept by structure.
 - Scratch measurements of this session (not rerun by this script): continuing EM from the start of lagged26
   (the plain fit + integrators, likelihood unchanged) the thigh angle's R^2 fell 0.999 -> 0.997 -> 0.985 -> 0.980
   after 0 / 40 / 110 / 140 iterations while the held-out log-likelihood rose 28.73 -> 29.17 -> 29.32 -> 29.36:
