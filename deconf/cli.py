@@ -748,9 +748,9 @@ def _task_name(text: str) -> str:
 
 def _tables(text: str) -> list[str]:
     tables = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in tables if t not in ("1", "2", "3", "4", "5")]
+    bad = [t for t in tables if t not in ("1", "2", "3", "4", "5", "6")]
     if bad or not tables:
-        raise argparse.ArgumentTypeError(f"tables are 1 to 5 (e.g. 1,2,3,4,5); got {text!r}")
+        raise argparse.ArgumentTypeError(f"tables are 1 to 6 (e.g. 1,2,3,4,5); got {text!r}")
     return tables
 
 
@@ -782,7 +782,8 @@ def _demo(args: argparse.Namespace) -> int:
     arg("--task", type=_task_name, default="hopper",
         help="hopper (Tables 1-5), walker2d or halfcheetah (the key table, Tables 1-2; default: hopper)"),
     arg("--tables", type=_tables, default=None,
-        help="comma-separated tables (default: all of the task's: 1,2,3,4,5 for hopper, 1,2 otherwise)"),
+        help="comma-separated tables (default: the task's study, 1,2,3,4,5 for hopper, 1,2 otherwise; hopper's "
+             "table 6, the torso angle hidden with the integrator LGSSM, runs only when named)"),
     arg("--seeds", type=_positive, default=10, help="training seeds per cell (default: 10)"),
     arg("--run-seeds", type=_seed_list, default=None,
         help="run only these seeds, in this order, e.g. 0,3-9 (default: all of 0 .. seeds-1)"),
@@ -820,7 +821,7 @@ def _experiment(args: argparse.Namespace) -> int:
     prof = replace(PROFILES[args.profile], task=args.task)
     tabs = task_tables(args.task)
     if args.tables is None:
-        args.tables = sorted(tabs)
+        args.tables = [t for t in sorted(tabs) if tabs[t].default]
     elif [t for t in args.tables if t not in tabs]:
         raise CLIError(f"--tables: task {args.task} has tables {','.join(sorted(tabs))}; got {','.join(args.tables)}")
     if args.out is None:
@@ -891,7 +892,7 @@ def _report(args: argparse.Namespace) -> int:
     if not args.results.is_file():
         raise CLIError(f"{args.results}: no such file")
     if args.out_dir is None:
-        print(markdown_tables(open_results(args.results)))
+        print(markdown_tables(open_results(args.results), args.results))
         print("(printed only; pass -o FOLDER to write RESULTS.md and figures)")
         return 0
     open_results(args.results)  # a bad file fails before the folder is made

@@ -47,7 +47,7 @@ def test_tables_have_the_v2_rows():
     keys = [c.key for c in sweep_cells(["1", "2", "3", "4", "5"], choices=CHOICES)]
     assert len(keys) == len(set(keys)) and keys.count("expert") == 1 and keys.count("drop2-none") == 1
     with pytest.raises(ValueError, match="unknown table"):
-        table_cells("6")
+        table_cells("7")
     # the other robots: the key table in two settings (thigh, torso), the Hopper rules unchanged
     walker = replace(PROFILES["paper"], task="walker2d")
     key = [c.key for c in table_cells("2", {(1,): CHOICES[(1,)]}, walker)]
@@ -726,3 +726,50 @@ def test_a_sweep_with_max_seeds_plans_the_power_stage_and_assembles_it(tmp_path)
     assert plain.sizes["seed"] == 4 and any("cells past seed 3" in line for line in lines), lines
     with pytest.raises(ValueError, match="max_seeds must be an integer >= seeds"):
         run_sweep(["5"], **{**kw, "max_seeds": 3})
+
+
+def test_table_6_is_the_integrator_lgssm_at_a_fixed_k():
+    """Table 6 (issue 31): Table 2's z and guarded-combination rows with the integrator LGSSM, k = 16 plain
+    states + one integrator per kept column, no compare; not part of a sweep that names no tables."""
+    from deconf.il.paper.protocol import TABLES, CellKey, tables_dims
+
+    keys = [c.key for c in table_cells("6")]  # no choices needed
+    assert keys == ["drop1-lgssmint26", "drop1-lgssmint26-mask", "drop1-lgssmint26-maskexp"]
+    assert tables_dims(["6"]) == [] and tables_dims(["2", "6"]) == [(1,)]
+    assert {c.fit_key for c in table_cells("6")} == {"drop1-lgssmint26"}
+    assert str(CellKey.parse("drop1-lgssmint26-maskexp")) == "drop1-lgssmint26-maskexp"
+    assert PROFILES["paper"].factor_model("lgssmint") == ("lgssm", {"inputs": "integrators"})
+    assert PROFILES["smoke"].factor_model("lgssmint") == ("lgssm", {"max_iter": 20, "inputs": "integrators"})
+    assert [t for t in sorted(TABLES) if TABLES[t].default] == ["1", "2", "3", "4", "5"]
+    # the other tables' rows are unchanged by it
+    assert not any("lgssmint" in c.key for t in "12345" for c in table_cells(t, CHOICES))
+
+
+@needs_expert
+def test_smoke_sweep_of_table_6_and_its_report_beside_a_reference(tmp_path):
+    """A smoke sweep of Table 6 runs without k choices, and its report renders, beside the committed rows of the
+    reference file when one is there (a copy of the committed results/v2), else with a note."""
+    import shutil
+
+    from deconf.il.paper.sweep import run_sweep
+
+    out = tmp_path / "runs" / "torso"
+    path = run_sweep(["6"], seeds=1, profile="smoke", out=out, workers=1, root=str(tmp_path / "datasets"),
+                     progress=False, echo=lambda s: None)
+    res = xr.open_dataset(path, engine="h5netcdf").load()
+    assert list(res.config.values) == ["drop1-lgssmint26", "drop1-lgssmint26-mask", "drop1-lgssmint26-maskexp"]
+    assert np.isfinite(res["returns"]).all() and not (out / "choices").exists()
+    assert float(res["r2_xz"].sel(config="drop1-lgssmint26", seed=0)) > 0.9  # the torso angle, from [x, z]
+    record = json.loads(res.attrs["protocol"])
+    assert record["models"]["lgssmint"]["inputs"] == "integrators" and record["tables"]["6"]["reference"]
+    rep = write_report(path)
+    md = Path(rep["files"][0]).read_text()
+    assert "### Table 6" in md and "integrator LGSSM (k=26), mask learning (expert query)" in md
+    assert "are not beside this folder" in md and (out / "returns_table6.png").exists()
+    committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "results.nc"
+    if committed.exists():
+        (tmp_path / "runs" / "v2").mkdir()
+        shutil.copy(committed, tmp_path / "runs" / "v2" / "results.nc")
+        md = Path(write_report(path)["files"][0]).read_text()
+        assert "Beside the committed rows of v2/results.nc" in md and "| v2/results.nc | LGSSM (k=16), no mask |" in md
+        assert "No paired differences: this run's profile is 'smoke'" in md  # smoke cells never pair with paper's

@@ -13,6 +13,9 @@ Deconfounder choices
 ``"lgssm"``, ``"dmm"``
     Append the filtered z_t = E[Z_t | x_{1:t}] of a sequence model (fitted on the episodes of the kept state;
     filtered online in the environment).
+``"lgssmint"``
+    The same with the integrator LGSSM, ``LinearGaussianSSM(k, inputs="integrators")`` (k = 16 plain states + one
+    integrator per kept column; :data:`~deconf.il.paper.protocol.MODEL_VARIANTS`).
 ``"random"``
     Control: append k random projections of the standardized x instead of z.
 ``"history"``
@@ -51,7 +54,7 @@ from deconf.il.input_layout import InputLayout
 from deconf.il.evaluate import evaluate, heldout_r2
 from deconf.il.mask_intervention import mask_intervention
 from deconf.il.paper.protocol import (
-    HOPPER_MODEL_KWARGS, CellConfig, Choices, Profile, eval_seed, task_models,
+    FACTOR_DECONFOUNDERS, CellConfig, Choices, Profile, eval_seed, task_models,
 )
 
 @dataclass
@@ -148,16 +151,16 @@ def fit_substitute(cell: CellConfig, demos: Demonstrations, profile: Profile, *,
     """
     drop = cell.hidden
     x = demos.states(drop)
-    if cell.deconfounder in HOPPER_MODEL_KWARGS:
+    if cell.deconfounder in FACTOR_DECONFOUNDERS:
         import deconf
 
         sub = substitution
         if sub is None:
             check = profile.check_samples > 0 and (profile.check_seeds is None or seed < profile.check_seeds)
+            model, settings = profile.factor_model(cell.deconfounder)  # "lgssmint": "lgssm", inputs="integrators"
             sub = deconf.substitute(
-                x, cell.deconfounder, cell.latent_dim, episode_starts=demos.episode_starts, check=check, seed=seed,
-                check_kwargs={"num_samples": profile.check_samples} if check else None,
-                **profile.model_settings(cell.deconfounder),
+                x, model, cell.latent_dim, episode_starts=demos.episode_starts, check=check, seed=seed,
+                check_kwargs={"num_samples": profile.check_samples} if check else None, **settings,
             )
         if sub.check is None:
             return sub, {}

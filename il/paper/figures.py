@@ -16,7 +16,7 @@ import numpy as np
 import xarray as xr
 
 from deconf.il.hidden_dims import HiddenDims
-from deconf.il.paper.protocol import SEQUENCE_MODELS, STATIC_MODELS
+from deconf.il.paper.protocol import MODEL_VARIANTS, SEQUENCE_MODELS, STATIC_MODELS
 from deconf.il.paper.tables import (
     _attr, _paired, _report_tables, _tables_of, _title, demo_verdict, summarize, table_rows,
 )
@@ -134,7 +134,7 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
     summ = summarize(res)
     dec, mask, drop = _attr(res, "deconfounder", ""), _attr(res, "mask_learning", 0), _attr(res, "drop_dims", "")
     k = _attr(res, "latent_dim", 0)
-    order = ["history", *STATIC_MODELS, *SEQUENCE_MODELS, "random"]
+    order = ["history", *STATIC_MODELS, *SEQUENCE_MODELS, *MODEL_VARIANTS, "random"]
     TABLES = _tables_of(res)
     table_order = [",".join(map(str, TABLES[t].drop_dims)) for t in sorted(TABLES) if TABLES[t].drop_dims is not None]
     settings = sorted({drop[c] for c in dec if drop[c] and dec[c] in order},
@@ -149,7 +149,7 @@ def plot_r2(res: xr.Dataset, ax: Any = None) -> Any:
             cand = [c for c in dec if dec[c] == m and drop[c] == d and not mask[c]]
             cand.sort(key=lambda c: -k[c])  # the chosen (largest) k of the row set
             vals.append(float(summ.r2_xz.sel(config=cand[0])) if cand else np.nan)
-        color = "C1" if m in SEQUENCE_MODELS else ("0.5" if m in ("history", "random") else "C0")
+        color = "C1" if m in (*SEQUENCE_MODELS, *MODEL_VARIANTS) else ("0.5" if m in ("history", "random") else "C0")
         ax.bar(np.arange(len(settings)) + (i - len(order) / 2) * width, vals, width, color=color, edgecolor="k", lw=0.3)
         for j, v in enumerate(vals):
             if np.isfinite(v):

@@ -24,7 +24,16 @@ from deconf.il.hidden_dims import HiddenDims
 from deconf.il.mask_intervention import MODES, MaskInterventionConfig
 from deconf.models import MODELS
 
-DECONFOUNDERS = ("none", *MODELS, "random", "history", "physics", "oracle", "expert")
+#: deconfounders that are a registry model with settings of their own: name -> (model, its settings). The name is
+#: letters only, as a cell key's deconfounder is (``drop1-lgssmint26-mask``). ``"lgssmint"``, the integrator
+#: LGSSM (issue 31): ``LinearGaussianSSM(k, inputs="integrators")`` with k = :data:`INTEGRATOR_PLAIN_STATES` plain
+#: states + one integrator per kept column (:func:`integrator_latent_dim`), the profile's LGSSM settings otherwise.
+MODEL_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"lgssmint": ("lgssm", {"inputs": "integrators"})}
+
+#: plain states of the integrator LGSSM (``"lgssmint"``): the default LGSSM's k of the study (compare's choice)
+INTEGRATOR_PLAIN_STATES = 16
+
+DECONFOUNDERS = ("none", *MODELS, *MODEL_VARIANTS, "random", "history", "physics", "oracle", "expert")
 
 #: factor-model settings for real-valued Hopper states (PF needs counts; DEF a Normal observation layer)
 HOPPER_MODEL_KWARGS: dict[str, dict[str, Any]] = {
@@ -35,6 +44,17 @@ HOPPER_MODEL_KWARGS: dict[str, dict[str, Any]] = {
     "lgssm": {},
     "dmm": {},
 }
+
+#: every deconfounder that is a fitted factor model (its cells share a fit: :attr:`CellConfig.fit_key`)
+FACTOR_DECONFOUNDERS = (*HOPPER_MODEL_KWARGS, *MODEL_VARIANTS)
+
+
+def integrator_latent_dim(drop: Sequence[int], task: Any = "hopper") -> int:
+    """k of the integrator LGSSM with ``drop`` hidden: :data:`INTEGRATOR_PLAIN_STATES` plain states + one
+    integrator per kept column (Hopper, torso angle hidden: 16 + 10 = 26)."""
+    from deconf.il.tasks import get_task
+
+    return INTEGRATOR_PLAIN_STATES + len(get_task(task).obs_names) - len(HiddenDims(drop))
 
 
 @dataclass(frozen=True)
@@ -150,8 +170,20 @@ class Profile:
         return {**self.bc_config().to_dict(), "robust": bool(self.bc.get("robust", False))}
 
     def model_settings(self, model: str) -> dict[str, Any]:
-        """Keyword arguments of the factor model ``model`` in this profile (Hopper defaults + profile overrides)."""
+        """Keyword arguments of the factor model ``model`` in this profile (Hopper defaults + profile overrides);
+        for a variant of :data:`MODEL_VARIANTS`, its model's settings and then its own (``"lgssmint"``: the
+        profile's LGSSM settings with ``inputs="integrators"``)."""
+        if model in MODEL_VARIANTS:
+            base, own = MODEL_VARIANTS[model]
+            return {**self.model_settings(base), **own}
         return {**HOPPER_MODEL_KWARGS.get(model, {}), **self.model_kwargs.get(model, {})}
+
+    def factor_model(self, deconfounder: str) -> tuple[str, dict[str, Any]]:
+        """The registry model (:data:`deconf.models.MODELS`) a factor-model deconfounder fits and its settings in
+        this profile: ``("lgssm", {..., "inputs": "integrators"})`` for ``"lgssmint"``."""
+        if deconfounder not in FACTOR_DECONFOUNDERS:
+            raise ValueError(f"{deconfounder!r} is not a factor model; choose from {FACTOR_DECONFOUNDERS}")
+        return MODEL_VARIANTS.get(deconfounder, (deconfounder, {}))[0], self.model_settings(deconfounder)
 
 
 #: The paper profile's mask budgets: policy execution 8 x 4 = 32 episodes over the groups kept state | previous
@@ -317,7 +349,7 @@ class CellConfig:
             raise ValueError(f"mask_mode must be one of {MODES}; got {self.mask_mode!r}")
         if self.dagger and self.mask_learning:
             raise ValueError("a cell is trained by DAgger or by a mask search, not both")
-        if self.deconfounder in (*HOPPER_MODEL_KWARGS, "random") and self.latent_dim < 1:
+        if self.deconfounder in (*FACTOR_DECONFOUNDERS, "random") and self.latent_dim < 1:
             raise ValueError(f"deconfounder {self.deconfounder!r} needs latent_dim >= 1")
         if self.demos < 0:
             raise ValueError(f"demos must be >= 0 (0: the profile's count); got {self.demos}")
@@ -345,7 +377,7 @@ class CellConfig:
     @property
     def fit_key(self) -> str | None:
         """Name of the factor-model fit this cell uses (cells with the same fit_key and seed share one), or None."""
-        if self.deconfounder not in HOPPER_MODEL_KWARGS:
+        if self.deconfounder not in FACTOR_DECONFOUNDERS:
             return None
         return str(replace(self.cell_key, how="", prev_action=True))
 
@@ -357,6 +389,7 @@ class CellConfig:
             return {"expert": "expert (SAC)", "oracle": "BC, full clean observation (oracle)" + n}[self.deconfounder]
         dec = {"none": "no deconfounder", "random": f"random projections (k={self.latent_dim})",
                "history": "history control (frame stack)",
+               "lgssmint": f"integrator LGSSM (k={self.latent_dim})",
                "physics": "physics control (integral of the hidden dim's velocity; knows the physics)"}.get(
             self.deconfounder, f"{self.deconfounder.upper()} (k={self.latent_dim})"
         )
@@ -391,13 +424,22 @@ SEQUENCE_MODELS = tuple(m for m, cls in MODELS.items() if cls.sequential)
 @dataclass(frozen=True)
 class Table:
     """One table: its dropped dims (None: several settings), title, the paper's numbers (by cell key) and a
-    one-line question it answers."""
+    one-line question it answers.
+
+    ``rows``: which rows (``"main"``: Tables 1-3's, ``"key"``: the robots' key table, ``"integrators"``: the
+    integrator LGSSM's, :func:`integrator_rows`; Tables 4 and 5 are their own). ``default``: part of a sweep
+    that names no tables (``deconf experiment`` without ``--tables``). ``reference`` and ``beside``: a committed
+    results file, relative to the folder that holds the run's folder (``"v2/results.nc"``: ``results/v2``
+    beside ``results/torso-integrators``), and the rows of it the report shows beside this table's."""
 
     drop_dims: HiddenDims | None
     title: str
     paper: dict[str, float] = field(default_factory=dict)
     question: str = ""
     rows: str = "main"
+    default: bool = True
+    reference: str = ""
+    beside: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.drop_dims is not None:
@@ -405,7 +447,7 @@ class Table:
 
 
 #: Tables 1-3 follow de Haan et al. (2019), Hopper with the previous action appended (the paper's numbers are
-#: one evaluation episode each, as the paper reports them); 4 and 5 are this project's.
+#: one evaluation episode each, as the paper reports them); 4, 5 and 6 are this project's.
 TABLES: dict[str, Table] = {
     "1": Table((2,), "Table 1: 3rd state dim dropped", {"drop2-vae1-mask": 1540.6},
                "does z (static or sequence) or mask learning recover BC when the thigh angle is hidden?"),
@@ -417,6 +459,12 @@ TABLES: dict[str, Table] = {
                "where does the previous action start to confuse BC, and does the remedy hold with few demonstrations?"),
     "5": Table((), "Table 5: the confusing regime (full state, 2 demonstrations)", {},
                "does mask learning remove the previous action where it confuses BC?"),
+    # issue 31: Table 2's z and guarded-combination rows with the integrator LGSSM (k fixed, no compare); not run
+    # unless named, beside the committed rows of results/v2
+    "6": Table((1,), "Table 6: 2nd state dim dropped, the integrator LGSSM", {},
+               "does BC reach the oracle with the torso angle hidden when z comes from the LGSSM that recovers it?",
+               rows="integrators", default=False, reference="v2/results.nc",
+               beside=("oracle", "drop1-none", "drop1-lgssm16", "drop1-lgssm16-mask", "drop1-lgssm16-maskexp")),
 }
 
 #: the key table's settings on every other robot, fixed before any result: the torso angle hidden (index 1) and
@@ -465,6 +513,8 @@ def tables_dims(tables: Sequence[str], task: Any = "hopper") -> list[tuple[int, 
     for t in tables:
         if t not in tabs:
             raise ValueError(f"unknown table {t!r}; choose from {sorted(tabs)}")
+        if tabs[t].rows == "integrators":
+            continue  # k fixed (integrator_latent_dim), no compare
         for d in [tabs[t].drop_dims] if tabs[t].drop_dims else ([HiddenDims((2,))] if t == "4" else []):
             if d not in need:
                 need.append(d)
@@ -518,6 +568,15 @@ def key_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
     return rows
 
 
+def integrator_rows(drop: tuple[int, ...], task: Any = "hopper") -> list[CellConfig]:
+    """The integrator LGSSM's rows (issue 31), the cell kinds of the main tables' sequence-model rows with
+    ``"lgssmint"`` at k = :func:`integrator_latent_dim`: BC + its z, and the guarded mask search on it by policy
+    execution and by expert query (each with its refit)."""
+    k = integrator_latent_dim(drop, task)
+    return [CellConfig(drop, "lgssmint", k)] + [CellConfig(drop, "lgssmint", k, True, mask_mode=mode)
+                                                 for mode in ("policy", "expert")]
+
+
 def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = None,
                 profile: "Profile | None" = None) -> list[CellConfig]:
     """The rows of one table, in display order.
@@ -529,7 +588,8 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
     expert query (each with a refit) on plain BC, the best static and the best sequence z; DAgger at the
     expert-query budget. Table 4: for each count of ``profile.demo_counts``, plain BC, the remedy (mask learning by
     expert query) and the oracle, on the full state and with the 3rd dim dropped (there on the best sequence z).
-    Table 5: the confusing regime (``profile.few_demos`` demonstrations, full state).
+    Table 5: the confusing regime (``profile.few_demos`` demonstrations, full state). Table 6: the torso angle
+    hidden with the integrator LGSSM (:func:`integrator_rows`; k fixed, so it needs no choices).
 
     ``choices`` maps dropped dims to :class:`Choices` (needed by tables 1-4; :func:`tables_dims` lists them).
     """
@@ -542,6 +602,8 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
     if missing:
         raise ValueError(f"table {table} needs the k choices (deconf.compare) for dropped dims {missing}")
     tab = tabs[table]
+    if tab.rows == "integrators":
+        return integrator_rows(tab.drop_dims, prof.task)
     if tab.rows == "key":
         return key_rows(tab.drop_dims, choices[tab.drop_dims])
     if table in ("1", "2", "3"):
@@ -574,10 +636,12 @@ def protocol_record(profile: Profile, tables: Sequence[str] = (),
                  "expert_return": task.expert_return, "reference_returns": task.reference_returns},
         "profile": profile.to_dict(),
         "bc": profile.bc_settings(),
-        "models": {m: profile.model_settings(m) for m in HOPPER_MODEL_KWARGS},
+        "models": {m: profile.model_settings(m) for m in FACTOR_DECONFOUNDERS},
         "seed_rules": SEED_RULES,
         "choices": {HiddenDims(d).coord: c.to_dict() for d, c in (choices or {}).items()},
         "tables": {t: {"drop_dims": tabs[t].drop_dims, "title": tabs[t].title, "question": tabs[t].question,
-                       "rows": [c.key for c in table_cells(t, choices, profile)], "paper": tabs[t].paper}
+                       "rows": [c.key for c in table_cells(t, choices, profile)], "paper": tabs[t].paper,
+                       **({"reference": tabs[t].reference, "beside": list(tabs[t].beside)} if tabs[t].reference
+                          else {})}
                    for t in tables},
     }

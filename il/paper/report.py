@@ -20,7 +20,7 @@ from deconf.il.paper.figures import (  # noqa: F401 - re-exported: the report's 
 )
 from deconf.il.paper.tables import (  # noqa: F401 - re-exported: the report's tables
     DEMO_REMEDIES, _attr, _report_tables, _title, bootstrap_ci, demo_sentence, demo_table, demo_verdict,
-    markdown_cost, markdown_power, markdown_summary, markdown_tables, paired_differences, power_table, summarize,
+    markdown_beside, markdown_cost, markdown_power, markdown_summary, markdown_tables, paired_differences, power_table, summarize,
     table_rows,
 )
 
@@ -56,7 +56,7 @@ def write_report(results: str | Path, out_dir: str | Path | None = None) -> dict
     res = open_results(results)
     out = Path(out_dir) if out_dir is not None else results.parent
     out.mkdir(parents=True, exist_ok=True)
-    md = markdown_tables(res)
+    md = markdown_tables(res, results)
     figs = [("Figure 3: mask learning", save_figure(plot_curves(res), out / "figure3_mask_learning.png"))]
     for t in _report_tables(res):
         figs.append((_title(res, t), save_figure(plot_returns(res, table=t), out / f"returns_table{t}.png")))

@@ -119,8 +119,10 @@ def table_rows(res: xr.Dataset, table: str) -> list[str]:
     return [str(c) for c in res.config.values if table in str(res.tables.sel(config=c).values).split(",")]
 
 
-def markdown_tables(res: xr.Dataset) -> str:
-    """Markdown for every table in the results file, each followed by its paired differences."""
+def markdown_tables(res: xr.Dataset, source: Any = None) -> str:
+    """Markdown for every table in the results file, each followed by its paired differences; ``source`` (the
+    results file's path): a table with a ``reference`` (Table 6) also shows the committed rows it names beside its
+    own (:func:`markdown_beside`)."""
     TABLES = _tables_of(res)
     summ = summarize(res)
     n_seeds, n_ep = res.sizes["seed"], res.sizes["episode"]
@@ -173,7 +175,94 @@ def markdown_tables(res: xr.Dataset) -> str:
                        else "(one seed: no interval)" if d["n"] == 1 else "(no seed pairs cells of one host)")
                     + f" | {d['n']}" + (f" ({d['other_host']} left out: other host)" if d["other_host"] else "")
                     + " |" for d in diffs]
+        if t in TABLES and TABLES[t].reference:
+            out += ["", markdown_beside(res, t, source)]
         out.append("")
+    return "\n".join(out)
+
+
+def reference_path(source: Any, table: Table) -> Any:
+    """The committed results file a table's rows are shown beside (``table.reference``, relative to the folder
+    that holds the folder of ``source``), or None when the table has none or ``source`` is not given."""
+    from pathlib import Path
+
+    if not table.reference or source is None:
+        return None
+    return Path(source).resolve().parent.parent / table.reference
+
+
+def markdown_beside(res: xr.Dataset, table: str, source: Any = None) -> str:
+    """The rows of ``table`` beside the committed rows its record names (``Table.beside`` of
+    ``Table.reference``): mean [95% CI] (seeds), refit, and the final policy (the refit of a mask row, else the
+    policy) as a share of the reference's oracle BC; then each row minus its counterpart there (the reference
+    row of the same kind: same hidden dims, mask search, previous action and demonstrations, another factor
+    model), paired by training seed (same BC seeds, same evaluation episodes), over seeds of one host, when both
+    files are of one profile."""
+    from deconf.il.paper.protocol import FACTOR_DECONFOUNDERS, CellKey
+
+    tab = _tables_of(res)[table]
+    path = reference_path(source, tab)
+    if path is None or not path.is_file():
+        where = f" ({path})" if path is not None else ""
+        return (f"The committed rows of {tab.reference} ({', '.join(tab.beside)}) are not beside this folder{where}: "
+                "their numbers are not shown here.")
+    with xr.open_dataset(path, engine="h5netcdf") as f:
+        ref = f.load()
+    have = set(map(str, ref.config.values))
+    keys = [k for k in tab.beside if k in have]
+    ref = ref.sel(config=keys)
+    name = f"{path.parent.name}/{path.name}"
+    mine = table_rows(res, table)
+    summ, rsumm = summarize(res.sel(config=mine)), summarize(ref)
+    oracle = float(rsumm["mean"].sel(config="oracle")) if "oracle" in keys else float("nan")
+
+    def line(s: xr.Dataset, where: str) -> str:
+        refit = np.isfinite(float(s.refit_mean))
+        final = float(s.refit_mean) if refit else float(s["mean"])
+        return (f"| {where} | {s.label.item()} | {_fmt(float(s['mean']), 0)} [{_fmt(float(s.ci_low), 0)}, "
+                f"{_fmt(float(s.ci_high), 0)}] | " + (f"{_fmt(float(s.refit_mean), 0)} [{_fmt(float(s.refit_ci_low), 0)}, "
+                f"{_fmt(float(s.refit_ci_high), 0)}]" if refit else "") + f" | {int(s.n_seeds)} | "
+                + (f"{100 * final / oracle:.0f}%" if np.isfinite(final) and np.isfinite(oracle) else "") + " |")
+
+    out = [f"Beside the committed rows of {name} (the same setting, another run): mean return [95% CI] (seeds); "
+           f"final: the refit of a mask row, else the policy, as a share of {name}'s oracle BC "
+           f"({_fmt(oracle, 0)}).", "", "| run | configuration | return [95% CI] | refit [95% CI] | seeds | final / oracle |",
+           "|---|---|---|---|---:|---:|"]
+    out += [line(rsumm.sel(config=k), name) for k in keys]
+    out += [line(summ.sel(config=c), "this run") for c in mine if int(summ.n_seeds.sel(config=c)) > 0]
+    out += [f"| this run | {summ.label.sel(config=c).item()} | not run yet |  | 0 |  |" for c in mine
+            if int(summ.n_seeds.sel(config=c)) == 0]
+
+    def kind(key: str) -> tuple[Any, ...]:
+        k = CellKey.parse(key)
+        return (k.hidden, k.how, k.prev_action, k.demos)
+
+    counterpart = {c: next((k for k in keys if CellKey.parse(k).deconfounder in FACTOR_DECONFOUNDERS
+                            and kind(k) == kind(c)), None) for c in mine}
+    hosts = lambda ds, c: ds["host"].sel(config=c).values.astype(str) if "host" in ds else np.full(ds.sizes["seed"], "")
+    profiles = [json.loads(ds.attrs.get("profile", "{}")).get("name") for ds in (res, ref)]
+    if profiles[0] != profiles[1]:
+        return "\n".join(out + ["", f"No paired differences: this run's profile is {profiles[0]!r}, {name}'s "
+                                 f"{profiles[1]!r}."])
+    diffs = []
+    for c, k in counterpart.items():
+        if k is None:
+            continue
+        n = min(res.sizes["seed"], ref.sizes["seed"])
+        same = (hosts(res, c)[:n] == hosts(ref, k)[:n])
+        for var, what in (("returns", ""), ("refit_returns", ", refit")):
+            a = _seed_means(res, var).sel(config=c).values[:n]
+            b = _seed_means(ref, var).sel(config=k).values[:n]
+            d = (a - b)[np.isfinite(a - b) & same]
+            if len(d):
+                lo, hi = bootstrap_ci(d)
+                diffs.append(f"| {summ.label.sel(config=c).item()}{what} - {rsumm.label.sel(config=k).item()}{what} "
+                             f"({name}) | {d.mean():+.1f} | " + (f"[{lo:+.1f}, {hi:+.1f}]" if len(d) > 1 else
+                                                                  "(one seed: no interval)") + f" | {len(d)} |")
+    if diffs:
+        out += ["", f"Paired by training seed with {name} (same BC seeds and evaluation episodes, cells of one host; "
+                "mean over seeds, 95% bootstrap CI):", "", "| comparison | difference | 95% CI | seeds |",
+                "|---|---:|---|---:|", *diffs]
     return "\n".join(out)
 
 
@@ -265,7 +354,7 @@ def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = No
         m = (f"mask learning ({'expert query' if modes[c] == 'expert' else 'policy execution'})"
              + (" + refit" if refit else "")) if mask[c] else ""
         d = {"none": "plain BC", "expert": "expert", "oracle": "oracle BC", "history": "history control",
-             "random": "random control"}.get(dec[c], f"{dec[c].upper()} z")
+             "random": "random control", "lgssmint": "integrator LGSSM z"}.get(dec[c], f"{dec[c].upper()} z")
         return f"{d}, {m}" if m else d
 
     groups: dict[str, list[str]] = {}
