@@ -7,7 +7,7 @@ This script picks the checkpoint with the best 5-episode mean, evaluates it dete
 (reset seeds 1000-1019, as the bundled Hopper expert was), and writes ``RESULTS.md`` and ``progress.png``.
 
     python benchmarks/expert_report.py walker2d /path/to/ckpt            # the report only
-    python benchmarks/expert_report.py walker2d /path/to/ckpt --keep     # + progress.jsonl and sac_latest.zip
+    python benchmarks/expert_report.py walker2d /path/to/ckpt --keep     # + the model, evaluations, best actor
     python benchmarks/expert_report.py walker2d /path/to/ckpt --ship     # + the best actor as the task's expert
 
 With ``--keep``, training resumes on another machine from the kept model without its buffer
@@ -95,8 +95,9 @@ def markdown(task: str, rows: list[dict], best: dict, kept: bool) -> str:
     ]
     if kept:
         lines += [
-            "`sac_latest.zip` is the SB3 model at the last checkpoint (without its replay buffer) and "
-            "`progress.jsonl` the evaluations; training resumes from them with "
+            "`sac_latest.zip` is the SB3 model at the last checkpoint (without its replay buffer), "
+            "`progress.jsonl` the evaluations, `best_actor.safetensors` and `best.json` the best checkpoint's actor "
+            "and its measurement; training resumes from them with "
             f"`deconf train-expert --task {task} --checkpoint-dir results/experts/{task}` (the buffer is refilled "
             "by the loaded policy first).",
             "",
@@ -108,20 +109,33 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("task")
     ap.add_argument("checkpoint_dir", type=Path)
-    ap.add_argument("--keep", action="store_true", help="copy progress.jsonl and sac_latest.zip to the results")
+    ap.add_argument("--keep", action="store_true", help="keep progress.jsonl, sac_latest.zip and the best actor in the results folder")
     ap.add_argument("--ship", action="store_true", help="copy the best actor to the task's expert path")
     args = ap.parse_args()
     from deconf.il.tasks import get_task
 
     rows = load_progress(args.checkpoint_dir)
-    best = dict(max(rows, key=lambda r: r["mean"]))
-    actor = args.checkpoint_dir / f"actor_{best['steps']:07d}.safetensors"
-    best["measured"] = measure(args.task, actor)
     out = OUT / args.task
     out.mkdir(parents=True, exist_ok=True)
+    # candidates: the checkpoints whose actor is on this machine, and the best one kept by an earlier report
+    # (checkpoint actors are not kept in git; a run resumed elsewhere has only its own)
+    cands = [(dict(r), args.checkpoint_dir / f"actor_{r['steps']:07d}.safetensors") for r in rows]
+    cands = [(r, a) for r, a in cands if a.is_file()]
+    kept = out / "best.json"
+    if kept.is_file() and (out / "best_actor.safetensors").is_file():
+        cands.append((json.loads(kept.read_text()), out / "best_actor.safetensors"))
+    if not cands:
+        raise SystemExit(f"no checkpoint actor found in {args.checkpoint_dir} or {out}")
+    best, actor = max(cands, key=lambda c: c[0]["mean"])
+    if "measured" not in best:
+        best["measured"] = measure(args.task, actor)
     if args.keep:
-        shutil.copy2(args.checkpoint_dir / "progress.jsonl", out / "progress.jsonl")
-        shutil.copy2(args.checkpoint_dir / "sac_latest.zip", out / "sac_latest.zip")
+        for src, dst in ((args.checkpoint_dir / "progress.jsonl", out / "progress.jsonl"),
+                         (args.checkpoint_dir / "sac_latest.zip", out / "sac_latest.zip"),
+                         (actor, out / "best_actor.safetensors")):
+            if src.resolve() != dst.resolve():
+                shutil.copy2(src, dst)
+        kept.write_text(json.dumps(best, indent=1) + "\n")
     plot(rows, best, args.task, out / "progress.png")
     (out / "RESULTS.md").write_text(markdown(args.task, rows, best, args.keep), encoding="utf-8")
     print(json.dumps({"steps": best["steps"], **best["measured"]}))
