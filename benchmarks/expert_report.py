@@ -136,7 +136,7 @@ def main() -> None:
             if src.resolve() != dst.resolve():
                 shutil.copy2(src, dst)
         kept.write_text(json.dumps(best, indent=1) + "\n")
-    plot(rows, best, args.task, out / "progress.png")
+    plot(rows, best, get_task(args.task).env_id, out / "progress.png")
     (out / "RESULTS.md").write_text(markdown(args.task, rows, best, args.keep), encoding="utf-8")
     print(json.dumps({"steps": best["steps"], **best["measured"]}))
     if args.ship:
