@@ -120,7 +120,7 @@ def assemble(out: Path, fast: bool = False) -> str | None:
     (out / "results.json").write_text(json.dumps({"summary": summary, "datasets": datasets, "seconds": seconds},
                                                  indent=1) + "\n")
     text = (
-        "# The deconfounder's effects on simulated data (issue 29)\n\n"
+        "# The deconfounder's effects on simulated data\n\n"
         f"`python benchmarks/effects_simulation.py` (n = {size['n']}, m = {size['m']} causes, k = {size['k']}; "
         "dataset d of each setting has seed d; the datasets per part and the wall time per part (CPU shared with "
         "other jobs) are in results.json). "
