@@ -26,7 +26,7 @@ from deconf.models import MODELS
 
 #: deconfounders that are a registry model with settings of their own: name -> (model, its settings). The name is
 #: letters only, as a cell key's deconfounder is (``drop1-lgssmint26-mask``). ``"lgssmint"``, the integrator
-#: LGSSM (issue 31): ``LinearGaussianSSM(k, inputs="integrators")`` with k = :data:`INTEGRATOR_PLAIN_STATES` plain
+#: LGSSM: ``LinearGaussianSSM(k, inputs="integrators")`` with k = :data:`INTEGRATOR_PLAIN_STATES` plain
 #: states + one integrator per kept column (:func:`integrator_latent_dim`), the profile's LGSSM settings otherwise.
 MODEL_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"lgssmint": ("lgssm", {"inputs": "integrators"})}
 
@@ -459,7 +459,7 @@ TABLES: dict[str, Table] = {
                "where does the previous action start to confuse BC, and does the remedy hold with few demonstrations?"),
     "5": Table((), "Table 5: the confusing regime (full state, 2 demonstrations)", {},
                "does mask learning remove the previous action where it confuses BC?"),
-    # issue 31: Table 2's z and guarded-combination rows with the integrator LGSSM (k fixed, no compare); not run
+    # Table 2's z and guarded-combination rows with the integrator LGSSM (k fixed, no compare); not run
     # unless named, beside the committed rows of results/v2
     "6": Table((1,), "Table 6: 2nd state dim dropped, the integrator LGSSM", {},
                "does BC reach the oracle with the torso angle hidden when z comes from the LGSSM that recovers it?",
@@ -569,7 +569,7 @@ def key_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
 
 
 def integrator_rows(drop: tuple[int, ...], task: Any = "hopper") -> list[CellConfig]:
-    """The integrator LGSSM's rows (issue 31), the cell kinds of the main tables' sequence-model rows with
+    """The integrator LGSSM's rows: the cell kinds of the main tables' sequence-model rows with
     ``"lgssmint"`` at k = :func:`integrator_latent_dim`: BC + its z, and the guarded mask search on it by policy
     execution and by expert query (each with its refit)."""
     k = integrator_latent_dim(drop, task)
