@@ -4,7 +4,8 @@
 ``deconf train-expert --task NAME --checkpoint-dir DIR`` writes an actor and a 5-episode evaluation every 10k
 steps (``DIR/progress.jsonl``), the SB3 model (``sac_latest.zip``, a few MB) and its replay buffer (hundreds of MB).
 This script picks the checkpoint with the best 5-episode mean, evaluates it deterministically on 20 episodes
-(reset seeds 1000-1019, as the bundled Hopper expert was), and writes ``RESULTS.md`` and ``progress.png``.
+(reset seeds 1000-1019, as the bundled Hopper expert was; it replaces the best kept by an earlier report only if it
+is better on those 20 episodes too), and writes ``RESULTS.md`` and ``progress.png``.
 
     python benchmarks/expert_report.py walker2d /path/to/ckpt            # the report only
     python benchmarks/expert_report.py walker2d /path/to/ckpt --keep     # + the model, evaluations, best actor
@@ -81,7 +82,7 @@ def markdown(task: str, rows: list[dict], best: dict, kept: bool) -> str:
         f"(recipe: {t.expert_recipe}).",
         "",
         f"- Trained so far: {rows[-1]['steps']:,} environment steps.",
-        f"- Best checkpoint (by its 5-episode mean): {best['steps']:,} steps; deterministic return over "
+        f"- Best checkpoint so far (chosen by its 5-episode mean, kept on 20 episodes): {best['steps']:,} steps; deterministic return over "
         f"{m['episodes']} episodes (reset seeds {m['reset_seeds'][0]}-{m['reset_seeds'][1]}): "
         f"**{m['mean']:.1f}**, 95% interval [{m['ci'][0]:.1f}, {m['ci'][1]:.1f}]; episode lengths "
         f"{min(m['lengths'])}-{max(m['lengths'])}.",
@@ -129,6 +130,10 @@ def main() -> None:
     best, actor = max(cands, key=lambda c: c[0]["mean"])
     if "measured" not in best:
         best["measured"] = measure(args.task, actor)
+        # a 5-episode mean is noisy: the kept best stays unless the new one is better on 20 episodes as well
+        prev = [c for c in cands if "measured" in c[0] and c[0] is not best]
+        if prev and prev[0][0]["measured"]["mean"] > best["measured"]["mean"]:
+            best, actor = prev[0]
     if args.keep:
         for src, dst in ((args.checkpoint_dir / "progress.jsonl", out / "progress.jsonl"),
                          (args.checkpoint_dir / "sac_latest.zip", out / "sac_latest.zip"),
