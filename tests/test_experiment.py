@@ -571,10 +571,96 @@ def test_shared_bc_is_train_bc_bit_for_bit_and_keys_on_everything_it_reads():
     cellmod._BC_MEMO.clear()
 
 
+def test_shared_bc_store_reloads_a_fit_bit_for_bit_in_another_process_and_refits_a_damaged_file(tmp_path):
+    """With ``store``, a fit is saved once and a process with an empty memo loads it instead of training (the same
+    predictions bit for bit); a damaged file is refitted and rewritten; other settings get their own file."""
+    from deconf.il import bc as bcmod
+    from deconf.il.paper import cell as cellmod
+
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=(120, 4)), rng.normal(size=(120, 2))
+    kw = {"epochs": 2, "seed": 0, "robust": True, "progress": False}
+    cellmod._BC_MEMO.clear()
+    first = cellmod.shared_bc(x, y, store=tmp_path, **kw)
+    files = sorted(tmp_path.glob("*.safetensors"))
+    assert len(files) == 1
+    cellmod._BC_MEMO.clear()  # as a new process would start
+    trained = []
+    orig = cellmod.train_bc
+    cellmod.train_bc = lambda *a, **k: trained.append(1) or orig(*a, **k)
+    try:
+        again = cellmod.shared_bc(x, y, store=tmp_path, **kw)
+        assert not trained and again is not first
+        np.testing.assert_array_equal(again.predict(x), first.predict(x))
+        cellmod._BC_MEMO.clear()
+        files[0].write_bytes(files[0].read_bytes()[:200])  # cut short
+        refit = cellmod.shared_bc(x, y, store=tmp_path, **kw)
+        assert trained == [1]
+        np.testing.assert_array_equal(refit.predict(x), first.predict(x))
+        assert bcmod.load_policy(files[0]).predict(x).tolist() == first.predict(x).tolist()  # rewritten whole
+        cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 1})
+        assert len(list(tmp_path.glob("*.safetensors"))) == 2
+    finally:
+        cellmod.train_bc = orig
+        cellmod._BC_MEMO.clear()
+
+
+def test_shared_evaluate_is_evaluate_once_per_policy_mask_setting_and_seed():
+    """The evaluation memo returns what evaluate returns, rolls out once for the same (policy, mask, setting,
+    episodes, seed), keys a bound predict by its policy, and rolls out again when any of them changes."""
+    from deconf.il.bc import train_bc
+    from deconf.il.evaluate import evaluate
+    from deconf.il.input_layout import InputLayout
+    from deconf.il.paper import cell as cellmod
+
+    layout = InputLayout(11, 3, (2,), True)
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(64, layout.width)), rng.uniform(-1, 1, size=(64, 3))
+    plain, cond = train_bc(x, y, epochs=1, seed=0), train_bc(x, y, epochs=1, seed=0, graph_conditioned=True)
+
+    def setting(sub=None, steps=20):
+        return cellmod._EvalSetting(layout, sub, "Hopper-v5", (("max_episode_steps", steps),),
+                                    lambda: layout.make_env("Hopper-v5", max_episode_steps=steps), None)
+
+    calls = []
+
+    def counted(*a, **k):
+        calls.append(1)
+        return evaluate(*a, **k)
+
+    where = setting()
+    cellmod._EVAL_MEMO.clear()
+    orig, cellmod.evaluate = cellmod.evaluate, counted
+    try:
+        first = cellmod.shared_evaluate(plain, where, 3, seed=5)
+        ref = evaluate(plain, where.env_fn, 3, seed=5)
+        np.testing.assert_array_equal(first.returns, ref.returns)
+        assert cellmod.shared_evaluate(plain.predict, setting(), 3, seed=5) is first and len(calls) == 1
+        mask = np.ones(layout.width, dtype=np.float32)
+        mask[-3:] = 0
+        masked = cellmod.shared_evaluate(cond, where, 3, seed=5, mask=mask)
+        np.testing.assert_array_equal(masked.returns,
+                                      evaluate(lambda o: cond.predict(o, mask=mask), where.env_fn, 3, seed=5).returns)
+        assert cellmod.shared_evaluate(cond, where, 3, seed=5, mask=mask.astype(np.float64)) is masked
+        n = len(calls)
+        for other in (lambda: cellmod.shared_evaluate(plain, where, 3, seed=6),
+                      lambda: cellmod.shared_evaluate(plain, where, 2, seed=5),
+                      lambda: cellmod.shared_evaluate(plain, setting(steps=10), 3, seed=5),
+                      lambda: cellmod.shared_evaluate(plain, setting(sub=object()), 3, seed=5),
+                      lambda: cellmod.shared_evaluate(cond, where, 3, seed=5, mask=np.ones(layout.width)),
+                      lambda: cellmod.shared_evaluate(train_bc(x, y, epochs=1, seed=0), where, 3, seed=5)):
+            other()
+            n += 1
+            assert len(calls) == n  # each is a new rollout
+    finally:
+        cellmod.evaluate = orig
+        cellmod._EVAL_MEMO.clear()
+
+
 @needs_expert
 def test_a_mask_cell_is_the_same_with_a_warm_or_cold_bc_memo(tmp_path):
-    """Sharing BC fits changes no number: the mask cells run after plain BC (memo warm) equal the same cells run
-    alone (memo cleared), returns and refits bit for bit."""
+    """Sharing BC fits and evaluations changes no number: the mask cells run after plain BC (memos warm) equal the
+    same cells run alone (memos cleared), returns and refits bit for bit."""
     from deconf.il.paper import cell as cellmod
     from deconf.il.paper.cell import run_cell
     from deconf.il.paper.sweep import _demos
@@ -584,11 +670,13 @@ def test_a_mask_cell_is_the_same_with_a_warm_or_cold_bc_memo(tmp_path):
     plain = CellConfig((2,), "none")
     masks = [CellConfig((2,), "none", 0, True), CellConfig((2,), "none", 0, True, mask_mode="expert")]
     cellmod._BC_MEMO.clear()
+    cellmod._EVAL_MEMO.clear()
     warm = [run_cell(c, demos, prof, seed=1, expert=expert) for c in [plain, *masks]]
     assert len(cellmod._BC_MEMO) < 3 + 2 * 2  # plain, conditioned and refits: the shared ones trained once
     cold = []
     for c in masks:
         cellmod._BC_MEMO.clear()
+        cellmod._EVAL_MEMO.clear()
         cold.append(run_cell(c, demos, prof, seed=1, expert=expert))
     for w, c in zip(warm[1:], cold):
         np.testing.assert_array_equal(w.returns, c.returns)
@@ -597,6 +685,42 @@ def test_a_mask_cell_is_the_same_with_a_warm_or_cold_bc_memo(tmp_path):
         assert (w.mask, w.refit_mask, w.expert_queries, w.episodes_used) == (
             c.mask, c.refit_mask, c.expert_queries, c.episodes_used)
     cellmod._BC_MEMO.clear()
+    cellmod._EVAL_MEMO.clear()
+
+
+@needs_expert
+def test_a_dagger_cell_takes_its_first_round_from_the_bc_store_and_changes_no_number(tmp_path):
+    """A DAgger job in another process (memos empty) loads its first round, the plain BC of its inputs, from the
+    store a BC cell wrote: one fit fewer, and the same returns and budgets as without the store."""
+    from deconf.il.paper import cell as cellmod
+    from deconf.il.paper.cell import run_cell
+    from deconf.il.paper.sweep import _demos
+
+    prof = PROFILES["smoke"]
+    demos, expert = _demos(prof, str(tmp_path / "datasets"))
+    store = tmp_path / "fits" / "bc"
+    cellmod._BC_MEMO.clear()
+    run_cell(CellConfig((2,), "none"), demos, prof, seed=2, expert=expert, bc_store=store)
+    fits = []
+    orig = cellmod.train_bc
+    cellmod.train_bc = lambda *a, **k: fits.append(1) or orig(*a, **k)
+    try:
+        runs = []
+        for where in (store, None):
+            cellmod._BC_MEMO.clear()
+            cellmod._EVAL_MEMO.clear()
+            fits.clear()
+            runs.append((run_cell(CellConfig((2,), "none", dagger=True), demos, prof, seed=2, expert=expert,
+                                  bc_store=where), len(fits)))
+    finally:
+        cellmod.train_bc = orig
+        cellmod._BC_MEMO.clear()
+        cellmod._EVAL_MEMO.clear()
+    (stored, n_stored), (fresh, n_fresh) = runs
+    rounds = prof.mask_settings("expert").iterations
+    assert (n_stored, n_fresh) == (rounds, rounds + 1)
+    np.testing.assert_array_equal(stored.returns, fresh.returns)
+    assert (stored.expert_queries, stored.episodes_used) == (fresh.expert_queries, fresh.episodes_used)
 
 
 def test_skip_leaves_out_keys_after_only():

@@ -40,6 +40,7 @@ import hashlib
 import json
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -91,6 +92,7 @@ def run_cell(
     expert: Any = None,
     substitution: Any = None,
     progress: bool = False,
+    bc_store: str | Path | None = None,
 ) -> CellResult:
     """Train and evaluate one configuration with one seed.
 
@@ -107,6 +109,9 @@ def run_cell(
         Needed for ``deconfounder="expert"``.
     substitution : Substitution, optional
         An already fitted (and checked) substitution for this cell's factor model, reused instead of refitting.
+    bc_store : path, optional
+        A folder where plain BC fits are saved and looked up (:func:`shared_bc`'s ``store``): a DAgger cell's
+        first round is the plain BC of its inputs, which a BC cell in another process may have trained.
     """
     import time
 
@@ -129,10 +134,11 @@ def run_cell(
         return layout.make_env(env_id, **steps)
 
     wrap = layout.wrap_vector(sub)
-    act, trained = _train(cell, profile, inputs, demos.actions, env_fn, wrap, layout=layout, seed=seed, expert=expert,
-                          progress=progress)
+    where = _EvalSetting(layout, sub, env_id, tuple(sorted(steps.items())), env_fn, wrap)
+    policy, mask, trained = _train(cell, profile, inputs, demos.actions, where, layout=layout, seed=seed,
+                                   expert=expert, progress=progress, bc_store=bc_store)
     extra.update(trained)
-    res = evaluate(act, env_fn, profile.eval_episodes, seed=ep_seed, wrap_vector=wrap)
+    res = shared_evaluate(policy, where, profile.eval_episodes, seed=ep_seed, mask=mask)
     return CellResult(res.returns, res.seeds, input_names=",".join(layout.names), seconds=time.perf_counter() - t0,
                       **extra)
 
@@ -182,10 +188,13 @@ def substitute_r2(sub: Any, demos: Demonstrations, drop: tuple[int, ...]) -> dic
             "r2_xz": heldout_r2(np.c_[x, z], target, demos.episode_ids)}
 
 
-def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.ndarray, env_fn: Any, wrap: Any, *,
-           layout: InputLayout, seed: int, expert: Any, progress: bool) -> tuple[Any, dict[str, Any]]:
-    """Train the cell's policy (BC, DAgger, or a graph-conditioned BC and its mask search); returns the action
-    function and what the training recorded (curve, mask, budgets, refit returns)."""
+def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.ndarray, where: "_EvalSetting", *,
+           layout: InputLayout, seed: int, expert: Any, progress: bool,
+           bc_store: str | Path | None = None) -> tuple[Any, np.ndarray | None, dict[str, Any]]:
+    """Train the cell's policy (BC, DAgger, or a graph-conditioned BC and its mask search); returns the policy, the
+    mask it runs under (None: a plain policy) and what the training recorded (curve, mask, budgets, refit
+    returns)."""
+    env_fn, wrap = where.env_fn, where.wrap
     config = profile.bc_config()
     bc = {"seed": seed, "progress": progress}
     # curves of every cell have the profile's iteration count (NaN-padded), so cells stack in one results file
@@ -198,11 +207,14 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
         guard_labels = 2 * budget.guard_labels if budget.guard_episodes > 0 and profile.refit else 0
         dag = dagger(expert, env_fn, inputs, actions, iterations=budget.iterations,
                      episodes_per_iteration=budget.episodes_per_iteration,
-                     expert_labels=budget.expert_labels + guard_labels, seed=seed, config=config, wrap_vector=wrap)
+                     expert_labels=budget.expert_labels + guard_labels, seed=seed, config=config, wrap_vector=wrap,
+                     fit=lambda x, y, **kw: shared_bc(x, y, store=bc_store if x is inputs else None, **kw))
+        # (round 0 is given ``inputs`` itself: the plain BC fit of this cell's inputs, from the store if a BC cell
+        # of another job saved it)
         out.update(expert_queries=int(dag.expert_queries), episodes_used=int(dag.episodes))
-        return dag.policy.predict, out
+        return dag.policy, None, out
     if not cell.mask_learning:
-        return shared_bc(inputs, actions, config, **bc).predict, out
+        return shared_bc(inputs, actions, config, store=bc_store, **bc), None, out
     groups = layout.groups if profile.mask_groups else None
     policy = shared_bc(inputs, actions, config, graph_conditioned=True, groups=groups, **bc)
     if cell.mask_mode == "expert" and expert is None:
@@ -224,9 +236,61 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
                expert_queries=int(search.expert_queries), episodes_used=int(search.episodes))
     if profile.refit:
         out["refit_mask"] = "".join(str(int(b)) for b in search.refit_mask)
-        out["refit_returns"] = evaluate(search.refit_policy, env_fn, profile.eval_episodes, seed=eval_seed(seed),
-                                        wrap_vector=wrap).returns
-    return (lambda obs: policy.predict(obs, mask=mask)), out
+        out["refit_returns"] = shared_evaluate(search.refit_policy, where, profile.eval_episodes,
+                                               seed=eval_seed(seed)).returns
+    return policy, mask, out
+
+
+@dataclass(frozen=True)
+class _EvalSetting:
+    """Where a cell's policies are evaluated: its input layout, substitution and env (with the builders made from
+    them); :func:`shared_evaluate` keys on everything but the builders."""
+
+    layout: InputLayout
+    substitution: Any
+    env_id: str
+    make_kwargs: tuple[tuple[str, Any], ...]
+    env_fn: Any
+    wrap: Any
+
+
+#: evaluations of this process: key -> (the objects the key names by id, kept alive; the result)
+_EVAL_MEMO: OrderedDict[tuple, tuple[tuple, Any]] = OrderedDict()
+EVAL_MEMO_SIZE = 32
+
+
+def shared_evaluate(policy: Any, where: _EvalSetting, n_episodes: int, *, seed: int, mask: np.ndarray | None = None):
+    """:func:`~deconf.il.evaluate.evaluate` of ``policy`` (under ``mask``, for a graph-conditioned policy) in a
+    cell's setting, memoized in this process.
+
+    A policy and a substitution are read-only once trained and the episodes are seeded, so an evaluation is a
+    function of (the policy object, the mask, the layout, the substitution object, the env, the episodes, the seed):
+    the cells of one job that evaluate the same policy share one rollout (a mask search's refit on all inputs is the
+    plain BC cell's policy; both mask modes often settle on the same graph). Objects are keyed by identity and kept
+    alive by the memo, so an id is never reused while its entry lives. A bound method (``policy.predict``) is keyed
+    by its object. Keeps the last :data:`EVAL_MEMO_SIZE` results.
+    """
+    if hasattr(policy, "predict"):  # a BCPolicy (a torch module, whose __call__ takes tensors)
+        owner, act = policy, policy.predict
+    elif getattr(policy, "__name__", "") == "predict" and hasattr(policy, "__self__"):
+        owner, act = policy.__self__, policy  # a bound predict is keyed by its policy
+    else:
+        owner, act = policy, policy
+    bits = None
+    if mask is not None:
+        m = np.asarray(mask, dtype=np.float32)
+        bits = tuple(m.tolist())
+        act = lambda obs: owner.predict(obs, mask=m)  # noqa: E731
+    key = (id(owner), bits, where.layout, id(where.substitution), where.env_id, where.make_kwargs, int(n_episodes),
+           int(seed))
+    if key in _EVAL_MEMO:
+        _EVAL_MEMO.move_to_end(key)
+        return _EVAL_MEMO[key][1]
+    res = evaluate(act, where.env_fn, n_episodes, seed=seed, wrap_vector=where.wrap)
+    _EVAL_MEMO[key] = ((owner, where.substitution), res)
+    while len(_EVAL_MEMO) > EVAL_MEMO_SIZE:
+        _EVAL_MEMO.popitem(last=False)
+    return res
 
 
 #: trained policies of this process, by :func:`_bc_key` (most recent last)
@@ -270,14 +334,21 @@ def _bc_key(inputs: Any, actions: Any, kwargs: dict[str, Any]) -> str | None:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def shared_bc(inputs: np.ndarray, actions: np.ndarray, config: BCConfig | None = None, **kwargs: Any) -> Any:
-    """:func:`~deconf.il.bc.train_bc`, memoized in this process.
+def shared_bc(inputs: np.ndarray, actions: np.ndarray, config: BCConfig | None = None, *,
+              store: str | Path | None = None, **kwargs: Any) -> Any:
+    """:func:`~deconf.il.bc.train_bc`, memoized in this process (and, with ``store``, on disk).
 
     ``train_bc`` is a pure function of its arguments (it seeds its own generators and leaves the global RNG
     alone), so cells of one seed that train the same network share one fit: plain BC, the guard's refit on all
     inputs (in both mask modes), and the graph-conditioned policy of both mask modes. Fits are keyed by the
     resolved recipe, so a :class:`~deconf.il.bc.BCConfig` and the keywords that describe it share one. The
     policies are returned in eval mode and only ever read. Keeps the last :data:`BC_MEMO_SIZE` policies.
+
+    ``store`` (a folder, e.g. a sweep's ``fits/bc``): a fit is also saved there as ``<key>.safetensors``
+    (:meth:`~deconf.il.bc.BCPolicy.save`, which round-trips bit for bit) and loaded by any later process that asks
+    for it, e.g. a DAgger job's first round, which is the plain BC of its cell's inputs, or a job resumed after an
+    interruption. The key there also holds torch's version; a file that does not load is refitted and rewritten.
+    The store caches this code's fits: clear it after changing how BC trains.
     """
     if config is not None:
         kwargs = {**kwargs, "config": config}
@@ -287,7 +358,26 @@ def shared_bc(inputs: np.ndarray, actions: np.ndarray, config: BCConfig | None =
     if key in _BC_MEMO:
         _BC_MEMO.move_to_end(key)
         return _BC_MEMO[key]
-    policy = train_bc(inputs, actions, **kwargs)
+    path = None
+    if store is not None:
+        from deconf.il.bc import load_policy
+
+        disk_key = hashlib.sha256(f"{key} torch {torch.__version__}".encode()).hexdigest()
+        path = Path(store) / f"{disk_key}.safetensors"
+    policy = None
+    if path is not None and path.exists():
+        try:
+            policy = load_policy(path)
+        except ValueError:  # damaged or foreign: refit below and overwrite it
+            policy = None
+    if policy is None:
+        policy = train_bc(inputs, actions, **kwargs)
+        if path is not None:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                policy.save(path)
+            except OSError:  # the store is a cache: another process writing the same fit, or a full disk
+                pass
     _BC_MEMO[key] = policy
     while len(_BC_MEMO) > BC_MEMO_SIZE:
         _BC_MEMO.popitem(last=False)

@@ -101,7 +101,8 @@ def run_group(cells_fields: Sequence[dict[str, Any]], seed: int, profile: Profil
                 fit_seconds = time.perf_counter() - t0
                 fp.parent.mkdir(parents=True, exist_ok=True)
                 sub.save(fp)
-        res = run_cell(cell, demos, profile, seed=seed, expert=expert, substitution=sub)
+        res = run_cell(cell, demos, profile, seed=seed, expert=expert, substitution=sub,
+                       bc_store=Path(out) / "fits" / "bc")
         write_atomic(result_to_dataset(cell, seed, res, fit_seconds, profile.task), path)
         refit = "" if res.refit_returns is None else f", refit {np.mean(res.refit_returns):.0f}"
         lines.append(f"{cell.key} seed {seed}: return {res.mean:.0f}{refit} over {len(res.returns)} episodes "
