@@ -657,6 +657,7 @@ def mask_intervention(
     groups: Sequence[Sequence[int]] | None = None,
     state_fn: Callable[[gym.Env], np.ndarray] | None = None,
     refit: Callable[[np.ndarray], Callable[[np.ndarray], np.ndarray]] | None = None,
+    mode_cache: dict[tuple[int, ...], float] | None = None,
 ) -> MaskResult:
     """Learn which policy inputs to use by policy execution or expert query (see module doc).
 
@@ -686,6 +687,10 @@ def mask_intervention(
         Per-input mask (d,) -> a plain policy (obs -> actions) on exactly those inputs; the result then holds
         the refit at the final graph, and with ``config.guard_episodes > 0`` the guard chooses between the
         refit at the search's graph and the refit on all inputs (module doc).
+    mode_cache : dict, optional
+        The mean returns of the per-iteration mode evaluations (``config.eval_episodes`` > 0), by per-input mask;
+        read and filled, so searches of the same policy in the same environment with the same ``eval_episodes``
+        and ``eval_seed`` (e.g. both modes) evaluate each graph once. The caller keeps one dict per such setting.
 
     Returns
     -------
@@ -737,7 +742,9 @@ def mask_intervention(
     modes = np.zeros((T, d), dtype=np.int64)
     w_hist = np.zeros((T, K))
     mode_returns = np.full(T, np.nan)
-    eval_cache: dict[tuple[int, ...], float] = {}
+    if mode_cache is not None and not isinstance(mode_cache, dict):
+        raise TypeError(f"mode_cache must be a dict (mask tuple -> mean return) or None; got {type(mode_cache).__name__}")
+    eval_cache: dict[tuple[int, ...], float] = {} if mode_cache is None else mode_cache
     bar = tqdm(range(T), desc=f"mask intervention ({mode})", disable=not progress, leave=False)
     for t in bar:
         p = 1.0 / (1.0 + np.exp(-scoring.weights / config.tau))

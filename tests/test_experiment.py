@@ -671,12 +671,14 @@ def test_a_mask_cell_is_the_same_with_a_warm_or_cold_bc_memo(tmp_path):
     masks = [CellConfig((2,), "none", 0, True), CellConfig((2,), "none", 0, True, mask_mode="expert")]
     cellmod._BC_MEMO.clear()
     cellmod._EVAL_MEMO.clear()
+    cellmod._MODE_CACHES.clear()
     warm = [run_cell(c, demos, prof, seed=1, expert=expert) for c in [plain, *masks]]
     assert len(cellmod._BC_MEMO) < 3 + 2 * 2  # plain, conditioned and refits: the shared ones trained once
     cold = []
     for c in masks:
         cellmod._BC_MEMO.clear()
         cellmod._EVAL_MEMO.clear()
+        cellmod._MODE_CACHES.clear()
         cold.append(run_cell(c, demos, prof, seed=1, expert=expert))
     for w, c in zip(warm[1:], cold):
         np.testing.assert_array_equal(w.returns, c.returns)

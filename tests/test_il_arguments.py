@@ -274,6 +274,8 @@ BAD = [
      expert_labels=2), mode="expert", expert=CopycatExpert()), ValueError, "config.expert_labels (2) must be at least"),
     ("search refit not callable", lambda: mask_intervention(GRAPH, _copycat, CFG, refit=np.ones(3)), TypeError,
      "refit must be callable"),
+    ("search mode_cache not a dict", lambda: mask_intervention(GRAPH, _copycat, CFG, mode_cache=[1]), TypeError,
+     "mode_cache must be a dict"),
     ("search refit returns an array", lambda: mask_intervention(GraphPolicy(), _copycat, CFG, progress=False,
      refit=lambda m: np.zeros(1)), TypeError, "refit must return a policy"),
     ("guard candidates", lambda: guard_choice([3], _copycat), TypeError, "candidates[0] must be callable"),

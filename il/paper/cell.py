@@ -228,7 +228,8 @@ def _train(cell: CellConfig, profile: Profile, inputs: np.ndarray, actions: np.n
 
     search = mask_intervention(policy, env_fn, profile.mask_settings(cell.mask_mode), seed=seed,
                                progress=progress, expert=expert if cell.mask_mode == "expert" else None,
-                               groups=groups, wrap_vector=wrap, refit=refit if profile.refit else None)
+                               groups=groups, wrap_vector=wrap, refit=refit if profile.refit else None,
+                               mode_cache=_mode_cache(policy, where, profile.mask_settings(cell.mask_mode)))
     mask = search.mask.astype(np.float32)
     curve = np.asarray(search.mode_returns, dtype=np.float64)
     out["curve"][: len(curve)] = curve
@@ -291,6 +292,24 @@ def shared_evaluate(policy: Any, where: _EvalSetting, n_episodes: int, *, seed: 
     while len(_EVAL_MEMO) > EVAL_MEMO_SIZE:
         _EVAL_MEMO.popitem(last=False)
     return res
+
+
+#: the mask searches' mode evaluations of this process: (policy, setting, episodes, seed) -> (policy, cache)
+_MODE_CACHES: OrderedDict[tuple, tuple[Any, dict]] = OrderedDict()
+
+
+def _mode_cache(policy: Any, where: _EvalSetting, config: Any) -> dict[tuple[int, ...], float]:
+    """The mode-evaluation cache that mask searches of ``policy`` in ``where`` with ``config``'s ``eval_episodes``
+    and ``eval_seed`` share (both modes of a cell's inputs; :func:`~deconf.il.mask_intervention.mask_intervention`'s
+    ``mode_cache``). Keyed and kept alive as :func:`shared_evaluate`'s memo."""
+    key = (id(policy), where.layout, id(where.substitution), where.env_id, where.make_kwargs, config.eval_episodes,
+           config.eval_seed)
+    if key not in _MODE_CACHES:
+        _MODE_CACHES[key] = ((policy, where.substitution), {})
+    _MODE_CACHES.move_to_end(key)
+    while len(_MODE_CACHES) > EVAL_MEMO_SIZE:
+        _MODE_CACHES.popitem(last=False)
+    return _MODE_CACHES[key][1]
 
 
 #: trained policies of this process, by :func:`_bc_key` (most recent last)
