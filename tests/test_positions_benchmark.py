@@ -128,6 +128,29 @@ def test_summary_and_paired_differences_by_hand():
     assert "lgssm (deconf's best row) minus each baseline" in markdown(res)
 
 
+def test_best_deconf_row_is_chosen_on_half_the_seeds_and_compared_on_the_other_half():
+    """A row that is best on the choosing seeds is the one compared, on the held-out seeds only; with too few seeds
+    the report says the comparison favours deconf."""
+    from deconf.il.paper.positions import MIN_SPLIT_SEEDS, best_deconf_row, selection_split
+
+    ret = np.full((4, 6, 2), 1000.0)
+    ret[0] += 2000  # expert
+    ret[2, :3] += 500  # lgssm: best on seeds 0-2 only
+    ret[3, 3:] += 900  # dmm: best on seeds 3-5 (and over all seeds)
+    res = _fake(ret, ["expert", "palr-W2", "lgssm", "dmm"])
+    choose_on, test_on = selection_split(res)
+    assert (choose_on, test_on) == ([0, 1, 2], [3, 4, 5])
+    assert best_deconf_row(res) == "dmm" and best_deconf_row(res, choose_on) == "lgssm"
+    d = paired(res, "lgssm", "palr-W2", test_on)
+    assert d["n"] == 3 and d["diff"] == pytest.approx(0.0)
+    text = markdown(res)
+    assert "lgssm (deconf's best row) minus each baseline" in text and "measured on the other seeds (3, 4, 5)" in text
+    few = _fake(ret[:, : MIN_SPLIT_SEEDS - 1], ["expert", "palr-W2", "lgssm", "dmm"])
+    assert selection_split(few) == ([0, 1, 2], [0, 1, 2]) and "favour deconf" in markdown(few)
+    ret[:, 4:] = np.nan  # seeds that have not run are neither chosen on nor tested on
+    assert selection_split(_fake(ret, ["expert", "palr-W2", "lgssm", "dmm"])) == ([0, 1], [2, 3])
+
+
 def test_cli_refuses_table_flags_and_foreign_profiles(tmp_path, capsys):
     from deconf.cli import main
 

@@ -611,14 +611,17 @@ def summarize(res: xr.Dataset) -> list[dict[str, Any]]:
     return out
 
 
-def paired(res: xr.Dataset, a: str, b: str) -> dict[str, Any]:
+def paired(res: xr.Dataset, a: str, b: str, seeds: Sequence[int] | None = None) -> dict[str, Any]:
     """Mean over shared seeds of row ``a``'s seed mean minus row ``b``'s (the same reset seeds), with a 95%
-    bootstrap interval over seeds, in return and in D4RL-normalized points."""
+    bootstrap interval over seeds, in return and in D4RL-normalized points; ``seeds``: only these training seeds
+    (positions along ``seed``)."""
     from deconf.il.paper.report import bootstrap_ci
 
     task = get_task(str(res.attrs["task"]))
     m = res["returns"].mean("episode", skipna=False)
     d = (m.sel(row=a) - m.sel(row=b)).values
+    if seeds is not None:
+        d = d[np.asarray(list(seeds), dtype=np.int64)]
     d = d[np.isfinite(d)]
     if not len(d):
         return {"a": a, "b": b, "n": 0, "diff": float("nan"), "lo": float("nan"), "hi": float("nan")}
@@ -629,10 +632,35 @@ def paired(res: xr.Dataset, a: str, b: str) -> dict[str, Any]:
             "d4rl_diff": float(d.mean()) * scale, "d4rl_lo": lo * scale, "d4rl_hi": hi * scale}
 
 
-def best_deconf_row(res: xr.Dataset) -> str | None:
-    """The deconf row with the highest mean return (None when none has run)."""
-    rows = [r for r in summarize(res) if r["row"].split("-W")[0] in DECONF_ROWS and r["seeds"] > 0]
-    return max(rows, key=lambda r: r["return"])["row"] if rows else None
+#: the fewest training seeds for which the best deconf row is chosen on half of them and tested on the others
+MIN_SPLIT_SEEDS = 4
+
+
+def selection_split(res: xr.Dataset) -> tuple[list[int], list[int]]:
+    """The training seeds (positions along ``seed``) that choose deconf's best row and those its paired differences
+    are measured on: the first half and the second half of the seeds that ran, so the comparison is not biased
+    upwards by the choice (a row picked as the best of several on the same seeds looks better than it is). With
+    fewer than :data:`MIN_SPLIT_SEEDS` seeds, both are all of them (reported as biased)."""
+    ran = np.isfinite(res["returns"].mean("episode", skipna=False)).any("row").values
+    seeds = [int(i) for i in np.flatnonzero(ran)]
+    if len(seeds) < MIN_SPLIT_SEEDS:
+        return seeds, seeds
+    half = len(seeds) // 2
+    return seeds[:half], seeds[half:]
+
+
+def best_deconf_row(res: xr.Dataset, seeds: Sequence[int] | None = None) -> str | None:
+    """The deconf row with the highest mean return over ``seeds`` (positions along ``seed``; default all), None
+    when none has run on them."""
+    m = res["returns"].mean("episode", skipna=False)
+    if seeds is not None:
+        m = m.isel(seed=np.asarray(list(seeds), dtype=np.int64))
+    best, top = None, -np.inf
+    for key in map(str, res["row"].values):
+        v = m.sel(row=key).values
+        if key.split("-W")[0] in DECONF_ROWS and np.isfinite(v).any() and np.nanmean(v) > top:
+            best, top = key, float(np.nanmean(v))
+    return best
 
 
 def markdown(res: xr.Dataset) -> str:
@@ -652,12 +680,23 @@ def markdown(res: xr.Dataset) -> str:
         lines.append(f"| {r['label']} | {r['return']:.1f} | [{r['lo']:.1f}, {r['hi']:.1f}] | {r['percent']:.1f} | "
                      f"{r['d4rl']:.1f} [{r['d4rl_lo']:.1f}, {r['d4rl_hi']:.1f}] | {r['seeds']} | "
                      f"{r['seconds']:.0f} |")
-    best = best_deconf_row(res)
+    choose_on, test_on = selection_split(res)
+    best = best_deconf_row(res, choose_on)
     if best is not None:
+        def names(seeds: Sequence[int]) -> str:
+            return ", ".join(str(int(res["seed"].values[i]) if "seed" in res.coords else i) for i in seeds)
+
+        if choose_on == test_on:
+            how = (f"chosen as the best deconf row on the same seeds ({names(test_on)}): with fewer than "
+                   f"{MIN_SPLIT_SEEDS} seeds there is no held-out half, so these differences favour deconf")
+        else:
+            how = (f"chosen as the best deconf row on seeds {names(choose_on)}; the differences are measured on the "
+                   f"other seeds ({names(test_on)}), so the choice does not flatter them")
         lines += ["", f"## Paired differences: {best} (deconf's best row) minus each baseline", "",
+                  f"{best} was {how}.", "",
                   "| baseline | seeds | return difference [95%] | D4RL points [95%] |", "|---|---:|---|---|"]
         for b in [k for k in map(str, res["row"].values) if k.split("-W")[0] in BASELINE_ROWS]:
-            d = paired(res, best, b)
+            d = paired(res, best, b, test_on)
             if d["n"]:
                 lines.append(f"| {b} | {d['n']} | {d['diff']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}] | "
                              f"{d['d4rl_diff']:+.1f} [{d['d4rl_lo']:+.1f}, {d['d4rl_hi']:+.1f}] |")
@@ -706,4 +745,4 @@ def write_report(results: str | Path) -> dict[str, Path]:
 
 
 __all__ = ["BENCHMARK_PROFILES", "BenchmarkProfile", "Row", "assemble", "assemble_only", "benchmark_rows", "choose", "markdown",
-           "paired", "plot", "run_benchmark", "run_row", "summarize", "write_report"]
+           "paired", "plot", "run_benchmark", "run_row", "selection_split", "summarize", "write_report"]
