@@ -748,9 +748,9 @@ def _task_name(text: str) -> str:
 
 def _tables(text: str) -> list[str]:
     tables = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in tables if t not in ("1", "2", "3", "4", "5", "6")]
+    bad = [t for t in tables if t not in ("1", "2", "3", "4", "5", "6", "7", "8")]
     if bad or not tables:
-        raise argparse.ArgumentTypeError(f"tables are 1 to 6 (e.g. 1,2,3,4,5); got {text!r}")
+        raise argparse.ArgumentTypeError(f"tables are 1 to 8 (e.g. 1,2,3,4,5); got {text!r}")
     return tables
 
 
@@ -783,7 +783,7 @@ def _demo(args: argparse.Namespace) -> int:
         help="hopper (Tables 1-5), walker2d or halfcheetah (the key table, Tables 1-2; default: hopper)"),
     arg("--tables", type=_tables, default=None,
         help="comma-separated tables (default: the task's study, 1,2,3,4,5 for hopper, 1,2 otherwise; hopper's "
-             "table 6, the torso angle hidden with the integrator LGSSM, runs only when named)"),
+             "tables 6-8, the integrator LGSSM with the 2nd, 3rd, and 3rd+4th dims hidden, run only when named)"),
     arg("--seeds", type=_positive, default=10, help="training seeds per cell (default: 10)"),
     arg("--run-seeds", type=_seed_list, default=None,
         help="run only these seeds, in this order, e.g. 0,3-9 (default: all of 0 .. seeds-1)"),

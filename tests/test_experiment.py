@@ -867,6 +867,10 @@ def test_table_6_is_the_integrator_lgssm_at_a_fixed_k():
     assert PROFILES["paper"].factor_model("lgssmint") == ("lgssm", {"inputs": "integrators"})
     assert PROFILES["smoke"].factor_model("lgssmint") == ("lgssm", {"max_iter": 20, "inputs": "integrators"})
     assert [t for t in sorted(TABLES) if TABLES[t].default] == ["1", "2", "3", "4", "5"]
+    # Tables 7 and 8: the same rows where Tables 1 and 3 hide the thigh (and leg) angles, k = 16 + kept columns
+    assert [c.key for c in table_cells("7")] == ["drop2-lgssmint26", "drop2-lgssmint26-mask", "drop2-lgssmint26-maskexp"]
+    assert [c.key for c in table_cells("8")][0] == "drop2_3-lgssmint25" and tables_dims(["7", "8"]) == []
+    assert all(TABLES[t].beside[2] == f"{TABLES[t].drop_dims.key}-lgssm16" for t in "678")
     # the other tables' rows are unchanged by it
     assert not any("lgssmint" in c.key for t in "12345" for c in table_cells(t, CHOICES))
 

@@ -447,7 +447,7 @@ class Table:
 
 
 #: Tables 1-3 follow de Haan et al. (2019), Hopper with the previous action appended (the paper's numbers are
-#: one evaluation episode each, as the paper reports them); 4, 5 and 6 are this project's.
+#: one evaluation episode each, as the paper reports them); 4 to 8 are this project's.
 TABLES: dict[str, Table] = {
     "1": Table((2,), "Table 1: 3rd state dim dropped", {"drop2-vae1-mask": 1540.6},
                "does z (static or sequence) or mask learning recover BC when the thigh angle is hidden?"),
@@ -465,6 +465,16 @@ TABLES: dict[str, Table] = {
                "does BC reach the oracle with the torso angle hidden when z comes from the LGSSM that recovers it?",
                rows="integrators", default=False, reference="v2/results.nc",
                beside=("oracle", "drop1-none", "drop1-lgssm16", "drop1-lgssm16-mask", "drop1-lgssm16-maskexp")),
+    # the same rows in Tables 1 and 3's settings: is the integrator LGSSM no worse where the plain one did well?
+    "7": Table((2,), "Table 7: 3rd state dim dropped, the integrator LGSSM", {},
+               "is BC with the integrator LGSSM's z no worse than with the plain LGSSM's when the thigh angle is hidden?",
+               rows="integrators", default=False, reference="v2/results.nc",
+               beside=("oracle", "drop2-none", "drop2-lgssm16", "drop2-lgssm16-mask", "drop2-lgssm16-maskexp")),
+    "8": Table((2, 3), "Table 8: 3rd and 4th state dims dropped, the integrator LGSSM", {},
+               "the same with two dims hidden",
+               rows="integrators", default=False, reference="v2/results.nc",
+               beside=("oracle", "drop2_3-none", "drop2_3-lgssm16", "drop2_3-lgssm16-mask",
+                       "drop2_3-lgssm16-maskexp")),
 }
 
 #: the key table's settings on every other robot, fixed before any result: the torso angle hidden (index 1) and
@@ -588,8 +598,9 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
     expert query (each with a refit) on plain BC, the best static and the best sequence z; DAgger at the
     expert-query budget. Table 4: for each count of ``profile.demo_counts``, plain BC, the remedy (mask learning by
     expert query) and the oracle, on the full state and with the 3rd dim dropped (there on the best sequence z).
-    Table 5: the confusing regime (``profile.few_demos`` demonstrations, full state). Table 6: the torso angle
-    hidden with the integrator LGSSM (:func:`integrator_rows`; k fixed, so it needs no choices).
+    Table 5: the confusing regime (``profile.few_demos`` demonstrations, full state). Tables 6, 7 and 8: the
+    torso angle, the thigh angle, and the thigh and leg angles hidden with the integrator LGSSM
+    (:func:`integrator_rows`; k fixed, so they need no choices).
 
     ``choices`` maps dropped dims to :class:`Choices` (needed by tables 1-4; :func:`tables_dims` lists them).
     """
