@@ -589,7 +589,13 @@ def test_shared_bc_store_reloads_a_fit_bit_for_bit_in_another_process_and_refits
     orig = cellmod.train_bc
     cellmod.train_bc = lambda *a, **k: trained.append(1) or orig(*a, **k)
     try:
+        import torch
+
+        torch.manual_seed(3)
         again = cellmod.shared_bc(x, y, store=tmp_path, **kw)
+        after_load = torch.rand(1)
+        torch.manual_seed(3)
+        assert torch.equal(after_load, torch.rand(1))  # a store hit leaves the global RNG alone, as a fit does
         assert not trained and again is not first
         np.testing.assert_array_equal(again.predict(x), first.predict(x))
         cellmod._BC_MEMO.clear()
@@ -600,6 +606,13 @@ def test_shared_bc_store_reloads_a_fit_bit_for_bit_in_another_process_and_refits
         assert bcmod.load_policy(files[0]).predict(x).tolist() == first.predict(x).tolist()  # rewritten whole
         cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 1})
         assert len(list(tmp_path.glob("*.safetensors"))) == 2
+        in_memory = cellmod.shared_bc(x, y, **{**kw, "seed": 2})  # trained without the store...
+        cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 2})  # ...is written when a caller names it
+        assert len(list(tmp_path.glob("*.safetensors"))) == 3 and trained == [1, 1, 1]
+        cellmod._BC_MEMO.clear()
+        np.testing.assert_array_equal(cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 2}).predict(x),
+                                      in_memory.predict(x))
+        assert trained == [1, 1, 1]
     finally:
         cellmod.train_bc = orig
         cellmod._BC_MEMO.clear()

@@ -36,6 +36,7 @@ Wang & Blei (2019). The blessings of multiple causes. JASA.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from collections import OrderedDict
@@ -46,7 +47,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from deconf.il.bc import BCConfig, train_bc
+from deconf.il.bc import BCConfig, load_policy, train_bc
 from deconf.il.controls import HistoryStack, PhysicsControl, RandomProjection
 from deconf.il.dagger import dagger
 from deconf.il.demonstrations import Demonstrations
@@ -353,6 +354,33 @@ def _bc_key(inputs: Any, actions: Any, kwargs: dict[str, Any]) -> str | None:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+@functools.cache
+def _store_salt() -> str:
+    """What a stored fit depends on beyond :func:`_bc_key`: the machine and libraries (the CPU model, its vector
+    extensions, numpy, torch, mujoco: :func:`~deconf.il.paper.storage.host_id` without the expert) and the BC code
+    itself (a digest of ``deconf/il/bc.py``), so a shared folder never hands one host's or one version's fit to
+    another."""
+    from deconf.il import bc as bc_module
+    from deconf.il.paper.storage import host_id
+
+    code = hashlib.sha256(Path(bc_module.__file__).read_bytes()).hexdigest()[:16]
+    return f"{host_id().rsplit('; expert', 1)[0]}; bc {code}"
+
+
+def _store_path(store: str | Path, key: str) -> Path:
+    return Path(store) / f"{hashlib.sha256(f'{key}; {_store_salt()}'.encode()).hexdigest()}.safetensors"
+
+
+def _save_to_store(policy: Any, path: Path | None) -> None:
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        policy.save(path)
+    except OSError:  # the store is a cache: another process writing the same fit, or a full disk
+        pass
+
+
 def shared_bc(inputs: np.ndarray, actions: np.ndarray, config: BCConfig | None = None, *,
               store: str | Path | None = None, **kwargs: Any) -> Any:
     """:func:`~deconf.il.bc.train_bc`, memoized in this process (and, with ``store``, on disk).
@@ -366,8 +394,8 @@ def shared_bc(inputs: np.ndarray, actions: np.ndarray, config: BCConfig | None =
     ``store`` (a folder, e.g. a sweep's ``fits/bc``): a fit is also saved there as ``<key>.safetensors``
     (:meth:`~deconf.il.bc.BCPolicy.save`, which round-trips bit for bit) and loaded by any later process that asks
     for it, e.g. a DAgger job's first round, which is the plain BC of its cell's inputs, or a job resumed after an
-    interruption. The key there also holds torch's version; a file that does not load is refitted and rewritten.
-    The store caches this code's fits: clear it after changing how BC trains.
+    interruption. The file name also digests the machine, the libraries and the BC code (:func:`_store_salt`), so
+    another host or version never loads it; a file that does not load is refitted and rewritten.
     """
     if config is not None:
         kwargs = {**kwargs, "config": config}
@@ -376,27 +404,20 @@ def shared_bc(inputs: np.ndarray, actions: np.ndarray, config: BCConfig | None =
         return train_bc(inputs, actions, **kwargs)
     if key in _BC_MEMO:
         _BC_MEMO.move_to_end(key)
+        if store is not None and not _store_path(store, key).exists():  # trained here before the store was named
+            _save_to_store(_BC_MEMO[key], _store_path(store, key))
         return _BC_MEMO[key]
-    path = None
-    if store is not None:
-        from deconf.il.bc import load_policy
-
-        disk_key = hashlib.sha256(f"{key} torch {torch.__version__}".encode()).hexdigest()
-        path = Path(store) / f"{disk_key}.safetensors"
+    path = None if store is None else _store_path(store, key)
     policy = None
     if path is not None and path.exists():
         try:
-            policy = load_policy(path)
-        except ValueError:  # damaged or foreign: refit below and overwrite it
+            with torch.random.fork_rng(devices=[]):  # building the module draws its initial weights
+                policy = load_policy(path)
+        except (OSError, ValueError):  # gone, damaged or foreign: refit below and overwrite it
             policy = None
     if policy is None:
         policy = train_bc(inputs, actions, **kwargs)
-        if path is not None:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                policy.save(path)
-            except OSError:  # the store is a cache: another process writing the same fit, or a full disk
-                pass
+        _save_to_store(policy, path)
     _BC_MEMO[key] = policy
     while len(_BC_MEMO) > BC_MEMO_SIZE:
         _BC_MEMO.popitem(last=False)
