@@ -67,6 +67,67 @@ def test_online_inputs_are_the_training_inputs(demos):
     np.testing.assert_allclose(np.array(got), inputs[rows], rtol=1e-5, atol=1e-5)
 
 
+def test_learner_rollouts_are_recorded_per_episode_and_the_rollouts_row_refits_on_them(demos, tmp_path):
+    """The recorder keeps, per episode, the positions the policy acted on (the same as replaying its actions in a
+    fresh env from the same reset seed), and the rollouts row's substitute is a new fit on demonstrations + rollouts,
+    saved and loaded again rather than refitted."""
+    import deconf
+    from deconf.il.envs import make_env
+    from deconf.il.paper.positions import learner_positions, rollout_substitute
+
+    d, _ = demos
+    task = get_task("hopper")
+    drop = tuple(range(5, d.observations.shape[1]))
+    steps = {"max_episode_steps": SMOKE.max_episode_steps}
+    sub = deconf.substitute(d.states(drop), "lgssm", 2, episode_starts=d.episode_starts, check=False, seed=0,
+                            max_iter=5)
+    x, env_fn, wrap = substitute_inputs(Row("lgssm"), d, task, sub, **steps)
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(x.shape[1], 3)) * 0.3
+
+    def policy(obs):
+        return np.tanh(obs @ w)
+
+    got = learner_positions(policy, env_fn, wrap, 3, seed=77)
+    assert len(got) == 3 and all(g.shape[1] == 5 for g in got)
+    # replay episode 1 by hand: the same positions, and the policy's inputs are the positions plus z online
+    from deconf.il.vector_env import LeanVectorEnv
+
+    venv = wrap(LeanVectorEnv([env_fn]))
+    obs, _ = venv.reset(seed=[78])
+    rows = [obs[0, :5]]
+    for _ in range(len(got[1]) - 1):
+        obs, _, term, trunc, _ = venv.step(policy(obs))
+        rows.append(obs[0, :5])
+    np.testing.assert_allclose(np.array(rows), got[1], rtol=1e-6, atol=1e-9)
+    obs, _, term, trunc, _ = venv.step(policy(obs))
+    assert term[0] or trunc[0]  # the recorded episode ended where the replay does
+    env = make_env(task.env_id, drop_dims=drop, **steps)
+    first, _ = env.reset(seed=78)
+    np.testing.assert_allclose(first, got[1][0])
+
+    refit, seconds = rollout_substitute("lgssm", 2, d, task, SMOKE, sub, seed=0, out=tmp_path)
+    assert seconds > 0 and refit.latent_dim == 2 and (tmp_path / "fits" / "lgssm-k2-rollouts__seed0.safetensors").exists()
+    assert not np.allclose(refit.transform(d.states(drop)[:50]), sub.transform(d.states(drop)[:50]))
+    again, zero = rollout_substitute("lgssm", 2, d, task, SMOKE, sub, seed=0, out=tmp_path)
+    assert zero == 0.0
+    np.testing.assert_array_equal(again.transform(d.states(drop)[:50]), refit.transform(d.states(drop)[:50]))
+
+
+def test_smoke_run_of_the_rollouts_row_saves_both_fits_and_counts_their_cost(tmp_path):
+    out = tmp_path / "a"
+    path = run_benchmark("hopper", seeds=1, out=out, profile="smoke", only="rollouts", root=str(tmp_path / "data"),
+                         progress=False, echo=lambda s: None)
+    res = xr.open_dataset(path, engine="h5netcdf").load()
+    best = json.loads(res.attrs["choices"])["best_sequence"]
+    assert np.isfinite(res["returns"].sel(row="rollouts")).all()
+    assert float(res["fit_seconds"].sel(row="rollouts", seed=0)) > 0
+    k = json.loads(res.attrs["choices"])["latent_dim"][best]
+    assert {f.name for f in (out / "fits").iterdir()} == {f"{best}-k{k}__seed0.safetensors",
+                                                          f"{best}-k{k}-rollouts__seed0.safetensors"}
+    assert Row("rollouts").fit == "best" and "refitted on learner rollouts" in Row("rollouts").label
+
+
 def test_smoke_run_resumes_reproduces_and_reports(tmp_path, capsys):
     kw = dict(profile="smoke", only="bc-W1,bc-W2,palr", root=str(tmp_path / "data"), progress=False)
     lines: list[str] = []

@@ -15,7 +15,9 @@ Rows (:func:`benchmark_rows`; the key in brackets):
   (:mod:`deconf.il.history_bc`, :mod:`deconf.il.fca`, :mod:`deconf.il.palr`);
 * deconf: BC on the positions and z_t, filtered online from the position history by the LGSSM or the DMM at the
   k :func:`deconf.compare` chooses on the training positions [``lgssm``, ``dmm``]; the study's history control,
-  12 lagged frames spanning 48 steps [``history``]; and the guarded combination, the expert-query mask search over
+  12 lagged frames spanning 48 steps [``history``]; the best sequence model refitted on the demonstrations and the
+  positions of the learner's own rollouts (BC + its z, rolled out once; no expert labels), so the filter has seen
+  the states the learner visits [``rollouts``]; and the guarded combination, the expert-query mask search over
   the groups current positions | z | the past W - 1 frames with the best sequence model's z, scored by its refit
   (plain BC on the inputs the search kept; the graph-conditioned policy's own returns are kept beside it)
   [``mask-W2``].
@@ -42,6 +44,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import xarray as xr
 
@@ -54,11 +57,15 @@ from deconf.il.tasks import Task, get_task
 
 SEQUENCE_MODELS = ("lgssm", "dmm")
 #: rows that do not depend on W (one per seed); the others have one row per window
-SINGLE = ("expert", "oracle", "history", "lgssm", "dmm")
+SINGLE = ("expert", "oracle", "history", "lgssm", "dmm", "rollouts")
 LABELS = {"expert": "expert (full observation)", "oracle": "oracle BC (full observation)", "bc": "BC-OH",
           "fca": "FCA", "palr": "PALR", "dagger": "DAgger (expert-query budget)", "history": "BC + history control",
-          "lgssm": "BC + LGSSM z", "dmm": "BC + DMM z", "mask": "deconf: guarded mask search (refit)"}
-DECONF_ROWS = ("lgssm", "dmm", "mask")
+          "lgssm": "BC + LGSSM z", "dmm": "BC + DMM z", "mask": "deconf: guarded mask search (refit)",
+          "rollouts": "BC + best sequence z, refitted on learner rollouts"}
+DECONF_ROWS = ("lgssm", "dmm", "rollouts", "mask")
+#: the learner's rollouts of the ``rollouts`` row start from these reset seeds (+ 1000 * training seed + j), away
+#: from the demonstrations' (0, 1, ...) and the evaluation's (:func:`~deconf.il.paper.protocol.eval_seed`)
+ROLLOUT_SEED = 2_000_000
 BASELINE_ROWS = ("bc", "fca", "palr")
 
 
@@ -133,7 +140,8 @@ class Row:
     @property
     def fit(self) -> str | None:
         """The sequence model whose fit the row needs ("best": the one compare ranks first)."""
-        return self.method if self.method in SEQUENCE_MODELS else ("best" if self.method == "mask" else None)
+        return self.method if self.method in SEQUENCE_MODELS else ("best" if self.method in ("mask", "rollouts")
+                                                                   else None)
 
     @classmethod
     def from_key(cls, key: str) -> "Row":
@@ -147,7 +155,8 @@ def benchmark_rows(windows: Sequence[int] = WINDOWS) -> list[Row]:
     """The benchmark's rows in report order (references, baselines, deconf)."""
     ws = tuple(windows)
     return ([Row("expert"), Row("oracle")] + [Row("dagger", w) for w in ws] + [Row("bc", 1)]
-            + [Row(m, w) for m in BASELINE_ROWS for w in ws] + [Row("history"), Row("lgssm"), Row("dmm")]
+            + [Row(m, w) for m in BASELINE_ROWS for w in ws] + [Row("history"), Row("lgssm"), Row("dmm"),
+                                                                Row("rollouts")]
             + [Row("mask", w) for w in ws])
 
 
@@ -264,7 +273,8 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
     seed : int
         Seeds training and the evaluation episodes (reset seeds from ``eval_seed(seed)``, the same for every row).
     sub : Substitution, optional
-        The sequence model's fit for ``lgssm``, ``dmm`` and ``mask`` rows.
+        The sequence model's fit for ``lgssm``, ``dmm`` and ``mask`` rows; for ``rollouts`` the refit on the
+        demonstrations and the learner's rollouts (:func:`rollout_substitute`).
     """
     import torch
 
@@ -276,6 +286,7 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
     from deconf.il.fca import train_fca
     from deconf.il.mask_intervention import mask_intervention
     from deconf.il.palr import train_palr
+    from deconf.il.paper.cell import shared_bc
 
     torch.manual_seed(seed)
     study = profile.study_profile(task)
@@ -316,8 +327,8 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
         elif sub is None:
             raise ValueError(f"row {row.key!r} needs the sequence model's fit (sub=)")
         x, env_fn, wrap = substitute_inputs(row, demos, task, sub, **steps)
-        if row.method != "mask":
-            pol = train_bc(x, demos.actions, config, seed=seed, progress=False)
+        if row.method != "mask":  # (through the job's memo: the rollouts row's first policy is the lgssm row's)
+            pol = shared_bc(x, demos.actions, config, seed=seed, progress=False)
             res = evaluate(pol.predict, env_fn, n_ep, seed=ep_seed, wrap_vector=wrap)
         else:
             p = len(cols)
@@ -372,6 +383,74 @@ def substitute_inputs(row: Row, demos: Any, task: Task, sub: Any, **make_kwargs:
     past = frames.transform(demos.states(drop), episode_starts=demos.episode_starts)
     wrap = _stack_wrappers(z_wrap, lambda venv: VectorSubstituteObservation(venv, frames, base_dims=range(p)))
     return np.concatenate([x, past.astype(x.dtype)], axis=1), env_fn, wrap
+
+
+class _FirstEpisode(gym.Wrapper):
+    """Keeps the observations of the first episode its env runs, each one an action was taken at, (T, p)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.rows: list[np.ndarray] = []
+        self.finished = False
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        obs, info = self.env.reset(**kwargs)
+        if not self.finished and not self.rows:
+            self.rows.append(np.array(obs, dtype=np.float64))
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, term, trunc, info = self.env.step(action)
+        if not self.finished:
+            if term or trunc:
+                self.finished = True
+            else:
+                self.rows.append(np.array(obs, dtype=np.float64))
+        return obs, reward, term, trunc, info
+
+
+def learner_positions(policy: Any, env_fn: Callable[[], Any], wrap: Callable[[Any], Any] | None, episodes: int, *,
+                      seed: int) -> list[np.ndarray]:
+    """The observations (T_j, p) of ``episodes`` rollouts of ``policy`` (episode j from ``reset(seed=seed + j)``,
+    all side by side), as ``env_fn`` gives them before ``wrap`` appends z: unlabeled data the sequence model can
+    be refitted on."""
+    from deconf.il.evaluate import evaluate
+
+    recorders: list[_FirstEpisode] = []
+
+    def recorded() -> Any:
+        recorders.append(_FirstEpisode(env_fn()))
+        return recorders[-1]
+
+    evaluate(policy, recorded, episodes, seed=seed, num_envs=episodes, wrap_vector=wrap)
+    return [np.stack(r.rows) for r in recorders]
+
+
+def rollout_substitute(model: str, k: int, demos: Any, task: Task, profile: BenchmarkProfile, sub: Any, *,
+                       seed: int, out: Path) -> tuple[Any, float]:
+    """The ``rollouts`` row's substitute: BC on the positions and ``sub``'s z (the ``lgssm``/``dmm`` row's policy,
+    shared through the job's memo) is rolled out for as many episodes as the demonstrations hold, and ``model``
+    at k is fitted again, from scratch with the same settings, on the demonstrations' positions and those
+    rollouts' (loaded from ``fits/`` when an earlier run saved it). Returns it and the seconds it took."""
+    import deconf
+    from deconf.il.paper.cell import shared_bc
+
+    fp = out / "fits" / f"{model}-k{k}-rollouts__seed{seed}.safetensors"
+    if fp.exists():
+        return deconf.load(fp), 0.0
+    t0 = time.perf_counter()
+    study = profile.study_profile(task)
+    steps = {} if profile.max_episode_steps is None else {"max_episode_steps": profile.max_episode_steps}
+    x, env_fn, wrap = substitute_inputs(Row(model), demos, task, sub, **steps)
+    policy = shared_bc(x, demos.actions, study.bc_config(), seed=seed, progress=False)
+    pos = demos.states(History(1, positions_only(task)).drop_dims(demos.observations.shape[1]))
+    episodes = np.split(pos, np.flatnonzero(demos.episode_starts)[1:])
+    own = learner_positions(policy, env_fn, wrap, len(episodes), seed=ROLLOUT_SEED + 1000 * seed)
+    episodes += own
+    refit = deconf.substitute(episodes, model, k, check=False, seed=seed, **study.model_settings(model))
+    fp.parent.mkdir(parents=True, exist_ok=True)
+    refit.save(fp)
+    return refit, time.perf_counter() - t0
 
 
 def _group_bits(mask: np.ndarray, groups: Sequence[Sequence[int]]) -> list[int]:
@@ -429,6 +508,10 @@ def run_seed(task_name: str, keys: Sequence[str], seed: int, profile: BenchmarkP
             else:
                 sub, fit_seconds = _substitute(model, choices["latent_dim"][model], x, demos, study, seed, outp)
                 fits[model] = sub
+            if row.method == "rollouts":
+                sub, more = rollout_substitute(model, choices["latent_dim"][model], demos, task, profile, sub,
+                                               seed=seed, out=outp)
+                fit_seconds += more
         t0 = time.perf_counter()
         res = run_row(row, demos, expert, task, profile, seed=seed, sub=sub)
         _write_atomic(_cell_dataset(row, seed, res, time.perf_counter() - t0, fit_seconds, task),
@@ -745,4 +828,5 @@ def write_report(results: str | Path) -> dict[str, Path]:
 
 
 __all__ = ["BENCHMARK_PROFILES", "BenchmarkProfile", "Row", "assemble", "assemble_only", "benchmark_rows", "choose", "markdown",
-           "paired", "plot", "run_benchmark", "run_row", "selection_split", "summarize", "write_report"]
+           "learner_positions", "paired", "plot", "rollout_substitute", "run_benchmark", "run_row", "selection_split",
+           "summarize", "write_report"]
