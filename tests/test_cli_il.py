@@ -50,7 +50,7 @@ def test_experiment_and_report_smoke(tmp_path, monkeypatch, capsys):
 
 def test_experiment_rejects_bad_tables():
     with pytest.raises(SystemExit) as e:
-        main(["experiment", "--tables", "7"])
+        main(["experiment", "--tables", "9"])
     assert e.value.code == 2
 
 

@@ -357,14 +357,14 @@ def _bc_key(inputs: Any, actions: Any, kwargs: dict[str, Any]) -> str | None:
 @functools.cache
 def _store_salt() -> str:
     """What a stored fit depends on beyond :func:`_bc_key`: the machine and libraries (the CPU model, its vector
-    extensions, numpy, torch, mujoco: :func:`~deconf.il.paper.storage.host_id` without the expert) and the BC code
+    extensions, numpy, torch, mujoco: :func:`~deconf.il.paper.machine.machine_id`) and the BC code
     itself (a digest of ``deconf/il/bc.py``), so a shared folder never hands one host's or one version's fit to
     another."""
     from deconf.il import bc as bc_module
-    from deconf.il.paper.storage import host_id
+    from deconf.il.paper.machine import machine_id
 
     code = hashlib.sha256(Path(bc_module.__file__).read_bytes()).hexdigest()[:16]
-    return f"{host_id().rsplit('; expert', 1)[0]}; bc {code}"
+    return f"{machine_id()}; bc {code}"
 
 
 def _store_path(store: str | Path, key: str) -> Path:

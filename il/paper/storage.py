@@ -27,38 +27,21 @@ from deconf.il.paper.protocol import CellConfig, Choices, Profile, protocol_reco
 
 @functools.cache
 def host_id(task: str = "hopper") -> str:
-    """What a cell's numbers depend on beyond its configuration: the CPU model, the numerical libraries and the
-    expert's weights (e.g. ``"AMD EPYC; x86_64; flags 3f9a0c1d; numpy 2.2.6; torch 2.13.0+cpu; mujoco 3.3.7;
-    expert 1a2b3c4d5e6f"``; flags: a digest of the CPU's feature flags, which name the vector extensions).
+    """What a cell's numbers depend on beyond its configuration: the machine (:func:`~deconf.il.paper.machine.machine_id`:
+    CPU model, vector extensions, numerical libraries) and the expert's weights (e.g. ``"AMD EPYC; x86_64; flags
+    3f9a0c1d; numpy 2.2.6; torch 2.13.0+cpu; mujoco 3.3.7; expert 1a2b3c4d5e6f"``).
 
     Training and simulation are deterministic on one machine but not across CPU models (vectorized kernels
     round differently, and Hopper's rollouts amplify the last bits), so paired comparisons pair cells of one host.
     """
     import hashlib
-    import importlib.metadata as md
-    import platform
 
+    from deconf.il.paper.machine import machine_id
     from deconf.il.tasks import get_task
 
     expert_path = get_task(task).expert_path
-    cpu, flags = platform.processor() or "unknown CPU", ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            name, _, value = line.partition(":")
-            if name.strip().lower() == "model name" and cpu == (platform.processor() or "unknown CPU"):
-                cpu = value.strip()
-            elif name.strip().lower() == "flags" and not flags:  # the vector extensions the kernels may use
-                flags = hashlib.sha256(" ".join(sorted(value.split())).encode()).hexdigest()[:8]
-    except OSError:
-        pass
-    libs = [f"flags {flags}"] if flags else []
-    for pkg in ("numpy", "torch", "mujoco"):
-        try:
-            libs.append(f"{pkg} {md.version(pkg)}")
-        except md.PackageNotFoundError:
-            pass
     expert = hashlib.sha256(expert_path.read_bytes()).hexdigest()[:12] if expert_path and expert_path.exists() else "none"
-    return "; ".join([cpu, platform.machine(), *libs, f"expert {expert}"])
+    return f"{machine_id()}; expert {expert}"
 
 
 def choices_path(out: Path, drop: tuple[int, ...]) -> Path:
