@@ -185,6 +185,12 @@ def test_ray_executor_matches_local_executor(tmp_path):
     b = xr.open_dataset(remote, engine="h5netcdf").load()
     for var in ("returns", "curve", "mask", "pvalue", "r2_z"):
         np.testing.assert_array_equal(a[var].values, b[var].values)
+    # a local instance's workers run at this process's niceness, not Ray's default 15 (starved beside other work)
+    from deconf.il.paper.executors import _run_ray
+
+    got = []
+    _run_ray(lambda inc: os.nice(inc), [(0,)], [1], None, lambda value, w: got.append(value))
+    assert got == [os.nice(0)] and "RAY_worker_niceness" not in os.environ
 
 
 @needs_expert

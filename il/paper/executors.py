@@ -66,7 +66,16 @@ def _run_ray(fn: Callable[..., str], args: Sequence[tuple], weights: Sequence[in
         raise SystemExit("the ray executor needs Ray: pip install 'deconf[ray]'") from None
     started = not ray.is_initialized()
     if address is None:  # a local instance for this sweep only: no dashboard, no log streaming
-        ray.init(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        # Ray runs its workers at niceness 15, so on a machine with other work they starve (the smoke cells of one
+        # setting took 10x their local time beside three training jobs); a local instance's workers stand in for
+        # local processes, so they get the sweep's own priority unless RAY_worker_niceness says otherwise
+        saved = os.environ.get("RAY_worker_niceness")
+        os.environ.setdefault("RAY_worker_niceness", "0")
+        try:
+            ray.init(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        finally:
+            if saved is None:
+                os.environ.pop("RAY_worker_niceness", None)
     else:
         ray.init(address=address, log_to_driver=False, ignore_reinit_error=True)
     try:
