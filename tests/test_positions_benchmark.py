@@ -212,6 +212,28 @@ def test_best_deconf_row_is_chosen_on_half_the_seeds_and_compared_on_the_other_h
     assert selection_split(_fake(ret, ["expert", "palr-W2", "lgssm", "dmm"])) == ([0, 1], [2, 3])
 
 
+def test_summary_table_has_a_column_per_robot_and_window_and_the_d4rl_scores():
+    from deconf.il.paper.positions import summary_table
+
+    rows = ["expert", "bc-W1", "bc-W2", "bc-W4", "palr-W2", "palr-W4", "lgssm"]
+    ret = np.full((len(rows), 3, 2), 1000.0)
+    ret[rows.index("palr-W4")] = 2000.0
+    ret[rows.index("lgssm"), 2] = np.nan  # one seed missing
+    res = _fake(ret, rows).assign_coords(method=("row", [r.split("-W")[0] for r in rows]),
+                                         window=("row", [int(r.split("-W")[1]) if "-W" in r else 1 for r in rows]))
+    text = summary_table([res])
+    lines = text.splitlines()
+    assert lines[0] == "| method | Hopper-v5, W=2 | Hopper-v5, W=4 |"
+    d = get_task("hopper").normalized_score
+    palr = next(line for line in lines if line.startswith("| PALR |"))
+    assert f"{d(1000.0):.1f} [" in palr.split("|")[2] and f"{d(2000.0):.1f} [" in palr.split("|")[3]
+    so = next(line for line in lines if line.startswith("| BC-SO |"))
+    assert so.split("|")[2] == so.split("|")[3]  # the single observation: the same under every W
+    assert "(2) |" in next(line for line in lines if line.startswith("| BC + LGSSM z |"))
+    with pytest.raises(ValueError, match="at least one"):
+        summary_table([])
+
+
 def test_cli_refuses_table_flags_and_foreign_profiles(tmp_path, capsys):
     from deconf.cli import main
 

@@ -788,6 +788,41 @@ def markdown(res: xr.Dataset) -> str:
     return "\n".join(lines) + "\n"
 
 
+def summary_table(results: Sequence[str | Path | xr.Dataset]) -> str:
+    """The README's table over robots: a row per method, a column per (robot, W), each cell the D4RL-normalized
+    score with its 95% interval and the seeds it has (rows that take no history, BC-SO among them, show the same
+    number under every W of their robot). ``results``: results files (or Datasets) of :func:`run_benchmark`, one
+    per robot."""
+    runs = []
+    for r in results:
+        if isinstance(r, xr.Dataset):
+            runs.append(r)
+        else:
+            with xr.open_dataset(r, engine="h5netcdf") as ds:
+                runs.append(ds.load())
+    if not runs:
+        raise ValueError("summary_table needs at least one results file")
+    cols = [(i, w) for i, res in enumerate(runs)
+            for w in sorted({int(w) for w in res["window"].values if int(w) > 1}) or [1]]
+    lines_of: list[tuple[str, Callable[[int], str]]] = []  # (label, W -> row key)
+    for m in dict.fromkeys(str(m) for res in runs for m in res["method"].values):
+        if m == "bc":
+            lines_of += [("BC-SO", lambda w: "bc-W1"), ("BC-OH", lambda w: f"bc-W{w}")]
+        else:
+            lines_of.append((LABELS.get(m, m), (lambda w, m=m: m) if m in SINGLE else (lambda w, m=m: f"{m}-W{w}")))
+    summaries = [{r["row"]: r for r in summarize(res)} for res in runs]
+    head = ["method"] + [f"{runs[i].attrs['env_id']}, W={w}" for i, w in cols]
+    out = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * len(cols)]
+    for label, key in lines_of:
+        cells = []
+        for i, w in cols:
+            r = summaries[i].get(key(w))
+            cells.append("" if r is None or not r["seeds"] else
+                         f"{r['d4rl']:.1f} [{r['d4rl_lo']:.1f}, {r['d4rl_hi']:.1f}] ({r['seeds']})")
+        out.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 def plot(res: xr.Dataset, ax: Any = None) -> Any:
     """D4RL-normalized score per row with its 95% interval (horizontal bars)."""
     import matplotlib.pyplot as plt
@@ -829,4 +864,4 @@ def write_report(results: str | Path) -> dict[str, Path]:
 
 __all__ = ["BENCHMARK_PROFILES", "BenchmarkProfile", "Row", "assemble", "assemble_only", "benchmark_rows", "choose", "markdown",
            "learner_positions", "paired", "plot", "rollout_substitute", "run_benchmark", "run_row", "selection_split",
-           "summarize", "write_report"]
+           "summarize", "summary_table", "write_report"]
