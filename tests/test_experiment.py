@@ -53,7 +53,8 @@ def test_tables_have_the_v2_rows():
     key = [c.key for c in table_cells("2", {(1,): CHOICES[(1,)]}, walker)]
     assert key == ["expert", "oracle", "drop1-none", "drop1-none-noprev", "drop1-history", "drop1-physics",
                    "drop1-ppca2", "drop1-vae1", "drop1-lgssm8", "drop1-dmm16", "drop1-random8", "drop1-none-mask",
-                   "drop1-none-maskexp", "drop1-lgssm8-mask", "drop1-lgssm8-maskexp", "drop1-none-dagger"]
+                   "drop1-none-maskexp", "drop1-lgssm8-mask", "drop1-lgssm8-maskexp", "drop1-lgssmint32",
+                   "drop1-lgssmint32-mask", "drop1-lgssmint32-maskexp", "drop1-none-dagger"]  # k = 16 + 16 kept
     with pytest.raises(ValueError, match="unknown table '3'"):
         table_cells("3", CHOICES, walker)
     with pytest.raises(ValueError, match="needs the k choices"):

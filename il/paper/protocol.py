@@ -559,12 +559,13 @@ def task_models(task: Any = "hopper") -> tuple[tuple[str, ...], tuple[str, ...]]
     return (STATIC_MODELS if "main" in rows else KEY_STATIC_MODELS), SEQUENCE_MODELS
 
 
-def key_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
+def key_rows(drop: tuple[int, ...], ch: Choices, task: Any = "hopper") -> list[CellConfig]:
     """The key table of a robot (previous action appended): expert; oracle BC; plain BC; plain BC without the
     previous action; the history control; the physics control (:class:`~deconf.il.controls.PhysicsControl`, a
     control that knows the physics); BC + PPCA z and BC + VAE z and BC + LGSSM z and BC + DMM z at compare's
     k; the random control at the best sequence model's k; the guarded mask search in both modes on plain inputs
-    and on the best sequence z; DAgger at the expert-query budget."""
+    and on the best sequence z; the integrator LGSSM's rows (:func:`integrator_rows`: BC + its z and the guarded
+    mask search on it in both modes, k fixed by the kept columns of ``task``); DAgger at the expert-query budget."""
     k = ch.latent_dim
     k_seq = k[ch.best_sequence]
     rows = [CellConfig(deconfounder="expert"), CellConfig(deconfounder="oracle"),
@@ -574,6 +575,7 @@ def key_rows(drop: tuple[int, ...], ch: Choices) -> list[CellConfig]:
     rows.append(CellConfig(drop, "random", k_seq))
     for dec, kk in (("none", 0), (ch.best_sequence, k_seq)):
         rows += [CellConfig(drop, dec, kk, True, mask_mode=mode) for mode in ("policy", "expert")]
+    rows += integrator_rows(drop, task)
     rows.append(CellConfig(drop, "none", dagger=True))
     return rows
 
@@ -616,7 +618,7 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
     if tab.rows == "integrators":
         return integrator_rows(tab.drop_dims, prof.task)
     if tab.rows == "key":
-        return key_rows(tab.drop_dims, choices[tab.drop_dims])
+        return key_rows(tab.drop_dims, choices[tab.drop_dims], prof.task)
     if table in ("1", "2", "3"):
         return _main_rows(TABLES[table].drop_dims, choices[TABLES[table].drop_dims])
     if table == "4":
