@@ -53,7 +53,7 @@ from deconf.il.dagger import dagger
 from deconf.il.demonstrations import Demonstrations
 from deconf.il.envs import make_env
 from deconf.il.input_layout import InputLayout
-from deconf.il.evaluate import evaluate, heldout_r2
+from deconf.il.evaluate import EvalResult, evaluate, heldout_r2
 from deconf.il.mask_intervention import mask_intervention
 from deconf.il.paper.protocol import (
     FACTOR_DECONFOUNDERS, CellConfig, Choices, Profile, eval_seed, task_models,
@@ -261,7 +261,8 @@ _EVAL_MEMO: OrderedDict[tuple, tuple[tuple, Any]] = OrderedDict()
 EVAL_MEMO_SIZE = 32
 
 
-def shared_evaluate(policy: Any, where: _EvalSetting, n_episodes: int, *, seed: int, mask: np.ndarray | None = None):
+def shared_evaluate(policy: Any, where: _EvalSetting, n_episodes: int, *, seed: int,
+                    mask: np.ndarray | None = None) -> EvalResult:
     """:func:`~deconf.il.evaluate.evaluate` of ``policy`` (under ``mask``, for a graph-conditioned policy) in a
     cell's setting, memoized in this process.
 
