@@ -923,3 +923,40 @@ def test_smoke_sweep_of_table_6_and_its_report_beside_a_reference(tmp_path):
         md = Path(write_report(path)["files"][0]).read_text()
         assert "Beside the committed rows of v2/results.nc" in md and "| v2/results.nc | LGSSM (k=16), no mask |" in md
         assert "No paired differences: this run's profile is 'smoke'" in md  # smoke cells never pair with paper's
+
+
+@needs_expert
+def test_rerun_checks_recomputes_the_check_columns_of_the_same_fit_and_refuses_another(tmp_path):
+    """benchmarks/rerun_checks.py refits each sequence-model fit with check columns, verifies it is the committed fit
+    (r2_z bit for bit), writes the new columns (here the same: the smoke sweep already used today's check) and keeps
+    its progress; a results file whose r2_z does not match the refit is refused, its columns left alone."""
+    import importlib.util
+
+    from deconf.il.paper.sweep import run_sweep
+
+    spec = importlib.util.spec_from_file_location(
+        "rerun_checks", Path(__file__).resolve().parents[1] / "benchmarks" / "rerun_checks.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    path = run_sweep(["1"], seeds=1, profile="smoke", out=tmp_path / "r", workers=1, only="drop2-lgssm",
+                     root=str(tmp_path / "datasets"), progress=False, echo=lambda s: None)
+    before = xr.open_dataset(path, engine="h5netcdf").load()
+    lines = []
+    root = str(tmp_path / "datasets")
+    mod.rerun(path, echo=lines.append, root=root)
+    after = xr.open_dataset(path, engine="h5netcdf").load()
+    np.testing.assert_array_equal(after["pvalue"].values, before["pvalue"].values)
+    np.testing.assert_array_equal(after["returns"].values, before["returns"].values)
+    assert "time-aligned" in after.attrs["check_rerun"] and (tmp_path / "r" / "rerun_checks.json").exists()
+    lines.clear()
+    mod.rerun(path, echo=lines.append, root=root)  # resumes: nothing left to fit
+    assert any("1 done" in line for line in lines) and len(lines) == 1
+    (tmp_path / "r" / "rerun_checks.json").unlink()
+    tampered = after.copy(deep=True)
+    tampered["r2_z"][:] = 0.5
+    from deconf.il.paper.storage import write_atomic
+
+    write_atomic(tampered, path)
+    with pytest.raises(RuntimeError, match="not the committed fit"):
+        mod.rerun(path, echo=lines.append, root=root)
+    np.testing.assert_array_equal(xr.open_dataset(path, engine="h5netcdf")["pvalue"].values, tampered["pvalue"].values)
