@@ -880,16 +880,17 @@ def test_table_6_is_the_integrator_lgssm_at_a_fixed_k():
     from deconf.il.paper.protocol import TABLES, CellKey, tables_dims
 
     keys = [c.key for c in table_cells("6")]  # no choices needed
-    assert keys == ["drop1-lgssmint26", "drop1-lgssmint26-mask", "drop1-lgssmint26-maskexp"]
+    assert keys == ["drop1-physics", "drop1-lgssmint26", "drop1-lgssmint26-mask", "drop1-lgssmint26-maskexp"]
     assert tables_dims(["6"]) == [] and tables_dims(["2", "6"]) == [(1,)]
-    assert {c.fit_key for c in table_cells("6")} == {"drop1-lgssmint26"}
+    assert {c.fit_key for c in table_cells("6")} == {None, "drop1-lgssmint26"}
     assert str(CellKey.parse("drop1-lgssmint26-maskexp")) == "drop1-lgssmint26-maskexp"
     assert PROFILES["paper"].factor_model("lgssmint") == ("lgssm", {"inputs": "integrators"})
     assert PROFILES["smoke"].factor_model("lgssmint") == ("lgssm", {"max_iter": 20, "inputs": "integrators"})
     assert [t for t in sorted(TABLES) if TABLES[t].default] == ["1", "2", "3", "4", "5"]
     # Tables 7 and 8: the same rows where Tables 1 and 3 hide the thigh (and leg) angles, k = 16 + kept columns
-    assert [c.key for c in table_cells("7")] == ["drop2-lgssmint26", "drop2-lgssmint26-mask", "drop2-lgssmint26-maskexp"]
-    assert [c.key for c in table_cells("8")][0] == "drop2_3-lgssmint25" and tables_dims(["7", "8"]) == []
+    assert [c.key for c in table_cells("7")] == ["drop2-physics", "drop2-lgssmint26", "drop2-lgssmint26-mask",
+                                                 "drop2-lgssmint26-maskexp"]
+    assert [c.key for c in table_cells("8")][1] == "drop2_3-lgssmint25" and tables_dims(["7", "8"]) == []
     assert all(TABLES[t].beside[2] == f"{TABLES[t].drop_dims.key}-lgssm16" for t in "678")
     # the other tables' rows are unchanged by it
     assert not any("lgssmint" in c.key for t in "12345" for c in table_cells(t, CHOICES))
@@ -907,7 +908,8 @@ def test_smoke_sweep_of_table_6_and_its_report_beside_a_reference(tmp_path):
     path = run_sweep(["6"], seeds=1, profile="smoke", out=out, workers=1, root=str(tmp_path / "datasets"),
                      progress=False, echo=lambda s: None)
     res = xr.open_dataset(path, engine="h5netcdf").load()
-    assert list(res.config.values) == ["drop1-lgssmint26", "drop1-lgssmint26-mask", "drop1-lgssmint26-maskexp"]
+    assert list(res.config.values) == ["drop1-physics", "drop1-lgssmint26", "drop1-lgssmint26-mask",
+                                       "drop1-lgssmint26-maskexp"]
     assert np.isfinite(res["returns"]).all() and not (out / "choices").exists()
     assert float(res["r2_xz"].sel(config="drop1-lgssmint26", seed=0)) > 0.9  # the torso angle, from [x, z]
     record = json.loads(res.attrs["protocol"])

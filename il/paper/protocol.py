@@ -601,8 +601,8 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
     expert-query budget. Table 4: for each count of ``profile.demo_counts``, plain BC, the remedy (mask learning by
     expert query) and the oracle, on the full state and with the 3rd dim dropped (there on the best sequence z).
     Table 5: the confusing regime (``profile.few_demos`` demonstrations, full state). Tables 6, 7 and 8: the
-    torso angle, the thigh angle, and the thigh and leg angles hidden with the integrator LGSSM
-    (:func:`integrator_rows`; k fixed, so they need no choices).
+    torso angle, the thigh angle, and the thigh and leg angles hidden: the physics control and the integrator
+    LGSSM's rows (:func:`integrator_rows`; k fixed, so they need no choices).
 
     ``choices`` maps dropped dims to :class:`Choices` (needed by tables 1-4; :func:`tables_dims` lists them).
     """
@@ -615,8 +615,8 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
     if missing:
         raise ValueError(f"table {table} needs the k choices (deconf.compare) for dropped dims {missing}")
     tab = tabs[table]
-    if tab.rows == "integrators":
-        return integrator_rows(tab.drop_dims, prof.task)
+    if tab.rows == "integrators":  # with the physics control: how far the learned z is from the physics' limit
+        return [CellConfig(tab.drop_dims, "physics")] + integrator_rows(tab.drop_dims, prof.task)
     if tab.rows == "key":
         return key_rows(tab.drop_dims, choices[tab.drop_dims], prof.task)
     if table in ("1", "2", "3"):
