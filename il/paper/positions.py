@@ -257,7 +257,7 @@ def _stack_wrappers(*wraps: Callable | None) -> Callable | None:
 
 
 def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkProfile, *, seed: int,
-            sub: Any = None) -> dict[str, Any]:
+            sub: Any = None, bc_store: str | Path | None = None) -> dict[str, Any]:
     """Train and evaluate one row with one training seed; returns ``returns`` (episodes,), ``episode_seed`` and,
     for a mask row, the graph-conditioned policy's ``conditioned_returns``, its mask and budget.
 
@@ -275,6 +275,9 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
     sub : Substitution, optional
         The sequence model's fit for ``lgssm``, ``dmm`` and ``mask`` rows; for ``rollouts`` the refit on the
         demonstrations and the learner's rollouts (:func:`rollout_substitute`).
+    bc_store : path, optional
+        Where BC-OH's fits are saved (:func:`deconf.il.paper.cell.shared_bc`'s ``store``): DAgger's first round on
+        the same W-frame inputs loads them instead of training again (the same fit bit for bit).
     """
     import torch
 
@@ -307,7 +310,7 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
         env_fn, wrap = hist.env_fn(task.env_id, **steps), hist.wrap_vector()
         enc = {} if profile.encoder_epochs is None else {"epochs": profile.encoder_epochs}
         if row.method == "bc":  # BC-SO / BC-OH: the study's BC recipe on the history inputs
-            pol = train_bc(x, demos.actions, config, seed=seed, progress=False)
+            pol = shared_bc(x, demos.actions, config, seed=seed, progress=False, store=bc_store)
         elif row.method == "fca":
             pol = train_fca(x, demos.actions, demos.prev_actions, FCASettings(**enc), seed=seed)
         elif row.method == "palr":
@@ -317,8 +320,9 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
             guard = 2 * budget.guard_labels if budget.guard_episodes > 0 and study.refit else 0
             dag = dagger(expert, env_fn, x, demos.actions, iterations=budget.iterations,
                          episodes_per_iteration=budget.episodes_per_iteration,
-                         expert_labels=budget.expert_labels + guard, seed=seed, config=config, wrap_vector=wrap)
-            pol = dag.policy
+                         expert_labels=budget.expert_labels + guard, seed=seed, config=config, wrap_vector=wrap,
+                         fit=lambda xs, ys, **kw: shared_bc(xs, ys, store=bc_store if xs is x else None, **kw))
+            pol = dag.policy  # (its first round is BC-OH's fit on the same inputs, from the store)
             out["expert_queries"] = int(dag.expert_queries)
         res = evaluate(pol.predict, env_fn, n_ep, seed=ep_seed, wrap_vector=wrap)
     else:  # the positions with a substitute z (and, for a mask row, the past frames)
@@ -513,7 +517,7 @@ def run_seed(task_name: str, keys: Sequence[str], seed: int, profile: BenchmarkP
                                                seed=seed, out=outp)
                 fit_seconds += more
         t0 = time.perf_counter()
-        res = run_row(row, demos, expert, task, profile, seed=seed, sub=sub)
+        res = run_row(row, demos, expert, task, profile, seed=seed, sub=sub, bc_store=outp / "fits" / "bc")
         _write_atomic(_cell_dataset(row, seed, res, time.perf_counter() - t0, fit_seconds, task),
                       cell_path(outp, row, seed))
         lines.append(f"{row.key} seed {seed}: return {np.mean(res['returns']):.0f} over {len(res['returns'])} "
