@@ -470,7 +470,7 @@ def cell_path(out: Path, row: Row, seed: int) -> Path:
 
 def _cell_dataset(row: Row, seed: int, res: dict[str, Any], seconds: float, fit_seconds: float, task: Task
                   ) -> xr.Dataset:
-    from deconf.il.paper.sweep import host_id
+    from deconf.il.paper.storage import host_id
 
     n = len(res["returns"])
     cond = res.get("conditioned_returns")
@@ -490,7 +490,7 @@ def run_seed(task_name: str, keys: Sequence[str], seed: int, profile: BenchmarkP
     already on disk are skipped); the rows share one load of the data and one fit of a sequence model."""
     import torch
 
-    from deconf.il.paper.sweep import _write_atomic
+    from deconf.il.paper.storage import write_atomic as _write_atomic
 
     torch.set_num_threads(1)
     task = get_task(task_name)
@@ -620,7 +620,7 @@ def _check_folder(out: Path, task: Task, prof: BenchmarkProfile) -> None:
 def assemble(out: Path, rows: Sequence[Row], seeds: int, task: Task, prof: BenchmarkProfile,
              choices: dict[str, Any]) -> Path:
     """Stack the cell files into ``out/results.nc`` (dims row, seed, episode; NaN where a cell is missing)."""
-    from deconf.il.paper.sweep import _write_atomic
+    from deconf.il.paper.storage import write_atomic as _write_atomic
 
     n = prof.eval_episodes
     shape = (len(rows), seeds)
