@@ -43,3 +43,19 @@ def hopper_actor():
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         return ExpertActor(11, 3).eval()
+
+
+@pytest.fixture
+def bc_fits(monkeypatch):
+    """A list that gets one entry per BC fit trained through :func:`deconf.il.paper.cell.shared_bc` (a memo or store
+    hit adds none); the memos are cleared before and after, as a fresh process would start."""
+    from deconf.il.paper import cell as cellmod
+
+    fits: list[int] = []
+    orig = cellmod.train_bc
+    monkeypatch.setattr(cellmod, "train_bc", lambda *a, **k: fits.append(1) or orig(*a, **k))
+    for memo in (cellmod._BC_MEMO, cellmod._EVAL_MEMO, cellmod._MODE_CACHES):
+        memo.clear()
+    yield fits
+    for memo in (cellmod._BC_MEMO, cellmod._EVAL_MEMO, cellmod._MODE_CACHES):
+        memo.clear()

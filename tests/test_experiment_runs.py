@@ -143,51 +143,43 @@ def test_shared_bc_is_train_bc_bit_for_bit_and_keys_on_everything_it_reads():
     cellmod._BC_MEMO.clear()
 
 
-def test_shared_bc_store_reloads_a_fit_bit_for_bit_in_another_process_and_refits_a_damaged_file(tmp_path):
+def test_shared_bc_store_reloads_a_fit_bit_for_bit_in_another_process_and_refits_a_damaged_file(tmp_path, bc_fits):
     """With ``store``, a fit is saved once and a process with an empty memo loads it instead of training (the same
     predictions bit for bit); a damaged file is refitted and rewritten; other settings get their own file."""
+    import torch
+
     from deconf.il import bc as bcmod
     from deconf.il.paper import cell as cellmod
 
     rng = np.random.default_rng(1)
     x, y = rng.normal(size=(120, 4)), rng.normal(size=(120, 2))
     kw = {"epochs": 2, "seed": 0, "robust": True, "progress": False}
-    cellmod._BC_MEMO.clear()
     first = cellmod.shared_bc(x, y, store=tmp_path, **kw)
     files = sorted(tmp_path.glob("*.safetensors"))
-    assert len(files) == 1
+    assert len(files) == 1 and bc_fits == [1]
     cellmod._BC_MEMO.clear()  # as a new process would start
-    trained = []
-    orig = cellmod.train_bc
-    cellmod.train_bc = lambda *a, **k: trained.append(1) or orig(*a, **k)
-    try:
-        import torch
-
-        torch.manual_seed(3)
-        again = cellmod.shared_bc(x, y, store=tmp_path, **kw)
-        after_load = torch.rand(1)
-        torch.manual_seed(3)
-        assert torch.equal(after_load, torch.rand(1))  # a store hit leaves the global RNG alone, as a fit does
-        assert not trained and again is not first
-        np.testing.assert_array_equal(again.predict(x), first.predict(x))
-        cellmod._BC_MEMO.clear()
-        files[0].write_bytes(files[0].read_bytes()[:200])  # cut short
-        refit = cellmod.shared_bc(x, y, store=tmp_path, **kw)
-        assert trained == [1]
-        np.testing.assert_array_equal(refit.predict(x), first.predict(x))
-        assert bcmod.load_policy(files[0]).predict(x).tolist() == first.predict(x).tolist()  # rewritten whole
-        cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 1})
-        assert len(list(tmp_path.glob("*.safetensors"))) == 2
-        in_memory = cellmod.shared_bc(x, y, **{**kw, "seed": 2})  # trained without the store...
-        cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 2})  # ...is written when a caller names it
-        assert len(list(tmp_path.glob("*.safetensors"))) == 3 and trained == [1, 1, 1]
-        cellmod._BC_MEMO.clear()
-        np.testing.assert_array_equal(cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 2}).predict(x),
-                                      in_memory.predict(x))
-        assert trained == [1, 1, 1]
-    finally:
-        cellmod.train_bc = orig
-        cellmod._BC_MEMO.clear()
+    torch.manual_seed(3)
+    again = cellmod.shared_bc(x, y, store=tmp_path, **kw)
+    after_load = torch.rand(1)
+    torch.manual_seed(3)
+    assert torch.equal(after_load, torch.rand(1))  # a store hit leaves the global RNG alone, as a fit does
+    assert bc_fits == [1] and again is not first
+    np.testing.assert_array_equal(again.predict(x), first.predict(x))
+    cellmod._BC_MEMO.clear()
+    files[0].write_bytes(files[0].read_bytes()[:200])  # cut short
+    refit = cellmod.shared_bc(x, y, store=tmp_path, **kw)
+    assert bc_fits == [1, 1]
+    np.testing.assert_array_equal(refit.predict(x), first.predict(x))
+    assert bcmod.load_policy(files[0]).predict(x).tolist() == first.predict(x).tolist()  # rewritten whole
+    cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 1})
+    assert len(list(tmp_path.glob("*.safetensors"))) == 2
+    in_memory = cellmod.shared_bc(x, y, **{**kw, "seed": 2})  # trained without the store...
+    cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 2})  # ...is written when a caller names it
+    assert len(list(tmp_path.glob("*.safetensors"))) == 3 and len(bc_fits) == 4
+    cellmod._BC_MEMO.clear()
+    np.testing.assert_array_equal(cellmod.shared_bc(x, y, store=tmp_path, **{**kw, "seed": 2}).predict(x),
+                                  in_memory.predict(x))
+    assert len(bc_fits) == 4
 
 
 def test_shared_evaluate_is_evaluate_once_per_policy_mask_setting_and_seed():
@@ -276,7 +268,7 @@ def test_a_mask_cell_is_the_same_with_a_warm_or_cold_bc_memo(tmp_path):
 
 
 @needs_expert
-def test_a_dagger_cell_takes_its_first_round_from_the_bc_store_and_changes_no_number(tmp_path):
+def test_a_dagger_cell_takes_its_first_round_from_the_bc_store_and_changes_no_number(tmp_path, bc_fits):
     """A DAgger job in another process (memos empty) loads its first round, the plain BC of its inputs, from the
     store a BC cell wrote: one fit fewer, and the same returns and budgets as without the store."""
     from deconf.il.paper import cell as cellmod
@@ -286,23 +278,14 @@ def test_a_dagger_cell_takes_its_first_round_from_the_bc_store_and_changes_no_nu
     prof = PROFILES["smoke"]
     demos, expert = _demos(prof, str(tmp_path / "datasets"))
     store = tmp_path / "fits" / "bc"
-    cellmod._BC_MEMO.clear()
     run_cell(CellConfig((2,), "none"), demos, prof, seed=2, expert=expert, bc_store=store)
-    fits = []
-    orig = cellmod.train_bc
-    cellmod.train_bc = lambda *a, **k: fits.append(1) or orig(*a, **k)
-    try:
-        runs = []
-        for where in (store, None):
-            cellmod._BC_MEMO.clear()
-            cellmod._EVAL_MEMO.clear()
-            fits.clear()
-            runs.append((run_cell(CellConfig((2,), "none", dagger=True), demos, prof, seed=2, expert=expert,
-                                  bc_store=where), len(fits)))
-    finally:
-        cellmod.train_bc = orig
-        cellmod._BC_MEMO.clear()
-        cellmod._EVAL_MEMO.clear()
+    runs = []
+    for where in (store, None):
+        for memo in (cellmod._BC_MEMO, cellmod._EVAL_MEMO):
+            memo.clear()
+        bc_fits.clear()
+        runs.append((run_cell(CellConfig((2,), "none", dagger=True), demos, prof, seed=2, expert=expert,
+                              bc_store=where), len(bc_fits)))
     (stored, n_stored), (fresh, n_fresh) = runs
     rounds = prof.mask_settings("expert").iterations
     assert (n_stored, n_fresh) == (rounds, rounds + 1)

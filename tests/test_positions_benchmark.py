@@ -128,27 +128,19 @@ def test_smoke_run_of_the_rollouts_row_saves_both_fits_and_counts_their_cost(tmp
     assert Row("rollouts").fit == "best" and "refitted on learner rollouts" in Row("rollouts").label
 
 
-def test_dagger_row_takes_its_first_round_from_bc_oh_in_the_store_and_changes_no_number(demos, tmp_path):
+def test_dagger_row_takes_its_first_round_from_bc_oh_in_the_store_and_changes_no_number(demos, tmp_path, bc_fits):
     from deconf.il.paper import cell as cellmod
     from deconf.il.paper.positions import run_row
 
     d, expert = demos
     task = get_task("hopper")
     store = tmp_path / "bc"
-    cellmod._BC_MEMO.clear()
     run_row(Row("bc", 2), d, expert, task, SMOKE, seed=0, bc_store=store)
-    fits = []
-    orig = cellmod.train_bc
-    cellmod.train_bc = lambda *a, **k: fits.append(1) or orig(*a, **k)
-    try:
-        runs = []
-        for where in (store, None):
-            cellmod._BC_MEMO.clear()  # as DAgger's own job would start
-            fits.clear()
-            runs.append((run_row(Row("dagger", 2), d, expert, task, SMOKE, seed=0, bc_store=where), len(fits)))
-    finally:
-        cellmod.train_bc = orig
-        cellmod._BC_MEMO.clear()
+    runs = []
+    for where in (store, None):
+        cellmod._BC_MEMO.clear()  # as DAgger's own job would start
+        bc_fits.clear()
+        runs.append((run_row(Row("dagger", 2), d, expert, task, SMOKE, seed=0, bc_store=where), len(bc_fits)))
     (stored, n_stored), (fresh, n_fresh) = runs
     rounds = SMOKE.study_profile(task).mask_settings("expert").iterations
     assert (n_stored, n_fresh) == (rounds, rounds + 1)
