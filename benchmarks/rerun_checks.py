@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,7 @@ def _fits(res: Any, only: str | None) -> list[tuple[str, int, list[str]]]:
         key = CellKey.parse(config)
         if key.deconfounder not in SEQUENCE_MODELS:
             continue
-        fit = str(type(key)(key.deconfounder, key.hidden, key.latent_dim, "", True, key.demos))
+        fit = str(replace(key, how="", prev_action=True))  # as CellConfig.fit_key names the shared fit
         if only and not any(s.strip() and s.strip() in fit for s in only.split(",")):
             continue
         for s in map(int, res["seed"].values):
