@@ -320,8 +320,8 @@ register_task(_locomotion(
 ))
 register_task(_locomotion(
     "halfcheetah", "HalfCheetah-v5", ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"), 6, 0.05,
-    expert_path=ASSETS / "halfcheetah_tqc_actor.safetensors",
-    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0},
+    expert_path=ASSETS / "halfcheetah_tqc_actor.safetensors",  # interim: 80k of the recipe's steps (results/experts)
+    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0}, expert_return=4467.7,
     hidden={"torso angle hidden": (1,), "back thigh angle hidden": (2,), "velocities hidden": tuple(range(8, 17))},
     reference_returns=(-280.178953, 12135.0),
 ))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import doctest
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -110,3 +111,19 @@ def test_register_task():
             register_task("hopper")
     finally:
         TASKS.pop("pendulum_test", None)
+
+
+@pytest.mark.parametrize("name", ["walker2d", "halfcheetah"])
+def test_a_shipped_interim_expert_is_the_kept_report_and_its_measured_return(name):
+    """The bundled actor is the report's best checkpoint (same bytes) and the task's expert_return is that
+    checkpoint's mean over its 20 evaluation episodes, so the two cannot drift apart when an expert is re-shipped."""
+    import hashlib
+    import json
+
+    t = get_task(name)
+    kept = Path(__file__).resolve().parents[1] / "results" / "experts" / name
+    best = json.loads((kept / "best.json").read_text())
+    digest = [hashlib.sha256(p.read_bytes()).hexdigest() for p in (t.expert_path, kept / "best_actor.safetensors")]
+    assert digest[0] == digest[1], f"{t.expert_path} is not results/experts/{name}/best_actor.safetensors"
+    assert best["measured"]["episodes"] == 20
+    assert t.expert_return == pytest.approx(best["measured"]["mean"], abs=0.05)
