@@ -25,7 +25,7 @@ demo: $(STAMP)
 # built once); TEST_JOBS=0 runs it in this process
 TEST_JOBS ?= 2
 test: $(STAMP)
-	$(BIN)/pytest -q -n $(TEST_JOBS) --dist loadfile --durations=25 -m "not long"
+	$(BIN)/pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder --durations=25 -m "not long"
 
 test-long: $(STAMP)
 	$(BIN)/pytest -q -n $(TEST_JOBS) --dist loadfile -m long

@@ -13,6 +13,23 @@ os.environ.setdefault("RAY_AUTH_MODE", "disabled")
 os.environ.setdefault("DECONF_SMOKE", "1")
 
 
+#: the slowest files first (total seconds per file, measured with --junitxml), so that ``make test``'s
+#: ``--dist loadfile --no-loadscope-reorder`` hands them out before the quick ones (longest-first scheduling): by
+#: default xdist orders files by their number of tests, which left a few long files to run alone at the end
+SLOWEST_FIRST = (
+    "test_experiment", "test_experiment_runs", "test_sequence_hopper", "test_il_interventions", "test_cli_il",
+    "test_lgssm", "test_docs", "test_models_svi", "test_effects", "test_copycat_baselines", "test_dmm",
+    "test_models_contract", "test_notebooks", "test_il_sequence_cells", "test_sequence_api", "test_hardening",
+    "test_package", "test_il_copycat", "test_checks",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run :data:`SLOWEST_FIRST`'s files first, in that order (the sort is stable: order within a file is kept)."""
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _one_thread_and_validation():
     threads = torch.get_num_threads()
