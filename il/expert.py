@@ -14,8 +14,12 @@ Haarnoja et al. 2018, "Soft Actor-Critic". Raffin et al. 2021, "Stable-Baselines
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
+import threading
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -124,6 +128,22 @@ def actor_from_sb3(sac_model) -> ExpertActor:
     return actor
 
 
+@contextlib.contextmanager
+def _stop_on_signals(stop: list[int]) -> Iterator[None]:
+    """While inside, SIGINT and SIGTERM append their number to ``stop`` instead of interrupting (main thread only;
+    elsewhere signals cannot be caught and nothing changes); the previous handlers come back on exit."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signums = (signal.SIGINT, signal.SIGTERM)
+    previous = [signal.signal(s, lambda signum, frame: stop.append(signum)) for s in signums]
+    try:
+        yield
+    finally:
+        for s, h in zip(signums, previous):
+            signal.signal(s, signal.SIG_DFL if h is None else h)  # None: a handler not set from Python
+
+
 def _atomic(save, path: Path) -> None:
     """Call ``save(tmp)`` then rename over ``path``, so a kill mid-write keeps the previous checkpoint."""
     tmp = path.with_name(path.name + ".tmp")
@@ -164,7 +184,9 @@ def train_expert(
     episodes (appended to ``progress.jsonl``), and the SB3 model and replay buffer are saved to
     ``checkpoint_dir`` (written beside and renamed, so a kill mid-write keeps the previous checkpoint); calling
     again with the same ``checkpoint_dir`` resumes from the latest checkpoint, so an interrupted run loses at
-    most ``checkpoint_every`` steps. The replay buffer is the large part of a checkpoint (hundreds of MB); a
+    most ``checkpoint_every`` steps. SIGINT or SIGTERM (in the main thread) lose nothing: training stops after the
+    current environment step, the model and buffer of that step are saved, and KeyboardInterrupt (SIGINT) or
+    SystemExit(143) (SIGTERM) is raised; SIGKILL loses up to ``checkpoint_every`` steps. The replay buffer is the large part of a checkpoint (hundreds of MB); a
     checkpoint folder holding only ``sac_latest.zip`` (a few MB, small enough to keep in version control) also
     resumes: the buffer is refilled with ``refill_steps`` steps of the loaded policy first (a warning says so). The SB3 checkpoint is SB3's own zip and pickle format: resume only from
     checkpoints you wrote; the shipped artifact is the actor's safetensors file.
@@ -210,6 +232,8 @@ def train_expert(
         env.close()
         return rets
 
+    stop: list[int] = []  # signals received; read between environment steps, never mid-update
+
     class _Checkpoint(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % checkpoint_every == 0:
@@ -222,6 +246,11 @@ def train_expert(
                     with open(ckpt / "progress.jsonl", "a") as f:
                         f.write(json.dumps({"steps": self.num_timesteps, "returns": rets,
                                             "mean": float(np.mean(rets))}) + "\n")
+            if stop:
+                if self.num_timesteps % checkpoint_every:  # (a multiple was saved just above)
+                    _atomic(self.model.save, ckpt / "sac_latest.zip")
+                    _atomic(self.model.save_replay_buffer, ckpt / "replay_latest.pkl")
+                return False  # ends model.learn
             return True
 
     env = gym.make(env_id)
@@ -239,8 +268,20 @@ def train_expert(
         model = Algo("MlpPolicy", env, seed=seed, learning_starts=10_000, verbose=0, device="cpu")
         remaining, reset = total_timesteps, True
     if remaining:
-        model.learn(total_timesteps=remaining, callback=_Checkpoint(), progress_bar=progress_bar,
-                    reset_num_timesteps=reset)
+        with _stop_on_signals(stop):
+            model.learn(total_timesteps=remaining, callback=_Checkpoint(), progress_bar=progress_bar,
+                        reset_num_timesteps=reset)
+        if stop:
+            import sys
+
+            print(f"interrupted at step {model.num_timesteps}: its model and replay buffer are saved in {ckpt}; "
+                  "the same call resumes from there", file=sys.stderr)
+            if stop[0] == signal.SIGINT:
+                raise KeyboardInterrupt
+            raise SystemExit(128 + int(stop[0]))
+        if model.num_timesteps % checkpoint_every:  # the end, between multiples: a longer call resumes from it
+            _atomic(model.save, ckpt / "sac_latest.zip")
+            _atomic(model.save_replay_buffer, ckpt / "replay_latest.pkl")
     actor = actor_from_sb3(model)
     actor.save(out)
     return actor

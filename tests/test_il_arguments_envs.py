@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
+
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -106,3 +110,43 @@ def test_train_expert_resumes_from_a_model_checkpoint_without_its_replay_buffer(
     assert load_expert(tmp_path / "b.safetensors").predict(np.zeros(3)).shape == (1,)
     with pytest.raises(ValueError, match="refill_steps must be a positive int"):
         train_expert(refill_steps=0)
+
+
+class _SignalAt(gym.Wrapper):
+    """Sends ``signum`` to this process during its ``at``-th step, as a user's Ctrl-C or a scheduler's SIGTERM."""
+
+    def __init__(self, env, signum, at):
+        super().__init__(env)
+        self.signum, self.at, self.steps = signum, at, 0
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps == self.at:
+            os.kill(os.getpid(), self.signum)
+        return super().step(action)
+
+
+@pytest.mark.parametrize("signum, raised", [(signal.SIGTERM, SystemExit), (signal.SIGINT, KeyboardInterrupt)],
+                         ids=["SIGTERM", "SIGINT"])
+def test_train_expert_saves_the_step_it_was_stopped_at_and_resumes_from_it(tmp_path, signum, raised):
+    """A signal between checkpoints loses nothing: the model and buffer of that step are saved (not only the last
+    multiple of checkpoint_every), the previous handlers are back, no actor is exported, and the same call resumes."""
+    from stable_baselines3 import SAC
+
+    env_id = f"deconf-test/SignalPendulum{int(signum)}-v0"
+    gym.register(env_id, entry_point=lambda: _SignalAt(gym.make("Pendulum-v1"), signum, 150))
+    ckpt = tmp_path / "ckpt"
+    kw = dict(checkpoint_dir=ckpt, checkpoint_every=100, eval_episodes=0, progress_bar=False)
+    before = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    with pytest.raises(raised) as err:
+        train_expert(tmp_path / "a.safetensors", env_id=env_id, total_timesteps=1000, **kw)
+    if raised is SystemExit:
+        assert err.value.code == 128 + signal.SIGTERM
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    assert not (tmp_path / "a.safetensors").exists()
+    model = SAC.load(ckpt / "sac_latest.zip", device="cpu")
+    model.load_replay_buffer(ckpt / "replay_latest.pkl")
+    assert model.num_timesteps == 150 and model.replay_buffer.pos == 149  # the callback runs before the store
+    train_expert(tmp_path / "b.safetensors", env_id="Pendulum-v1", total_timesteps=250, **kw)
+    assert SAC.load(ckpt / "sac_latest.zip", device="cpu").num_timesteps == 250
+    assert load_expert(tmp_path / "b.safetensors").predict(np.zeros(3)).shape == (1,)
