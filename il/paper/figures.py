@@ -111,8 +111,8 @@ def plot_returns(res: xr.Dataset, axes: Any = None, *, table: str | None = None)
         ax.set_yticks(y, [str(summ.label.sel(config=c).values) for c in rows], fontsize=6)
         ax.invert_yaxis()
         ax.set_title(_title(res, t), fontsize=9)
-        ax.set_xlabel("return (mean over seeds, 95% bootstrap CI; dashed: expert)")
-        ax.legend(fontsize=6, loc="lower left")
+        ax.set_xlabel("return (mean over seeds, 95% bootstrap CI" + ("; dashed: expert)" if expert else ")"))
+        ax.legend(fontsize=6, loc="best")
     if new:
         axes[0].figure.tight_layout()
     return axes
