@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import json
 import signal
+import sys
 import threading
 import warnings
 from collections.abc import Iterator
@@ -186,8 +187,9 @@ def train_expert(
     again with the same ``checkpoint_dir`` resumes from the latest checkpoint, so an interrupted run loses at
     most ``checkpoint_every`` steps. SIGINT or SIGTERM (in the main thread) lose nothing: training stops after the
     current environment step, the model and buffer of that step are saved, and KeyboardInterrupt (SIGINT) or
-    SystemExit(143) (SIGTERM) is raised; SIGKILL loses up to ``checkpoint_every`` steps. The replay buffer is the large part of a checkpoint (hundreds of MB); a
-    checkpoint folder holding only ``sac_latest.zip`` (a few MB, small enough to keep in version control) also
+    SystemExit(143) (SIGTERM) is raised; SIGKILL loses up to ``checkpoint_every`` steps. The end of training is
+    saved too, so a later call with more steps goes on from it. The replay buffer is the large part of a
+    checkpoint (hundreds of MB); a checkpoint folder holding only ``sac_latest.zip`` (a few MB, small enough to keep in version control) also
     resumes: the buffer is refilled with ``refill_steps`` steps of the loaded policy first (a warning says so). The SB3 checkpoint is SB3's own zip and pickle format: resume only from
     checkpoints you wrote; the shipped artifact is the actor's safetensors file.
 
@@ -234,13 +236,16 @@ def train_expert(
 
     stop: list[int] = []  # signals received; read between environment steps, never mid-update
 
+    def _save(model) -> None:
+        _atomic(model.save, ckpt / "sac_latest.zip")
+        _atomic(model.save_replay_buffer, ckpt / "replay_latest.pkl")
+
     class _Checkpoint(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % checkpoint_every == 0:
                 actor = actor_from_sb3(self.model)
                 actor.save(ckpt / f"actor_{self.num_timesteps:07d}.safetensors")
-                _atomic(self.model.save, ckpt / "sac_latest.zip")
-                _atomic(self.model.save_replay_buffer, ckpt / "replay_latest.pkl")
+                _save(self.model)
                 if eval_episodes:
                     rets = _evaluate(actor)
                     with open(ckpt / "progress.jsonl", "a") as f:
@@ -248,8 +253,7 @@ def train_expert(
                                             "mean": float(np.mean(rets))}) + "\n")
             if stop:
                 if self.num_timesteps % checkpoint_every:  # (a multiple was saved just above)
-                    _atomic(self.model.save, ckpt / "sac_latest.zip")
-                    _atomic(self.model.save_replay_buffer, ckpt / "replay_latest.pkl")
+                    _save(self.model)
                 return False  # ends model.learn
             return True
 
@@ -272,16 +276,13 @@ def train_expert(
             model.learn(total_timesteps=remaining, callback=_Checkpoint(), progress_bar=progress_bar,
                         reset_num_timesteps=reset)
         if stop:
-            import sys
-
             print(f"interrupted at step {model.num_timesteps}: its model and replay buffer are saved in {ckpt}; "
                   "the same call resumes from there", file=sys.stderr)
             if stop[0] == signal.SIGINT:
                 raise KeyboardInterrupt
             raise SystemExit(128 + int(stop[0]))
-        if model.num_timesteps % checkpoint_every:  # the end, between multiples: a longer call resumes from it
-            _atomic(model.save, ckpt / "sac_latest.zip")
-            _atomic(model.save_replay_buffer, ckpt / "replay_latest.pkl")
+        if model.num_timesteps % checkpoint_every:  # the end, between multiples
+            _save(model)
     actor = actor_from_sb3(model)
     actor.save(out)
     return actor
