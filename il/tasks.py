@@ -313,15 +313,15 @@ register_task(_locomotion(
 ))
 register_task(_locomotion(
     "walker2d", "Walker2d-v5", ("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"), 6, 0.008,
-    expert_path=ASSETS / "walker2d_tqc_actor.safetensors",  # interim: 220k of the recipe's steps (results/experts)
-    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0}, expert_return=3360.8,
+    expert_path=ASSETS / "walker2d_tqc_actor.safetensors",  # interim: 370k of the recipe's steps (results/experts)
+    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0}, expert_return=3684.0,
     hidden={"torso angle hidden": (1,), "thigh angle hidden": (2,), "velocities hidden": tuple(range(8, 17))},
     reference_returns=(1.629008, 4592.3),
 ))
 register_task(_locomotion(
     "halfcheetah", "HalfCheetah-v5", ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"), 6, 0.05,
-    expert_path=ASSETS / "halfcheetah_tqc_actor.safetensors",  # interim: 80k of the recipe's steps (results/experts)
-    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0}, expert_return=4467.7,
+    expert_path=ASSETS / "halfcheetah_tqc_actor.safetensors",  # the best at 190k of the recipe's steps (results/experts)
+    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0}, expert_return=7319.5,
     hidden={"torso angle hidden": (1,), "back thigh angle hidden": (2,), "velocities hidden": tuple(range(8, 17))},
     reference_returns=(-280.178953, 12135.0),
 ))
