@@ -168,6 +168,16 @@ class LinearGaussianSSM(SequenceFactorModel):
         if self.inputs not in _INPUTS:
             raise ValueError(f"inputs must be one of {_INPUTS}; got {self.inputs!r}")
 
+    def fit_uses_seed(self, X: Any, *, episode_starts: Any = None) -> bool:
+        """Whether :meth:`fit` on these episodes depends on its ``seed``: only if the subspace start needs more
+        states (the plain states, with ``inputs``) than its canonical directions span (window length x p; see
+        :func:`_initialise`). Otherwise the start and EM are deterministic and every seed gives the same fit, bit
+        for bit, so one fit can serve every seed."""
+        ep = self._episodes(X, episode_starts, None, fitting=True)  # (validation only: nothing is fitted)
+        p = ep.x.shape[1]
+        k = int(self.latent_dim) - (p if self.inputs is not None else 0)
+        return k > _cva_windows(ep, k)[0] * p
+
     # ------------------------------------------------------------------ fitting
     def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
         b = _Batch(ep)
@@ -612,6 +622,21 @@ def _pd(m: torch.Tensor) -> torch.Tensor:
     return _sym((evecs * evals.clamp_min(floor)) @ evecs.T)
 
 
+def _cva_windows(ep: Episodes, k: int) -> tuple[int, torch.Tensor]:
+    """Window length L of the subspace start for k states, and the rows (indices) whose windows fit their episode;
+    the start's canonical directions span at most L p states, the rest are seeded noise."""
+    p = ep.x.shape[1]
+    time, lengths = ep.time, ep.lengths
+    length = np.repeat(lengths, lengths)  # each row's episode length
+    lags = max(math.ceil(k / p) + 1, _INIT_LAGS)
+    while lags > 1 and ((time >= lags) & (time + lags <= length)).sum() < 4 * lags * p:
+        lags -= 1  # short episodes: shorter windows
+    rows = torch.nonzero(torch.as_tensor((time >= lags) & (time + lags <= length)))[:, 0]
+    if len(rows) < 2:
+        return 1, torch.nonzero(torch.as_tensor(time >= 1))[:, 0]
+    return lags, rows
+
+
 def _initialise(ep: Episodes, k: int, seed: int) -> _Theta:
     """Subspace start for EM: canonical variate analysis (CVA) of past and future windows, then least squares.
 
@@ -633,16 +658,7 @@ def _initialise(ep: Episodes, k: int, seed: int) -> _Theta:
     mu = (obs * x).sum(0) / cnt
     sd = ((obs * (x - mu) ** 2).sum(0) / cnt).sqrt().clamp_min(1e-12)
     xs = (x - mu) / sd * obs
-    time, lengths = ep.time, ep.lengths
-    length = np.repeat(lengths, lengths)  # each row's episode length
-    lags = max(math.ceil(k / p) + 1, _INIT_LAGS)
-    while lags > 1 and ((time >= lags) & (time + lags <= length)).sum() < 4 * lags * p:
-        lags -= 1  # short episodes: shorter windows
-    ok = torch.as_tensor((time >= lags) & (time + lags <= length))
-    rows = torch.nonzero(ok)[:, 0]
-    if len(rows) < 2:
-        rows = torch.nonzero(torch.as_tensor(time >= 1))[:, 0]
-        lags = 1
+    lags, rows = _cva_windows(ep, k)
     past = torch.cat([xs[rows - j] for j in range(1, lags + 1)], 1)
     fut = torch.cat([xs[rows + j] for j in range(lags)], 1)
     m = len(rows)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -70,6 +70,25 @@ def run_one(cell_fields: dict[str, Any], seed: int, profile: Profile, out: str, 
     return run_group([cell_fields], seed, profile, out, root)
 
 
+def _seed_free_fit(out: Path, cell: CellConfig, demos: Any, profile: Profile, seed: int) -> Any:
+    """Another seed's saved fit of this cell's model, without its check, when this seed runs no check and the
+    model's fit does not use the seed on these data (``fit_uses_seed``; the same rows): the substitution a fit
+    with ``seed`` would give, bit for bit, without fitting again. None otherwise."""
+    import deconf
+
+    if profile.check_samples > 0 and (profile.check_seeds is None or seed < profile.check_seeds):
+        return None
+    x = np.asarray(demos.states(cell.hidden), dtype=np.float64)
+    for other in sorted((out / "fits").glob(f"{cell.fit_key}__seed*.safetensors")):
+        sub = deconf.load(other)
+        uses_seed = getattr(sub.model, "fit_uses_seed", None)
+        if uses_seed is None or uses_seed(sub.obs, episode_starts=sub.episode_starts):
+            return None
+        if sub.obs.shape == x.shape and np.array_equal(sub.obs, x):
+            return replace(sub, check=None, check_result=None)
+    return None
+
+
 def run_group(cells_fields: Sequence[dict[str, Any]], seed: int, profile: Profile, out: str, root: str | None) -> str:
     """Worker entry point: run cells that share one factor-model fit (or a single cell) with one seed.
 
@@ -96,9 +115,11 @@ def run_group(cells_fields: Sequence[dict[str, Any]], seed: int, profile: Profil
             if fp.exists():
                 sub = deconf.load(fp)
             else:
-                t0 = time.perf_counter()
-                sub, _ = fit_substitute(cell, demos, profile, seed=seed)
-                fit_seconds = time.perf_counter() - t0
+                sub = _seed_free_fit(Path(out), cell, demos, profile, seed)
+                if sub is None:
+                    t0 = time.perf_counter()
+                    sub, _ = fit_substitute(cell, demos, profile, seed=seed)
+                    fit_seconds = time.perf_counter() - t0
                 fp.parent.mkdir(parents=True, exist_ok=True)
                 sub.save(fp)
         res = run_cell(cell, demos, profile, seed=seed, expert=expert, substitution=sub,
