@@ -71,3 +71,24 @@ def smoke_hopper(hopper_actor, tmp_path_factory):
     demos = generate_demonstrations(hopper_actor, 3, seed=0, max_episode_steps=100, progress=False,
                                     root=tmp_path_factory.mktemp("minari"))
     return demos, profile
+
+
+def test_a_sweeps_seeds_without_a_check_make_no_fit(tmp_path, monkeypatch):
+    """run_group end to end: seed 0 fits and checks, seeds 1-2 copy its fit (one fit made, fit_seconds 0, the same
+    R^2 of the hidden dim, no check columns)."""
+    import xarray as xr
+
+    calls: list[int] = []
+    orig = sweep.fit_substitute
+    monkeypatch.setattr(sweep, "fit_substitute", lambda *a, **k: calls.append(k["seed"]) or orig(*a, **k))
+    profile = replace(PROFILES["smoke"], check_seeds=1, check_samples=10)
+    cell = CellConfig(drop_dims=(2,), deconfounder="lgssm", latent_dim=4)
+    fields = {k: getattr(cell, k) for k in cell.__dataclass_fields__}
+    for seed in (0, 1, 2):
+        sweep.run_group([fields], seed, profile, str(tmp_path / "out"), str(tmp_path / "minari"))
+    assert calls == [0]
+    cells = [xr.open_dataset(tmp_path / "out" / "cells" / f"{cell.key}__seed{s}.nc") for s in (0, 1, 2)]
+    assert float(cells[0]["fit_seconds"]) > 0 and np.isfinite(float(cells[0]["pvalue"]))
+    for c in cells[1:]:
+        assert float(c["fit_seconds"]) == 0 and np.isnan(float(c["pvalue"]))
+        assert float(c["r2_z"]) == float(cells[0]["r2_z"])
