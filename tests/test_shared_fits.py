@@ -8,7 +8,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import deconf
 from deconf.il.paper import sweep
 from deconf.il.paper.cell import fit_substitute
 from deconf.il.paper.protocol import PROFILES, CellConfig
@@ -58,7 +57,9 @@ def test_a_seed_without_a_check_reuses_another_seeds_fit_without_its_check(tmp_p
     x = demos.states((2,))
     assert np.array_equal(shared.transform(x[:50], episode_starts=demos.episode_starts[:50]),
                           fresh.transform(x[:50], episode_starts=demos.episode_starts[:50]))
-    other = replace(cell, drop_dims=(3,))  # another setting's rows: not this fit
+    other = replace(cell, drop_dims=(3,))  # a fit saved under another setting's name but of other rows: not used
+    fo = fit_path(tmp_path, other, 0)
+    sub0.save(fo)
     assert sweep._seed_free_fit(tmp_path, other, demos, profile, 1) is None
 
 
