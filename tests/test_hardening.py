@@ -6,6 +6,7 @@ One test per item of the issue; CLI errors are one line on stderr, exit code 2 a
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -345,21 +346,24 @@ def test_sigint_during_startup_prints_no_traceback(tmp_path, x):
     np.save(tmp_path / "x.npy", x)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     # the handler is installed when main starts: an interrupt inside the interpreter's own start-up, before any
-    # deconf code runs, is Python's. The first delay is just past the time this host takes to reach main (measured
-    # now, so a loaded machine does not move it into the interpreter's start-up); the others land in the imports.
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import deconf.cli"], check=True, env=env, cwd=tmp_path)
-    ready = 1.5 * (time.perf_counter() - t0)
-    for delay in (ready, ready + 0.25, ready + 0.65, ready + 1.35):
-        proc = subprocess.Popen([sys.executable, "-m", "deconf.cli", "fit", str(tmp_path / "x.npy"), "-o",
-                                 str(tmp_path / "o")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+    # deconf code runs, is Python's. So the child says when it is about to call main (as the `deconf` script does,
+    # with sys.argv), and the interrupts land from just after that, in the lazy imports of numpy/torch and the fit.
+    # (Timing the start-up beforehand instead failed on a loaded CI host: its first interrupt came before main.)
+    child = ("import os, sys; import deconf.cli as c; "
+             f"sys.argv = ['deconf', 'fit', {str(tmp_path / 'x.npy')!r}, '-o', {str(tmp_path / 'o')!r}]; "
+             "os.write(1, b'r'); sys.exit(c.main())")
+    for delay in (0.02, 0.25, 0.65, 1.35):
+        proc = subprocess.Popen([sys.executable, "-c", child], stderr=subprocess.PIPE, stdout=subprocess.PIPE,
                                 env=env, cwd=tmp_path)
+        assert proc.stdout.read(1) == b"r"
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
+        err = err.decode()
         assert "Traceback" not in err, (delay, err)
         if proc.returncode != 0:  # it may have finished first
             assert proc.returncode == 130 and err.strip() == "deconf: interrupted", (delay, err)
+        shutil.rmtree(tmp_path / "o", ignore_errors=True)
 
 
 def test_model_args_make_pf_and_def_usable_on_real_data(tmp_path, capsys):
