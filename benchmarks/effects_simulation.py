@@ -28,6 +28,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 #: part -> simulation_study keyword arguments (on top of n, m, k and the VAE settings) and its datasets
 PARTS: dict[str, dict] = {
@@ -75,6 +76,17 @@ def run_job(part: str, d: int, out: Path, fast: bool = False) -> Path | None:
     return path
 
 
+def merge_parts(parts: list[Any]) -> Any:
+    """The parts (datasets loaded from netCDF) as one dataset. Their encodings are dropped first: a loaded part's
+    string width (e.g. '<U10' for "identified") would otherwise truncate the other parts' longer names on write."""
+    import xarray as xr
+
+    for d in parts:
+        for v in d.variables.values():
+            v.encoding = {}
+    return xr.merge(parts, compat="no_conflicts", join="outer")
+
+
 def assemble(out: Path, fast: bool = False) -> str | None:
     """Merge the finished jobs into results.nc, results.json and RESULTS.md; None while a job is missing."""
     import numpy as np
@@ -91,7 +103,7 @@ def assemble(out: Path, fast: bool = False) -> str | None:
     for d in parts:
         seconds[d.attrs["part"]] = round(seconds.get(d.attrs["part"], 0.0) + float(d.attrs["seconds"]), 1)
         d.attrs = {}
-    ds = xr.merge(parts, compat="no_conflicts", join="outer")
+    ds = merge_parts(parts)
     order = ["naive", "oracle", "exact", "vae", "vae draws", "ppca", "ppca draws"]
     ds = ds.sel(setting=[s for s in ("identified", "counterexample", "single_cause") if s in ds["setting"].values],
                 estimator=[e for e in order if e in ds["estimator"].values])

@@ -683,7 +683,9 @@ def _effects_data(args: argparse.Namespace) -> tuple[Any, Any, list[str]]:
     arg("--outcome", "-y", required=True, metavar="COLUMN",
         help="the outcome: a CSV header name or a 0-based column index; every other column is a cause"),
     arg("--model", "-m", default="ppca", type=str.lower,
-        help=_RegistryHelp("static factor model of the causes: {static} (default: ppca)")),
+        help=_RegistryHelp("static factor model of the causes: {static} (default: ppca; exact PPCA's Ẑ is affine "
+                           "in the causes, so that design is refused as collinear, with the reason: for "
+                           "deconfounded effects use a nonlinear model, e.g. -m vae)")),
     arg("--latent-dim", "-k", type=_positive, default=None,
         help="latent dimension k (default: chosen among 1-3 by compare's rule)"),
     arg("--outcome-model", choices=["linear", "logistic"], default="linear",
@@ -711,6 +713,11 @@ def _effects(args: argparse.Namespace) -> int:
         except _SeparatedOutcomeError as e:  # the advice in the command line's terms (it takes no estimator)
             raise CLIError(f"{e.reason}; use fewer causes, or --outcome-model linear (a linear probability "
                            "model of the 0/1 outcome)") from None
+        except ValueError as e:
+            if "Use outcome_model='linear'" not in str(e):
+                raise
+            raise CLIError(str(e).replace("outcome_model='logistic'", "--outcome-model logistic")
+                           .replace("Use outcome_model='linear'", "Use --outcome-model linear")) from None
         chosen = " (chosen by compare's rule)" if args.latent_dim is None else ""
         print(f"{args.model} k={res.latent_dim}{chosen} on {causes.shape[0]} rows x {causes.shape[1]} causes; "
               f"outcome {args.outcome} ({args.outcome_model})")

@@ -291,3 +291,53 @@ def test_separated_outcome_is_refused_before_the_factor_model_and_the_cli_offers
     err = capsys.readouterr().err
     assert "separated" in err and "--outcome-model linear" in err and "sklearn" not in err
     assert len(err.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def _load_benchmark():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "effects_simulation.py"
+    spec = importlib.util.spec_from_file_location("effects_simulation", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_merged_parts_keep_every_setting_name(tmp_path):
+    """Parts read back from netCDF carry their string width; merging them must not cut the longer names
+    (the committed results once read 'counterexa' and 'single_cau')."""
+    paths = []
+    for i, setting in enumerate(("identified", "counterexample", "single_cause")):
+        ds = xr.Dataset({"rmse": (("setting", "dataset"), np.full((1, 2), float(i)))},
+                        coords={"setting": [setting], "dataset": [0, 1]})
+        paths.append(tmp_path / f"{i}.nc")
+        ds.to_netcdf(paths[-1])
+    merged = _load_benchmark().merge_parts([xr.load_dataset(p) for p in paths])
+    merged.to_netcdf(tmp_path / "all.nc")
+    back = xr.load_dataset(tmp_path / "all.nc")
+    assert sorted(back["setting"].values) == ["counterexample", "identified", "single_cause"]
+    np.testing.assert_array_equal(back["rmse"].sel(setting="single_cause").values, [2.0, 2.0])
+
+
+def test_committed_study_reproduces_its_results_md():
+    """results/effects/results.nc gives the committed RESULTS.md's table (every setting, every estimator)."""
+    from pathlib import Path
+
+    from deconf.effects import study_table
+
+    root = Path(__file__).resolve().parents[1] / "results" / "effects"
+    ds = xr.load_dataset(root / "results.nc")
+    assert set(ds["setting"].values) == {"identified", "counterexample", "single_cause"}
+    assert study_table(ds).strip() in (root / "RESULTS.md").read_text()
+
+
+def test_cli_names_its_own_option_for_a_non_binary_outcome(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(100, 3))
+    csv = tmp_path / "real.csv"
+    np.savetxt(csv, np.column_stack([a, a[:, 0] + rng.normal(size=100)]), delimiter=",", header="a,b,c,y",
+               comments="")
+    assert main(["effects", str(csv), "--outcome", "y", "--outcome-model", "logistic", "-m", "vae", "-k", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "Use --outcome-model linear" in err and "outcome_model=" not in err and len(err.strip().splitlines()) == 1
