@@ -191,8 +191,17 @@ def validate_groups(groups: Sequence[Sequence[int]], d: int) -> Groups:
 
 
 def group_masks(group_mask: np.ndarray, groups: Groups, d: int) -> np.ndarray:
-    """Expand per-group masks (..., K) to per-column masks (..., d)."""
+    """Expand per-group masks (..., K) to per-column masks (..., d).
+
+    Raises ``ValueError`` if ``groups`` does not partition ``range(d)`` or ``group_mask``'s last axis does not
+    have one entry per group (K = ``len(groups)``); ``TypeError`` for a non-numeric mask or a non-integer ``d``."""
+    d = check_int(d, "d", minimum=1)
+    groups = validate_groups(groups, d)
     g = np.asarray(group_mask)
+    check_array(g, "group_mask", ndim=max(g.ndim, 1), min_rows=0)
+    if g.ndim == 0 or g.shape[-1] != len(groups):
+        raise ValueError(f"group_mask must have one entry per group on its last axis ({len(groups)} groups); got "
+                         f"shape {g.shape}")
     out = np.zeros((*g.shape[:-1], d), dtype=g.dtype)
     for k, cols in enumerate(groups):
         out[..., list(cols)] = g[..., k : k + 1]

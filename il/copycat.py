@@ -140,8 +140,17 @@ class CopycatExpert:
         self.plant_gain = float(plant_gain)
 
     def predict(self, obs: np.ndarray) -> np.ndarray:
-        """Actions for full observations, (n, 2) -> (n, 1) or (2,) -> (1,)."""
-        obs = np.asarray(obs, dtype=np.float64)
+        """Actions for full observations, (n, 2) -> (n, 1) or (2,) -> (1,).
+
+        Raises ``ValueError`` for observations of another shape (e.g. the learner's view, or 5 columns): the
+        expert reads the full observation ``[s_t, o_t]``, 2 columns; ``TypeError`` for non-numeric ones."""
+        from deconf.il.validation import check_array
+
+        arr = check_array(obs, "obs", ndim=(1, 2), min_rows=0, finite=False)
+        if arr.shape[-1] != 2:
+            raise ValueError(f"obs must be full observations [s_t, o_t] of {ENV_ID}, of shape (n, 2) or (2,); got "
+                             f"shape {arr.shape}")
+        obs = arr.astype(np.float64, copy=False)
         return (-self.plant_gain * obs[..., :1]).astype(np.float32)
 
 

@@ -420,8 +420,17 @@ def wrap_input(env: gym.Env, hidden: Sequence[int] = (), prev_action: bool = Fal
     """``env`` (full observations (p,)) wrapped to the policy input ``[x, prev_action, z]``: the ``hidden`` dims
     dropped (:class:`DropObservationDims`), the previous action appended (:class:`PreviousActionObservation`), and
     with ``substitution`` its z of x (:class:`SubstituteObservation`, reading the p' kept columns). The one place
-    these wrappers are stacked (:func:`make_env` and :meth:`deconf.il.input_layout.InputLayout.wrap` call it)."""
-    if hidden:
+    these wrappers are stacked (:func:`make_env` and :meth:`deconf.il.input_layout.InputLayout.wrap` call it).
+
+    Raises ``TypeError`` if ``env`` is not a ``gymnasium.Env``, ``prev_action`` is not True or False, or
+    ``substitution`` has no ``transform``; ``ValueError`` for ``hidden`` dims the observation cannot drop."""
+    from deconf.il.validation import check_flag
+
+    if not isinstance(env, gym.Env):
+        raise TypeError(f"env must be a gymnasium.Env (e.g. gymnasium.make(...)); got {type(env).__name__}")
+    check_flag(prev_action, "prev_action")
+    _check_substitution(substitution)
+    if hidden is not None and not (hasattr(hidden, "__len__") and len(hidden) == 0):  # arrays too; () hides none
         env = DropObservationDims(env, hidden)
     p = env.observation_space.shape[0]
     if prev_action:

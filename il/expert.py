@@ -117,10 +117,19 @@ def load_expert(path: str | Path | None = None, *, task: Any = "hopper") -> Expe
 
 
 def actor_from_sb3(sac_model) -> ExpertActor:
-    """Copy the actor of a stable-baselines3 SAC model into an :class:`ExpertActor`."""
-    pol = sac_model.policy.actor
-    obs_dim = sac_model.observation_space.shape[0]
-    act_dim = sac_model.action_space.shape[0]
+    """Copy the actor of a stable-baselines3 SAC model into an :class:`ExpertActor`.
+
+    Raises ``TypeError`` if ``sac_model`` is not a SAC-style model (an SB3 SAC or TQC: ``policy.actor`` with
+    ``latent_pi`` and ``mu``, and flat ``Box`` observation and action spaces)."""
+    pol = getattr(getattr(sac_model, "policy", None), "actor", None)
+    obs_shape = getattr(getattr(sac_model, "observation_space", None), "shape", None)
+    act_shape = getattr(getattr(sac_model, "action_space", None), "shape", None)
+    if (not isinstance(getattr(pol, "latent_pi", None), nn.Module)
+            or not isinstance(getattr(pol, "mu", None), nn.Module)
+            or obs_shape is None or len(obs_shape) != 1 or act_shape is None or len(act_shape) != 1):
+        raise TypeError(f"sac_model must be a stable-baselines3 SAC or TQC model (policy.actor with latent_pi and "
+                        f"mu, flat Box observation and action spaces); got {type(sac_model).__name__}")
+    obs_dim, act_dim = obs_shape[0], act_shape[0]
     hidden = tuple(m.out_features for m in pol.latent_pi if isinstance(m, nn.Linear))
     actor = ExpertActor(obs_dim, act_dim, hidden)
     actor.latent_pi.load_state_dict(pol.latent_pi.state_dict())

@@ -95,17 +95,24 @@ def velocity_integral(x: Any, columns: Sequence[int], *, episode_starts: Any = N
     Returns
     -------
     ndarray of shape (N, len(columns))
+
+    Raises
+    ------
+    TypeError
+        If ``x`` is not numeric, ``columns`` holds something other than integers, or ``dt`` is not a number.
+    ValueError
+        If ``x`` is not 2-D or holds NaN / inf, ``columns`` is empty, repeats a column or is out of range, or
+        ``dt`` is not a finite number > 0.
     """
-    xn = np.asarray(x, dtype=np.float64)
-    if xn.ndim != 2:
-        raise ValueError(f"x must be 2-D (N, p); got shape {xn.shape}")
-    cols = [int(c) for c in columns]
-    if not cols or any(not 0 <= c < xn.shape[1] for c in cols):
-        raise ValueError(f"columns must be a non-empty list of indices in [0, {xn.shape[1]}); got {list(columns)}")
+    from .validation import check_array, check_columns, check_number
+
+    xn = check_array(x, "x", min_rows=0).astype(np.float64, copy=False)
+    cols = list(check_columns(columns, "columns", xn.shape[1], what="columns of x"))
+    dt = check_number(dt, "dt", minimum=0.0, strict=True)
     starts = _starts(episode_starts, xn.shape[0])
     v = xn[:, cols]
     inc = np.zeros_like(v)
-    inc[1:] = 0.5 * float(dt) * (v[1:] + v[:-1])
+    inc[1:] = 0.5 * dt * (v[1:] + v[:-1])
     inc[starts] = 0.0
     out = np.cumsum(inc, axis=0)
     first = np.flatnonzero(starts)
@@ -123,18 +130,26 @@ class VelocityIntegralFilter:
     Parameters
     ----------
     columns : sequence of int
-        Columns of x to integrate.
+        Columns of x to integrate (distinct, 0-based).
     num_envs : int
     dt : float
+        Seconds per step, > 0.
+
+    Raises
+    ------
+    TypeError
+        If ``columns`` holds something other than integers, ``num_envs`` is not an integer or ``dt`` not a number.
+    ValueError
+        If ``columns`` is empty, repeats a column or has a negative one, ``num_envs`` < 1, or ``dt`` is not a
+        finite number > 0; :meth:`step` if ``x`` has the wrong shape or NaN / inf in a row it advances.
     """
 
     def __init__(self, columns: Sequence[int], num_envs: int = 1, *, dt: float = 0.008) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer; got {num_envs!r}")
-        self.columns = tuple(int(c) for c in columns)
-        if not self.columns:
-            raise ValueError("columns must not be empty")
-        self.num_envs, self.dt = int(num_envs), float(dt)
+        from .validation import check_columns, check_int, check_number
+
+        self.num_envs = check_int(num_envs, "num_envs", minimum=1)
+        self.columns = check_columns(columns, "columns", None, what="columns of x")
+        self.dt = check_number(dt, "dt", minimum=0.0, strict=True)
         self._z = np.zeros((self.num_envs, len(self.columns)))
         self._v = np.zeros((self.num_envs, len(self.columns)))
         self._first = np.ones(self.num_envs, dtype=bool)
@@ -148,12 +163,19 @@ class VelocityIntegralFilter:
 
     def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
         """Observe x_t (num_envs, p); return the integrals up to t (num_envs, len(columns))."""
-        xn = np.asarray(x, dtype=np.float64)
-        if xn.ndim != 2 or xn.shape[0] != self.num_envs or xn.shape[1] <= max(self.columns):
-            raise ValueError(f"x must have shape ({self.num_envs}, p) with p > {max(self.columns)}; got {xn.shape}")
+        from .validation import check_array
+
+        xn = check_array(x, "x", min_rows=0, finite=False).astype(np.float64, copy=False)
+        if xn.shape[0] != self.num_envs or xn.shape[1] <= max(self.columns):
+            raise ValueError(f"x must have shape ({self.num_envs}, p) with p > {max(self.columns)} (one row per env, "
+                             f"the integrated columns {list(self.columns)} among them); got shape {xn.shape}")
         go = np.ones(self.num_envs, dtype=bool) if env_mask is None else np.asarray(env_mask)
         if go.shape != (self.num_envs,) or go.dtype != bool:
-            raise ValueError(f"env_mask must be a bool array of shape ({self.num_envs},)")
+            raise ValueError(f"env_mask must be a bool array of shape ({self.num_envs},); got {go.dtype} {go.shape}")
+        bad = go & ~np.isfinite(xn).all(axis=1)
+        if bad.any():
+            raise ValueError(f"x contains NaN or inf in the row(s) of env(s) {np.flatnonzero(bad).tolist()}, which "
+                             f"this step advances; the online filter needs finite observations")
         v = xn[:, list(self.columns)]
         inc = np.where(self._first[:, None], 0.0, 0.5 * self.dt * (v + self._v))
         z = np.where(self._first[:, None], 0.0, self._z + inc)

@@ -132,16 +132,21 @@ def check_array(x: Any, name: str, *, ndim: int | tuple[int, ...] = 2, min_rows:
     return arr
 
 
-def check_columns(columns: Any, name: str, n: int, *, allow_empty: bool = False,
+def check_columns(columns: Any, name: str, n: int | None, *, allow_empty: bool = False,
                   what: str = "input columns") -> tuple[int, ...]:
-    """Distinct integer indices in ``range(n)`` (in the given order); ``what`` names the n things indexed."""
+    """Distinct integer indices in ``range(n)`` (in the given order); ``what`` names the n things indexed.
+
+    ``n=None`` when the width is not known yet (e.g. an online filter before its first row): the indices must
+    then only be non-negative (0-based; a negative index would quietly count from the end)."""
     if isinstance(columns, (str, bytes)) or not hasattr(columns, "__iter__"):
         raise TypeError(f"{name} must be a sequence of integers; got {columns!r}")
     out = []
     for c in columns:
         if isinstance(c, (bool, np.bool_)) or not isinstance(c, (int, np.integer)):
             raise TypeError(f"{name} must hold integers; got {c!r} in {columns!r}")
-        if not 0 <= c < n:
+        if n is None and c < 0:
+            raise ValueError(f"{name}: {int(c)} is negative; {what} are 0-based indices >= 0")
+        if n is not None and not 0 <= c < n:
             raise ValueError(f"{name}: {int(c)} is out of range for {n} {what} (0-based)")
         out.append(int(c))
     if len(set(out)) != len(out):
