@@ -52,12 +52,11 @@ from deconf.il.benchmark import TRANSITIONS, WINDOWS, first_transitions, positio
 from deconf.il.fca import FCASettings
 from deconf.il.history_bc import History
 from deconf.il.palr import PALRSettings
-from deconf.il.paper.protocol import PROFILES, Profile, eval_seed
+from deconf.il.paper.protocol import PROFILES, SEQUENCE_MODELS, Profile, eval_seed
 from deconf.il.tasks import Task, get_task
 
-SEQUENCE_MODELS = ("lgssm", "dmm")
 #: rows that do not depend on W (one per seed); the others have one row per window
-SINGLE = ("expert", "oracle", "history", "lgssm", "dmm", "rollouts")
+SINGLE = ("expert", "oracle", "history", *SEQUENCE_MODELS, "rollouts")
 LABELS = {"expert": "expert (full observation)", "oracle": "oracle BC (full observation)", "bc": "BC-OH",
           "fca": "FCA", "palr": "PALR", "dagger": "DAgger (expert-query budget)", "history": "BC + history control",
           "lgssm": "BC + LGSSM z", "dmm": "BC + DMM z", "mask": "deconf: guarded mask search (refit)",
