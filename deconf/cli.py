@@ -699,17 +699,26 @@ def _effects_data(args: argparse.Namespace) -> tuple[Any, Any, list[str]]:
     NO_FIGURES,
 )
 def _effects(args: argparse.Namespace) -> int:
-    from deconf.effects import _SeparatedOutcomeError, estimate_effects
+    import warnings
+
+    from deconf.effects import NearCollinearWarning, _SeparatedOutcomeError, estimate_effects
 
     staged = _staged_out_dir(args) if args.out_dir is not None else contextlib.nullcontext(None)
     with staged as out:
         kwargs = _model_kwargs(args.model, args.model_arg)
         causes, y, names = _effects_data(args)
         try:
-            res = estimate_effects(causes, y, model=args.model, latent_dim=args.latent_dim,
-                                   outcome_model=args.outcome_model, n_draws=args.draws, level=args.level,
-                                   standardize=args.standardize, cause_names=names, model_kwargs=kwargs,
-                                   seed=args.seed)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", NearCollinearWarning)
+                res = estimate_effects(causes, y, model=args.model, latent_dim=args.latent_dim,
+                                       outcome_model=args.outcome_model, n_draws=args.draws, level=args.level,
+                                       standardize=args.standardize, cause_names=names, model_kwargs=kwargs,
+                                       seed=args.seed)
+            for w in caught:  # one line each, not Python's two-line warning
+                if issubclass(w.category, NearCollinearWarning):
+                    print(f"deconf effects: warning: {w.message}", file=sys.stderr)
+                else:
+                    warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         except _SeparatedOutcomeError as e:  # the advice in the command line's terms (it takes no estimator)
             raise CLIError(f"{e.reason}; use fewer causes, or --outcome-model linear (a linear probability "
                            "model of the 0/1 outcome)") from None

@@ -24,15 +24,16 @@ from __future__ import annotations
 
 import json
 import statistics
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
 __all__ = [
-    "estimate_effects", "EffectEstimates", "CollinearDesignError", "simulate_effects", "EffectSimulation",
-    "exact_posterior_mean", "simulation_study", "study_table", "OUTCOME_MODELS", "COLLINEAR_TOL", "CAUSE_KINDS",
-    "STUDY_SETTINGS", "STUDY_OUTCOMES",
+    "estimate_effects", "EffectEstimates", "CollinearDesignError", "NearCollinearWarning", "simulate_effects",
+    "EffectSimulation", "exact_posterior_mean", "simulation_study", "study_table", "OUTCOME_MODELS", "COLLINEAR_TOL",
+    "NEAR_COLLINEAR_R2", "CAUSE_KINDS", "STUDY_SETTINGS", "STUDY_OUTCOMES",
 ]  # fmt: skip
 
 #: the outcome models known by name (any scikit-learn estimator with ``coef_`` is accepted too)
@@ -42,12 +43,19 @@ OUTCOME_MODELS = ("linear", "logistic")
 #: collinear: its variance inflation factor exceeds 1e6, so its effect is not identified (only rounding separates it)
 COLLINEAR_TOL = 1e-6
 
+#: a latent of Ẑ whose R² on the causes exceeds this (but is not collinear) draws a :class:`NearCollinearWarning`
+NEAR_COLLINEAR_R2 = 0.99
+
 #: the kinds of causes :func:`simulate_effects` draws
 CAUSE_KINDS = ("binomial", "counts", "binary", "gaussian")
 
 #: the smallest eigenvalue of the logistic information per row (standardized columns) below which the outcome
 #: counts as separated: a direction along which the fitted probabilities are all 0 or 1
 _SEPARATION_INFO = 1e-7
+
+
+class NearCollinearWarning(UserWarning):
+    """Ẑ is almost (not exactly) a linear function of the causes: the effects rest on its small nonlinear part."""
 
 
 class CollinearDesignError(ValueError):
@@ -664,6 +672,28 @@ def estimate_effects(
     JASA 114(528), 1611-1615.
     Rubin, D. B. (1987). Multiple Imputation for Nonresponse in Surveys. Wiley.
     White, H. (1980). A heteroskedasticity-consistent covariance matrix estimator. Econometrica 48(4), 817-838.
+
+    Examples
+    --------
+    Six binomial causes driven by one confounder (:func:`simulate_effects`), Ẑ from a small VAE:
+
+    >>> import deconf
+    >>> from deconf.effects import CollinearDesignError, simulate_effects
+    >>> sim = simulate_effects(300, 6, 1, seed=0)
+    >>> res = deconf.estimate_effects(sim.causes, sim.outcome, model="vae", latent_dim=1, check=False, n_draws=5,
+    ...                               model_kwargs={"max_steps": 200}, seed=0)
+    >>> res.naive.shape, res.deconfounded.shape, res.interval.shape, res.cause_names[:2], res.scale
+    ((6,), (6,), (6, 2), ('cause_0', 'cause_1'), 'outcome')
+    >>> bool(((res.interval[:, 0] < res.deconfounded) & (res.deconfounded < res.interval[:, 1])).all())
+    True
+
+    Exact PPCA's Ẑ is affine in the causes, so that design is refused rather than answered:
+
+    >>> try:
+    ...     deconf.estimate_effects(sim.causes, sim.outcome, model="ppca", latent_dim=1, check=False)
+    ... except CollinearDesignError as err:
+    ...     print(len(err.causes), err.latents)
+    6 (0,)
     """
     from deconf.models.validation import check_seed
 
@@ -701,6 +731,10 @@ def estimate_effects(
         raise ValueError("the substitution's z holds NaN or inf; refit it (e.g. with standardize=True)")
     a_std = _standardize(a)[0]
     r2 = _check_design(a_std, z, names, substitution.model.kind)
+    if float(r2.max()) > NEAR_COLLINEAR_R2:
+        warnings.warn(f"Ẑ is almost a linear function of the causes (largest R² of a latent {float(r2.max()):.4f} > "
+                      f"{NEAR_COLLINEAR_R2}): the deconfounded effects rest on its small nonlinear part; expect wide "
+                      "intervals and check the factor model (latent_r2)", NearCollinearWarning, stacklevel=2)
     if fitted_here and check:  # after the design is known to be identified: a refused design costs no check
         from deconf.checks import predictive_check
 
@@ -1086,8 +1120,10 @@ def simulation_study(
                 for s in subs:
                     j = methods.index(s)
                     try:
-                        r = estimate_effects(a, sim.outcome, substitution=fitted[s], outcome_model=kind,
-                                             n_draws=n_draws, seed=seed + data_index)
+                        with warnings.catch_warnings():  # the study records max_latent_r2 itself
+                            warnings.simplefilter("ignore", NearCollinearWarning)
+                            r = estimate_effects(a, sim.outcome, substitution=fitted[s], outcome_model=kind,
+                                                 n_draws=n_draws, seed=seed + data_index)
                     except CollinearDesignError:
                         metric["refused"][i, o, j, d] = metric["refused"][i, o, methods.index(f"{s} draws"), d] = 1.0
                         continue

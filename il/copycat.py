@@ -126,6 +126,9 @@ class CopycatExpert:
     ----------
     plant_gain : float
         Must match the environment's ``plant_gain``.
+    obs_dim : int
+        Width of the full observations it is given: 2 for the copycat env ``[s_t, o_t]``, 3 for
+        :class:`deconf.il.toys.ActuatorLeakEnv`; another width is refused (e.g. the learner's view by mistake).
 
     Examples
     --------
@@ -136,20 +139,23 @@ class CopycatExpert:
     ((2, 1), True)
     """
 
-    def __init__(self, plant_gain: float = 2.0) -> None:
+    def __init__(self, plant_gain: float = 2.0, *, obs_dim: int = 2) -> None:
+        from deconf.il.validation import check_int
+
         self.plant_gain = float(plant_gain)
+        self.obs_dim = check_int(obs_dim, "obs_dim", minimum=1)
 
     def predict(self, obs: np.ndarray) -> np.ndarray:
-        """Actions for full observations, (n, 2) -> (n, 1) or (2,) -> (1,).
+        """Actions for full observations, (n, obs_dim) -> (n, 1) or (obs_dim,) -> (1,).
 
-        Raises ``ValueError`` for observations of another shape (e.g. the learner's view, or 5 columns): the
-        expert reads the full observation ``[s_t, o_t]``, 2 columns; ``TypeError`` for non-numeric ones."""
+        Raises ``ValueError`` for observations of another width (e.g. the learner's view); ``TypeError`` for
+        non-numeric ones."""
         from deconf.il.validation import check_array
 
         arr = check_array(obs, "obs", ndim=(1, 2), min_rows=0, finite=False)
-        if arr.shape[-1] != 2:
-            raise ValueError(f"obs must be full observations [s_t, o_t] of {ENV_ID}, of shape (n, 2) or (2,); got "
-                             f"shape {arr.shape}")
+        if arr.shape[-1] != self.obs_dim:
+            raise ValueError(f"obs must be full observations of shape (n, {self.obs_dim}) or ({self.obs_dim},) "
+                             f"(the true state s_t in column 0); got shape {arr.shape}")
         obs = arr.astype(np.float64, copy=False)
         return (-self.plant_gain * obs[..., :1]).astype(np.float32)
 

@@ -159,6 +159,32 @@ def dagger(
         ``iterations``, a negative ``seed``, or ``train_kwargs`` naming a setting train_bc does not take (or
         ``seed``). ``episode_ids`` and ``val_frac`` in ``train_kwargs`` are dropped (the expert's labels belong to
         no demonstration episode).
+
+    Examples
+    --------
+    On the copycat env (:mod:`deconf.il.copycat`), BC on ``[o_t, a_{t-1}]`` copies the previous action and loses
+    the unstable plant; two DAgger rounds of 4 episodes with the expert's labels on the learner's own states:
+
+    >>> import tempfile
+    >>> from deconf.il.bc import train_bc
+    >>> from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
+    >>> from deconf.il.dagger import dagger
+    >>> from deconf.il.demonstrations import generate_demonstrations
+    >>> from deconf.il.envs import make_env
+    >>> from deconf.il.evaluate import evaluate
+    >>> with tempfile.TemporaryDirectory() as root:
+    ...     demos = generate_demonstrations(CopycatExpert(), 20, seed=0, env_id=ENV_ID, dataset_id="doc/copycat-v0",
+    ...                                     root=root, progress=False)
+    >>> x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)
+    >>> env_fn = lambda: make_env(ENV_ID, drop_dims=LEAK_DROP_DIMS, prev_action=True)
+    >>> recipe = {"epochs": 20, "hidden": (64, 64), "members": 1}
+    >>> res = dagger(CopycatExpert(), env_fn, x, demos.actions, iterations=2, episodes_per_iteration=4,
+    ...              expert_labels=600, seed=0, train_kwargs=recipe)
+    >>> res.returns.shape, res.episodes, 0 < res.expert_queries <= 600
+    ((2, 4), 8, True)
+    >>> bc = train_bc(x, demos.actions, robust=True, seed=0, progress=False, **recipe)
+    >>> bool(evaluate(res.policy, env_fn, 8, seed=100).mean > evaluate(bc, env_fn, 8, seed=100).mean)
+    True
     """
     _check_dagger_args(expert, make_env_fn, inputs, actions, iterations, episodes_per_iteration, expert_labels, seed,
                        train_kwargs, wrap_vector, state_fn, progress, fit)

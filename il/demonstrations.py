@@ -52,6 +52,22 @@ class Demonstrations:
         Reset seed of each episode.
     dropped_dims : tuple of int
         0-based state dims hidden from the learner by :meth:`states` (default for ``drop_dims``).
+
+    Examples
+    --------
+    Two episodes (3 + 2 rows) of a 2-dim state and a 1-dim action, built from arrays:
+
+    >>> import numpy as np
+    >>> from deconf.il.demonstrations import Demonstrations
+    >>> demos = Demonstrations(observations=np.arange(10.0).reshape(5, 2), actions=np.arange(1.0, 6.0)[:, None],
+    ...                        rewards=np.ones(5), episode_ids=np.array([0, 0, 0, 1, 1]),
+    ...                        episode_seeds=np.array([0, 1]))
+    >>> len(demos), demos.n_episodes, demos.episode_starts.tolist(), demos.episode_returns.tolist()
+    (5, 2, [True, False, False, True, False], [3.0, 2.0])
+    >>> demos.prev_actions.ravel().tolist()  # zeros at each episode's start
+    [0.0, 1.0, 2.0, 0.0, 4.0]
+    >>> demos.inputs(drop_dims=(0,), prev_action=True).tolist()  # [x, previous action], state dim 0 hidden
+    [[1.0, 0.0], [3.0, 1.0], [5.0, 2.0], [7.0, 0.0], [9.0, 4.0]]
     """
 
     observations: np.ndarray
@@ -446,6 +462,25 @@ def generate_demonstrations(
     ValueError
         For ``n_episodes`` or ``max_episode_steps`` below 1, a negative seed, a malformed ``dataset_id``, a policy
         that is not deterministic or returns actions of the wrong width or NaN.
+
+    Examples
+    --------
+    Two 50-step episodes of the copycat env's expert (:mod:`deconf.il.copycat`, no MuJoCo) in a temporary root:
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from deconf.il.copycat import ENV_ID, CopycatExpert
+    >>> from deconf.il.demonstrations import generate_demonstrations
+    >>> with tempfile.TemporaryDirectory() as root:
+    ...     kw = dict(seed=0, env_id=ENV_ID, dataset_id="doc/copycat-v0", root=root, max_episode_steps=50,
+    ...               progress=False)
+    ...     demos = generate_demonstrations(CopycatExpert(), 2, **kw)
+    ...     cached = generate_demonstrations(CopycatExpert(), 2, **kw)  # the same key: loaded, not rolled out
+    >>> len(demos), demos.episode_seeds.tolist(), demos.observations.shape, demos.actions.shape
+    (100, [0, 1], (100, 2), (100, 1))
+    >>> expert_actions = CopycatExpert().predict(demos.observations)
+    >>> np.array_equal(cached.observations, demos.observations), np.allclose(demos.actions, expert_actions)
+    (True, True)
     """
     import minari
 

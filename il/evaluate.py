@@ -116,6 +116,28 @@ def evaluate(
         If ``policy_fn``, ``make_env_fn`` or ``wrap_vector`` is not callable, or a count or seed is not an integer.
     ValueError
         For ``n_episodes`` or ``num_envs`` below 1, a negative ``seed``, or actions of the wrong width or with NaN.
+
+    Examples
+    --------
+    The expert of the copycat env (:mod:`deconf.il.copycat`, no MuJoCo) on four seeded episodes:
+
+    >>> from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
+    >>> from deconf.il.envs import make_env
+    >>> from deconf.il.evaluate import evaluate
+    >>> result = evaluate(CopycatExpert(), lambda: make_env(ENV_ID), 4, seed=100)
+    >>> result.returns.shape, result.lengths.tolist(), result.seeds.tolist()
+    ((4,), [200, 200, 200, 200], [100, 101, 102, 103])
+    >>> bool(result.ci_low <= result.mean <= result.ci_high)
+    True
+
+    A plain callable on the learner's view (the noisy sensor alone) works too, and episode j's return does not
+    depend on how many sub-environments run side by side:
+
+    >>> sensor_env = lambda: make_env(ENV_ID, drop_dims=LEAK_DROP_DIMS)
+    >>> one = evaluate(lambda obs: -2.0 * obs, sensor_env, 4, seed=100, num_envs=1)
+    >>> four = evaluate(lambda obs: -2.0 * obs, sensor_env, 4, seed=100, num_envs=4)
+    >>> bool((one.returns == four.returns).all())
+    True
     """
     act = _as_policy_fn(policy_fn)
     check_callable(make_env_fn, "make_env_fn")

@@ -27,17 +27,17 @@ reimplementation of FCA (KAIST-AILab/palr, ``train.py`` and ``imitation/fca.py``
 follow: 5 adversary steps per policy step (``inner_steps = 5``) and the bottleneck ``beta = 0.01`` on the
 minibatch *sum* (``info_bottleneck_loss_coef``, ``0.5 * (h ** 2).sum()``). The authors' code takes one adversary
 step, at a policy learning rate 5x below ours, and no bottleneck (it keeps the checkpoint with the best
-validation loss, which stops before a divergence). What we measured without them: with one step the game diverged
-on :class:`~deconf.il.toys.ActuatorLeakEnv` (the BC error grew to 10x the action variance on 2 of 3 seeds), as did
-weight 2.0 with 5 steps; with 5 steps but no bottleneck, on positions-only Hopper-v5 (W = 2, 30k transitions) the
-embedding norm grew from 6 to 1e6 within 10 epochs, the BC error to 1.1 (3.5x the action variance) and the return
-to 7-50; with the bottleneck the BC error fell steadily to 0.018 over 50 epochs. (The bottleneck is on the sum, so
-its pull grows with the minibatch: 256 rows here, 1024 in PALR's code.) Our choices: no BatchNorm in the encoder
-(the code has one after each hidden layer), the robust BC recipe of :mod:`deconf.il.history_bc` (tanh-bounded output,
-AdamW 1e-4 for the policy, a 3-member ensemble, each member with its own adversary), ``train_bc``'s 50 epochs of
-minibatches of 256 at lr 1e-3 (adversary 2e-3) instead of 300k steps of 64 at 2e-4 with early stopping and
-learning-rate decay on a validation loss, and squared errors averaged over action columns (the code sums them; the
-ratio of the two terms is the same when a_{t-1} and a_t have the same width).
+validation loss, which stops before a divergence). We keep PALR's choices because our loop trains for a fixed
+number of epochs and keeps the last iterate: with one adversary step, or with the weight 2.0 of the authors' Hopper
+command even at 5 steps, the game can diverge, and without the bottleneck the encoder blows the embedding up and
+the BC error grows instead of falling (the runs that showed it are in the documentation's imitation-learning
+guide). (The bottleneck is on the sum, so its pull grows with the minibatch: 256 rows here, 1024 in PALR's code.)
+Our choices: no BatchNorm in the encoder (the code has one after each hidden layer), the robust BC recipe of
+:mod:`deconf.il.history_bc` (tanh-bounded output, AdamW 1e-4 for the policy, a 3-member ensemble, each member
+with its own adversary), ``train_bc``'s 50 epochs of minibatches of 256 at lr 1e-3 (adversary 2e-3) instead of 300k
+steps of 64 at 2e-4 with early stopping and learning-rate decay on a validation loss, and squared errors averaged
+over action columns (the code sums them; the ratio of the two terms is the same when a_{t-1} and a_t have the same
+width).
 
 References
 ----------
@@ -163,6 +163,34 @@ def train_fca(inputs: Any, actions: Any, prev_actions: Any, settings: FCASetting
     References
     ----------
     Wen, Lin, Darrell, Jayaraman & Gao 2020, Sec. 4 (the target-conditioned adversary).
+
+    Examples
+    --------
+    The actuator-leak toy (:class:`~deconf.il.toys.ActuatorLeakEnv`, no MuJoCo), whose two effort readings give the
+    previous action away: 10 expert episodes, histories of W = 2 frames, a small FCA for 3 epochs:
+
+    >>> import tempfile
+    >>> from deconf.il.demonstrations import generate_demonstrations
+    >>> from deconf.il.evaluate import evaluate
+    >>> from deconf.il.history_bc import History
+    >>> from deconf.il.toys import ACTUATOR_LEAK_COLUMNS, ACTUATOR_LEAK_ID
+    >>> expert = lambda obs: -2.0 * obs[:, :1]  # dead-beat on the true state s_t (column 0)
+    >>> with tempfile.TemporaryDirectory() as root:
+    ...     demos = generate_demonstrations(expert, 10, seed=0, env_id=ACTUATOR_LEAK_ID,
+    ...                                     dataset_id="doc/actuator-leak-v0", root=root, progress=False)
+    >>> history = History(2, ACTUATOR_LEAK_COLUMNS)
+    >>> x = history.inputs(demos)  # [o_t, e_t, o_{t-1}, e_{t-1}]: sensor and actuator effort, two frames
+    >>> x.shape, demos.prev_actions.shape
+    ((1000, 4), (1000, 1))
+    >>> from deconf.il.fca import FCASettings, train_fca
+    >>> small = FCASettings(epochs=3, members=1, encoder_hidden=(32,), embedding_dim=8, head_hidden=(32,),
+    ...                     adversary_hidden=(32,))
+    >>> policy = train_fca(x, demos.actions, demos.prev_actions, small, seed=0)
+    >>> policy.predict(x[:5]).shape
+    (5, 1)
+    >>> env_fn, wrap = history.env_fn(ACTUATOR_LEAK_ID), history.wrap_vector()  # the same inputs, online
+    >>> evaluate(policy, env_fn, 3, seed=1000, wrap_vector=wrap).returns.shape
+    (3,)
     """
     settings = FCASettings() if settings is None else settings
     if not isinstance(settings, FCASettings):

@@ -12,9 +12,9 @@ an unpenalized intercept; returns optionally standardized so ``tau`` is in units
 deviation). The graph is the mode ``G_k = [w_k > 0]``, or with ``parsimony = c > 0`` the *sparse* mode
 ``G_k = [w_k > c * sd_k]``: the ridge fit is the posterior mean of a Bayesian linear regression (prior
 ``w ~ N(0, s^2 / alpha)``), ``sd_k`` its posterior standard deviation, and a group is kept only when the
-returns say it helps (with ``c = 1``, posterior probability about 0.84 that ``w_k > 0``); a group the returns
-cannot tell apart is dropped rather than kept on a coin flip (causal minimality). Budget:
-``iterations * episodes_per_iteration`` episodes.
+returns say it helps (its posterior probability that ``w_k > 0`` exceeds ``Phi(c)``, ``Phi`` the standard
+normal CDF); a group the returns cannot tell apart is dropped rather than kept on a coin flip (causal minimality).
+Budget: ``iterations * episodes_per_iteration`` episodes.
 
 **Expert query** (``mode="expert"``): each iteration rolls out E episodes under sampled graphs, and the
 expert labels every visited state (from the env's true state, :mod:`deconf.il.expert_labels`; the label
@@ -705,6 +705,39 @@ def mask_intervention(
     ValueError
         If ``policy`` is not graph-conditioned, ``mode`` is unknown, expert mode lacks an ``expert`` or has fewer
         labels than iterations, ``seed`` is negative, or ``groups`` do not partition the mask columns.
+
+    Examples
+    --------
+    On the copycat env (:mod:`deconf.il.copycat`) the learner sees ``[o_t, a_{t-1}]`` and the right graph keeps
+    the sensor and drops the previous action. A graph-conditioned BC on 20 demonstrations:
+
+    >>> import tempfile
+    >>> from deconf.il.bc import train_bc
+    >>> from deconf.il.copycat import ENV_ID, LEAK_DROP_DIMS, CopycatExpert
+    >>> from deconf.il.demonstrations import generate_demonstrations
+    >>> from deconf.il.envs import make_env
+    >>> from deconf.il.mask_intervention import MaskInterventionConfig, mask_intervention
+    >>> with tempfile.TemporaryDirectory() as root:
+    ...     demos = generate_demonstrations(CopycatExpert(), 20, seed=0, env_id=ENV_ID, dataset_id="doc/copycat-v0",
+    ...                                     root=root, progress=False)
+    >>> x = demos.inputs(LEAK_DROP_DIMS, prev_action=True)
+    >>> policy = train_bc(x, demos.actions, epochs=20, hidden=(64, 64), members=1, graph_conditioned=True, seed=0,
+    ...                   progress=False)
+    >>> env_fn = lambda: make_env(ENV_ID, drop_dims=LEAK_DROP_DIMS, prev_action=True)
+
+    Policy execution: 4 rounds of 4 episodes under sampled graphs, the returns fitted on the graphs:
+
+    >>> out = mask_intervention(policy, env_fn, MaskInterventionConfig(iterations=4, episodes_per_iteration=4),
+    ...                         seed=0, progress=False)
+    >>> out.mask.tolist(), out.groups, out.episodes, out.expert_queries, out.returns.shape
+    ([1, 0], ((0,), (1,)), 16, 0, (4, 4))
+
+    Expert query: the expert labels the visited states and all 4 graphs are scored by their imitation loss:
+
+    >>> cfg = MaskInterventionConfig(mode="expert", iterations=3, episodes_per_iteration=4, expert_labels=600)
+    >>> out = mask_intervention(policy, env_fn, cfg, expert=CopycatExpert(), seed=0, progress=False)
+    >>> out.mask.tolist(), out.graphs.shape, 0 < out.expert_queries <= 600
+    ([1, 0], (4, 2), True)
     """
     _check_graph_policy(policy)
     check_callable(make_env_fn, "make_env_fn")

@@ -30,14 +30,12 @@ mean, AdamW 1e-4, a 3-member ensemble each with its own penalty), ``train_bc``'s
 at lr 1e-3 instead of 500k Adam steps of 1024 at lr 3e-4, and the last iterate instead of the code's checkpoint
 with the best evaluation return (which selects on the environment).
 
-What we measured on :class:`~deconf.il.toys.ActuatorLeakEnv` (40 expert episodes, W = 2, one member for PALR and
-FCA and the robust 3-member BC for BC-OH, 5 training seeds x 20 episodes; expert 96, BC on the clean sensor alone
-about 65): BC-OH 20.6 (10 epochs) / 33.5 (20), PALR 27.1 / 28.7, PALR with ``regularize="action"`` and weight 1
-40.4 / 48.7 (every seed above BC-OH's mean), FCA 51.3 / 57.2. The embedding penalty is escapable: with a fixed
-bandwidth the encoder can shrink ``phi`` (and the head scale back up) and the kernel stops seeing the leak; on the
-toy the median squared distance between embeddings fell from 3.9 to 0.04 over 20 epochs and the penalty from 0.14
-to 0.005 while the BC error stayed put, and the policy's linear weight on the leaked actuator channel (1.16 in the
-expert's data, 1.08-1.13 for BC-OH on 2 x 64) fell only to 0.92-1.04, against 0.50-0.55 for FCA (20 epochs, seeds 0, 1).
+The embedding penalty is escapable: with a fixed bandwidth the encoder can shrink ``phi`` (and the head scale it
+back up) until the kernel stops seeing the leak, so the penalty falls while the policy's reliance on the leaked
+actuator channel stays. ``regularize="action"`` has no such escape: the penalized quantity is the policy's action,
+standardized by the training set's std, and it must match ``a_t``, so its scale is fixed. The returns of both
+variants against BC-OH and FCA on :class:`~deconf.il.toys.ActuatorLeakEnv` are in the documentation's
+imitation-learning guide.
 
 References
 ----------
@@ -276,6 +274,41 @@ def train_palr(inputs: Any, actions: Any, prev_actions: Any, settings: PALRSetti
     References
     ----------
     Seo, Hwang, Yang & Kim 2023, Algorithm 1 (PALR with HSCIC).
+
+    Examples
+    --------
+    The actuator-leak toy (:class:`~deconf.il.toys.ActuatorLeakEnv`, no MuJoCo), whose two effort readings give the
+    previous action away: 10 expert episodes, histories of W = 2 frames, a small PALR for 3 epochs:
+
+    >>> import tempfile
+    >>> from deconf.il.demonstrations import generate_demonstrations
+    >>> from deconf.il.evaluate import evaluate
+    >>> from deconf.il.history_bc import History
+    >>> from deconf.il.toys import ACTUATOR_LEAK_COLUMNS, ACTUATOR_LEAK_ID
+    >>> expert = lambda obs: -2.0 * obs[:, :1]  # dead-beat on the true state s_t (column 0)
+    >>> with tempfile.TemporaryDirectory() as root:
+    ...     demos = generate_demonstrations(expert, 10, seed=0, env_id=ACTUATOR_LEAK_ID,
+    ...                                     dataset_id="doc/actuator-leak-v0", root=root, progress=False)
+    >>> history = History(2, ACTUATOR_LEAK_COLUMNS)
+    >>> x = history.inputs(demos)  # [o_t, e_t, o_{t-1}, e_{t-1}]: sensor and actuator effort, two frames
+    >>> x.shape, demos.prev_actions.shape
+    ((1000, 4), (1000, 1))
+    >>> import numpy as np
+    >>> from deconf.il.palr import PALRSettings, train_palr
+    >>> small = PALRSettings(epochs=3, members=1, encoder_hidden=(32,), embedding_dim=8, head_hidden=(32,))
+    >>> policy = train_palr(x, demos.actions, demos.prev_actions, small, seed=0)
+    >>> policy.predict(x[:5]).shape
+    (5, 1)
+    >>> np.array_equal(train_palr(x, demos.actions, demos.prev_actions, small, seed=0).predict(x), policy.predict(x))
+    True
+
+    The variant with the penalty on the policy's action instead of the embedding:
+
+    >>> from dataclasses import replace
+    >>> on_action = train_palr(x, demos.actions, demos.prev_actions, replace(small, regularize="action"), seed=0)
+    >>> env_fn, wrap = history.env_fn(ACTUATOR_LEAK_ID), history.wrap_vector()  # the same inputs, online
+    >>> evaluate(on_action, env_fn, 3, seed=1000, wrap_vector=wrap).returns.shape
+    (3,)
     """
     settings = PALRSettings() if settings is None else settings
     if not isinstance(settings, PALRSettings):

@@ -184,7 +184,7 @@ def actuator_leak_expert(env_kwargs: dict[str, Any] | None = None) -> CopycatExp
         raise TypeError(f"env_kwargs must be a dict of ActuatorLeakEnv arguments or None; got "
                         f"{type(env_kwargs).__name__}")
     gain = (env_kwargs or {}).get("plant_gain", 2.0)
-    return CopycatExpert(plant_gain=check_number(gain, "env_kwargs['plant_gain']", minimum=0.0, strict=True))
+    return CopycatExpert(plant_gain=check_number(gain, "env_kwargs['plant_gain']", minimum=0.0, strict=True), obs_dim=3)
 
 
 for _id, _entry in ((HIDDEN_VELOCITY_ID, "deconf.il.toys:HiddenVelocityEnv"),

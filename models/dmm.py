@@ -354,6 +354,29 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
     dynamics for planning from pixels. ICML.
     Klaas, M., de Freitas, N. & Doucet, A. (2005). Toward practical N^2 Monte Carlo: the marginal particle
     filter. UAI.
+
+    Examples
+    --------
+    A very short fit (10 SVI steps, half of them warm-up) of a small DMM on four episodes:
+
+    >>> import numpy as np
+    >>> from deconf.models import DeepMarkovModel
+    >>> from deconf.testing import lgssm_data
+    >>> data = lgssm_data(4, 30, p=3, k=2, seed=0)
+    >>> dmm = DeepMarkovModel(latent_dim=2, hidden=(8,), rnn_dim=8, window_len=10, max_steps=10, progress=False)
+    >>> dmm = dmm.fit(data.x, episode_starts=data.episode_starts, seed=0)
+    >>> dmm.n_iter_, len(dmm.losses_), dmm.warmup_steps_
+    (10, 10, 5)
+    >>> z = dmm.posterior_mean(data.x, episode_starts=data.episode_starts)
+    >>> z.shape, np.allclose(dmm.smoothed_mean(data.x, episode_starts=data.episode_starts), z)  # a filter
+    ((120, 2), True)
+
+    The guide is causal: changing the second half of the first episode leaves its first half's z unchanged:
+
+    >>> x = data.x.copy()
+    >>> x[15:30] += 5.0
+    >>> np.array_equal(dmm.posterior_mean(x, episode_starts=data.episode_starts)[:15], z[:15])
+    True
     """
 
     kind = "dmm"

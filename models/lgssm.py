@@ -19,8 +19,9 @@ Implementation
 - **Kalman recursions.** The filter, the smoother, the one-step predictive densities and the covariance sums of
   the EM statistics are :mod:`deconf.models.kalman`'s (information-form update for missing entries, a shared
   covariance schedule without them, episodes as a time-major batch); this module fits their parameters.
-- **Start.** Canonical variate analysis of past and future windows (:func:`_initialise`); EM from a PPCA
-  start stalled on a hidden integrator (held-out R^2 of the hidden coordinate 0.01 after 300 iterations).
+- **Start.** Canonical variate analysis of past and future windows (:func:`_initialise`), not PPCA: a PPCA
+  start sees one row at a time, and EM from it stalls on a hidden integrator (a state that sums an observed
+  velocity) that the past-future correlations of CVA expose (the measurement is in the sequence-models guide).
 - **Positive definiteness.** Q and V0 are symmetrised after each M-step; an eigenvalue floor of
   1e-10 x the largest eigenvalue applies only if the M-step makes one (numerically) singular, and r has a
   floor of 1e-12 x the feature's variance; both are for degenerate fits only. While they are inactive EM is
@@ -137,6 +138,31 @@ class LinearGaussianSSM(SequenceFactorModel):
     Ghahramani, Z. & Hinton, G. E. (1996). Parameter estimation for linear dynamical systems. CRG-TR-96-2.
     Roweis, S. & Ghahramani, Z. (1999). A unifying review of linear Gaussian models. Neural Computation 11(2).
     Bishop, C. M. (2006). Pattern Recognition and Machine Learning, section 13.3.
+
+    Examples
+    --------
+    Six episodes of a 2-state model seen through 4 noisy features:
+
+    >>> import numpy as np
+    >>> from deconf.models import LinearGaussianSSM
+    >>> from deconf.testing import lgssm_data
+    >>> data = lgssm_data(6, 40, p=4, k=2, seed=0)
+    >>> m = LinearGaussianSSM(latent_dim=2, max_iter=50, progress=False)
+    >>> m = m.fit(data.x, episode_starts=data.episode_starts)
+    >>> m.A_.shape, m.C_.shape, m.Q_.shape, m.r_.shape
+    ((2, 2), (4, 2), (2, 2), (4,))
+    >>> bool(np.all(np.diff(m.loglik_) > -1e-6 * np.abs(m.loglik_[1:])))  # EM never lowers the likelihood
+    True
+    >>> z = m.posterior_mean(data.x, episode_starts=data.episode_starts)  # filtered: E[z_t | x_1..x_t]
+    >>> z.shape, m.smoothed_mean(data.x, episode_starts=data.episode_starts).shape
+    ((240, 2), (240, 2))
+
+    The online filter gives the same numbers one step at a time:
+
+    >>> f = m.filter(num_envs=1)
+    >>> f.reset()
+    >>> np.allclose(np.concatenate([f.step(row[None]) for row in data.x[:40]]), z[:40])
+    True
     """
 
     kind = "lgssm"

@@ -18,6 +18,9 @@ from deconf.effects import (
     simulation_study,
 )
 
+# the tiny VAEs here give a Ẑ with R² about 0.995 on the causes: the warning is right, and tested on its own below
+pytestmark = pytest.mark.filterwarnings("ignore::deconf.effects.NearCollinearWarning")
+
 TINY_VAE = {"max_steps": 150, "progress": False}
 
 
@@ -341,3 +344,24 @@ def test_cli_names_its_own_option_for_a_non_binary_outcome(tmp_path, capsys):
     assert main(["effects", str(csv), "--outcome", "y", "--outcome-model", "logistic", "-m", "vae", "-k", "1"]) == 2
     err = capsys.readouterr().err
     assert "Use --outcome-model linear" in err and "outcome_model=" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_nearly_linear_substitute_warns_and_a_clearly_nonlinear_one_does_not():
+    """Ẑ with R² 0.999 on the causes (not collinear) draws a NearCollinearWarning; the effects are still returned."""
+    import warnings
+    from dataclasses import replace
+
+    from deconf.effects import NearCollinearWarning
+
+    sim = simulate_effects(600, 6, 1, causes="gaussian", seed=0)
+    sub = deconf.substitute(sim.causes, "ppca", 1, check=False, seed=0)
+    z = sub.z_values
+    near = replace(sub, z_values=z + 0.02 * np.tanh(3 * z))
+    with pytest.warns(NearCollinearWarning, match="almost a linear function"):
+        res = deconf.estimate_effects(sim.causes, sim.outcome, substitution=near, n_draws=0)
+    assert 0.99 < res.latent_r2.max() < 1 - 1e-6 and np.isfinite(res.deconfounded).all()
+    far = replace(sub, z_values=np.tanh(3 * z) + 0.5 * z ** 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NearCollinearWarning)
+        res = deconf.estimate_effects(sim.causes, sim.outcome, substitution=far, n_draws=0)
+    assert res.latent_r2.max() < 0.99

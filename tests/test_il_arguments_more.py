@@ -13,6 +13,7 @@ import torch
 
 from deconf.il.bc import group_masks
 from deconf.il.copycat import ENV_ID, CopycatExpert
+from deconf.il.toys import actuator_leak_expert
 from deconf.il.envs import wrap_input
 from deconf.il.expert import actor_from_sb3
 from deconf.il.physics_control import VelocityIntegralFilter, velocity_integral
@@ -91,7 +92,10 @@ BAD = [
     ("actor_from_sb3 env", lambda: actor_from_sb3(_copycat()), TypeError, "sac_model must be a stable-baselines3"),
     # CopycatExpert.predict: obs
     ("CopycatExpert obs 5 columns", lambda: CopycatExpert().predict(np.zeros((3, 5))), ValueError,
-     "of shape (n, 2) or (2,); got shape (3, 5)"),
+     "of shape (n, 2) or (2,) (the true state s_t in column 0); got shape (3, 5)"),
+    ("CopycatExpert obs_dim 0", lambda: CopycatExpert(obs_dim=0), ValueError, "obs_dim"),
+    ("actuator-leak expert on copycat obs", lambda: actuator_leak_expert().predict(np.zeros((3, 2))), ValueError,
+     "of shape (n, 3) or (3,)"),
     ("CopycatExpert obs 1 column", lambda: CopycatExpert().predict(np.zeros((3, 1))), ValueError,
      "obs must be full observations"),
     ("CopycatExpert obs 3-vector", lambda: CopycatExpert().predict(np.zeros(3)), ValueError,
