@@ -568,6 +568,7 @@ def predictive_check(
     progress: bool = False,
     episode_starts: Any = None,
     mask_design: str | None = None,
+    controls: Any = None,
 ) -> CheckResult:
     """Held-out posterior predictive check of a factor model (Wang & Blei 2019).
 
@@ -606,6 +607,9 @@ def predictive_check(
         check is exact and several times faster). Checks of sequence models computed before this option
         (always i.i.d.) hold out other entries: their check columns (p-values, calibration, held-out
         log-likelihood) differ from today's, while the fits on all rows and z do not depend on the check.
+    controls : array-like of shape (n, q), optional
+        A sequence model whose transition takes controls (``LinearGaussianSSM(inputs="controls")``): the
+        controls of the rows, always observed (only entries of ``x`` are held out).
 
     Returns
     -------
@@ -648,6 +652,10 @@ def predictive_check(
 
         starts = as_starts(episode_starts, n)
     seq: dict[str, Any] = {"episode_starts": starts} if fm.sequential else {}
+    if controls is not None or getattr(fm, "uses_controls", False):
+        if not fm.sequential:
+            raise ValueError(f"controls are for a sequence model whose transition takes them; {fm.kind} is static")
+        seq["controls"] = controls  # (the model refuses controls it does not take, and asks for missing ones)
     held = heldout_mask((n, p), heldout_frac, seed=seed, episode_starts=starts if design == "aligned" else None)
     observed = ~held
     s_mask, s_fit, s_eval, s_rep, s_obs, s_ties = (int(v) for v in np.random.SeedSequence(seed).generate_state(6))

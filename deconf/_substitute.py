@@ -97,6 +97,9 @@ class Substitution:
         the same type before and after save/load; None when not run.
     episode_starts : ndarray of bool (n,) or None
         For a sequence model: True on each episode's first row of ``obs`` (``z_values`` are filtered means).
+    controls : ndarray (n, q) or None
+        For a sequence model whose transition takes controls (``LinearGaussianSSM(inputs="controls")``): the
+        controls of the training rows (row t: the control applied after obs[t]).
 
     Examples
     --------
@@ -129,6 +132,7 @@ class Substitution:
     #: the :class:`Standardization` the model was fitted with (``standardize=True``), else None
     standardization: Standardization | None = None
     _template: Any = field(default=None, repr=False, compare=False)
+    controls: np.ndarray | None = field(default=None, repr=False)
 
     def __setattr__(self, name: str, value: Any) -> None:
         # ``check`` always holds one frozen CheckSummary (or None), however it is set: a CheckResult given at
@@ -172,14 +176,19 @@ class Substitution:
         for analysis, not for a policy). Static models: the same as ``z``."""
         if not self.sequential:
             return self.z_values
-        return self.model.smoothed_mean(self.obs, episode_starts=self.episode_starts)
+        return self.model.smoothed_mean(self.obs, episode_starts=self.episode_starts, **self._controls_of(self.controls))
 
-    def transform(self, new_obs: Any, *, episode_starts: Any = None) -> Any:
+    def _controls_of(self, controls: Any) -> dict[str, Any]:
+        """``{"controls": controls}`` for a model that takes controls (or when some are given: it refuses them)."""
+        return {"controls": controls} if controls is not None or getattr(self.model, "uses_controls", False) else {}
+
+    def transform(self, new_obs: Any, *, episode_starts: Any = None, controls: Any = None) -> Any:
         """Posterior means for new rows without refitting: (m, p) -> (m, k), same array kind as ``new_obs``.
 
         For a sequence model ``new_obs`` holds whole episodes (``episode_starts`` (m,) marks their first rows,
         or pass a list of (T_i, p) arrays; omitted: one episode) and the result is the filtered means. Rows must
-        be complete (no NaN): drop or impute the others first.
+        be complete (no NaN): drop or impute the others first. A model that takes controls needs ``controls``
+        (m, q) of the new rows.
         """
         from deconf.models.sequence import stack_episodes
 
@@ -187,7 +196,11 @@ class Substitution:
         as_data(stacked, "new_obs", min_rows=1, n_features=self.obs.shape[1], mask_hint=False)  # no mask= here
         rows = new_obs if self.standardization is None else self.standardization.apply(new_obs, "new_obs")
         if self.sequential:
-            return _like(self.model.posterior_mean(rows, episode_starts=episode_starts), new_obs, "latent")
+            return _like(self.model.posterior_mean(rows, episode_starts=episode_starts, **self._controls_of(controls)),
+                         new_obs, "latent")
+        if controls is not None:
+            raise ValueError(f"controls are for a sequence model whose transition takes them; {self.model.kind} "
+                             "is static")
         return _like(self.model.posterior_mean(rows), new_obs, "latent")
 
     def filter(self, num_envs: int = 1) -> Any:
@@ -221,6 +234,8 @@ class Substitution:
         tensors["z"] = torch.from_numpy(np.ascontiguousarray(self.z_values))
         if self.episode_starts is not None:
             tensors["episode_starts"] = torch.from_numpy(np.ascontiguousarray(self.episode_starts, dtype=np.uint8))
+        if self.controls is not None:
+            tensors["controls"] = torch.from_numpy(np.ascontiguousarray(self.controls, dtype=np.float64))
         if self.standardization is not None:
             tensors["standardize.mean"] = torch.from_numpy(np.ascontiguousarray(self.standardization.mean))
             tensors["standardize.scale"] = torch.from_numpy(np.ascontiguousarray(self.standardization.scale))
@@ -253,7 +268,12 @@ class Substitution:
             from deconf.models.sequence import as_starts
 
             starts = as_starts(tensors["episode_starts"].numpy(), obs.shape[0])
-        return cls(model=model, obs=obs, z_values=z, check=check, episode_starts=starts, standardization=scaling)
+        controls = tensors["controls"].numpy() if "controls" in tensors else None
+        if getattr(model, "uses_controls", False) != (controls is not None) or (
+                controls is not None and controls.shape != (obs.shape[0], model.n_controls_)):  # fmt: skip
+            raise ValueError("saved substitution's controls do not match its model (missing, unexpected or misshapen)")
+        return cls(model=model, obs=obs, z_values=z, check=check, episode_starts=starts, standardization=scaling,
+                   controls=controls)
 
 
 def _as_summary(check: Any) -> tuple[Any, Any]:
@@ -361,6 +381,7 @@ def substitute(
     check: bool = True,
     seed: int = 0,
     check_kwargs: dict[str, Any] | None = None,
+    controls: Any = None,
     **model_kwargs: Any,
 ) -> Substitution:
     """Fit a factor model to ``obs`` and return the substitute confounder z = E[Z | obs].
@@ -391,6 +412,9 @@ def substitute(
         Seed for fitting and for the check.
     check_kwargs : dict, optional
         Extra arguments for the predictive check (``heldout_frac``, ``num_samples``).
+    controls : array-like of shape (n, q), optional
+        For ``"lgssm"`` with ``inputs="controls"`` (and then required): the control applied after each row (e.g.
+        the action a_t), which drives the next state; ``transform`` and the online filter then take controls too.
     **model_kwargs
         Hyperparameters for the named model.
 
@@ -448,6 +472,12 @@ def substitute(
     seq: dict[str, Any] = {}
     if fm.sequential:
         seq["episode_starts"] = as_starts(episode_starts, x.shape[0])
+    if controls is not None or getattr(fm, "uses_controls", False):
+        if not fm.sequential:
+            raise ValueError(f"controls are for a sequence model whose transition takes them; {fm.kind} is static")
+        if controls is not None and getattr(fm, "uses_controls", False):
+            controls = fm._controls(controls, x.shape[0], True).double().numpy()  # validated once, kept as float64
+        seq["controls"] = controls
     fm.fit(x_fit, seed=seed, **seq)
     z = fm.posterior_mean(x_fit, **seq)
     if not np.isfinite(z).all():
@@ -461,4 +491,5 @@ def substitute(
 
         result = predictive_check(fm, x_fit, seed=seed, **seq, **(check_kwargs or {}))
     return Substitution(model=fm, obs=to_numpy(x).astype(np.float64), z_values=z, check=result,
-                        episode_starts=seq.get("episode_starts"), standardization=scaling, _template=rows)
+                        episode_starts=seq.get("episode_starts"), standardization=scaling, _template=rows,
+                        controls=seq.get("controls"))

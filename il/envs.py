@@ -246,16 +246,28 @@ class SubstituteObservation(gym.ObservationWrapper):
         inf = np.full(self.latent_dim, np.inf)
         self.observation_space = _box(np.concatenate([box.low, -inf]), np.concatenate([box.high, inf]), dtype)
         self._filter = substitution.filter(1) if is_sequential(substitution) else None
+        # a model whose transition takes controls is given the action applied since the previous observation
+        self._last_action = _initial_controls(substitution, env, 1)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         if self._filter is not None:
             self._filter.reset()
+        if self._last_action is not None:
+            self._last_action[:] = 0.0  # (not read at an episode's first step)
         return super().reset(seed=seed, options=options)
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        if self._last_action is not None:
+            self._last_action = np.asarray(action, dtype=np.float64).reshape(1, -1)
+        return super().step(action)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
         obs = np.asarray(observation, dtype=self.observation_space.dtype)
         x = obs[self._base][None]
-        z = self._filter.step(x) if self._filter is not None else self.substitution.transform(x)
+        if self._filter is not None:
+            z = self._filter.step(x, **({} if self._last_action is None else {"controls": self._last_action}))
+        else:
+            z = self.substitution.transform(x)
         z = np.asarray(z, dtype=obs.dtype)
         if z.shape != (1, self.latent_dim):
             raise ValueError(f"substitution.transform returned shape {z.shape}, expected (1, {self.latent_dim})")
@@ -296,13 +308,20 @@ class VectorSubstituteObservation(VectorObservationWrapper):
 
     def __init__(self, env: VectorEnv, substitution: Substitution, base_dims: Sequence[int] | None = None) -> None:
         super().__init__(env)
-        single = SubstituteObservation(_SpaceOnly(env.single_observation_space), substitution, base_dims)
+        single = SubstituteObservation(_SpaceOnly(env.single_observation_space, env.single_action_space), substitution,
+                                       base_dims)
         self.substitution, self.latent_dim = substitution, single.latent_dim
         self._base = single._base
         self.single_observation_space = single.observation_space
         self.observation_space = batch_space(self.single_observation_space, env.num_envs)
         self._filter = substitution.filter(env.num_envs) if is_sequential(substitution) else None
         self._step_mask: np.ndarray | None = None
+        self._last_actions = _initial_controls(substitution, env, env.num_envs)
+
+    def step(self, actions: Any) -> tuple[np.ndarray, Any, Any, Any, dict[str, Any]]:
+        if self._last_actions is not None:
+            self._last_actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        return super().step(actions)
 
     def reset(self, *, seed: int | list[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -316,7 +335,8 @@ class VectorSubstituteObservation(VectorObservationWrapper):
         obs = np.asarray(observations, dtype=self.single_observation_space.dtype)
         x = obs[:, self._base]
         if self._filter is not None:
-            z, self._step_mask = self._filter.step(x, self._step_mask), None
+            kw = {} if self._last_actions is None else {"controls": self._last_actions}
+            z, self._step_mask = self._filter.step(x, self._step_mask, **kw), None
         else:
             z = self.substitution.transform(x)
         z = np.asarray(z, dtype=obs.dtype)
@@ -325,12 +345,26 @@ class VectorSubstituteObservation(VectorObservationWrapper):
         return np.concatenate([obs, z], axis=1)
 
 
+def _initial_controls(substitution: Any, env: Any, num_envs: int) -> np.ndarray | None:
+    """Zeros (num_envs, action dim) for a substitution whose model's transition takes controls (the actions), else
+    None; refuses a model whose control width is not the env's action width."""
+    model = getattr(substitution, "model", None)
+    if not getattr(model, "uses_controls", False):
+        return None
+    space = getattr(env, "single_action_space", None) or env.action_space
+    width = int(np.prod(space.shape)) if getattr(space, "shape", None) else 1
+    if width != model.n_controls_:
+        raise ValueError(f"the substitution's model takes controls of width {model.n_controls_}, but the env's actions "
+                         f"have {width}: fit it with the actions as controls")
+    return np.zeros((num_envs, width))
+
+
 class _SpaceOnly(gym.Env):
     """A stand-in env that only carries an observation space (to reuse a wrapper's space logic)."""
 
-    def __init__(self, observation_space: spaces.Space) -> None:
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space | None = None) -> None:
         self.observation_space = observation_space
-        self.action_space = spaces.Discrete(1)
+        self.action_space = spaces.Discrete(1) if action_space is None else action_space
 
 
 def _check_substitution(substitution: Any, name: str = "substitution") -> None:

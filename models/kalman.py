@@ -61,6 +61,8 @@ Bishop, C. M. (2006). Pattern Recognition and Machine Learning, section 13.3.
 
 from __future__ import annotations
 
+import copy
+
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -279,8 +281,10 @@ class _PatternSchedule(_Schedule):
         return self._stacked[name]
 
     def matches(self, th: _Theta, pattern: torch.Tensor) -> bool:
-        """True when this schedule is that of parameters ``th`` (the same object) and ``pattern``."""
-        return self.th is th and self.pattern.shape == pattern.shape and bool(torch.equal(self.pattern, pattern))
+        """True when this schedule is that of parameters ``th`` (the same tensors of the covariance recursion, so
+        also ``th`` without its input terms) and ``pattern``."""
+        same = all(getattr(self.th, n) is getattr(th, n) for n in ("A", "C", "r", "Q", "V0"))
+        return same and self.pattern.shape == pattern.shape and bool(torch.equal(self.pattern, pattern))
 
 
 # ---------------------------------------------------------------------- episodes as a time-major batch
@@ -306,6 +310,7 @@ class _Batch:
             self.pos = torch.as_tensor(ep.time * nb + slot_of[ep.episode])
         self._buffers: dict[str, torch.Tensor] = {}
         self.x = self.to_cells(ep.x)  # (T, B, p)
+        self.u = None if ep.u is None else self.to_cells(ep.u)  # (T, B, q) controls: u_t drives z_{t+1}
         self.obs = None if ep.mask is None else self.to_cells(ep.mask.to(ep.x.dtype))  # (T, B, p) 0/1
         self.shared = self._shared_pattern()
 
@@ -400,6 +405,8 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
     ``keep_e=False`` keeps only the last step's innovations (``e`` is then (B, p); the means need no more).
     """
     if th.B is not None:
+        if b.u is not None:
+            return _filter_controls(th, b, sched, keep_e=keep_e)
         return _filter_inputs(th, b, sched)
     t_max, nb, p = b.x.shape
     k = th.A.shape[0]
@@ -645,6 +652,41 @@ def _filter_inputs(th: _Theta, b: _Batch, sched: _Schedule | None = None) -> _Fi
     return _Filtered(mf, e, pf, logdet, None, mp=mp, trans=trans, pp=pp)
 
 
+def _control_offsets(th: _Theta, b: _Batch) -> torch.Tensor:
+    """(T, B, k) the part of E[z_t] the controls contribute: s_1 = 0, s_t = A s_{t-1} + B u_{t-1} + b (zero in the
+    padding)."""
+    t_max, nb = b.shape
+    s = torch.zeros((t_max, nb, th.A.shape[0]), dtype=b.x.dtype)
+    a_t, b_t = th.A.T.contiguous(), th.B.T.contiguous()
+    active = b.active
+    for t in range(1, t_max):
+        n = int(active[t])
+        torch.addmm(th.b, s[t - 1, :n], a_t, out=s[t, :n]).addmm_(b.u[t - 1, :n], b_t)
+    return s
+
+
+def _filter_controls(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True) -> _Filtered:
+    """Kalman filter of the controlled model z_t = A z_{t-1} + B u_{t-1} + b + w_t with known controls (exact,
+    also with a mask). The controls are known, so z_t = s_t + z~_t with the deterministic offsets s
+    (:func:`_control_offsets`) and z~ the plain model's state: the filter is the plain one's on x - C s (the same
+    covariances, gains and innovations, on every route of :func:`_filter`) with s added to its means. The
+    predicted means m_{t|t-1} are kept, so the likelihood and the smoother read the controlled ones."""
+    s = _control_offsets(th, b)
+    plain = th._replace(B=None, b=None)
+    shifted = copy.copy(b)  # the same layout, buffers and mask; only the rows differ
+    shifted.x = b.x - s @ th.C.T
+    if b.pos is not None:  # padding stays zero, as the plain routes expect
+        live = torch.as_tensor(b.lengths[None, :] > np.arange(b.shape[0])[:, None])[..., None]
+        shifted.x = shifted.x * live
+    f = _filter(plain, shifted, None if sched is None else sched, keep_e=keep_e)
+    mp = torch.empty_like(f.mf)
+    mp[0] = th.m0
+    mp[1:] = f.mf[:-1] @ th.A.T  # the plain predictions ...
+    f.mf = f.mf + s
+    f.mp = mp + s  # ... shifted: m_{t|t-1} = A m_{t-1|t-1} + B u_{t-1} + b
+    return f
+
+
 def _loglik(th: _Theta, b: _Batch, f: _Filtered) -> torch.Tensor:
     """One-step predictive log N(x_t,obs; C m_{t|t-1} + d, S_t) per (t, slot): (T, B); padding is 0."""
     t_max, nb, p = b.x.shape
@@ -872,8 +914,11 @@ class KalmanFilter:
         self._a_t = self._th.A.T.contiguous()
         self._mf = self._th.m0.expand(self.num_envs, -1).clone()
         self._t = np.zeros(self.num_envs, dtype=np.int64)  # steps taken in the current episode
+        # inputs="controls": each step is given the control applied since the previous one
+        self._q = getattr(model, "n_controls_", None) if getattr(model, "uses_controls", False) else None
         # inputs="lagged": the previous row of each env, the input of the next prediction
-        self._x_prev = None if self._th.B is None else torch.zeros((self.num_envs, self._p), dtype=self._th.A.dtype)
+        lagged = self._th.B is not None and self._q is None
+        self._x_prev = torch.zeros((self.num_envs, self._p), dtype=self._th.A.dtype) if lagged else None
 
     def reset(self, env_mask: np.ndarray | None = None) -> None:
         """Start new episodes in the envs where ``env_mask`` (num_envs,) is True (all when omitted)."""
@@ -884,6 +929,22 @@ class KalmanFilter:
         if m.shape != (self.num_envs,):
             raise ValueError(f"env_mask must have shape ({self.num_envs},); got {m.shape}")
         self._t[m.astype(bool)] = 0
+
+    def _check_step_controls(self, controls: Any) -> torch.Tensor | None:
+        if self._q is None:
+            if controls is not None:
+                raise ValueError("controls are for a model with inputs='controls'; this filter's model takes none")
+            return None
+        if controls is None:
+            raise ValueError(f"this model's transition takes controls: pass controls= of shape ({self.num_envs}, "
+                             f"{self._q}), the control applied since each env's previous step")
+        u = np.asarray(controls, dtype=np.float64)
+        if u.shape != (self.num_envs, self._q):
+            raise ValueError(f"controls must have shape ({self.num_envs}, {self._q}); got {u.shape}")
+        u = np.where((self._t == 0)[:, None], 0.0, u)  # not read at an episode's first step
+        if not np.isfinite(u).all():
+            raise ValueError("controls contain NaN or inf")
+        return torch.as_tensor(u)
 
     @property
     def mean(self) -> np.ndarray:
@@ -901,15 +962,18 @@ class KalmanFilter:
             out[torch.as_tensor(live)] = self._sched.get("pf")[torch.as_tensor(self._sched.index(self._t[live] - 1))]
         return out.numpy()
 
-    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
+    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None, controls: np.ndarray | None = None) -> np.ndarray:
         """Observe x_t (num_envs, p), fully observed; return E[z_t | x_{1:t}] (num_envs, k).
 
         With ``env_mask`` (num_envs,) only those envs advance (their rows of ``x`` are read); the others keep
-        their state and return their current mean.
+        their state and return their current mean. A model with ``inputs="controls"`` needs ``controls``
+        (num_envs, q): the control u_{t-1} applied since each env's previous step (e.g. the last action), which
+        drives z_t; it is not read for an env's first step after a reset.
         """
         xt = torch.as_tensor(np.asarray(x, dtype=np.float64))
         if xt.shape != (self.num_envs, self._p):
             raise ValueError(f"x must have shape ({self.num_envs}, {self._p}); got {tuple(xt.shape)}")
+        ut = self._check_step_controls(controls)
         if env_mask is not None:
             go = np.asarray(env_mask)
             if go.shape != (self.num_envs,) or go.dtype != bool:
@@ -917,7 +981,8 @@ class KalmanFilter:
             if not go.all():
                 keep, t_keep = self._mf.clone(), self._t.copy()
                 x_keep = None if self._x_prev is None else self._x_prev.clone()
-                self.step(torch.where(torch.as_tensor(go)[:, None], xt, torch.zeros(())).numpy())
+                self.step(torch.where(torch.as_tensor(go)[:, None], xt, torch.zeros(())).numpy(),
+                          controls=None if ut is None else ut.numpy())
                 self._mf[~go], self._t[~go] = keep[~go], t_keep[~go]
                 if x_keep is not None:
                     self._x_prev[~go] = x_keep[~go]
@@ -928,7 +993,9 @@ class KalmanFilter:
         t_min, t_max = int(t.min()), int(t.max())
         if not sched.converged:
             sched.extend(t_max + 1)
-        if self._x_prev is None:
+        if ut is not None:
+            mp = _predict_mean(th, self._mf, ut, self._a_t, th.B.T.contiguous())
+        elif self._x_prev is None:
             mp = self._mf @ self._a_t
         else:
             mp = _predict_mean(th, self._mf, self._x_prev, self._a_t, th.B.T.contiguous())

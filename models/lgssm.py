@@ -53,7 +53,7 @@ from tqdm.auto import tqdm
 from .base import expect_shape
 from .kalman import (KalmanFilter, _Batch, _filter, _Filtered, _loglik, _PatternSchedule, _Schedule, _smooth, _Smoothed,
                      _sym, _Theta)
-from .sequence import Episodes, SequenceFactorModel, as_starts
+from .sequence import Episodes, SequenceFactorModel, as_starts, stack_episodes
 from .svi import default_progress
 
 #: eigenvalue floor (relative to the largest) applied to Q and V0 only if an M-step makes them singular
@@ -64,7 +64,7 @@ _INIT_LAGS = 5
 _INTEGRATOR_SCALE = 0.01
 _INTEGRATOR_NOISE = 1e-8
 #: the values of ``LinearGaussianSSM(inputs=...)``
-_INPUTS = (None, "lagged", "integrators")
+_INPUTS = (None, "lagged", "integrators", "controls")
 
 
 # ---------------------------------------------------------------------- the estimator
@@ -102,6 +102,11 @@ class LinearGaussianSSM(SequenceFactorModel):
         plain block, m0, V0. The M-step stays exact (the transition term separates by block; see
         :func:`_m_step`), so the log-likelihood still never decreases. EM under ``"lagged"`` leaks the
         integrators into other uses that the likelihood pays more for; this keeps them.
+        ``"controls"``: a control input that is not emitted, z_t = A z_{t-1} + B u_{t-1} + b + w_t, where u_t
+        (N, q) is given to every method as ``controls=`` (row t: the control applied after x_t, e.g. the action
+        a_t; the online filter's ``step(x, controls=u_prev)``). So z can be the state a_t acts on rather than a
+        memory of past actions. EM starts from the plain CVA start with B = 0, b = 0 and is exact (the controls
+        are known: the filter and smoother are the plain model's on x - C s, s the controls' part of E[z]).
 
     Attributes
     ----------
@@ -117,8 +122,10 @@ class LinearGaussianSSM(SequenceFactorModel):
         Observation-noise variances.
     m0_, V0_ : ndarray (k,), (k, k)
         Mean and covariance of z_1.
-    B_, b_ : ndarray (k, p), (k,)
-        Input matrix and offset of the transition (``inputs="lagged"`` or ``"integrators"``; None otherwise).
+    B_, b_ : ndarray (k, p) (or (k, q) with controls), (k,)
+        Input matrix and offset of the transition (``inputs`` not None; None otherwise).
+    n_controls_ : int
+        q, the width of the controls (``inputs="controls"`` only).
     loglik_ : ndarray (``n_iter_``,)
         Training log-likelihood (sum over all rows) before each M-step; the last entry is that of the fitted
         parameters. EM never decreases it.
@@ -194,14 +201,21 @@ class LinearGaussianSSM(SequenceFactorModel):
         if self.inputs not in _INPUTS:
             raise ValueError(f"inputs must be one of {_INPUTS}; got {self.inputs!r}")
 
+    @property
+    def uses_controls(self) -> bool:
+        """Whether the transition takes controls (``inputs="controls"``): every method then needs ``controls=``."""
+        return self.inputs == "controls"
+
     def fit_uses_seed(self, X: Any, *, episode_starts: Any = None) -> bool:
         """Whether :meth:`fit` on these episodes depends on its ``seed``: only if the subspace start needs more
         states (the plain states, with ``inputs``) than its canonical directions span (window length x p; see
         :func:`_initialise`). Otherwise the start and EM are deterministic and every seed gives the same fit, bit
         for bit, so one fit can serve every seed."""
-        ep = self._episodes(X, episode_starts, None, fitting=True)  # (validation only: nothing is fitted)
+        rows, starts = stack_episodes(X, episode_starts)  # validation only (the controls do not enter the start)
+        t, _ = self._prepare(rows, None, fitting=True)
+        ep = Episodes(t, None, as_starts(starts, t.shape[0]))
         p = ep.x.shape[1]
-        k = int(self.latent_dim) - (p if self.inputs is not None else 0)
+        k = int(self.latent_dim) - (p if self.inputs in ("lagged", "integrators") else 0)
         return k > _cva_windows(ep, k)[0] * p
 
     # ------------------------------------------------------------------ fitting
@@ -210,6 +224,11 @@ class LinearGaussianSSM(SequenceFactorModel):
         history: list[float] = []
         if self.inputs is None:
             th = self._em(_initialise(ep, self.latent_dim, seed), b, history)
+        elif self.inputs == "controls":
+            k, q = int(self.latent_dim), ep.u.shape[1]
+            start = _initialise(ep, k, seed)._replace(B=torch.zeros((k, q), dtype=self.dtype),
+                                                      b=torch.zeros(k, dtype=self.dtype))
+            th = self._em(start, b, history)
         else:
             p = ep.x.shape[1]
             if int(self.latent_dim) <= p:
@@ -262,7 +281,7 @@ class LinearGaussianSSM(SequenceFactorModel):
     m0_ = property(lambda self: self._param("m0"), doc="Mean of z_1 (k,).")
     V0_ = property(lambda self: self._param("V0"), doc="Covariance of z_1 (k, k).")
     B_ = property(lambda self: None if self._theta.B is None else self._param("B"),
-                  doc='Input matrix (k, p) of the transition (inputs="lagged"; else None).')  # fmt: skip
+                  doc='Input matrix (k, p) of the transition ((k, q) with controls; None without inputs).')  # fmt: skip
     b_ = property(lambda self: None if self._theta.b is None else self._param("b"),
                   doc='Offset (k,) of the transition (inputs="lagged"; else None).')  # fmt: skip
 
@@ -286,14 +305,15 @@ class LinearGaussianSSM(SequenceFactorModel):
             return f.pf[:, 0].index_select(0, b.time)
         return b.rows(f.pf)
 
-    def posterior_cov(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
+    def posterior_cov(self, x: Any, *, episode_starts: Any = None, mask: Any = None,
+                      controls: Any = None) -> np.ndarray:  # fmt: skip
         """Filtered covariances Cov[z_t | x_{1:t, obs}]: (N, p) -> (N, k, k).
 
         References
         ----------
         Bishop, C. M. (2006). PRML, eq. 13.84-13.89.
         """
-        ep = self._episodes(x, episode_starts, mask)
+        ep = self._episodes(x, episode_starts, mask, controls=controls)
         with torch.no_grad():
             b, f = self._run(ep)
             return self._filtered_cov(b, f).numpy()
@@ -302,9 +322,10 @@ class LinearGaussianSSM(SequenceFactorModel):
         b, f = self._run(ep)
         return b.rows(_smooth(self._theta, b, f).ms)
 
-    def smoothed_cov(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
+    def smoothed_cov(self, x: Any, *, episode_starts: Any = None, mask: Any = None,
+                     controls: Any = None) -> np.ndarray:  # fmt: skip
         """Smoothed covariances Cov[z_t | x_{1:T, obs}] (RTS, PRML 13.100-13.102): (N, p) -> (N, k, k)."""
-        ep = self._episodes(x, episode_starts, mask)
+        ep = self._episodes(x, episode_starts, mask, controls=controls)
         with torch.no_grad():
             b, f = self._run(ep)
             return b.rows(_smooth(self._theta, b, f, keep_cov=True).ps).numpy()
@@ -329,7 +350,8 @@ class LinearGaussianSSM(SequenceFactorModel):
         b, f = self._run(ep)
         return b.rows(_loglik(self._theta, b, f))
 
-    def heldout_log_density(self, x: Any, heldout: Any, *, episode_starts: Any = None) -> np.ndarray:
+    def heldout_log_density(self, x: Any, heldout: Any, *, episode_starts: Any = None,
+                            controls: Any = None) -> np.ndarray:  # fmt: skip
         """Exact ``log p(x_{t,H} | x_{1:t-1, obs}, x_{t,O})`` of each row's held-out entries H given the observed
         entries of the past and of the row: (N, p), bool (N, p) -> (m,) for the m rows with held-out entries.
 
@@ -344,7 +366,7 @@ class LinearGaussianSSM(SequenceFactorModel):
             raise ValueError(f"heldout must have the shape of x {xn.shape}; got {held.shape}")
         rows = np.flatnonzero(held.any(1))
         with torch.no_grad():
-            b, f = self._run(self._episodes(xn, episode_starts, ~held))  # one filter pass for both moments
+            b, f = self._run(self._episodes(xn, episode_starts, ~held, controls=controls))  # one filter pass
             sel = torch.as_tensor(rows)
             mean = b.rows(f.mf)[sel]
             th = self._theta
@@ -397,7 +419,15 @@ class LinearGaussianSSM(SequenceFactorModel):
         live = torch.as_tensor(b.lengths[None, :] > np.arange(t_max)[:, None], dtype=self.dtype)[..., None]
         obs = live if b.obs is None else b.obs  # (T, B, p)
         obs = obs.expand(t_max, nb, p).transpose(0, 1)  # (B, T, p)
-        if th.B is None:
+        if th.B is not None and b.u is not None:  # known controls: u_{t-1} shifts z_t
+            trans = th.A.T.expand(t_max, k, k).clone()
+            trans[0] = 0.0
+            loc = torch.empty((nb, t_max, k), dtype=self.dtype)
+            loc[:, 0] = th.m0
+            loc[:, 1:] = b.u.transpose(0, 1)[:, :-1] @ th.B.T + th.b
+            cov = th.Q.expand(t_max, k, k).clone()
+            cov[0] = th.V0
+        elif th.B is None:
             trans = th.A.T.expand(t_max, k, k).clone()
             trans[0] = 0.0
             loc = torch.zeros((t_max, k), dtype=self.dtype)
@@ -427,7 +457,7 @@ class LinearGaussianSSM(SequenceFactorModel):
 
     def model(
         self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None,
-        episode_starts: Any = None,
+        episode_starts: Any = None, controls: Any = None,
     ) -> torch.Tensor:  # fmt: skip
         """The LGSSM as a Pyro model: one site ``"obs"`` ~ ``GaussianHMM`` with z integrated out exactly.
 
@@ -441,6 +471,8 @@ class LinearGaussianSSM(SequenceFactorModel):
             Rows to sample when ``obs`` is None (default 2).
         episode_starts : bool array-like of shape (N,), optional
             Episode boundaries (default: one episode).
+        controls : array-like of shape (N, q), optional
+            The controls of the rows (``inputs="controls"`` only, and then required).
 
         Returns
         -------
@@ -451,15 +483,16 @@ class LinearGaussianSSM(SequenceFactorModel):
         """
         self._check_fitted()
         if obs is None:
-            n = int(num_rows or 2)
-            ep = Episodes(torch.zeros((n, self.n_features_in_), dtype=self.dtype), None, as_starts(episode_starts, n))
-            if self._theta.B is not None:  # inputs: each row drives the next, so rows are drawn one step at a time
+            n = int(num_rows or 2) if controls is None else len(controls)
+            ep = Episodes(torch.zeros((n, self.n_features_in_), dtype=self.dtype), None, as_starts(episode_starts, n),
+                          self._controls(controls, n, False))
+            if self._theta.B is not None and ep.u is None:  # lagged inputs: each row drives the next, one at a time
                 b = _Batch(ep)
                 with pyro.plate("episodes", b.x.shape[1]):
                     value = pyro.sample("obs", dist.Delta(self._simulate(b), event_dim=2))
                 return b.rows(value.transpose(0, 1))
         else:
-            ep = self._episodes(obs, episode_starts, mask)
+            ep = self._episodes(obs, episode_starts, mask, controls=controls)
         b = _Batch(ep)
         hmm = self._hmm(b)
         with pyro.plate("episodes", b.x.shape[1]):
@@ -484,7 +517,7 @@ class LinearGaussianSSM(SequenceFactorModel):
 
     def guide(
         self, obs: torch.Tensor | None = None, *, mask: torch.Tensor | None = None, num_rows: int | None = None,
-        episode_starts: Any = None,
+        episode_starts: Any = None, controls: Any = None,
     ) -> None:  # fmt: skip
         """Empty: the model has no latent sample site (GaussianHMM integrates z out), so with this guide the
         ELBO is the exact log-likelihood. The filtering posterior of z is :meth:`sample_latent`."""
@@ -502,12 +535,20 @@ class LinearGaussianSSM(SequenceFactorModel):
         state = {f"{n}_": getattr(th, n) for n in th.names}
         state["loglik_"] = torch.as_tensor(self.loglik_, dtype=torch.float64)
         state["n_iter_"] = torch.tensor([self.n_iter_], dtype=torch.int64)
+        if self.uses_controls:
+            state["n_controls_"] = torch.tensor([self.n_controls_], dtype=torch.int64)
         return state
 
     def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
         p, k = n_features, self.latent_dim
         shapes = {"A": (k, k), "C": (p, k), "d": (p,), "r": (p,), "Q": (k, k), "m0": (k,), "V0": (k, k)}
-        if self.inputs is not None:
+        if self.uses_controls:
+            q = int(expect_shape(tensors, "n_controls_", (1,))[0])
+            if q < 1:
+                raise ValueError("saved n_controls_ must be at least 1")
+            shapes.update(B=(k, q), b=(k,))
+            self.n_controls_ = q
+        elif self.inputs is not None:
             shapes.update(B=(k, p), b=(k,))
         th = _Theta(**{n: expect_shape(tensors, f"{n}_", s).to(self.dtype).clone() for n, s in shapes.items()})
         if not bool((th.r > 0).all()):
@@ -579,19 +620,23 @@ def _m_step(th: _Theta, b: _Batch, f: _Filtered, s: _Smoothed, *, fixed: int = 0
         return _Theta(a, c, d, r, _pd(q), m0, _pd(v0))
     # input-driven dynamics: regress z_t on g_{t-1} = [z_{t-1}, u_{t-1}, 1], u the previous row (its missing
     # entries replaced by the smoothed prediction C m_{t-1|T} + d: with a mask this step is approximate)
-    u0 = x[cur - 1]
-    if b.ep.mask is not None:
-        o0 = obs[cur - 1]
-        u0 = o0 * u0 + (1 - o0) * (z0 @ th.C.T + th.d)
+    if b.ep.u is not None:  # known controls (``inputs="controls"``): exact
+        u0 = b.ep.u[cur - 1]
+    else:
+        u0 = x[cur - 1]
+        if b.ep.mask is not None:
+            o0 = obs[cur - 1]
+            u0 = o0 * u0 + (1 - o0) * (z0 @ th.C.T + th.d)
+    nu = u0.shape[1]  # input width: p (lagged rows) or q (controls)
     g = torch.cat([z0, u0, torch.ones(len(cur), 1, dtype=dt)], 1)
     sgg = g.T @ g
     sgg[:k, :k] += s.s_prev
     szg = z1.T @ g
     szg[:, :k] += s.s_cross
     if not fixed:
-        coef = torch.linalg.solve(sgg, szg.T).T  # (k, k + p + 1)
+        coef = torch.linalg.solve(sgg, szg.T).T  # (k, k + nu + 1)
         q = (s11 - coef @ szg.T) / len(cur)
-        a, bmat, bvec = coef[:, :k].contiguous(), coef[:, k : k + p].contiguous(), coef[:, k + p].contiguous()
+        a, bmat, bvec = coef[:, :k].contiguous(), coef[:, k : k + nu].contiguous(), coef[:, k + nu].contiguous()
         return _Theta(a, c, d, r, _pd(q), m0, _pd(v0), bmat, bvec)
     k1 = k - fixed
     coef = torch.linalg.solve(sgg, szg[:k1].T).T  # (k1, k + p + 1): the plain rows

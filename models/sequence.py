@@ -49,7 +49,9 @@ class OnlineFilter(Protocol):
 
 @dataclass(frozen=True)
 class Episodes:
-    """Validated episodes: rows ``x`` (N, p) in the model's dtype, optional ``mask`` (N, p), ``starts`` (N,).
+    """Validated episodes: rows ``x`` (N, p) in the model's dtype, optional ``mask`` (N, p), ``starts`` (N,), and
+    optional controls ``u`` (N, q): row t's u_t is applied after x_t and drives z_{t+1} (a model whose transition
+    takes them; see :class:`~deconf.models.LinearGaussianSSM` ``inputs="controls"``).
 
     ``episode`` (N,) and ``time`` (N,) locate each row; ``lengths`` (B,) are the episodes' lengths.
     :meth:`pad` and :meth:`unpad` convert between rows and a (B, T_max, ...) batch whose padding is unobserved.
@@ -58,6 +60,7 @@ class Episodes:
     x: torch.Tensor
     mask: torch.Tensor | None
     starts: np.ndarray
+    u: torch.Tensor | None = None
 
     @property
     def episode(self) -> np.ndarray:
@@ -146,19 +149,53 @@ class SequenceFactorModel(FactorModel):
     #: tells the checks, :func:`deconf.substitute` and the IL wrappers to pass ``episode_starts``
     sequential: ClassVar[bool] = True
 
+    @property
+    def uses_controls(self) -> bool:
+        """Whether the transition takes controls u_t (then every method needs ``controls=``)."""
+        return False
+
     def __init__(self, latent_dim: int = 1) -> None:
         self.latent_dim = latent_dim
 
     # ------------------------------------------------------------------ validation
-    def _episodes(self, x: Any, episode_starts: Any, mask: Any, *, fitting: bool = False) -> Episodes:
-        """Validate rows (or a list of episodes), mask and starts as the static models do (``_prepare``)."""
+    def _episodes(self, x: Any, episode_starts: Any, mask: Any, *, fitting: bool = False,
+                  controls: Any = None) -> Episodes:  # fmt: skip
+        """Validate rows (or a list of episodes), mask and starts as the static models do (``_prepare``), and
+        the controls (N, q) of a model whose transition takes them (:attr:`uses_controls`)."""
         rows, episode_starts = stack_episodes(x, episode_starts)
         t, m = self._prepare(rows, mask, fitting=fitting)
-        return Episodes(t, m, as_starts(episode_starts, t.shape[0]))
+        return Episodes(t, m, as_starts(episode_starts, t.shape[0]), self._controls(controls, t.shape[0], fitting))
+
+    def _controls(self, controls: Any, n: int, fitting: bool) -> torch.Tensor | None:
+        """Validated controls (n, q) in the model's dtype, or None for a model without them."""
+        if not self.uses_controls:
+            if controls is not None:
+                raise ValueError(f"controls are for a model whose transition takes them (LinearGaussianSSM("
+                                 f"inputs='controls')); this {type(self).__name__} does not")
+            return None
+        if controls is None:
+            raise ValueError(f"this {type(self).__name__}'s transition takes controls: pass controls= of shape "
+                             f"({n}, q), row t the control applied after x_t")
+        u = to_numpy(stack_episodes(controls, None, "controls")[0] if isinstance(controls, (list, tuple))
+                     else controls, "controls")
+        if u.ndim == 1:
+            u = u[:, None]
+        if u.ndim != 2 or u.shape[0] != n:
+            raise ValueError(f"controls must have shape ({n}, q), one row per row of x; got shape {u.shape}")
+        if u.dtype.kind not in "biuf":
+            raise TypeError(f"controls must hold real numbers; got dtype {u.dtype}")
+        if not np.isfinite(u).all():
+            raise ValueError(f"controls contain NaN or inf in {int((~np.isfinite(u)).any(1).sum())} row(s); the "
+                             "controls must be complete")
+        q = getattr(self, "n_controls_", None)
+        if not fitting and q is not None and u.shape[1] != q:
+            raise ValueError(f"controls must have {q} column(s), as in fit; got {u.shape[1]}")
+        return torch.as_tensor(np.ascontiguousarray(u, dtype=np.float64)).to(self.dtype)
 
     # ------------------------------------------------------------------ public methods
     def fit(  # type: ignore[override]
-        self, X: Any, y: Any = None, *, episode_starts: Any = None, mask: Any = None, seed: int = 0
+        self, X: Any, y: Any = None, *, episode_starts: Any = None, mask: Any = None, seed: int = 0,
+        controls: Any = None,
     ) -> "SequenceFactorModel":
         """Fit the model to episodes.
 
@@ -174,57 +211,68 @@ class SequenceFactorModel(FactorModel):
             True where an entry is observed.
         seed : int
             Seed for every random choice made while fitting.
+        controls : array-like of shape (N, q), optional
+            Only for a model whose transition takes controls (:attr:`uses_controls`), and then required: row t
+            holds the control u_t applied after x_t (e.g. the action a_t), which drives z_{t+1}.
 
         Returns
         -------
         self
         """
         seed = check_seed(seed)
-        ep = self._episodes(X, episode_starts, mask, fitting=True)
+        ep = self._episodes(X, episode_starts, mask, fitting=True, controls=controls)
         self._fit(ep, seed=seed)
         self.n_features_in_ = int(ep.x.shape[1])
+        if ep.u is not None:
+            self.n_controls_ = int(ep.u.shape[1])
         self._x_train = ep
         return self
 
-    def posterior_mean(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
-        """Filtered means E[z_t | x_{1:t, obs}]: (N, p) -> (N, k)."""
-        ep = self._episodes(x, episode_starts, mask)
+    def posterior_mean(self, x: Any, *, episode_starts: Any = None, mask: Any = None,
+                       controls: Any = None) -> np.ndarray:  # fmt: skip
+        """Filtered means E[z_t | x_{1:t, obs}] (and u_{1:t-1}, with controls): (N, p) -> (N, k)."""
+        ep = self._episodes(x, episode_starts, mask, controls=controls)
         with torch.no_grad():
             return self._posterior_mean(ep).double().numpy()
 
-    def transform(self, X: Any, *, episode_starts: Any = None) -> np.ndarray:  # type: ignore[override]
+    def transform(self, X: Any, *, episode_starts: Any = None,
+                  controls: Any = None) -> np.ndarray:  # type: ignore[override]
         """Alias of :meth:`posterior_mean` (filtered means): (N, p) -> (N, k)."""
-        return self.posterior_mean(X, episode_starts=episode_starts)
+        return self.posterior_mean(X, episode_starts=episode_starts, controls=controls)
 
-    def smoothed_mean(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
+    def smoothed_mean(self, x: Any, *, episode_starts: Any = None, mask: Any = None,
+                      controls: Any = None) -> np.ndarray:  # fmt: skip
         """Smoothed means E[z_t | x_{1:T, obs}] (uses the future; for analysis): (N, p) -> (N, k)."""
-        ep = self._episodes(x, episode_starts, mask)
+        ep = self._episodes(x, episode_starts, mask, controls=controls)
         with torch.no_grad():
             return self._smoothed_mean(ep).double().numpy()
 
     def sample_latent(
-        self, x: Any, num_samples: int, *, episode_starts: Any = None, mask: Any = None, seed: int = 0
+        self, x: Any, num_samples: int, *, episode_starts: Any = None, mask: Any = None, seed: int = 0,
+        controls: Any = None,
     ) -> np.ndarray:
         """Draws from each row's filtering marginal p(z_t | x_{1:t, obs}): (N, p) -> (s, N, k)."""
-        ep = self._episodes(x, episode_starts, mask)
+        ep = self._episodes(x, episode_starts, mask, controls=controls)
         gen = torch.Generator().manual_seed(int(seed))
         with torch.no_grad():
             return self._sample_latent(ep, int(num_samples), gen).double().numpy()
 
-    def score_samples(self, x: Any, *, episode_starts: Any = None, mask: Any = None) -> np.ndarray:
+    def score_samples(self, x: Any, *, episode_starts: Any = None, mask: Any = None,
+                      controls: Any = None) -> np.ndarray:  # fmt: skip
         """One-step predictive log p(x_t,obs | x_{1:t-1, obs}) per row (sums to each episode's log-likelihood)."""
-        ep = self._episodes(x, episode_starts, mask)
+        ep = self._episodes(x, episode_starts, mask, controls=controls)
         with torch.no_grad():
             return self._score_samples(ep).double().numpy()
 
     def score(  # type: ignore[override]
-        self, X: Any, y: Any = None, *, episode_starts: Any = None, mask: Any = None
+        self, X: Any, y: Any = None, *, episode_starts: Any = None, mask: Any = None, controls: Any = None
     ) -> float:
         """Mean per-row log-likelihood (the sequence log-likelihood divided by N; ``y`` is ignored)."""
-        return float(np.mean(self.score_samples(X, episode_starts=episode_starts, mask=mask)))
+        return float(np.mean(self.score_samples(X, episode_starts=episode_starts, mask=mask, controls=controls)))
 
     def sample_posterior_predictive(
-        self, num_samples: int, *, x: Any = None, episode_starts: Any = None, mask: Any = None, seed: int = 0
+        self, num_samples: int, *, x: Any = None, episode_starts: Any = None, mask: Any = None, seed: int = 0,
+        controls: Any = None,
     ) -> np.ndarray:
         """x_rep_t ~ p(x | z_t), z_t ~ p(z_t | x_{1:t, obs}): (s, N, p); the training episodes when ``x`` is omitted."""
         self._check_fitted()
@@ -232,8 +280,8 @@ class SequenceFactorModel(FactorModel):
             ep = getattr(self, "_x_train", None)
             if ep is None:
                 raise ValueError("this model was loaded from a file and holds no training data; pass x=.")
-            x, episode_starts, mask = ep.x, ep.starts, ep.mask
-        z = self.sample_latent(x, num_samples, episode_starts=episode_starts, mask=mask, seed=seed)
+            x, episode_starts, mask, controls = ep.x, ep.starts, ep.mask, ep.u
+        z = self.sample_latent(x, num_samples, episode_starts=episode_starts, mask=mask, seed=seed, controls=controls)
         return self.sample_obs(z, seed=seed + 1)
 
     @abstractmethod

@@ -1,0 +1,196 @@
+"""LinearGaussianSSM(inputs="controls"): a control input that is not emitted, z_t = A z_{t-1} + B u_{t-1} + b + w_t.
+
+Recovery on data simulated from known parameters (held-out log-likelihood close to the true model's, far above the
+plain LGSSM's; the transition's eigenvalues), EM's monotone likelihood, the exact filter against Pyro's
+GaussianHMM, the online filter (alone and in the IL wrappers) against the batch filter, the check and the
+substitution with controls, the saved file, and clear errors for controls that are missing, misshapen or given to a
+model that takes none.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyro
+import pytest
+import torch
+
+import deconf
+from deconf.models import LinearGaussianSSM
+from deconf.models.kalman import _Schedule, _Theta
+
+K, P, Q, T = 3, 5, 2, 150
+A = np.array([[0.95, 0.1, 0.0], [-0.1, 0.95, 0.0], [0.0, 0.0, 0.9]])
+
+
+def _simulate(n_episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+    rng = np.random.default_rng(seed)
+    b, c, d = rng.normal(size=(K, Q)), rng.normal(size=(P, K)), rng.normal(size=P)
+    xs, us = [], []
+    for _ in range(n_episodes):
+        z, u, x = 0.5 * rng.normal(size=K), rng.normal(size=(T, Q)), np.zeros((T, P))
+        for t in range(T):
+            if t > 0:
+                z = A @ z + b @ u[t - 1] + 0.1 * rng.normal(size=K)
+            x[t] = c @ z + d + np.sqrt(0.05) * rng.normal(size=P)
+        xs.append(x)
+        us.append(u)
+    starts = np.zeros(n_episodes * T, bool)
+    starts[::T] = True
+    return np.concatenate(xs), np.concatenate(us), starts, (b, c, d)
+
+
+@pytest.fixture(scope="module")
+def data():
+    x, u, starts, params = _simulate(8, seed=0)
+    n = 6 * T
+    fit = LinearGaussianSSM(K, inputs="controls", max_iter=300, progress=False)
+    fit.fit(x[:n], episode_starts=starts[:n], controls=u[:n])
+    return x, u, starts, params, n, fit
+
+
+def _true_model(params, x, u, starts):
+    b, c, d = params
+    m = LinearGaussianSSM(K, inputs="controls", max_iter=1, progress=False).fit(x, episode_starts=starts, controls=u)
+    th = _Theta(*(torch.tensor(v, dtype=torch.float64) for v in
+                  (A, c, d, np.full(P, 0.05), 0.01 * np.eye(K), np.zeros(K), 0.25 * np.eye(K), b, np.zeros(K))))
+    m._theta, m._sched, m._pattern_sched = th, _Schedule(th), None
+    return m
+
+
+def test_recovers_the_controlled_model(data):
+    x, u, starts, params, n, fit = data
+    test = slice(n, None)
+    true = _true_model(params, x[:n], u[:n], starts[:n])
+    plain = LinearGaussianSSM(K, max_iter=300, progress=False).fit(x[:n], episode_starts=starts[:n])
+    ll_fit = fit.score(x[test], episode_starts=starts[test], controls=u[test])
+    ll_true = true.score(x[test], episode_starts=starts[test], controls=u[test])
+    ll_plain = plain.score(x[test], episode_starts=starts[test])
+    assert ll_true - ll_fit < 0.06, (ll_fit, ll_true)  # per row, on two held-out episodes of 150 rows
+    assert ll_fit - ll_plain > 1.0, (ll_fit, ll_plain)  # the plain model cannot know the controls
+    np.testing.assert_allclose(np.sort(np.abs(np.linalg.eigvals(fit.A_))), np.sort(np.abs(np.linalg.eigvals(A))),
+                               atol=0.02)
+    assert fit.B_.shape == (K, Q) and fit.n_controls_ == Q
+    assert np.all(np.diff(fit.loglik_) >= -1e-9 * np.abs(fit.loglik_[1:]))  # EM never lowers the likelihood
+
+
+def test_exact_likelihood_equals_pyros_gaussian_hmm(data):
+    x, u, starts, _, n, fit = data
+    rows = slice(0, 2 * T)
+    ours = fit.score_samples(x[rows], episode_starts=starts[rows], controls=u[rows]).sum()
+    trace = pyro.poutine.trace(fit.model).get_trace(torch.as_tensor(x[rows]), episode_starts=starts[rows],
+                                                    controls=u[rows])
+    assert float(trace.nodes["obs"]["fn"].log_prob(trace.nodes["obs"]["value"]).sum()) == pytest.approx(ours, rel=1e-9)
+
+
+def test_the_shared_pattern_route_equals_the_per_row_route(data, monkeypatch):
+    import deconf.models.kalman as kalman
+    from deconf.checks.heldout import heldout_mask
+
+    x, u, starts, _, n, fit = data
+    observed = ~heldout_mask(x[:n].shape, 0.2, seed=1, episode_starts=starts[:n])  # one pattern per time index
+    kw = {"episode_starts": starts[:n], "mask": observed, "controls": u[:n]}
+    shared = fit.score_samples(x[:n], **kw), fit.posterior_mean(x[:n], **kw), fit.smoothed_mean(x[:n], **kw)
+    monkeypatch.setattr(kalman, "_SHARED", False)
+    per_row = fit.score_samples(x[:n], **kw), fit.posterior_mean(x[:n], **kw), fit.smoothed_mean(x[:n], **kw)
+    for a, b in zip(shared, per_row):
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-8)
+
+
+def test_online_filter_equals_the_batch_filter(data):
+    x, u, starts, _, n, fit = data
+    xe, ue = x[n:].reshape(2, T, P), u[n:].reshape(2, T, Q)
+    z = fit.posterior_mean(x[n:], episode_starts=starts[n:], controls=u[n:]).reshape(2, T, K)
+    f = fit.filter(2)
+    f.reset()
+    online = np.stack([f.step(xe[:, t], controls=ue[:, t - 1] if t else np.full((2, Q), np.nan)) for t in range(T)], 1)
+    np.testing.assert_allclose(online, z, atol=1e-10)  # (the first step's controls are not read, even NaN)
+    f.reset()
+    f.step(xe[:, 0], controls=np.zeros((2, Q)))
+    half = f.step(xe[:, 1], np.array([True, False]), controls=ue[:, 0])  # env 1 waits
+    np.testing.assert_allclose(half[0], z[0, 1], atol=1e-10)
+    np.testing.assert_allclose(half[1], z[1, 0], atol=1e-10)
+
+
+def test_substitution_check_and_file_with_controls(data, tmp_path):
+    x, u, starts, _, n, _ = data
+    sub = deconf.substitute(x[:n], "lgssm", K, inputs="controls", episode_starts=starts[:n], controls=u[:n],
+                            seed=0, max_iter=100, check_kwargs={"num_samples": 50})
+    plain = deconf.substitute(x[:n], "lgssm", K, episode_starts=starts[:n], seed=0, max_iter=100,
+                              check_kwargs={"num_samples": 50})
+    assert sub.check.calibration_pvalue > 0.01 and sub.check.heldout_loglik > plain.check.heldout_loglik + 0.1
+    again = deconf.load(sub.save(tmp_path / "s.safetensors"))
+    assert np.array_equal(again.z, sub.z) and np.array_equal(again.controls, sub.controls)
+    new = {"episode_starts": starts[n:], "controls": u[n:]}
+    assert np.array_equal(again.transform(x[n:], **new), sub.transform(x[n:], **new))
+    assert np.array_equal(again.smoothed_z, sub.smoothed_z)
+
+
+def test_clear_errors_for_controls(data):
+    x, u, starts, _, n, fit = data
+    plain = LinearGaussianSSM(2, max_iter=3, progress=False).fit(x[:n], episode_starts=starts[:n])
+    ep = {"episode_starts": starts[:n]}
+    cases = [
+        (lambda: LinearGaussianSSM(2, inputs="controls").fit(x[:n], **ep), "transition takes controls"),
+        (lambda: fit.posterior_mean(x[:n], **ep), "transition takes controls"),
+        (lambda: fit.posterior_mean(x[:n], **ep, controls=u[:10]), r"shape \(900, q\)"),
+        (lambda: fit.posterior_mean(x[:n], **ep, controls=u[:n, :1]), "2 column"),
+        (lambda: fit.posterior_mean(x[:n], **ep, controls=np.where(np.eye(n, Q, dtype=bool), np.nan, u[:n])),
+         "NaN or inf"),
+        (lambda: plain.posterior_mean(x[:n], **ep, controls=u[:n]), "does not"),
+        (lambda: fit.filter(2).step(x[:2]), "pass controls="),
+        (lambda: fit.filter(2).step(x[:2], controls=u[:3]), r"shape \(2, 2\)"),
+        (lambda: plain.filter(1).step(x[:1], controls=u[:1]), "takes none"),
+        (lambda: deconf.substitute(x[:n], "ppca", 2, controls=u[:n]), "ppca is static"),
+        (lambda: deconf.substitute(x[:n], "dmm", 2, **ep, controls=u[:n]), "DeepMarkovModel does not"),
+    ]
+    for call, match in cases:
+        with pytest.raises(ValueError, match=match):
+            call()
+    with pytest.raises(TypeError, match="real numbers"):
+        fit.posterior_mean(x[:n], **ep, controls=np.full((n, Q), "a"))
+
+
+def test_the_il_wrappers_feed_the_actions_as_controls(tmp_path):
+    """InvertedPendulum-v5 with its velocities hidden and a PD expert: z filtered online in the env wrappers equals
+    the batch filter of the same episode with its actions as controls, and [x, z] linearly gives the velocities."""
+    from deconf.il.demonstrations import generate_demonstrations
+    from deconf.il.envs import SubstituteObservation, append_z, make_env
+    from deconf.il.evaluate import evaluate
+
+    env_id, hide = "InvertedPendulum-v5", (2, 3)
+
+    def expert(obs):
+        obs = np.atleast_2d(obs)
+        return np.clip(obs[:, :1] + 10 * obs[:, 1:2] + obs[:, 2:3] + 2 * obs[:, 3:4], -3, 3)
+
+    demos = generate_demonstrations(expert, 4, seed=0, env_id=env_id, dataset_id="test/pendulum-controls-v0",
+                                    root=tmp_path, max_episode_steps=200, progress=False)
+    x = demos.states(hide)
+    sub = deconf.substitute(x, "lgssm", 4, inputs="controls", episode_starts=demos.episode_starts,
+                            controls=demos.actions, seed=0, check=False, max_iter=100)
+    v = demos.dropped_states(hide)
+    design = np.c_[x, sub.z, np.ones(len(x))]
+    resid = v - design @ np.linalg.lstsq(design, v, rcond=None)[0]
+    assert (1 - resid.var(0) / v.var(0) > 0.95).all(), 1 - resid.var(0) / v.var(0)
+
+    env = SubstituteObservation(make_env(env_id, drop_dims=hide), sub)
+    full = make_env(env_id)  # the same episode seen whole, for the expert's actions
+    obs, _ = env.reset(seed=5)
+    state, _ = full.reset(seed=5)
+    rows, zs, acts = [], [], []
+    for _ in range(40):
+        rows.append(obs[:2])
+        zs.append(obs[2:])
+        a = expert(state)[0].astype(np.float32)
+        acts.append(a)
+        obs, *_ = env.step(a)
+        state, *_ = full.step(a)
+    offline = sub.transform(np.array(rows, dtype=np.float64), controls=np.array(acts, dtype=np.float64))
+    np.testing.assert_allclose(np.array(zs), offline, rtol=1e-4, atol=1e-4)  # (float32 observations)
+    res = evaluate(lambda o: np.zeros((len(o), 1), np.float32), lambda: make_env(env_id, drop_dims=hide), 2, seed=0,
+                   wrap_vector=append_z(sub))  # the vector wrapper runs whole episodes with it
+    assert res.returns.shape == (2,)
+    wide = deconf.substitute(x, "lgssm", 4, inputs="controls", episode_starts=demos.episode_starts,
+                             controls=np.c_[demos.actions, demos.actions], seed=0, check=False, max_iter=3)
+    with pytest.raises(ValueError, match="width 2"):
+        SubstituteObservation(make_env(env_id, drop_dims=hide), wide)
