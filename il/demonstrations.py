@@ -142,10 +142,12 @@ class Demonstrations:
         return self.observations[:, list(self._drop(drop_dims))]
 
     def substitute(self, substitution: Substitution, drop_dims: Sequence[int] | None = None) -> np.ndarray:
-        """z for every row, (N, k): a sequential substitution is filtered episode by episode (never across)."""
+        """z for every row, (N, k): a sequential substitution is filtered episode by episode (never across); one
+        whose model's transition takes controls is given the actions (row t's a_t drives z_{t+1})."""
         x = self.states(drop_dims)
         if getattr(substitution, "sequential", False):
-            return np.asarray(substitution.transform(x, episode_starts=self.episode_starts))
+            kw = {"controls": self.actions} if getattr(getattr(substitution, "model", None), "uses_controls", False) else {}
+            return np.asarray(substitution.transform(x, episode_starts=self.episode_starts, **kw))
         return np.asarray(substitution.transform(x))
 
     def inputs(self, drop_dims: Sequence[int] | None = None, prev_action: bool = False,

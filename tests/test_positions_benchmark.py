@@ -29,7 +29,7 @@ def test_rows_keys_and_selection():
     rows = benchmark_rows((2, 4))
     keys = [r.key for r in rows]
     assert len(keys) == len(set(keys))
-    assert {"expert", "oracle", "bc-W1", "bc-W2", "bc-W4", "fca-W4", "palr-W2", "lgssm", "dmm", "mask-W4",
+    assert {"expert", "oracle", "bc-W1", "bc-W2", "bc-W4", "fca-W4", "palr-W2", "lgssm", "dmm", "lgssmc", "mask-W4",
             "dagger-W2"} <= set(keys)
     assert all(Row.from_key(r.key) == r for r in rows)
     assert Row("bc", 1).label == "BC-SO" and Row("mask", 2).fit == "best" and Row("dmm").fit == "dmm"
@@ -57,6 +57,31 @@ def test_online_inputs_are_the_training_inputs(demos):
     sub = deconf.substitute(x, "lgssm", 2, episode_starts=d.episode_starts, check=False, seed=0, max_iter=5)
     inputs, env_fn, wrap = substitute_inputs(Row("mask", 2), d, task, sub, max_episode_steps=SMOKE.max_episode_steps)
     assert inputs.shape == (len(d), 5 + 2 + 5)
+    venv = wrap(LeanVectorEnv([env_fn]))
+    obs, _ = venv.reset(seed=[int(d.episode_seeds[0])])
+    rows = np.flatnonzero(d.episode_ids == 0)
+    got = [obs[0]]
+    for t in rows[:-1]:
+        obs, *_ = venv.step(d.actions[t][None])
+        got.append(obs[0])
+    np.testing.assert_allclose(np.array(got), inputs[rows], rtol=1e-5, atol=1e-5)
+
+
+def test_the_controls_rows_online_inputs_are_its_training_inputs(demos, tmp_path):
+    """The ``lgssmc`` row (the LGSSM with the action as control input): replaying the first episode's actions, the
+    vector wrapper hands the filter each action taken and gives the training rows [o_t, z_t] step by step; its fit
+    is saved with the LGSSM's k."""
+    from deconf.il.paper.positions import CONTROLS_ROW, _substitute
+    from deconf.il.vector_env import LeanVectorEnv
+
+    d, _ = demos
+    task = get_task("hopper")
+    x = d.states(tuple(range(5, d.observations.shape[1])))
+    study = SMOKE.study_profile(task)
+    sub, seconds = _substitute(CONTROLS_ROW, 2, x, d, study, 0, tmp_path)
+    assert sub.model.uses_controls and sub.model.n_controls_ == d.actions.shape[1] and seconds > 0
+    assert (tmp_path / "fits" / f"{CONTROLS_ROW}-k2__seed0.safetensors").exists()
+    inputs, env_fn, wrap = substitute_inputs(Row(CONTROLS_ROW), d, task, sub, max_episode_steps=SMOKE.max_episode_steps)
     venv = wrap(LeanVectorEnv([env_fn]))
     obs, _ = venv.reset(seed=[int(d.episode_seeds[0])])
     rows = np.flatnonzero(d.episode_ids == 0)
