@@ -603,6 +603,28 @@ def test_table_6_is_the_integrator_lgssm_at_a_fixed_k():
 
 
 @needs_expert
+def test_table_9_the_action_input_lgssm_fits_with_the_actions_and_filters_them_online(tmp_path):
+    """Table 9: Table 2's z and guarded-combination rows with LinearGaussianSSM(inputs="controls") at k = 16,
+    fitted with the demonstrations' actions; a smoke sweep runs it and the fit it saved takes controls."""
+    import deconf
+    from deconf.il.paper.protocol import TABLES, tables_dims
+    from deconf.il.paper.sweep import run_sweep
+
+    assert [c.key for c in table_cells("9")] == ["drop1-lgssmctl16", "drop1-lgssmctl16-mask",
+                                                 "drop1-lgssmctl16-maskexp"]
+    assert tables_dims(["9"]) == [] and not TABLES["9"].default
+    assert PROFILES["paper"].factor_model("lgssmctl") == ("lgssm", {"inputs": "controls"})
+    out = tmp_path / "runs" / "controls"
+    path = run_sweep(["9"], seeds=1, profile="smoke", out=out, workers=1, root=str(tmp_path / "datasets"),
+                     progress=False, echo=lambda s: None)
+    res = xr.open_dataset(path, engine="h5netcdf").load()
+    assert list(res.config.values) == [c.key for c in table_cells("9")] and np.isfinite(res["returns"]).all()
+    (fit,) = (out / "fits").glob("drop1-lgssmctl16__seed0.safetensors")
+    sub = deconf.load(fit)
+    assert sub.model.uses_controls and sub.controls.shape == (sub.obs.shape[0], 3)
+
+
+@needs_expert
 def test_smoke_sweep_of_table_6_and_its_report_beside_a_reference(tmp_path):
     """A smoke sweep of Table 6 runs without k choices, and its report renders, beside the committed rows of the
     reference file when one is there (a copy of the committed results/v2), else with a note."""

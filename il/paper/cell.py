@@ -165,6 +165,8 @@ def fit_substitute(cell: CellConfig, demos: Demonstrations, profile: Profile, *,
         if sub is None:
             check = profile.check_samples > 0 and (profile.check_seeds is None or seed < profile.check_seeds)
             model, settings = profile.factor_model(cell.deconfounder)  # "lgssmint": "lgssm", inputs="integrators"
+            if settings.get("inputs") == "controls":  # "lgssmctl": the actions drive the state
+                settings = {**settings, "controls": demos.actions}
             sub = deconf.substitute(
                 x, model, cell.latent_dim, episode_starts=demos.episode_starts, check=check, seed=seed,
                 check_kwargs={"num_samples": profile.check_samples} if check else None, **settings,

@@ -28,7 +28,10 @@ from deconf.models import MODELS
 #: letters only, as a cell key's deconfounder is (``drop1-lgssmint26-mask``). ``"lgssmint"``, the integrator
 #: LGSSM: ``LinearGaussianSSM(k, inputs="integrators")`` with k = :data:`INTEGRATOR_PLAIN_STATES` plain
 #: states + one integrator per kept column (:func:`integrator_latent_dim`), the profile's LGSSM settings otherwise.
-MODEL_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"lgssmint": ("lgssm", {"inputs": "integrators"})}
+#: ``"lgssmctl"``: ``LinearGaussianSSM(k, inputs="controls")``, the action a_t as the transition's control input
+#: (fitted with the demonstrations' actions, filtered online with each action taken), at the default LGSSM's k.
+MODEL_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"lgssmint": ("lgssm", {"inputs": "integrators"}),
+                                                         "lgssmctl": ("lgssm", {"inputs": "controls"})}
 
 #: plain states of the integrator LGSSM (``"lgssmint"``): the default LGSSM's k of the study (compare's choice)
 INTEGRATOR_PLAIN_STATES = 16
@@ -390,6 +393,7 @@ class CellConfig:
         dec = {"none": "no deconfounder", "random": f"random projections (k={self.latent_dim})",
                "history": "history control (frame stack)",
                "lgssmint": f"integrator LGSSM (k={self.latent_dim})",
+               "lgssmctl": f"LGSSM with the action as control input (k={self.latent_dim})",
                "physics": "physics control (integral of the hidden dim's velocity; knows the physics)"}.get(
             self.deconfounder, f"{self.deconfounder.upper()} (k={self.latent_dim})"
         )
@@ -427,7 +431,8 @@ class Table:
     one-line question it answers.
 
     ``rows``: which rows (``"main"``: Tables 1-3's, ``"key"``: the robots' key table, ``"integrators"``: the
-    integrator LGSSM's, :func:`integrator_rows`; Tables 4 and 5 are their own). ``default``: part of a sweep
+    integrator LGSSM's, :func:`integrator_rows`; ``"controls"``: the action-input LGSSM's, :func:`controls_rows`;
+    Tables 4 and 5 are their own). ``default``: part of a sweep
     that names no tables (``deconf experiment`` without ``--tables``). ``reference`` and ``beside``: a committed
     results file, relative to the folder that holds the run's folder (``"v2/results.nc"``: ``results/v2``
     beside ``results/torso-integrators``), and the rows of it the report shows beside this table's."""
@@ -475,6 +480,11 @@ TABLES: dict[str, Table] = {
                rows="integrators", default=False, reference="v2/results.nc",
                beside=("oracle", "drop2_3-none", "drop2_3-lgssm16", "drop2_3-lgssm16-mask",
                        "drop2_3-lgssm16-maskexp")),
+    # Table 2's z and guarded-combination rows with the LGSSM whose transition takes the action
+    "9": Table((1,), "Table 9: 2nd state dim dropped, the LGSSM with the action as control input", {},
+               "does z from an LGSSM driven by the action recover BC with the torso angle hidden?",
+               rows="controls", default=False, reference="v2/results.nc",
+               beside=("oracle", "drop1-none", "drop1-lgssm16", "drop1-lgssm16-mask", "drop1-lgssm16-maskexp")),
 }
 
 #: the key table's settings on every other robot, fixed before any result: the torso angle hidden (index 1) and
@@ -523,8 +533,8 @@ def tables_dims(tables: Sequence[str], task: Any = "hopper") -> list[tuple[int, 
     for t in tables:
         if t not in tabs:
             raise ValueError(f"unknown table {t!r}; choose from {sorted(tabs)}")
-        if tabs[t].rows == "integrators":
-            continue  # k fixed (integrator_latent_dim), no compare
+        if tabs[t].rows in ("integrators", "controls"):
+            continue  # k fixed (integrator_latent_dim, INTEGRATOR_PLAIN_STATES), no compare
         for d in [tabs[t].drop_dims] if tabs[t].drop_dims else ([HiddenDims((2,))] if t == "4" else []):
             if d not in need:
                 need.append(d)
@@ -589,6 +599,14 @@ def integrator_rows(drop: tuple[int, ...], task: Any = "hopper") -> list[CellCon
                                                  for mode in ("policy", "expert")]
 
 
+def controls_rows(drop: tuple[int, ...]) -> list[CellConfig]:
+    """The rows of the LGSSM with the action as control input (``"lgssmctl"``, k = the default LGSSM's,
+    :data:`INTEGRATOR_PLAIN_STATES`): BC + its z, and the guarded mask search on it in both modes."""
+    k = INTEGRATOR_PLAIN_STATES
+    return [CellConfig(drop, "lgssmctl", k)] + [CellConfig(drop, "lgssmctl", k, True, mask_mode=mode)
+                                                 for mode in ("policy", "expert")]
+
+
 def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = None,
                 profile: "Profile | None" = None) -> list[CellConfig]:
     """The rows of one table, in display order.
@@ -617,6 +635,8 @@ def table_cells(table: str, choices: dict[tuple[int, ...], Choices] | None = Non
     tab = tabs[table]
     if tab.rows == "integrators":  # with the physics control: how far the learned z is from the physics' limit
         return [CellConfig(tab.drop_dims, "physics")] + integrator_rows(tab.drop_dims, prof.task)
+    if tab.rows == "controls":
+        return controls_rows(tab.drop_dims)
     if tab.rows == "key":
         return key_rows(tab.drop_dims, choices[tab.drop_dims], prof.task)
     if table in ("1", "2", "3"):

@@ -354,7 +354,7 @@ def markdown_cost(res: xr.Dataset, choices_seconds: dict[str, float] | None = No
         m = (f"mask learning ({'expert query' if modes[c] == 'expert' else 'policy execution'})"
              + (" + refit" if refit else "")) if mask[c] else ""
         d = {"none": "plain BC", "expert": "expert", "oracle": "oracle BC", "history": "history control",
-             "random": "random control", "lgssmint": "integrator LGSSM z",
+             "random": "random control", "lgssmint": "integrator LGSSM z", "lgssmctl": "LGSSM (action input) z",
              "physics": "physics control z"}.get(dec[c], f"{dec[c].upper()} z")
         return f"{d}, {m}" if m else d
 
