@@ -61,9 +61,10 @@ class HistoryStack:
     num_features : int
         p, the width of x.
     lags : sequence of int, optional
-        Positive lags l_1 < ... < l_H. Default ``4, 8, ..., 48``: 12 frames spanning 48 steps (on expert Hopper
-        data a linear readout of x_t and these frames predicts a dropped angle with held-out R² 0.98, against
-        0.80 for the last 10 consecutive frames; measured in ``tests/test_il_controls.py``).
+        Positive lags l_1 < ... < l_H. Default ``4, 8, ..., 48``: 12 frames spanning 48 steps, because a hidden
+        angle integrates its velocity over many steps: on expert Hopper data a linear readout of these frames
+        predicts it far better than of the last 10 consecutive frames (``tests/test_il_controls.py`` checks it;
+        the imitation guide gives the numbers).
     """
 
     sequential = True
