@@ -16,7 +16,9 @@ Rows (:func:`benchmark_rows`; the key in brackets):
 * deconf: BC on the positions and z_t, filtered online from the position history by the LGSSM or the DMM at the
   k :func:`deconf.compare` chooses on the training positions [``lgssm``, ``dmm``]; the LGSSM at its k with the
   action as its transition's control input, so that z is the state the action moves rather than a memory of past
-  actions (``inputs="controls"``; the online filter is given the action taken) [``lgssmc``]; the study's history control,
+  actions (``inputs="controls"``; the online filter is given the action taken) [``lgssmc``]; the integrator LGSSM
+  (``inputs="integrators"``, the study's Table 6 model) at that k plus one integrator per position [``lgssmint``];
+  the study's history control,
   12 lagged frames spanning 48 steps [``history``]; the best sequence model refitted on the demonstrations and the
   positions of the learner's own rollouts (BC + its z, rolled out once; no expert labels), so the filter has seen
   the states the learner visits [``rollouts``]; and the guarded combination, the expert-query mask search over
@@ -60,13 +62,19 @@ from deconf.il.tasks import Task, get_task
 #: rows that do not depend on W (one per seed); the others have one row per window
 #: the LGSSM with the action as its transition's control input (``inputs="controls"``), at the LGSSM's k
 CONTROLS_ROW = "lgssmc"
-SINGLE = ("expert", "oracle", "history", *SEQUENCE_MODELS, CONTROLS_ROW, "rollouts")
+#: the integrator LGSSM (``inputs="integrators"``, the study's Table 6 model): the LGSSM's k plain states plus one
+#: integrator per kept column
+INTEGRATORS_ROW = "lgssmint"
+#: the LGSSM variants with a row of their own: row -> their ``inputs``
+LGSSM_VARIANTS = {CONTROLS_ROW: "controls", INTEGRATORS_ROW: "integrators"}
+SINGLE = ("expert", "oracle", "history", *SEQUENCE_MODELS, *LGSSM_VARIANTS, "rollouts")
 LABELS = {"expert": "expert (full observation)", "oracle": "oracle BC (full observation)", "bc": "BC-OH",
           "fca": "FCA", "palr": "PALR", "dagger": "DAgger (expert-query budget)", "history": "BC + history control",
           "lgssm": "BC + LGSSM z", "dmm": "BC + DMM z", "mask": "deconf: guarded mask search (refit)",
           CONTROLS_ROW: "BC + LGSSM z, the action as control input",
+          INTEGRATORS_ROW: "BC + integrator LGSSM z",
           "rollouts": "BC + best sequence z, refitted on learner rollouts"}
-DECONF_ROWS = ("lgssm", "dmm", CONTROLS_ROW, "rollouts", "mask")
+DECONF_ROWS = ("lgssm", "dmm", *LGSSM_VARIANTS, "rollouts", "mask")
 #: the learner's rollouts of the ``rollouts`` row start from these reset seeds (+ 1000 * training seed + j), away
 #: from the demonstrations' (0, 1, ...) and the evaluation's (:func:`~deconf.il.paper.protocol.eval_seed`)
 ROLLOUT_SEED = 2_000_000
@@ -144,7 +152,7 @@ class Row:
     @property
     def fit(self) -> str | None:
         """The sequence model whose fit the row needs ("best": the one compare ranks first)."""
-        if self.method in (*SEQUENCE_MODELS, CONTROLS_ROW):
+        if self.method in (*SEQUENCE_MODELS, *LGSSM_VARIANTS):
             return self.method
         return "best" if self.method in ("mask", "rollouts") else None
 
@@ -161,7 +169,7 @@ def benchmark_rows(windows: Sequence[int] = WINDOWS) -> list[Row]:
     ws = tuple(windows)
     return ([Row("expert"), Row("oracle")] + [Row("dagger", w) for w in ws] + [Row("bc", 1)]
             + [Row(m, w) for m in BASELINE_ROWS for w in ws] + [Row("history"), Row("lgssm"), Row("dmm"),
-                                                                Row(CONTROLS_ROW), Row("rollouts")]
+                                                                *map(Row, LGSSM_VARIANTS), Row("rollouts")]
             + [Row("mask", w) for w in ws])
 
 
@@ -230,9 +238,13 @@ def choose(task: Task, profile: BenchmarkProfile, out: Path, root: str | None, p
     return ch
 
 
-def _latent_dim(model: str, choices: dict[str, Any]) -> int:
-    """compare's k for a sequence model; the controlled LGSSM row uses the LGSSM's."""
-    return int(choices["latent_dim"]["lgssm" if model == CONTROLS_ROW else model])
+def _latent_dim(model: str, choices: dict[str, Any], task: Task | None = None) -> int:
+    """compare's k for a sequence model; the controlled LGSSM row uses the LGSSM's, the integrator LGSSM's has one
+    integrator per kept column (of ``task``'s positions) more."""
+    if model not in LGSSM_VARIANTS:
+        return int(choices["latent_dim"][model])
+    k = int(choices["latent_dim"]["lgssm"])
+    return k + len(positions_only(task)) if model == INTEGRATORS_ROW else k
 
 
 def _substitute(model: str, k: int, x: np.ndarray, demos: Any, study: Profile, seed: int, out: Path
@@ -244,9 +256,10 @@ def _substitute(model: str, k: int, x: np.ndarray, demos: Any, study: Profile, s
     if fp.exists():
         return deconf.load(fp), 0.0
     t0 = time.perf_counter()
-    if model == CONTROLS_ROW:  # the LGSSM's settings, the actions as controls
-        sub = deconf.substitute(x, "lgssm", k, episode_starts=demos.episode_starts, check=False, seed=seed,
-                                controls=demos.actions, **{**study.model_settings("lgssm"), "inputs": "controls"})
+    if model in LGSSM_VARIANTS:  # the LGSSM's settings with its inputs (the actions as controls)
+        extra = {"controls": demos.actions} if model == CONTROLS_ROW else {}
+        sub = deconf.substitute(x, "lgssm", k, episode_starts=demos.episode_starts, check=False, seed=seed, **extra,
+                                **{**study.model_settings("lgssm"), "inputs": LGSSM_VARIANTS[model]})
     else:
         sub = deconf.substitute(x, model, k, episode_starts=demos.episode_starts, check=False, seed=seed,
                                 **study.model_settings(model))
@@ -524,7 +537,7 @@ def run_seed(task_name: str, keys: Sequence[str], seed: int, profile: BenchmarkP
             if model in fits:
                 sub = fits[model]  # the fit's cost is counted in the first row that used it
             else:
-                sub, fit_seconds = _substitute(model, _latent_dim(model, choices), x, demos, study, seed, outp)
+                sub, fit_seconds = _substitute(model, _latent_dim(model, choices, task), x, demos, study, seed, outp)
                 fits[model] = sub
             if row.method == "rollouts":
                 sub, more = rollout_substitute(model, choices["latent_dim"][model], demos, task, profile, sub,
