@@ -42,7 +42,7 @@ def test_tables_have_the_v2_rows():
     keys = [c.key for c in sweep_cells(["1", "2", "3", "4", "5"], choices=CHOICES)]
     assert len(keys) == len(set(keys)) and keys.count("expert") == 1 and keys.count("drop2-none") == 1
     with pytest.raises(ValueError, match="unknown table"):
-        table_cells("9")
+        table_cells("10")
     # the other robots: the key table in two settings (thigh, torso), the Hopper rules unchanged
     walker = replace(PROFILES["paper"], task="walker2d")
     key = [c.key for c in table_cells("2", {(1,): CHOICES[(1,)]}, walker)]

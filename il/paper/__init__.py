@@ -9,7 +9,7 @@ configuration trained with one seed), :mod:`~deconf.il.paper.sweep` (the resumab
 
 >>> from deconf.il.paper.protocol import PROFILES, TABLES, table_cells
 >>> sorted(TABLES), sorted(PROFILES)
-(['1', '2', '3', '4', '5', '6', '7', '8'], ['demo', 'paper', 'paper-v1', 'smoke'])
+(['1', '2', '3', '4', '5', '6', '7', '8', '9'], ['demo', 'paper', 'paper-v1', 'smoke'])
 >>> rows = table_cells("5")  # Table 5's rows: one CellConfig each, named by its key
 >>> rows[0].key, rows[0].deconfounder
 ('expert', 'expert')
