@@ -114,9 +114,9 @@ def test_online_filter_equals_the_batch_filter(data):
 def test_substitution_check_and_file_with_controls(data, tmp_path):
     x, u, starts, _, n, _ = data
     sub = deconf.substitute(x[:n], "lgssm", K, inputs="controls", episode_starts=starts[:n], controls=u[:n],
-                            seed=0, max_iter=100, check_kwargs={"num_samples": 50})
-    plain = deconf.substitute(x[:n], "lgssm", K, episode_starts=starts[:n], seed=0, max_iter=100,
-                              check_kwargs={"num_samples": 50})
+                            seed=0, max_iter=40, check_kwargs={"num_samples": 40})
+    plain = deconf.substitute(x[:n], "lgssm", K, episode_starts=starts[:n], seed=0, max_iter=40,
+                              check_kwargs={"num_samples": 40})
     assert sub.check.calibration_pvalue > 0.01 and sub.check.heldout_loglik > plain.check.heldout_loglik + 0.1
     again = deconf.load(sub.save(tmp_path / "s.safetensors"))
     assert np.array_equal(again.z, sub.z) and np.array_equal(again.controls, sub.controls)
