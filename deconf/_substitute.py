@@ -272,6 +272,8 @@ class Substitution:
         if getattr(model, "uses_controls", False) != (controls is not None) or (
                 controls is not None and controls.shape != (obs.shape[0], model.n_controls_)):  # fmt: skip
             raise ValueError("saved substitution's controls do not match its model (missing, unexpected or misshapen)")
+        if controls is not None and (controls.dtype != np.float64 or not np.isfinite(controls).all()):
+            raise ValueError("saved substitution's controls must be finite float64 numbers")
         return cls(model=model, obs=obs, z_values=z, check=check, episode_starts=starts, standardization=scaling,
                    controls=controls)
 

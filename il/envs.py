@@ -258,7 +258,7 @@ class SubstituteObservation(gym.ObservationWrapper):
 
     def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
         if self._last_action is not None:
-            self._last_action = np.asarray(action, dtype=np.float64).reshape(1, -1)
+            self._last_action = _applied(action, self.env.action_space, 1)
         return super().step(action)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
@@ -320,7 +320,7 @@ class VectorSubstituteObservation(VectorObservationWrapper):
 
     def step(self, actions: Any) -> tuple[np.ndarray, Any, Any, Any, dict[str, Any]]:
         if self._last_actions is not None:
-            self._last_actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+            self._last_actions = _applied(actions, self.env.single_action_space, self.num_envs)
         return super().step(actions)
 
     def reset(self, *, seed: int | list[int | None] | None = None,
@@ -343,6 +343,15 @@ class VectorSubstituteObservation(VectorObservationWrapper):
         if z.shape != (obs.shape[0], self.latent_dim):
             raise ValueError(f"substitution.transform returned shape {z.shape}, expected ({obs.shape[0]}, {self.latent_dim})")
         return np.concatenate([obs, z], axis=1)
+
+
+def _applied(actions: Any, space: Any, num_envs: int) -> np.ndarray:
+    """The actions as the env applies them, (num_envs, a): clipped to a Box action space (as the demonstrations
+    record them), the controls a model with ``inputs="controls"`` was fitted on."""
+    a = np.asarray(actions, dtype=np.float64).reshape(num_envs, -1)
+    if isinstance(space, spaces.Box):
+        a = np.clip(a, space.low.reshape(1, -1), space.high.reshape(1, -1))
+    return a
 
 
 def _initial_controls(substitution: Any, env: Any, num_envs: int) -> np.ndarray | None:

@@ -61,8 +61,6 @@ Bishop, C. M. (2006). Pattern Recognition and Machine Learning, section 13.3.
 
 from __future__ import annotations
 
-import copy
-
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -396,13 +394,16 @@ class _Filtered:
     lp: torch.Tensor | None = None
 
 
-def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True) -> _Filtered:
+def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True,
+            ctl: torch.Tensor | None = None) -> _Filtered:
     """Kalman filter over a batch of episodes (exact). Without a mask, or with one observed pattern per time index
     (:attr:`_Batch.shared`), the covariances come from a schedule shared by the episodes (``sched``: a
     :class:`_Schedule`, or a :class:`_PatternSchedule` reused when it matches the parameters and pattern);
     with any other mask, :func:`_filter_masked`.
 
     ``keep_e=False`` keeps only the last step's innovations (``e`` is then (B, p); the means need no more).
+    ``ctl`` (T, B, k), for known controls (:func:`_filter_controls`): a term added to every predicted mean,
+    m_{t|t-1} = A m_{t-1|t-1} + ctl_t (entry 0 unused); the predictions are then kept (``mp``).
     """
     if th.B is not None:
         if b.u is not None:
@@ -413,7 +414,7 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
     dt = b.x.dtype
     shared = b.shared is not None and _SHARED and not _REFERENCE
     if b.obs is not None and not shared:
-        return _filter_reference(th, b) if _REFERENCE else _filter_masked(th, b)
+        return _filter_reference(th, b, ctl) if _REFERENCE else _filter_masked(th, b, ctl)
     neg_ct, a_t, d = -th.C.T.contiguous(), th.A.T.contiguous(), th.d
     mf = b.empty(k)
     e = b.empty(p) if keep_e else torch.empty((nb, p), dtype=dt)
@@ -425,28 +426,31 @@ def _filter(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bo
     if b.obs is not None:
         if not (isinstance(sched, _PatternSchedule) and sched.matches(th, b.shared)):
             sched = _PatternSchedule(th, b.shared)
-        return _filter_pattern(th, b, sched, mf, e if keep_e else None)
+        return _filter_pattern(th, b, sched, mf, e if keep_e else None, ctl)
     if sched is None or isinstance(sched, _PatternSchedule):
         sched = _Schedule(th)
     sched.extend(t_max)
     gain_l = sched.get("gain").unbind(0)
     gains = [gain_l[i] for i in sched.index(np.arange(t_max))]
     mp = m0
+    mps = None if ctl is None else b.empty(k)  # the predictions, kept with controls
     for t in range(t_max):
         n = int(active[t])
         if n == nb:
             if t > 0:
-                mp = torch.mm(mf_t[t - 1], a_t)
+                mp = torch.mm(mf_t[t - 1], a_t) if ctl is None else torch.addmm(ctl[t], mf_t[t - 1], a_t)
             _correct(mp, _innovation(mp, x_t[t], d, neg_ct, out=e_t[t]), gains[t], out=mf_t[t])
         else:
-            mp = mf_t[t - 1][:n] @ a_t
+            mp = mf_t[t - 1][:n] @ a_t if ctl is None else torch.addmm(ctl[t][:n], mf_t[t - 1][:n], a_t)
             _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gains[t], out=mf_t[t][:n])
+        if mps is not None:
+            mps[t][:n] = mp[:n]
     idx = torch.as_tensor(sched.index(np.arange(t_max)))
-    return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched)
+    return _Filtered(mf, e, sched.get("pf")[idx][:, None], sched.get("logdet")[idx][:, None], sched, mp=mps)
 
 
 def _filter_pattern(th: _Theta, b: _Batch, sched: "_PatternSchedule", mf: torch.Tensor,
-                    e: torch.Tensor | None) -> _Filtered:  # fmt: skip
+                    e: torch.Tensor | None, ctl: torch.Tensor | None = None) -> _Filtered:  # fmt: skip
     """The means of :func:`_filter` with one observed pattern per time index (covariances from ``sched``): the
     recursion m_{t|t} = F_t m_{t-1|t-1} + u_t with F_t = (I - K_t C) A shared by the episodes and
     u_t = K_t (x_t - d) for all cells at once (one product per time step in the loop, as :func:`_filter_masked`);
@@ -457,6 +461,8 @@ def _filter_pattern(th: _Theta, b: _Batch, sched: "_PatternSchedule", mf: torch.
     fm = th.A - gain @ (th.C @ th.A)  # (T, k, k)
     fm_t = fm.mT.unbind(0)
     um = torch.matmul(b.x - th.d, gain.mT)  # (T, B, k)
+    if ctl is not None:  # m_{t|t} = F_t m_{t-1|t-1} + K_t (x_t - d) + (I - K_t C) ctl_t
+        um[1:] += ctl[1:] - torch.matmul(ctl[1:] @ th.C.T, gain[1:].mT)
     # t = 0 has no transition: m_{1|1} = m0 + K_1 (x_1 - C m0 - d) = u_1 + (I - K_1 C) m0
     mf[0] = um[0] + (th.m0 - gain[0] @ (th.C @ th.m0))
     mf_t, um_t = mf.unbind(0), um.unbind(0)
@@ -467,17 +473,23 @@ def _filter_pattern(th: _Theta, b: _Batch, sched: "_PatternSchedule", mf: torch.
         else:
             torch.addmm(um_t[t][:n], mf_t[t - 1][:n], fm_t[t], out=mf_t[t][:n])
     a_t = th.A.T
+    mp = None
     if e is None:  # the last step's innovations only
         mp_last = th.m0.expand(nb, -1) if t_max == 1 else mf[t_max - 2] @ a_t
+        if ctl is not None and t_max > 1:
+            mp_last = mp_last + ctl[t_max - 1]
         e = b.x[t_max - 1] - mp_last @ th.C.T - th.d
     else:
         mp = torch.empty_like(mf)
         mp[0] = th.m0
         mp[1:] = mf[:-1] @ a_t
+        if ctl is not None:
+            mp[1:] += ctl[1:]
         e.copy_(b.x - mp @ th.C.T - th.d)
         if not b.equal:  # the padding stays zero, as on the other routes (the means' padding is never written)
             e.masked_fill_(~torch.as_tensor(b.lengths[None, :] > np.arange(t_max)[:, None])[..., None], 0.0)
-    return _Filtered(mf, e, sched.get("pf")[:, None], sched.get("logdet")[:, None], sched)
+    return _Filtered(mf, e, sched.get("pf")[:, None], sched.get("logdet")[:, None], sched,
+                     mp=None if ctl is None else mp)
 
 
 #: True: the masked filter is :func:`_filter_reference` (and :func:`_smooth` follows it), the route before the
@@ -501,7 +513,7 @@ def _chunks(b: _Batch, k: int) -> list[slice]:
     return [slice(t0, min(t0 + step, t_max)) for t0 in range(0, t_max, step)]
 
 
-def _filter_masked(th: _Theta, b: _Batch) -> _Filtered:
+def _filter_masked(th: _Theta, b: _Batch, ctl: torch.Tensor | None = None) -> _Filtered:
     """:func:`_filter` with missing entries (no inputs): per-row covariances in square-root form.
 
     With P_{t|t-1} = L L^T and G = diag(m_t / r)^{1/2} C L, the update is P_{t|t} = L (I + G^T G)^{-1} L^T
@@ -552,6 +564,8 @@ def _filter_masked(th: _Theta, b: _Batch) -> _Filtered:
         gain = (pf[c] @ th.C.T).mul_(w[c, :, None, :])  # (chunk, B, k, p)
         torch.sub(th.A, gain @ ca, out=fm[c])
         um[c] = (gain @ (b.x[c] - th.d)[..., None])[..., 0]
+        if ctl is not None:  # + (I - K_t C) ctl_t (entry 0 is overwritten below)
+            um[c] += ctl[c] - (gain @ (ctl[c] @ th.C.T)[..., None])[..., 0]
     mf = b.empty(k)
     # t = 0 has no transition: m_{1|1} = m0 + K_1 (x_1 - C m0 - d) = u_1 + (I - K_1 C) m0
     mf[0] = um[0] + th.m0 - ((pf[0] @ th.C.T).mul_(w[0, :, None, :]) @ (th.C @ th.m0))
@@ -562,11 +576,13 @@ def _filter_masked(th: _Theta, b: _Batch) -> _Filtered:
     mp = torch.empty_like(mf)
     mp[0] = th.m0
     mp[1:] = mf[:-1] @ a_t
+    if ctl is not None:
+        mp[1:] += ctl[1:]
     e = b.x - mp @ th.C.T - th.d
     return _Filtered(mf, e, pf, logdet, None, mp=mp, lp=lp)
 
 
-def _filter_reference(th: _Theta, b: _Batch) -> _Filtered:
+def _filter_reference(th: _Theta, b: _Batch, ctl: torch.Tensor | None = None) -> _Filtered:
     """The masked filter as it was before the square-root update: information form one step at a time, the
     log-determinants and (in :func:`_smooth`) the predictions and RTS gains recomputed over all cells at once.
     The same numbers to rounding, several times slower; kept as the reference of the tests and of
@@ -581,18 +597,23 @@ def _filter_reference(th: _Theta, b: _Batch) -> _Filtered:
     m0 = th.m0.expand(nb, k)
     w = b.obs / th.r
     pf = torch.eye(k, dtype=dt).repeat(t_max, nb, 1, 1)  # the padding stays PD
+    mps = None if ctl is None else b.empty(k)
     for t in range(t_max):
         n = int(active[t])
         if t == 0:
             mp, pp = m0[:n], th.V0.expand(n, k, k)
         else:
             mp, pp = mf_t[t - 1][:n] @ a_t, _predict_cov(pf[t - 1, :n], th)
+            if ctl is not None:
+                mp = mp + ctl[t][:n]
+        if mps is not None:
+            mps[t][:n] = mp
         pf[t, :n], gain = _update_cov(pp, w[t, :n], th.C, logdet=False)
         _correct(mp, _innovation(mp, x_t[t][:n], d, neg_ct, out=e_t[t][:n]), gain, out=mf_t[t][:n])
     # log det P_{t|t-1} - log det P_{t|t} for all cells at once (padding cells are dropped by _loglik)
     pp = torch.cat([th.V0.expand(1, nb, k, k), _predict_cov(pf[:-1], th)])
     logdet = _logdet_chol(torch.linalg.cholesky(pp)) - _logdet_chol(torch.linalg.cholesky(pf))
-    return _Filtered(mf, e, pf, logdet, None)
+    return _Filtered(mf, e, pf, logdet, None, mp=mps)
 
 
 def _predict_mean(th: _Theta, mf: torch.Tensor, x_prev: torch.Tensor, a_t: torch.Tensor, b_t: torch.Tensor,
@@ -652,39 +673,26 @@ def _filter_inputs(th: _Theta, b: _Batch, sched: _Schedule | None = None) -> _Fi
     return _Filtered(mf, e, pf, logdet, None, mp=mp, trans=trans, pp=pp)
 
 
-def _control_offsets(th: _Theta, b: _Batch) -> torch.Tensor:
-    """(T, B, k) the part of E[z_t] the controls contribute: s_1 = 0, s_t = A s_{t-1} + B u_{t-1} + b (zero in the
-    padding)."""
+def _control_terms(th: _Theta, b: _Batch) -> torch.Tensor:
+    """(T, B, k) the controls' term of each predicted mean, ctl_t = B u_{t-1} + b (entry 0 and the padding zero)."""
     t_max, nb = b.shape
-    s = torch.zeros((t_max, nb, th.A.shape[0]), dtype=b.x.dtype)
-    a_t, b_t = th.A.T.contiguous(), th.B.T.contiguous()
-    active = b.active
-    for t in range(1, t_max):
-        n = int(active[t])
-        torch.addmm(th.b, s[t - 1, :n], a_t, out=s[t, :n]).addmm_(b.u[t - 1, :n], b_t)
-    return s
+    ctl = torch.zeros((t_max, nb, th.A.shape[0]), dtype=b.x.dtype)
+    if t_max > 1:
+        ctl[1:] = torch.addmm(th.b, b.u[:-1].reshape(-1, b.u.shape[-1]), th.B.T).view(t_max - 1, nb, -1)
+        if not b.equal:
+            live = torch.as_tensor(b.lengths[None, :] > np.arange(1, t_max)[:, None], dtype=ctl.dtype)
+            ctl[1:] *= live[..., None]
+    return ctl
 
 
 def _filter_controls(th: _Theta, b: _Batch, sched: _Schedule | None = None, *, keep_e: bool = True) -> _Filtered:
     """Kalman filter of the controlled model z_t = A z_{t-1} + B u_{t-1} + b + w_t with known controls (exact,
-    also with a mask). The controls are known, so z_t = s_t + z~_t with the deterministic offsets s
-    (:func:`_control_offsets`) and z~ the plain model's state: the filter is the plain one's on x - C s (the same
-    covariances, gains and innovations, on every route of :func:`_filter`) with s added to its means. The
-    predicted means m_{t|t-1} are kept, so the likelihood and the smoother read the controlled ones."""
-    s = _control_offsets(th, b)
-    plain = th._replace(B=None, b=None)
-    shifted = copy.copy(b)  # the same layout, buffers and mask; only the rows differ
-    shifted.x = b.x - s @ th.C.T
-    if b.pos is not None:  # padding stays zero, as the plain routes expect
-        live = torch.as_tensor(b.lengths[None, :] > np.arange(b.shape[0])[:, None])[..., None]
-        shifted.x = shifted.x * live
-    f = _filter(plain, shifted, None if sched is None else sched, keep_e=keep_e)
-    mp = torch.empty_like(f.mf)
-    mp[0] = th.m0
-    mp[1:] = f.mf[:-1] @ th.A.T  # the plain predictions ...
-    f.mf = f.mf + s
-    f.mp = mp + s  # ... shifted: m_{t|t-1} = A m_{t-1|t-1} + B u_{t-1} + b
-    return f
+    also with a mask). The controls are known, so they only add ctl_t = B u_{t-1} + b to each predicted mean: the
+    covariances and gains are the plain model's, on every route of :func:`_filter`, and each route's closed-loop
+    mean recursion takes the term (an open-loop offset, filtered on x minus it, would grow like A^t when A has an
+    eigenvalue beyond the unit circle and lose every digit). The predicted means are kept (``mp``), so the
+    likelihood and the smoother read the controlled ones."""
+    return _filter(th._replace(B=None, b=None), b, sched, keep_e=keep_e, ctl=_control_terms(th, b))
 
 
 def _loglik(th: _Theta, b: _Batch, f: _Filtered) -> torch.Tensor:

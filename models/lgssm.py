@@ -543,9 +543,10 @@ class LinearGaussianSSM(SequenceFactorModel):
         p, k = n_features, self.latent_dim
         shapes = {"A": (k, k), "C": (p, k), "d": (p,), "r": (p,), "Q": (k, k), "m0": (k,), "V0": (k, k)}
         if self.uses_controls:
-            q = int(expect_shape(tensors, "n_controls_", (1,))[0])
-            if q < 1:
-                raise ValueError("saved n_controls_ must be at least 1")
+            saved = expect_shape(tensors, "n_controls_", (1,))
+            if saved.dtype.is_floating_point or saved.dtype == torch.bool or int(saved[0]) < 1:
+                raise ValueError("saved n_controls_ must be an integer of at least 1")
+            q = int(saved[0])
             shapes.update(B=(k, q), b=(k,))
             self.n_controls_ = q
         elif self.inputs is not None:

@@ -187,6 +187,13 @@ def test_the_il_wrappers_feed_the_actions_as_controls(tmp_path):
         state, *_ = full.step(a)
     offline = sub.transform(np.array(rows, dtype=np.float64), controls=np.array(acts, dtype=np.float64))
     np.testing.assert_allclose(np.array(zs), offline, rtol=1e-4, atol=1e-4)  # (float32 observations)
+    # the filter is given the action the env applies (clipped to its bounds, as the demonstrations record it)
+    zs_after = []
+    for a in (np.array([3.0], np.float32), np.array([10.0], np.float32)):
+        env.reset(seed=7)
+        env.step(np.zeros(1, np.float32))
+        zs_after.append(env.step(a)[0][2:])
+    np.testing.assert_array_equal(zs_after[0], zs_after[1])
     res = evaluate(lambda o: np.zeros((len(o), 1), np.float32), lambda: make_env(env_id, drop_dims=hide), 2, seed=0,
                    wrap_vector=append_z(sub))  # the vector wrapper runs whole episodes with it
     assert res.returns.shape == (2,)
@@ -194,3 +201,72 @@ def test_the_il_wrappers_feed_the_actions_as_controls(tmp_path):
                              controls=np.c_[demos.actions, demos.actions], seed=0, check=False, max_iter=3)
     with pytest.raises(ValueError, match="width 2"):
         SubstituteObservation(make_env(env_id, drop_dims=hide), wide)
+
+
+def _dense_loglik(th, x, u, starts, mask):
+    """A textbook Kalman filter, one row at a time (numpy): the exact log-likelihood and filtered means."""
+    A, C, d, r, Q, m0, V0, B, b = (np.asarray(v, dtype=np.float64) for v in th)
+    ll, means = 0.0, []
+    for t in range(len(x)):
+        if starts[t]:
+            m, P = m0.copy(), V0.copy()
+        else:
+            m, P = A @ means[-1][0] + B @ u[t - 1] + b, A @ means[-1][1] @ A.T + Q
+        o = mask[t]
+        if o.any():
+            Co = C[o]
+            S = Co @ P @ Co.T + np.diag(r[o])
+            e = x[t, o] - Co @ m - d[o]
+            ll += -0.5 * (o.sum() * np.log(2 * np.pi) + np.linalg.slogdet(S)[1] + e @ np.linalg.solve(S, e))
+            K = P @ Co.T @ np.linalg.inv(S)
+            m, P = m + K @ e, P - K @ Co @ P
+        means.append((m, P))
+    return ll, np.array([mm for mm, _ in means])
+
+
+@pytest.mark.parametrize("radius", [0.95, 1.05, 1.8])
+def test_exact_when_the_transition_is_unstable(radius):
+    """A fitted A may have eigenvalues beyond the unit circle (an unstable plant, or a drifting fit): the filter
+    must stay exact there, on every route (an open-loop offset of the controls would grow like A^t). Against a
+    textbook dense filter, ragged episodes, with and without a per-row mask."""
+    rng = np.random.default_rng(3)
+    k, p, q = 2, 3, 1
+    lengths = [120, 37, 80]
+    starts = np.concatenate([np.arange(n) == 0 for n in lengths])
+    x, u = rng.normal(size=(len(starts), p)), rng.normal(size=(len(starts), q))
+    m = LinearGaussianSSM(k, inputs="controls", max_iter=1, progress=False).fit(x, episode_starts=starts, controls=u)
+    a = radius * np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
+    vals = (a, rng.normal(size=(p, k)), rng.normal(size=p), np.full(p, 0.3), 0.05 * np.eye(k), np.zeros(k),
+            np.eye(k), rng.normal(size=(k, q)), 0.1 * np.ones(k))
+    th = _Theta(*(torch.tensor(v, dtype=torch.float64) for v in vals))
+    m._theta, m._sched, m._pattern_sched = th, _Schedule(th), None
+    per_row = rng.random(x.shape) > 0.3
+    per_row[np.arange(len(x)), rng.integers(0, p, len(x))] = True  # every row keeps an entry
+    for mask in (np.ones_like(x, dtype=bool), per_row):
+        ll, means = _dense_loglik(vals, x, u, starts, mask)
+        kw = {"episode_starts": starts, "controls": u, "mask": None if mask.all() else mask}
+        assert m.score_samples(x, **kw).sum() == pytest.approx(ll, rel=1e-9)
+        np.testing.assert_allclose(m.posterior_mean(x, **kw), means, rtol=1e-8, atol=1e-8)
+    f = m.filter(1)
+    f.reset()
+    first = np.stack([f.step(x[t][None], controls=u[t - 1][None] if t else np.zeros((1, q)))[0] for t in range(120)])
+    np.testing.assert_allclose(first, m.posterior_mean(x, episode_starts=starts, controls=u)[:120], rtol=1e-8,
+                               atol=1e-8)
+
+
+def test_a_corrupt_saved_file_is_refused(data, tmp_path):
+    """Files whose checksum is right (rewritten by deconf.io.write) but whose controls are not: NaN, missing, or a
+    control width that is not an integer."""
+    from deconf import io
+
+    x, u, starts, _, n, _ = data
+    sub = deconf.substitute(x[:T], "lgssm", 2, inputs="controls", controls=u[:T], check=False, max_iter=3)
+    path = sub.save(tmp_path / "s.safetensors")
+    for change, match in ((lambda t: t.update(controls=t["controls"].clone().fill_(float("nan"))), "finite"),
+                          (lambda t: t.pop("controls"), "controls do not match"),
+                          (lambda t: t.update({"model.n_controls_": torch.tensor([2.7])}), "integer")):
+        tensors, meta = io.read(path)
+        change(tensors)
+        bad = io.write(tmp_path / "bad.safetensors", tensors, meta)
+        with pytest.raises(ValueError, match=match):
+            deconf.load(bad)
