@@ -313,8 +313,8 @@ register_task(_locomotion(
 ))
 register_task(_locomotion(
     "walker2d", "Walker2d-v5", ("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"), 6, 0.008,
-    expert_path=ASSETS / "walker2d_tqc_actor.safetensors",  # interim: 410k of the recipe's steps (results/experts)
-    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0}, expert_return=3769.8,
+    expert_path=ASSETS / "walker2d_tqc_actor.safetensors",  # 480k of the recipe's steps, target met (results/experts)
+    expert_recipe={"algo": "tqc", "steps": 1_000_000, "seed": 0}, expert_return=4069.9,
     hidden={"torso angle hidden": (1,), "thigh angle hidden": (2,), "velocities hidden": tuple(range(8, 17))},
     reference_returns=(1.629008, 4592.3),
 ))
