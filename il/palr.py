@@ -284,10 +284,9 @@ def train_palr(inputs: Any, actions: Any, prev_actions: Any, settings: PALRSetti
     >>> from deconf.il.demonstrations import generate_demonstrations
     >>> from deconf.il.evaluate import evaluate
     >>> from deconf.il.history_bc import History
-    >>> from deconf.il.toys import ACTUATOR_LEAK_COLUMNS, ACTUATOR_LEAK_ID
-    >>> expert = lambda obs: -2.0 * obs[:, :1]  # dead-beat on the true state s_t (column 0)
+    >>> from deconf.il.toys import ACTUATOR_LEAK_COLUMNS, ACTUATOR_LEAK_ID, actuator_leak_expert
     >>> with tempfile.TemporaryDirectory() as root:
-    ...     demos = generate_demonstrations(expert, 10, seed=0, env_id=ACTUATOR_LEAK_ID,
+    ...     demos = generate_demonstrations(actuator_leak_expert(), 10, seed=0, env_id=ACTUATOR_LEAK_ID,
     ...                                     dataset_id="doc/actuator-leak-v0", root=root, progress=False)
     >>> history = History(2, ACTUATOR_LEAK_COLUMNS)
     >>> x = history.inputs(demos)  # [o_t, e_t, o_{t-1}, e_{t-1}]: sensor and actuator effort, two frames

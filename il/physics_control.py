@@ -163,19 +163,22 @@ class VelocityIntegralFilter:
 
     def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
         """Observe x_t (num_envs, p); return the integrals up to t (num_envs, len(columns))."""
-        from .validation import check_array
+        if not (isinstance(x, np.ndarray) and x.dtype.kind == "f"):  # (a float array, as envs give, needs no more)
+            from .validation import check_array
 
-        xn = check_array(x, "x", min_rows=0, finite=False).astype(np.float64, copy=False)
-        if xn.shape[0] != self.num_envs or xn.shape[1] <= max(self.columns):
+            x = check_array(x, "x", min_rows=0, finite=False)
+        xn = x.astype(np.float64, copy=False)
+        if xn.ndim != 2 or xn.shape[0] != self.num_envs or xn.shape[1] <= max(self.columns):
             raise ValueError(f"x must have shape ({self.num_envs}, p) with p > {max(self.columns)} (one row per env, "
                              f"the integrated columns {list(self.columns)} among them); got shape {xn.shape}")
         go = np.ones(self.num_envs, dtype=bool) if env_mask is None else np.asarray(env_mask)
         if go.shape != (self.num_envs,) or go.dtype != bool:
             raise ValueError(f"env_mask must be a bool array of shape ({self.num_envs},); got {go.dtype} {go.shape}")
-        bad = go & ~np.isfinite(xn).all(axis=1)
-        if bad.any():
-            raise ValueError(f"x contains NaN or inf in the row(s) of env(s) {np.flatnonzero(bad).tolist()}, which "
-                             f"this step advances; the online filter needs finite observations")
+        if not np.isfinite(xn).all():
+            bad = go & ~np.isfinite(xn).all(axis=1)
+            if bad.any():
+                raise ValueError(f"x contains NaN or inf in the row(s) of env(s) {np.flatnonzero(bad).tolist()}, "
+                                 f"which this step advances; the online filter needs finite observations")
         v = xn[:, list(self.columns)]
         inc = np.where(self._first[:, None], 0.0, 0.5 * self.dt * (v + self._v))
         z = np.where(self._first[:, None], 0.0, self._z + inc)

@@ -106,7 +106,7 @@ class LinearGaussianSSM(SequenceFactorModel):
         (N, q) is given to every method as ``controls=`` (row t: the control applied after x_t, e.g. the action
         a_t; the online filter's ``step(x, controls=u_prev)``). So z can be the state a_t acts on rather than a
         memory of past actions. EM starts from the plain CVA start with B = 0, b = 0 and is exact (the controls
-        are known: the filter and smoother are the plain model's on x - C s, s the controls' part of E[z]).
+        are known: they add B u_{t-1} + b to each predicted mean, and the covariances are the plain model's).
 
     Attributes
     ----------
@@ -283,7 +283,7 @@ class LinearGaussianSSM(SequenceFactorModel):
     B_ = property(lambda self: None if self._theta.B is None else self._param("B"),
                   doc='Input matrix (k, p) of the transition ((k, q) with controls; None without inputs).')  # fmt: skip
     b_ = property(lambda self: None if self._theta.b is None else self._param("b"),
-                  doc='Offset (k,) of the transition (inputs="lagged"; else None).')  # fmt: skip
+                  doc='Offset (k,) of the transition (None without inputs).')  # fmt: skip
 
     # ------------------------------------------------------------------ posterior
     def _run(self, ep: Episodes, *, keep_e: bool = True) -> tuple[_Batch, _Filtered]:

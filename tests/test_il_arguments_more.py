@@ -65,7 +65,7 @@ BAD = [
     ("filter num_envs 1.5", lambda: VelocityIntegralFilter([0], 1.5), TypeError, "num_envs must be an integer"),
     ("filter dt -1", lambda: VelocityIntegralFilter([0], dt=-1), ValueError, "dt must be > 0"),
     ("filter dt nan", lambda: VelocityIntegralFilter([0], dt=float("nan")), ValueError, "dt must be finite"),
-    ("filter step x 1-d", lambda: _step(np.zeros(3), num_envs=1), ValueError, "x must have shape (n, d)"),
+    ("filter step x 1-d", lambda: _step(np.zeros(3), num_envs=1), ValueError, "x must have shape (1, p)"),
     ("filter step x text", lambda: _step(np.zeros((2, 3)).astype(str)), TypeError, "x must hold real numbers"),
     ("filter step x narrow", lambda: _step(np.zeros((2, 1))), ValueError, "the integrated columns [1] among them"),
     ("filter step x NaN", lambda: _step(_with(np.zeros((3, 3)), np.nan), num_envs=3), ValueError,

@@ -43,20 +43,10 @@ def demos(tmp_path_factory):
     return _demos(get_task("hopper"), SMOKE, str(tmp_path_factory.mktemp("data")))
 
 
-def test_online_inputs_are_the_training_inputs(demos):
-    """Replaying the first episode's actions in the wrapped positions-only env gives, step by step, the rows the
-    policy was trained on: [o_t, z_t filtered online, o_{t-1}] (a wrong column order or a filter that sees the
-    wrong columns fails here)."""
-    import deconf
+def _assert_replay_gives_the_inputs(d, inputs, env_fn, wrap):
+    """Replaying the first episode's actions in the wrapped env gives its training rows, step by step."""
     from deconf.il.vector_env import LeanVectorEnv
 
-    d, _ = demos
-    assert len(d) == SMOKE.transitions
-    task = get_task("hopper")
-    x = d.states(tuple(range(5, d.observations.shape[1])))
-    sub = deconf.substitute(x, "lgssm", 2, episode_starts=d.episode_starts, check=False, seed=0, max_iter=5)
-    inputs, env_fn, wrap = substitute_inputs(Row("mask", 2), d, task, sub, max_episode_steps=SMOKE.max_episode_steps)
-    assert inputs.shape == (len(d), 5 + 2 + 5)
     venv = wrap(LeanVectorEnv([env_fn]))
     obs, _ = venv.reset(seed=[int(d.episode_seeds[0])])
     rows = np.flatnonzero(d.episode_ids == 0)
@@ -67,12 +57,27 @@ def test_online_inputs_are_the_training_inputs(demos):
     np.testing.assert_allclose(np.array(got), inputs[rows], rtol=1e-5, atol=1e-5)
 
 
+def test_online_inputs_are_the_training_inputs(demos):
+    """Replaying the first episode's actions in the wrapped positions-only env gives, step by step, the rows the
+    policy was trained on: [o_t, z_t filtered online, o_{t-1}] (a wrong column order or a filter that sees the
+    wrong columns fails here)."""
+    import deconf
+
+    d, _ = demos
+    assert len(d) == SMOKE.transitions
+    task = get_task("hopper")
+    x = d.states(tuple(range(5, d.observations.shape[1])))
+    sub = deconf.substitute(x, "lgssm", 2, episode_starts=d.episode_starts, check=False, seed=0, max_iter=5)
+    inputs, env_fn, wrap = substitute_inputs(Row("mask", 2), d, task, sub, max_episode_steps=SMOKE.max_episode_steps)
+    assert inputs.shape == (len(d), 5 + 2 + 5)
+    _assert_replay_gives_the_inputs(d, inputs, env_fn, wrap)
+
+
 def test_the_controls_rows_online_inputs_are_its_training_inputs(demos, tmp_path):
     """The ``lgssmc`` row (the LGSSM with the action as control input): replaying the first episode's actions, the
     vector wrapper hands the filter each action taken and gives the training rows [o_t, z_t] step by step; its fit
     is saved with the LGSSM's k."""
     from deconf.il.paper.positions import CONTROLS_ROW, _substitute
-    from deconf.il.vector_env import LeanVectorEnv
 
     d, _ = demos
     task = get_task("hopper")
@@ -82,14 +87,7 @@ def test_the_controls_rows_online_inputs_are_its_training_inputs(demos, tmp_path
     assert sub.model.uses_controls and sub.model.n_controls_ == d.actions.shape[1] and seconds > 0
     assert (tmp_path / "fits" / f"{CONTROLS_ROW}-k2__seed0.safetensors").exists()
     inputs, env_fn, wrap = substitute_inputs(Row(CONTROLS_ROW), d, task, sub, max_episode_steps=SMOKE.max_episode_steps)
-    venv = wrap(LeanVectorEnv([env_fn]))
-    obs, _ = venv.reset(seed=[int(d.episode_seeds[0])])
-    rows = np.flatnonzero(d.episode_ids == 0)
-    got = [obs[0]]
-    for t in rows[:-1]:
-        obs, *_ = venv.step(d.actions[t][None])
-        got.append(obs[0])
-    np.testing.assert_allclose(np.array(got), inputs[rows], rtol=1e-5, atol=1e-5)
+    _assert_replay_gives_the_inputs(d, inputs, env_fn, wrap)
 
 
 def test_learner_rollouts_are_recorded_per_episode_and_the_rollouts_row_refits_on_them(demos, tmp_path):

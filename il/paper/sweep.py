@@ -84,7 +84,8 @@ def _seed_free_fit(out: Path, cell: CellConfig, demos: Any, profile: Profile, se
         uses_seed = getattr(sub.model, "fit_uses_seed", None)
         if uses_seed is None or uses_seed(sub.obs, episode_starts=sub.episode_starts):
             return None
-        if sub.obs.shape == x.shape and np.array_equal(sub.obs, x):
+        same_controls = sub.controls is None or np.array_equal(sub.controls, demos.actions)
+        if sub.obs.shape == x.shape and np.array_equal(sub.obs, x) and same_controls:
             return replace(sub, check=None, check_result=None)
     return None
 
