@@ -77,6 +77,7 @@ from pyro.distributions.torch_distribution import TorchDistribution
 from pyro.infer import ELBO, Trace_ELBO
 from torch import nn
 
+from .base import expect_shape
 from .nets import column_moments, loc_scale, masked_input, mlp, positive, softplus_inv
 from .sequence import Episodes, SequenceFactorModel
 from .svi import SVIFactorModel, default_progress, run_svi, take
@@ -93,12 +94,12 @@ def _normal_logpdf(x: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> t
 class _DMMNet(nn.Module):
     """GRU filter and head (guide), gated transition, emission and standardisation constants of one fitted DMM."""
 
-    def __init__(self, p: int, k: int, hidden: tuple[int, ...], rnn_dim: int) -> None:
+    def __init__(self, p: int, k: int, hidden: tuple[int, ...], rnn_dim: int, q: int = 0) -> None:
         super().__init__()
-        self.rnn = nn.GRU(2 * p, rnn_dim, batch_first=True)
+        self.rnn = nn.GRU(2 * p + q, rnn_dim, batch_first=True)
         self.head = nn.Linear(rnn_dim, 2 * k)
-        self.gate = mlp([k, *hidden, k])
-        self.proposal = mlp([k, *hidden, k])
+        self.gate = mlp([k + q, *hidden, k])
+        self.proposal = mlp([k + q, *hidden, k])
         self.lin = nn.Linear(k, k)
         self.trans_scale = nn.Linear(k, k)
         self.emitter = mlp([k, *reversed(hidden), p])
@@ -110,15 +111,34 @@ class _DMMNet(nn.Module):
         with torch.no_grad():
             self.lin.weight.copy_(torch.eye(k))
             self.lin.bias.zero_()
+        self.n_u = q
+        if q:  # controls: a linear input B u in the transition's linear part (zero at the start), standardised u
+            self.ctl = nn.Linear(q, k, bias=False)
+            nn.init.zeros_(self.ctl.weight)
+            self.register_buffer("u_mean", torch.zeros(q))
+            self.register_buffer("u_scale", torch.ones(q))
+
+    def std_u(self, u: torch.Tensor | None) -> torch.Tensor | None:
+        """Standardised controls (..., q) (None without controls)."""
+        return None if u is None or not self.n_u else (u - self.u_mean) / self.u_scale
 
     # ---------------------------------------------------------------- guide
-    def inputs(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """GRU inputs u = [standardised x * m, m]: (..., p) -> (..., 2p)."""
-        return masked_input((x - self.x_mean) / self.x_scale, mask)
+    def inputs(self, x: torch.Tensor, mask: torch.Tensor | None, u: torch.Tensor | None = None) -> torch.Tensor:
+        """GRU inputs [standardised x * m, m] (and the standardised previous control u_{t-1} with controls):
+        (..., p) -> (..., 2p (+ q))."""
+        out = masked_input((x - self.x_mean) / self.x_scale, mask)
+        return out if not self.n_u else torch.cat([out, self._need_u(u)], -1)
 
-    def run(self, x: torch.Tensor, mask: torch.Tensor | None, h0: torch.Tensor | None = None) -> torch.Tensor:
-        """GRU states h_t for (b, L, p) inputs from the states h0 (b, H) before them (zeros: episode start): (b, L, H)."""
-        out, _ = self.rnn(self.inputs(x, mask), None if h0 is None else h0[None].contiguous())
+    def _need_u(self, u: torch.Tensor | None) -> torch.Tensor:
+        if u is None:
+            raise ValueError("this DMM's transition takes controls: pass controls=")
+        return self.std_u(u)
+
+    def run(self, x: torch.Tensor, mask: torch.Tensor | None, h0: torch.Tensor | None = None,
+            u: torch.Tensor | None = None) -> torch.Tensor:
+        """GRU states h_t for (b, L, p) inputs (and (b, L, q) previous controls u_{t-1}) from the states h0 (b, H)
+        before them (zeros: episode start): (b, L, H)."""
+        out, _ = self.rnn(self.inputs(x, mask, u), None if h0 is None else h0[None].contiguous())
         return out
 
     def q(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -129,26 +149,36 @@ class _DMMNet(nn.Module):
     def z1(self) -> tuple[torch.Tensor, torch.Tensor]:
         return self.z1_loc, positive(self.z1_raw)
 
-    def transition(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Gated transition: loc and scale of z_t given z_{t-1}: (..., k) -> (..., k), (..., k)."""
-        g = torch.sigmoid(self.gate(z))
-        prop = self.proposal(z)
-        loc = (1 - g) * self.lin(z) + g * prop
+    def transition(self, z: torch.Tensor, u: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gated transition: loc and scale of z_t given z_{t-1} (and the control u_{t-1}, (..., q), broadcast
+        against z's leading dims): (..., k) -> (..., k), (..., k)."""
+        if not self.n_u:
+            g = torch.sigmoid(self.gate(z))
+            prop = self.proposal(z)
+            loc = (1 - g) * self.lin(z) + g * prop
+            return loc, positive(self.trans_scale(torch.relu(prop)))
+        us = self._need_u(u).expand(*z.shape[:-1], self.n_u)
+        zu = torch.cat([z, us], -1)
+        g = torch.sigmoid(self.gate(zu))
+        prop = self.proposal(zu)
+        loc = (1 - g) * (self.lin(z) + self.ctl(us)) + g * prop
         return loc, positive(self.trans_scale(torch.relu(prop)))
 
     def emit(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Emission loc and scale of x_t in the original data scale: (..., k) -> (..., p), (p,)."""
         return self.x_mean + self.x_scale * self.emitter(z), self.x_scale * positive(self.noise_raw)
 
-    def overshoot(self, z: torch.Tensor, x: torch.Tensor, m: torch.Tensor | None, depth: int) -> torch.Tensor:
+    def overshoot(self, z: torch.Tensor, x: torch.Tensor, m: torch.Tensor | None, depth: int,
+                  u: torch.Tensor | None = None) -> torch.Tensor:
         """Mean over d = 1..depth of sum_t log p(x_{t+d} | mean rollout of z_t by d transitions), per row: (b,).
 
-        ``z`` (b, L, k) are the guide's draws of a window, ``x`` (b, L, p) its observations, ``m`` its mask; the
-        rollout applies the transition's mean d times, and the emission density is that of the model.
+        ``z`` (b, L, k) are the guide's draws of a window, ``x`` (b, L, p) its observations, ``m`` its mask, ``u``
+        (b, L, q) its previous controls (with controls: the rollout is given the known controls); the rollout
+        applies the transition's mean d times, and the emission density is that of the model.
         """
         zz, total = z, z.new_zeros(z.shape[0])
         for d in range(1, min(depth, z.shape[1] - 1) + 1):
-            zz = self.transition(zz[:, :-1])[0]
+            zz = self.transition(zz[:, :-1], None if u is None else u[:, d:])[0]
             lp = _normal_logpdf(x[:, d:], *self.emit(zz))
             total = total + (lp if m is None else lp * m[:, d:]).sum((-2, -1))
         return total / depth
@@ -158,7 +188,8 @@ class _MarkovChain(TorchDistribution):
     """p(z_{1:L} | z_0) of one window per batch row, event shape (L, k).
 
     ``first`` (b,) True where the window starts its episode: z_1 ~ N(m_0, s_0) there, z_1 ~ p(. | z_prev) elsewhere.
-    ``steps`` (b, L) True on real (not padded) steps; padded steps add nothing to ``log_prob``.
+    ``steps`` (b, L) True on real (not padded) steps; padded steps add nothing to ``log_prob``. ``u`` (b, L, q):
+    the previous controls u_{t-1} of each step, for a DMM whose transition takes them (None otherwise).
     """
 
     arg_constraints: dict = {}
@@ -166,9 +197,10 @@ class _MarkovChain(TorchDistribution):
     has_rsample = False
 
     def __init__(
-        self, net: _DMMNet, first: torch.Tensor, z_prev: torch.Tensor | None, steps: torch.Tensor, validate_args: Any = None
+        self, net: _DMMNet, first: torch.Tensor, z_prev: torch.Tensor | None, steps: torch.Tensor,
+        u: torch.Tensor | None = None, validate_args: Any = None,
     ) -> None:
-        self.net, self.first, self.z_prev, self.steps = net, first, z_prev, steps
+        self.net, self.first, self.z_prev, self.steps, self.u = net, first, z_prev, steps, u
         b, length = steps.shape
         super().__init__(torch.Size([b]), torch.Size([length, net.z1_loc.shape[0]]), validate_args=validate_args)
 
@@ -180,10 +212,11 @@ class _MarkovChain(TorchDistribution):
     def log_prob(self, z: torch.Tensor) -> torch.Tensor:
         loc0, scale0 = self.net.z1()
         lp_first = _normal_logpdf(z[..., 0, :], loc0, scale0).sum(-1)
+        u = self.u
         if self.z_prev is not None:
-            tl, ts = self.net.transition(self.z_prev)
+            tl, ts = self.net.transition(self.z_prev, None if u is None else u[:, 0])
             lp_first = torch.where(self.first, lp_first, _normal_logpdf(z[..., 0, :], tl, ts).sum(-1))
-        tl, ts = self.net.transition(z[..., :-1, :])
+        tl, ts = self.net.transition(z[..., :-1, :], None if u is None else u[:, 1:])
         lp = torch.cat([lp_first[..., None], _normal_logpdf(z[..., 1:, :], tl, ts).sum(-1)], -1)
         return (lp * self.steps).sum(-1)
 
@@ -192,12 +225,13 @@ class _MarkovChain(TorchDistribution):
             shape = torch.Size(sample_shape) + self.batch_shape
             loc0, scale0 = self.net.z1()
             z = loc0 + scale0 * torch.randn((*shape, loc0.shape[0]), dtype=loc0.dtype)
+            u = self.u
             if self.z_prev is not None:
-                tl, ts = self.net.transition(self.z_prev)
+                tl, ts = self.net.transition(self.z_prev, None if u is None else u[:, 0])
                 z = torch.where(self.first[:, None], z, tl + ts * torch.randn(z.shape, dtype=z.dtype))
             out = [z]
-            for _ in range(self.event_shape[0] - 1):
-                tl, ts = self.net.transition(out[-1])
+            for t in range(1, self.event_shape[0]):
+                tl, ts = self.net.transition(out[-1], None if u is None else u[:, t])
                 out.append(tl + ts * torch.randn(tl.shape, dtype=tl.dtype))
             return torch.stack(out, -2)
 
@@ -237,11 +271,16 @@ class DMMFilter:
         w_ih, w_hh, b_ih, b_hh = (getattr(rnn, f"{n}_l0").detach().numpy() for n in
                                   ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
         mean, scale = net.x_mean.numpy(), net.x_scale.numpy()
-        p = mean.shape[0]
-        self._p, self._hidden = p, rnn.hidden_size
-        # the GRU input is [(x - mean) / scale, observed indicators (all 1 online)]
+        p, q = mean.shape[0], net.n_u
+        self._p, self._q, self._hidden = p, q, rnn.hidden_size
+        # the GRU input is [(x - mean) / scale, observed indicators (all 1 online)] (and (u_prev - u_mean) / u_scale)
         self._w_x = np.ascontiguousarray(w_ih[:, :p].T / scale[:, None])  # (p, 3H)
-        self._b_x = b_ih + w_ih[:, p:].sum(1) - (mean / scale) @ w_ih[:, :p].T  # (3H,)
+        self._b_x = b_ih + w_ih[:, p : 2 * p].sum(1) - (mean / scale) @ w_ih[:, :p].T  # (3H,)
+        if q:
+            u_mean, u_scale = net.u_mean.numpy(), net.u_scale.numpy()
+            self._w_u = np.ascontiguousarray(w_ih[:, 2 * p :].T / u_scale[:, None])  # (q, 3H)
+            self._b_x = self._b_x - (u_mean / u_scale) @ w_ih[:, 2 * p :].T
+        self._first = np.ones(self.num_envs, dtype=bool)  # the next step starts an episode (its u_prev is 0)
         self._w_h, self._b_h = np.ascontiguousarray(w_hh.T), b_hh  # (H, 3H), (3H,)
         self._k = int(net.z1_loc.shape[0])
         self._w_z = np.ascontiguousarray(net.head.weight.detach().numpy()[: self._k].T)  # (H, k): the loc half
@@ -259,10 +298,12 @@ class DMMFilter:
             raise ValueError(f"env_mask must have shape ({self.num_envs},); got {m.shape}")
         return m.astype(bool)
 
-    def _cell(self, x: np.ndarray, h: np.ndarray) -> np.ndarray:
-        """One GRU step (PyTorch's gate order r, z, n): x (b, p), h (b, H) -> h' (b, H)."""
+    def _cell(self, x: np.ndarray, h: np.ndarray, u: np.ndarray | None = None) -> np.ndarray:
+        """One GRU step (PyTorch's gate order r, z, n): x (b, p), h (b, H) (and u_prev (b, q)) -> h' (b, H)."""
         H = self._hidden
         gi = x.astype(self._dtype) @ self._w_x + self._b_x
+        if u is not None:
+            gi = gi + u.astype(self._dtype) @ self._w_u
         gh = h @ self._w_h + self._b_h
         rz = 1.0 / (1.0 + np.exp(-(gi[:, : 2 * H] + gh[:, : 2 * H])))
         n = np.tanh(gi[:, 2 * H :] + rz[:, :H] * gh[:, 2 * H :])
@@ -273,27 +314,49 @@ class DMMFilter:
         m = self._env_mask(env_mask)
         self.h[m] = 0.0
         self.z[m] = self._z1
+        self._first[m] = True
 
-    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None) -> np.ndarray:
+    def _controls(self, controls: Any) -> np.ndarray | None:
+        if not self._q:
+            if controls is not None:
+                raise ValueError("controls are for a DMM with inputs='controls'; this filter's model takes none")
+            return None
+        if controls is None:
+            raise ValueError(f"this model's transition takes controls: pass controls= of shape ({self.num_envs}, "
+                             f"{self._q}), the control applied since each env's previous step")
+        u = np.asarray(controls, dtype=np.float64)
+        if u.shape != (self.num_envs, self._q):
+            raise ValueError(f"controls must have shape ({self.num_envs}, {self._q}); got {u.shape}")
+        u = np.where(self._first[:, None], 0.0, u)  # not read at an episode's first step
+        if not np.isfinite(u).all():
+            raise ValueError("controls contain NaN or inf")
+        return u
+
+    def step(self, x: np.ndarray, env_mask: np.ndarray | None = None, controls: np.ndarray | None = None) -> np.ndarray:
         """Advance the envs where ``env_mask`` is True with observations ``x`` (num_envs, p); return z (num_envs, k).
 
         Envs outside ``env_mask`` keep their state and return their current mean (their rows of ``x`` are ignored).
+        A model with ``inputs="controls"`` needs ``controls`` (num_envs, q): the control u_{t-1} applied since each
+        env's previous step (e.g. the last action); it is not read for an env's first step after a reset.
         """
         x = np.asarray(x, dtype=np.float64)
         if x.shape != (self.num_envs, self._p):
             raise ValueError(f"x must have shape ({self.num_envs}, {self._p}); got {x.shape}")
+        u = self._controls(controls)
         if env_mask is None:  # every env advances: no masked copies
             if not np.isfinite(x.sum()):
                 raise ValueError("x contains NaN or inf in an advanced env")
-            self.h = self._cell(x, self.h)
+            self.h = self._cell(x, self.h, u)
             self.z = (self.h @ self._w_z + self._b_z).astype(np.float64)
+            self._first[:] = False
             return self.z.copy()
         m = self._env_mask(env_mask)
         if not np.isfinite(x[m]).all():
             raise ValueError("x contains NaN or inf in an advanced env")
         if m.any():
-            self.h[m] = self._cell(x[m], self.h[m])
+            self.h[m] = self._cell(x[m], self.h[m], None if u is None else u[m])
             self.z[m] = self.h[m] @ self._w_z + self._b_z
+            self._first[m] = False
         return self.z.copy()
 
 
@@ -323,12 +386,22 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         Fraction of ``max_steps`` spent in the warm-up; the overshooting weight falls linearly from 1 to 0 over it.
     progress : bool or None
         tqdm bar showing the ELBO; None shows it only when stderr is a terminal.
+    inputs : None or "controls"
+        ``"controls"``: the transition also takes a control input that is not emitted,
+        z_t | z_{t-1}, u_{t-1} ~ N(mu(z_{t-1}, u_{t-1}), diag(sigma(z_{t-1}, u_{t-1})^2)), with
+        ``mu = (1 - g) * (A z + B u + a) + g * h`` (g and h read [z, u]; B starts at 0), and the guide's GRU reads
+        u_{t-1} beside x_t. u_t (N, q) is given to every method as ``controls=`` (row t: the control applied after
+        x_t, e.g. the action a_t; the online filter's ``step(x, controls=u_prev)``), standardised by its training
+        moments. So z can be the state the actions drive rather than a memory of past actions.
 
     Attributes
     ----------
     net_ : torch.nn.Module
         ``rnn``, ``head`` (guide), ``gate``, ``proposal``, ``lin``, ``trans_scale`` (transition), ``emitter``,
-        ``noise_raw`` (emission), ``z1_loc``, ``z1_raw`` (initial state) and the training ``x_mean``, ``x_scale``.
+        ``noise_raw`` (emission), ``z1_loc``, ``z1_raw`` (initial state) and the training ``x_mean``, ``x_scale``;
+        with controls also ``ctl`` (B) and ``u_mean``, ``u_scale``.
+    n_controls_ : int
+        q, the width of the controls (``inputs="controls"`` only).
     losses_ : list of float
         Loss (full-data scale) at every SVI step: during the warm-up the negative ELBO minus the weighted
         overshooting term, after it the negative ELBO.
@@ -395,8 +468,10 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         overshoot: int = 10,
         warmup: float = 0.5,
         progress: bool | None = None,
+        inputs: str | None = None,
     ) -> None:
         super().__init__(latent_dim)
+        self.inputs = inputs
         self.hidden = hidden
         self.rnn_dim = rnn_dim
         self.window_len = window_len
@@ -416,10 +491,26 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
             raise ValueError(f"overshoot must be a non-negative integer; got {overshoot!r}")
         if isinstance(warmup, bool) or not isinstance(warmup, (int, float)) or not 0 <= warmup <= 1:
             raise ValueError(f"warmup must be a fraction of max_steps in [0, 1]; got {warmup!r}")
+        if self.inputs not in (None, "controls"):
+            raise ValueError(f"inputs must be None or 'controls'; got {self.inputs!r}")
+
+    @property
+    def uses_controls(self) -> bool:
+        """Whether the transition takes controls (``inputs="controls"``): every method then needs ``controls=``."""
+        return self.inputs == "controls"
+
+    @staticmethod
+    def _lagged(ep: Episodes) -> torch.Tensor | None:
+        """(B, T_max, q) the control u_{t-1} before each padded step (0 at each episode's first step), or None."""
+        if ep.u is None:
+            return None
+        u = ep.pad(ep.u)
+        return torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
 
     # ------------------------------------------------------------------ engine hooks
     def _build(self, n_features: int) -> nn.Module:
-        return _DMMNet(n_features, self.latent_dim, tuple(self.hidden), self.rnn_dim)
+        q = int(self.n_controls_) if self.uses_controls else 0
+        return _DMMNet(n_features, self.latent_dim, tuple(self.hidden), self.rnn_dim, q)
 
     def _elbo(self) -> ELBO:
         return Trace_ELBO()
@@ -429,10 +520,17 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
 
     def _fit(self, ep: Episodes, *, seed: int) -> None:  # type: ignore[override]
         pyro.set_rng_seed(seed)
+        if ep.u is not None:
+            self.n_controls_ = int(ep.u.shape[1])
         self.net_ = net = self._build(int(ep.x.shape[1]))
         mean, scale = column_moments(ep.x, ep.mask)
         net.x_mean.copy_(mean)
         net.x_scale.copy_(scale)
+        controls = self._lagged(ep)
+        if controls is not None:
+            u_mean, u_scale = column_moments(ep.u, None)
+            net.u_mean.copy_(u_mean)
+            net.u_scale.copy_(u_scale)
         lengths = ep.lengths
         t_max = int(lengths.max())
         length = t_max if self.window_len is None else min(int(self.window_len), t_max)
@@ -442,6 +540,8 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         if pad:
             obs = torch.cat([obs, obs.new_zeros(obs.shape[0], pad, obs.shape[2])], 1)
             obs_mask = torch.cat([obs_mask, obs_mask.new_zeros(obs.shape[0], pad, obs.shape[2])], 1)
+            if controls is not None:
+                controls = torch.cat([controls, controls.new_zeros(obs.shape[0], pad, controls.shape[2])], 1)
         e, w = np.nonzero(np.arange(n_win)[None] * length < lengths[:, None])  # windows holding real steps
         windows = torch.as_tensor(np.stack([e, w * length], 1), dtype=torch.long)
         n = int(windows.shape[0])
@@ -451,7 +551,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         common: dict[str, Any] = dict(
             elbo=self._elbo(), lr=float(self.lr), tol=float(self.tol), window=self.window, progress=progress,
             desc=type(self).__name__, num_rows=n, batch_size=b,
-            obs=obs, mask=obs_mask, windows=windows, length=length,
+            obs=obs, mask=obs_mask, windows=windows, length=length, **({} if controls is None else {"controls": controls}),
         )  # fmt: skip
         warm = int(round(float(self.warmup) * self.max_steps)) if self.overshoot else 0
         losses: list[float] = []
@@ -477,16 +577,20 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         windows: torch.Tensor | None,
         length: int | None,
         subsample: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor, int]:
-        """The minibatch's window data: x (b, L, p), mask (b, L, p), episode (b,), start (b,), and the number of rows."""
+        controls: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor, int, torch.Tensor | None]:
+        """The minibatch's window data: x (b, L, p), mask (b, L, p), episode (b,), start (b,), the number of rows,
+        and the previous controls (b, L, q) (None without)."""
         if windows is None:  # whole episodes
             rows = int(obs.shape[0])
             idx = torch.arange(rows) if subsample is None else subsample
-            return take(obs, subsample), take(mask, subsample), idx, torch.zeros(len(idx), dtype=torch.long), rows
+            return (take(obs, subsample), take(mask, subsample), idx, torch.zeros(len(idx), dtype=torch.long), rows,
+                    take(controls, subsample))
         sel = windows if subsample is None else windows[subsample]
         ep, start = sel[:, 0], sel[:, 1]
         t = start[:, None] + torch.arange(int(length or obs.shape[1]))
-        return obs[ep[:, None], t], None if mask is None else mask[ep[:, None], t], ep, start, int(windows.shape[0])
+        return (obs[ep[:, None], t], None if mask is None else mask[ep[:, None], t], ep, start, int(windows.shape[0]),
+                None if controls is None else controls[ep[:, None], t])
 
     def model(
         self,
@@ -499,6 +603,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         num_steps: int | None = None,
         subsample: torch.Tensor | None = None,
         overshoot: _Warmup | None = None,
+        controls: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The generative model over padded episodes.
 
@@ -516,6 +621,9 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         overshoot : optional
             During the warm-up only: adds the factor ``"overshoot"``, w times the observation-overshooting term
             (:meth:`_DMMNet.overshoot`), w from the schedule (module docstring). None: the plain model.
+        controls : tensor of shape (B, T, q), optional
+            With ``inputs="controls"`` (and then required): the control u_{t-1} before each padded step (0 at an
+            episode's first step); when sampling, (num_rows, num_steps, q).
 
         Returns
         -------
@@ -526,9 +634,9 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
             b, length = num_rows or 1, num_steps or 2
             with pyro.plate("data", b):
                 first = torch.ones(b, dtype=torch.bool)
-                z = pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length)))
+                z = pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length), self._sampling_controls(controls, b, length)))
                 return pyro.sample("obs", dist.Normal(*net.emit(z)).to_event(2))
-        x, m, _, start, rows = self._select(obs, mask, windows, length, subsample)
+        x, m, _, start, rows, u = self._select(obs, mask, windows, length, subsample, self._given_controls(controls))
         steps = torch.ones(x.shape[:2]) if m is None else m.any(-1).to(x.dtype)
         first = start == 0
         with pyro.plate("data", rows, subsample=subsample):
@@ -536,12 +644,12 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
             if windows is not None:  # read the guide's draw of z_{s-1}; it adds nothing to log p or log q
                 k = self.latent_dim
                 z_prev = pyro.sample("z_prev", dist.Normal(torch.zeros(k), 1.0).to_event(1).mask(False))
-            z = pyro.sample("z", _MarkovChain(net, first, z_prev, steps))
+            z = pyro.sample("z", _MarkovChain(net, first, z_prev, steps, u))
             if overshoot is not None:
                 w = overshoot.weight()
                 if w > 0:
                     mf = None if m is None else m.to(x.dtype)
-                    pyro.factor("overshoot", w * net.overshoot(z, x, mf, overshoot.depth))
+                    pyro.factor("overshoot", w * net.overshoot(z, x, mf, overshoot.depth, u))
             fx = dist.Normal(*net.emit(z))
             if m is not None:
                 fx = fx.mask(m)
@@ -558,8 +666,10 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         num_steps: int | None = None,
         subsample: torch.Tensor | None = None,
         overshoot: _Warmup | None = None,
+        controls: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The causal filter q(z_t | x_{1:t}) = N(loc(h_t), scale(h_t)^2) over ``"z"`` (the prior when ``obs`` is None).
+        """The causal filter q(z_t | x_{1:t}) = N(loc(h_t), scale(h_t)^2) over ``"z"`` (the prior when ``obs`` is None;
+        with controls the GRU also reads u_{t-1}, so q(z_t | x_{1:t}, u_{1:t-1})).
 
         With ``windows``, the GRU state before each window is computed from the episode start without gradient
         (truncated backpropagation), and z_{s-1} ~ q(z_{s-1} | x_{1:s-1}) is drawn as the auxiliary ``"z_prev"``.
@@ -569,28 +679,45 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
             b, length = num_rows or 1, num_steps or 2
             with pyro.plate("data", b):
                 first = torch.ones(b, dtype=torch.bool)
-                return pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length)))
-        x, m, ep, start, rows = self._select(obs, mask, windows, length, subsample)
+                return pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length), self._sampling_controls(controls, b, length)))
+        controls = self._given_controls(controls)
+        x, m, ep, start, rows, u = self._select(obs, mask, windows, length, subsample, controls)
         steps = torch.ones(x.shape[:2], dtype=torch.bool) if m is None else m.any(-1)
         h0 = torch.zeros(x.shape[0], net.rnn.hidden_size)
         if windows is not None and bool((start > 0).any()):
             with torch.no_grad():  # the state before each window, from the episode start
                 eps, inv = torch.unique(ep, return_inverse=True)
                 end = int(start.max())
-                hs = net.run(obs[eps, :end], None if mask is None else mask[eps, :end])
+                hs = net.run(obs[eps, :end], None if mask is None else mask[eps, :end],
+                             u=None if controls is None else controls[eps, :end])
                 h0 = torch.where((start > 0)[:, None], hs[inv, (start - 1).clamp_min(0)], h0)
         with pyro.plate("data", rows, subsample=subsample):
             if windows is not None:
                 loc, scale = net.q(h0)
                 pyro.sample("z_prev", dist.Normal(loc, scale).to_event(1).mask(False))
-            loc, scale = net.q(net.run(x, m, h0))
+            loc, scale = net.q(net.run(x, m, h0, u))
             qz = dist.Normal(loc, scale).to_event(1).mask(steps).to_event(1)
             return pyro.sample("z", qz)
+
+    def _given_controls(self, controls: torch.Tensor | None) -> torch.Tensor | None:
+        if self.uses_controls and controls is None:
+            raise ValueError("this DMM's transition takes controls: pass controls= (the previous controls, padded)")
+        if not self.uses_controls and controls is not None:
+            raise ValueError("controls are for a DMM with inputs='controls'; this one takes none")
+        return controls
+
+    def _sampling_controls(self, controls: torch.Tensor | None, b: int, length: int) -> torch.Tensor | None:
+        u = self._given_controls(controls)
+        if u is not None and tuple(u.shape) != (b, length, int(self.n_controls_)):
+            raise ValueError(f"controls must have shape ({b}, {length}, {self.n_controls_}) when sampling; got "
+                             f"{tuple(u.shape)}")
+        return u
 
     # ------------------------------------------------------------------ posterior
     def _filter(self, ep: Episodes) -> tuple[torch.Tensor, torch.Tensor]:
         """Guide loc and scale of every row, (N, k) each: the GRU over each padded episode from a zero state."""
-        loc, scale = self.net_.q(self.net_.run(ep.pad(), ep.observed() if ep.mask is not None else None))
+        loc, scale = self.net_.q(self.net_.run(ep.pad(), ep.observed() if ep.mask is not None else None,
+                                               u=self._lagged(ep)))
         return ep.unpad(loc), ep.unpad(scale)
 
     def _posterior_mean(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]
@@ -616,6 +743,20 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         self._check_fitted()
         return DMMFilter(self.net_, num_envs)
 
+    # ------------------------------------------------------------------ state
+    def _extra_state(self) -> dict[str, torch.Tensor]:
+        return {"n_controls_": torch.tensor([self.n_controls_], dtype=torch.int64)} if self.uses_controls else {}
+
+    def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
+        if self.uses_controls:  # the width of the controls, before the net is built
+            saved = expect_shape(tensors, "n_controls_", (1,))
+            if saved.dtype.is_floating_point or saved.dtype == torch.bool or int(saved[0]) < 1:
+                raise ValueError("saved n_controls_ must be an integer of at least 1")
+            self.n_controls_ = int(saved[0])
+        elif "n_controls_" in tensors:
+            raise ValueError("saved DMM has n_controls_ but its inputs are not 'controls'")
+        super()._set_state(tensors, n_features)
+
     # ------------------------------------------------------------------ score
     def _score_samples(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]
         """One-step predictive log p(x_t,obs | x_{1:t-1,obs}) per row, by a marginal particle filter.
@@ -635,8 +776,8 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         net = self.net_
         s = self.num_score_samples
         gen = torch.Generator().manual_seed(0)
-        x, m = ep.pad(), ep.observed()
-        loc, scale = net.q(net.run(x, m if ep.mask is not None else None))  # (B, T, k)
+        x, m, u = ep.pad(), ep.observed(), self._lagged(ep)
+        loc, scale = net.q(net.run(x, m if ep.mask is not None else None, u=u))  # (B, T, k)
         out = torch.zeros(x.shape[:2], dtype=x.dtype)
         logw_prev = z_prev = None
         for t in range(x.shape[1]):
@@ -648,7 +789,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
             if z_prev is None:
                 lz = _normal_logpdf(z, *net.z1()).sum(-1)
             else:
-                tl, ts = net.transition(z_prev)  # (S_r, B, k)
+                tl, ts = net.transition(z_prev, None if u is None else u[:, t])  # (S_r, B, k)
                 lzz = _normal_logpdf(z[:, None], tl[None], ts[None]).sum(-1)  # (S, S_r, B)
                 lz = torch.logsumexp(lzz + logw_prev[None], 1)
             logw = lx + lz - logq

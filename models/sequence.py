@@ -170,8 +170,8 @@ class SequenceFactorModel(FactorModel):
         """Validated controls (n, q) in the model's dtype, or None for a model without them."""
         if not self.uses_controls:
             if controls is not None:
-                raise ValueError(f"controls are for a model whose transition takes them (LinearGaussianSSM("
-                                 f"inputs='controls')); this {type(self).__name__} does not")
+                raise ValueError(f"controls are for a model whose transition takes them (LinearGaussianSSM or "
+                                 f"DeepMarkovModel with inputs='controls'); this {type(self).__name__} does not")
             return None
         if controls is None:
             raise ValueError(f"this {type(self).__name__}'s transition takes controls: pass controls= of shape "

@@ -73,20 +73,22 @@ def test_online_inputs_are_the_training_inputs(demos):
     _assert_replay_gives_the_inputs(d, inputs, env_fn, wrap)
 
 
-def test_the_controls_rows_online_inputs_are_its_training_inputs(demos, tmp_path):
-    """The ``lgssmc`` row (the LGSSM with the action as control input): replaying the first episode's actions, the
-    vector wrapper hands the filter each action taken and gives the training rows [o_t, z_t] step by step; its fit
-    is saved with the LGSSM's k."""
-    from deconf.il.paper.positions import CONTROLS_ROW, _substitute
+@pytest.mark.parametrize("row, kind", [("lgssmc", "lgssm"), ("dmmc", "dmm")])
+def test_the_controls_rows_online_inputs_are_its_training_inputs(demos, tmp_path, row, kind):
+    """The ``lgssmc`` and ``dmmc`` rows (the LGSSM and the DMM with the action as control input): replaying the
+    first episode's actions, the vector wrapper hands the filter each action taken and gives the training rows
+    [o_t, z_t] step by step; the fit is saved with the row's k."""
+    from deconf.il.paper.positions import VARIANTS, _substitute
 
+    assert VARIANTS[row] == (kind, "controls")
     d, _ = demos
     task = get_task("hopper")
     x = d.states(tuple(range(5, d.observations.shape[1])))
     study = SMOKE.study_profile(task)
-    sub, seconds = _substitute(CONTROLS_ROW, 2, x, d, study, 0, tmp_path)
-    assert sub.model.uses_controls and sub.model.n_controls_ == d.actions.shape[1] and seconds > 0
-    assert (tmp_path / "fits" / f"{CONTROLS_ROW}-k2__seed0.safetensors").exists()
-    inputs, env_fn, wrap = substitute_inputs(Row(CONTROLS_ROW), d, task, sub, max_episode_steps=SMOKE.max_episode_steps)
+    sub, seconds = _substitute(row, 2, x, d, study, 0, tmp_path)
+    assert sub.model.kind == kind and sub.model.uses_controls and sub.model.n_controls_ == d.actions.shape[1]
+    assert seconds > 0 and (tmp_path / "fits" / f"{row}-k2__seed0.safetensors").exists()
+    inputs, env_fn, wrap = substitute_inputs(Row(row), d, task, sub, max_episode_steps=SMOKE.max_episode_steps)
     _assert_replay_gives_the_inputs(d, inputs, env_fn, wrap)
 
 

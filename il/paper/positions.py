@@ -18,6 +18,7 @@ Rows (:func:`benchmark_rows`; the key in brackets):
   action as its transition's control input, so that z is the state the action moves rather than a memory of past
   actions (``inputs="controls"``; the online filter is given the action taken) [``lgssmc``]; the integrator LGSSM
   (``inputs="integrators"``, the study's Table 6 model) at that k plus one integrator per position [``lgssmint``];
+  the DMM at its k with the action in its transition and its guide (``inputs="controls"``) [``dmmc``];
   the study's history control,
   12 lagged frames spanning 48 steps [``history``]; the best sequence model refitted on the demonstrations and the
   positions of the learner's own rollouts (BC + its z, rolled out once; no expert labels), so the filter has seen
@@ -65,16 +66,20 @@ CONTROLS_ROW = "lgssmc"
 #: the integrator LGSSM (``inputs="integrators"``, the study's Table 6 model): the LGSSM's k plain states plus one
 #: integrator per kept column
 INTEGRATORS_ROW = "lgssmint"
-#: the LGSSM variants with a row of their own: row -> their ``inputs``
-LGSSM_VARIANTS = {CONTROLS_ROW: "controls", INTEGRATORS_ROW: "integrators"}
-SINGLE = ("expert", "oracle", "history", *SEQUENCE_MODELS, *LGSSM_VARIANTS, "rollouts")
+#: the DMM with the action in its transition and its guide (``inputs="controls"``), at the DMM's k
+DMM_CONTROLS_ROW = "dmmc"
+#: the sequence-model variants with a row of their own: row -> (the registry model, its ``inputs``)
+VARIANTS = {CONTROLS_ROW: ("lgssm", "controls"), INTEGRATORS_ROW: ("lgssm", "integrators"),
+            DMM_CONTROLS_ROW: ("dmm", "controls")}
+SINGLE = ("expert", "oracle", "history", *SEQUENCE_MODELS, *VARIANTS, "rollouts")
 LABELS = {"expert": "expert (full observation)", "oracle": "oracle BC (full observation)", "bc": "BC-OH",
           "fca": "FCA", "palr": "PALR", "dagger": "DAgger (expert-query budget)", "history": "BC + history control",
           "lgssm": "BC + LGSSM z", "dmm": "BC + DMM z", "mask": "deconf: guarded mask search (refit)",
           CONTROLS_ROW: "BC + LGSSM z, the action as control input",
           INTEGRATORS_ROW: "BC + integrator LGSSM z",
+          DMM_CONTROLS_ROW: "BC + DMM z, the action in its transition",
           "rollouts": "BC + best sequence z, refitted on learner rollouts"}
-DECONF_ROWS = ("lgssm", "dmm", *LGSSM_VARIANTS, "rollouts", "mask")
+DECONF_ROWS = ("lgssm", "dmm", *VARIANTS, "rollouts", "mask")
 #: the learner's rollouts of the ``rollouts`` row start from these reset seeds (+ 1000 * training seed + j), away
 #: from the demonstrations' (0, 1, ...) and the evaluation's (:func:`~deconf.il.paper.protocol.eval_seed`)
 ROLLOUT_SEED = 2_000_000
@@ -152,7 +157,7 @@ class Row:
     @property
     def fit(self) -> str | None:
         """The sequence model whose fit the row needs ("best": the one compare ranks first)."""
-        if self.method in (*SEQUENCE_MODELS, *LGSSM_VARIANTS):
+        if self.method in (*SEQUENCE_MODELS, *VARIANTS):
             return self.method
         return "best" if self.method in ("mask", "rollouts") else None
 
@@ -169,7 +174,7 @@ def benchmark_rows(windows: Sequence[int] = WINDOWS) -> list[Row]:
     ws = tuple(windows)
     return ([Row("expert"), Row("oracle")] + [Row("dagger", w) for w in ws] + [Row("bc", 1)]
             + [Row(m, w) for m in BASELINE_ROWS for w in ws] + [Row("history"), Row("lgssm"), Row("dmm"),
-                                                                *map(Row, LGSSM_VARIANTS), Row("rollouts")]
+                                                                *map(Row, VARIANTS), Row("rollouts")]
             + [Row("mask", w) for w in ws])
 
 
@@ -239,11 +244,11 @@ def choose(task: Task, profile: BenchmarkProfile, out: Path, root: str | None, p
 
 
 def _latent_dim(model: str, choices: dict[str, Any], task: Task | None = None) -> int:
-    """compare's k for a sequence model; the controlled LGSSM row uses the LGSSM's, the integrator LGSSM's has one
+    """compare's k for a sequence model; a variant row uses its model's, the integrator LGSSM's has one
     integrator per kept column (of ``task``'s positions) more."""
-    if model not in LGSSM_VARIANTS:
+    if model not in VARIANTS:
         return int(choices["latent_dim"][model])
-    k = int(choices["latent_dim"]["lgssm"])
+    k = int(choices["latent_dim"][VARIANTS[model][0]])
     return k + len(positions_only(task)) if model == INTEGRATORS_ROW else k
 
 
@@ -256,10 +261,11 @@ def _substitute(model: str, k: int, x: np.ndarray, demos: Any, study: Profile, s
     if fp.exists():
         return deconf.load(fp), 0.0
     t0 = time.perf_counter()
-    if model in LGSSM_VARIANTS:  # the LGSSM's settings with its inputs (the actions as controls)
-        extra = {"controls": demos.actions} if model == CONTROLS_ROW else {}
-        sub = deconf.substitute(x, "lgssm", k, episode_starts=demos.episode_starts, check=False, seed=seed, **extra,
-                                **{**study.model_settings("lgssm"), "inputs": LGSSM_VARIANTS[model]})
+    if model in VARIANTS:  # the model's settings with its inputs (with controls: the actions)
+        base, inputs = VARIANTS[model]
+        extra = {"controls": demos.actions} if inputs == "controls" else {}
+        sub = deconf.substitute(x, base, k, episode_starts=demos.episode_starts, check=False, seed=seed, **extra,
+                                **{**study.model_settings(base), "inputs": inputs})
     else:
         sub = deconf.substitute(x, model, k, episode_starts=demos.episode_starts, check=False, seed=seed,
                                 **study.model_settings(model))
