@@ -4,7 +4,7 @@ Adding a command is one function decorated with :func:`command`, which names it 
 (reuse the shared ones below, e.g. ``DATA``, ``SEED``, ``OUT_DIR``). The function gets the parsed
 ``argparse.Namespace`` and returns the exit code. Errors a user can fix (a missing or non-numeric file, NaN,
 a bad option) raise :class:`CLIError`, ``ValueError`` or ``TypeError`` and end as one line on stderr and exit
-code 2, never a traceback; output folders are checked before any fitting, and a folder a failed command created
+code 2, never a traceback (``DECONF_DEBUG=1`` prints it too, for a bug report); output folders are checked before any fitting, and a folder a failed command created
 is removed again (``fit``, ``check`` and ``compare`` write into a hidden folder beside ``-o`` and rename it into
 place, so even a killed command leaves no half-written ``-o``). Heavy modules (numpy, torch) load inside the
 commands, so Ctrl-C at any time prints one line.
@@ -1009,6 +1009,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.run(args))
     except (CLIError, ValueError, TypeError, OSError, ArithmeticError) as e:
         message = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if os.environ.get("DECONF_DEBUG", "") not in ("", "0"):  # where it came from, for a bug report
+            import traceback
+
+            traceback.print_exc()
         print(f"deconf {args.command}: error: {message}", file=sys.stderr)
         _remove_created(getattr(args, "_created_dirs", []))
         return 2

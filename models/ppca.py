@@ -11,6 +11,8 @@ With missing entries the same formulas hold with W and x restricted to each row'
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 import weakref
 from typing import Any
@@ -22,6 +24,26 @@ import torch
 
 from .base import FactorModel, expect_shape
 from .validation import as_data
+
+
+@functools.lru_cache(maxsize=512)
+def _einsum_path(equation: str, shapes: tuple[tuple[int, ...], ...]) -> list[int] | None:
+    """The contraction path :func:`torch.einsum` would choose (opt_einsum's, with torch's strategy), flattened."""
+    backend = torch.backends.opt_einsum
+    if not (backend.enabled and backend.is_available()):
+        return None
+    path = backend.get_opt_einsum().contract_path(equation, *shapes, shapes=True, optimize=backend.strategy)[0]
+    return [*itertools.chain.from_iterable(path)]
+
+
+def _einsum(equation: str, *operands: torch.Tensor) -> torch.Tensor:
+    """:func:`torch.einsum` of three or more operands with its contraction path cached per shapes: the same path,
+    the same kernel call and so the same numbers, without searching the path again on every call (the search
+    was about a third of a small masked-PPCA fit in the EM loop)."""
+    path = _einsum_path(equation, tuple(tuple(o.shape) for o in operands))
+    if path is None:
+        return torch.einsum(equation, *operands)
+    return torch._VF.einsum(equation, operands, path=path)  # type: ignore[attr-defined]
 
 _LOG_2PI = math.log(2 * math.pi)
 #: smallest noise variance, relative to the largest eigenvalue of the sample covariance
@@ -174,7 +196,7 @@ class PPCA(FactorModel):
             a = torch.einsum("np,nab->pab", m, euu)  # per-feature normal equations
             b = torch.einsum("np,na->pa", m * x, eu)
             theta = torch.linalg.solve(a + 1e-12 * eye, b)  # (p, k+1) = [w_j, mu_j]
-            resid = (m * x * x).sum() - 2 * (theta * b).sum() + torch.einsum("pa,pab,pb->", theta, a, theta)
+            resid = (m * x * x).sum() - 2 * (theta * b).sum() + _einsum("pa,pab,pb->", theta, a, theta)
             self._W, self._mu = theta[:, :k], theta[:, k].clone()
             self._s2 = torch.maximum(resid / n_obs, self._s2_floor)
             ll = float(self._score_samples(x, mask).sum())
@@ -225,7 +247,7 @@ class PPCA(FactorModel):
             # one BLAS call with the offset folded in: measured faster than blocked mm + subtract (1 or 2 threads)
             return torch.addmm(offset, x, a), cov
         m = mask.to(w.dtype)
-        mi = torch.einsum("np,pk,pl->nkl", m, w, w) + s2 * eye
+        mi = _einsum("np,pk,pl->nkl", m, w, w) + s2 * eye
         rhs = ((x - mu) * m) @ w  # (n, k)
         chol = torch.linalg.cholesky(mi)
         mean = torch.cholesky_solve(rhs[:, :, None], chol)[:, :, 0]
@@ -311,7 +333,7 @@ class PPCA(FactorModel):
             m = mask.to(x.dtype)
             d = (x - mu) * m
             p = m.sum(1)
-            mmat = torch.einsum("np,pk,pl->nkl", m, w, w) + s2 * torch.eye(k, dtype=w.dtype)
+            mmat = _einsum("np,pk,pl->nkl", m, w, w) + s2 * torch.eye(k, dtype=w.dtype)
             chol = torch.linalg.cholesky(mmat)
             logdet_m = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
             proj = torch.linalg.solve_triangular(chol, (d @ w)[:, :, None], upper=False)[:, :, 0]

@@ -144,3 +144,16 @@ def test_console_script_has_no_traceback(files, tmp_path):
     r = subprocess.run([sys.executable, "-m", "deconf.cli", "check", str(d / "nan.npy")], capture_output=True, text=True,
                        cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_deconf_debug_prints_the_traceback_with_the_one_line_error(files, capsys, monkeypatch):
+    from deconf.cli import main
+
+    d, _ = files
+    monkeypatch.setenv("DECONF_DEBUG", "1")
+    assert main(["check", str(d / "nan.npy")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.rstrip().splitlines()[-1].startswith("deconf check: error:")
+    monkeypatch.setenv("DECONF_DEBUG", "0")
+    assert main(["check", str(d / "nan.npy")]) == 2
+    assert "Traceback" not in capsys.readouterr().err

@@ -170,3 +170,19 @@ def test_bad_hyperparameters_and_unfitted_use():
         PPCA(1).posterior_mean(np.zeros((3, 3)))
     with pytest.raises(ValueError, match="smaller than the number of features"):
         PPCA(3).fit(np.random.default_rng(0).normal(size=(10, 3)))
+
+
+def test_cached_einsum_path_is_torch_einsum_bit_for_bit():
+    """The masked EM's three-operand contractions reuse torch's own contraction path per shapes: the same numbers
+    as :func:`torch.einsum` to the last bit, whichever path opt_einsum picks for the shapes."""
+    import itertools
+
+    from deconf.models.ppca import _einsum
+
+    gen = torch.Generator().manual_seed(0)
+    for n, p, k in itertools.product([3, 57, 300], [2, 11, 20], [1, 4, 7]):
+        m = (torch.rand(n, p, generator=gen) > 0.3).double()
+        w, th = torch.randn(p, k, generator=gen, dtype=torch.float64), torch.randn(p, k, generator=gen, dtype=torch.float64)
+        a = torch.randn(p, k, k, generator=gen, dtype=torch.float64)
+        assert torch.equal(_einsum("np,pk,pl->nkl", m, w, w), torch.einsum("np,pk,pl->nkl", m, w, w))
+        assert torch.equal(_einsum("pa,pab,pb->", th, a, th), torch.einsum("pa,pab,pb->", th, a, th))
