@@ -17,10 +17,11 @@ os.environ.setdefault("DECONF_SMOKE", "1")
 #: ``--dist loadfile --no-loadscope-reorder`` hands them out before the quick ones (longest-first scheduling): by
 #: default xdist orders files by their number of tests, which left a few long files to run alone at the end
 SLOWEST_FIRST = (
-    "test_experiment", "test_experiment_runs", "test_sequence_hopper", "test_il_interventions", "test_cli_il",
-    "test_lgssm", "test_docs", "test_models_svi", "test_effects", "test_copycat_baselines", "test_dmm",
-    "test_models_contract", "test_notebooks", "test_il_sequence_cells", "test_sequence_api", "test_hardening",
-    "test_package", "test_il_copycat", "test_checks",
+    "test_experiment_runs", "test_experiment", "test_sequence_hopper", "test_il_interventions",
+    "test_il_sequence_cells", "test_hardening", "test_docs", "test_cli_il", "test_models_svi", "test_effects",
+    "test_models_contract", "test_copycat_baselines", "test_dmm", "test_notebooks", "test_lgssm", "test_dmm_controls",
+    "test_sequence_api", "test_lgssm_controls", "test_package", "test_il_copycat", "test_checks", "test_doctests",
+    "test_positions_benchmark", "test_lgssm_inputs",
 )
 
 

@@ -227,13 +227,15 @@ def sweep_cells_v1() -> list[CellConfig]:
 
 @needs_expert
 @pytest.mark.slow
-@pytest.mark.parametrize(("key", "seed"), [("drop2-none", 0), pytest.param("drop1-none", 0, marks=pytest.mark.long),
+@pytest.mark.parametrize(("key", "seed"), [("drop2-none-n5", 0), pytest.param("drop2-none", 0, marks=pytest.mark.long),
+                                           pytest.param("drop1-none", 0, marks=pytest.mark.long),
                                            pytest.param("drop1-none", 19, marks=pytest.mark.long)])
 def test_committed_v2_cells_reproduce_bit_for_bit(key, seed, tmp_path, request):
-    """`deconf experiment --profile paper` reproduces the committed results: three of its cells (seed 0 of two rows,
-    and the last seed of the power stage's plain-BC row with the 2nd dim dropped), rerun from this checkout, give the
-    committed returns to the last bit, on a host like the one that wrote them (the cell's ``host``; for a cell from
-    before the host was recorded, the expert fingerprint above)."""
+    """`deconf experiment --profile paper` reproduces the committed results: four of its cells (seed 0 of three
+    rows, and the last seed of the power stage's plain-BC row with the 2nd dim dropped), rerun from this checkout,
+    give the committed returns to the last bit, on a host like the one that wrote them (the cell's ``host``; for a
+    cell from before the host was recorded, the expert fingerprint above). ``make test`` runs the Table 4 cell on 5
+    demonstrations (the same BC recipe and evaluation on a fifth of the rows), ``make test-long`` the others."""
     from deconf.il.paper.sweep import host_id, run_one
 
     committed = Path(__file__).resolve().parents[1] / "results" / "v2" / "results.nc"
@@ -245,7 +247,8 @@ def test_committed_v2_cells_reproduce_bit_for_bit(key, seed, tmp_path, request):
     elif written_on != host_id():
         pytest.skip(f"the committed cell was written on {written_on!r}; this host is {host_id()!r}, whose float "
                     "kernels may round differently")
-    cell = next(c for c in sweep_cells(["1", "2", "3"], choices=CHOICES, profile=PROFILES["paper"]) if c.key == key)
+    cell = next(c for c in sweep_cells(["1", "2", "3", "4"], choices=CHOICES, profile=PROFILES["paper"])
+                if c.key == key)
     run_one(asdict(cell), seed, PROFILES["paper"], str(tmp_path), None)
     new = xr.open_dataset(cell_path(tmp_path, cell, seed), engine="h5netcdf").load()
     np.testing.assert_array_equal(new["returns"].values, ref["returns"].values)
