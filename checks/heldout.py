@@ -608,7 +608,7 @@ def predictive_check(
         (always i.i.d.) hold out other entries: their check columns (p-values, calibration, held-out
         log-likelihood) differ from today's, while the fits on all rows and z do not depend on the check.
     controls : array-like of shape (n, q), optional
-        A sequence model whose transition takes controls (``LinearGaussianSSM(inputs="controls")``): the
+        A sequence model whose transition takes controls (``inputs="controls"``, LGSSM or DMM): the
         controls of the rows, always observed (only entries of ``x`` are held out).
 
     Returns

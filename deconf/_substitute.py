@@ -98,7 +98,7 @@ class Substitution:
     episode_starts : ndarray of bool (n,) or None
         For a sequence model: True on each episode's first row of ``obs`` (``z_values`` are filtered means).
     controls : ndarray (n, q) or None
-        For a sequence model whose transition takes controls (``LinearGaussianSSM(inputs="controls")``): the
+        For a sequence model whose transition takes controls (``inputs="controls"``, LGSSM or DMM): the
         controls of the training rows (row t: the control applied after obs[t]).
 
     Examples
@@ -415,8 +415,9 @@ def substitute(
     check_kwargs : dict, optional
         Extra arguments for the predictive check (``heldout_frac``, ``num_samples``).
     controls : array-like of shape (n, q), optional
-        For ``"lgssm"`` with ``inputs="controls"`` (and then required): the control applied after each row (e.g.
-        the action a_t), which drives the next state; ``transform`` and the online filter then take controls too.
+        For ``"lgssm"`` or ``"dmm"`` with ``inputs="controls"`` (and then required): the control applied after each
+        row (e.g. the action a_t), which drives the next state; ``transform`` and the online filter then take
+        controls too.
     **model_kwargs
         Hyperparameters for the named model.
 
