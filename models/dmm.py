@@ -280,6 +280,7 @@ class DMMFilter:
             u_mean, u_scale = net.u_mean.numpy(), net.u_scale.numpy()
             self._w_u = np.ascontiguousarray(w_ih[:, 2 * p :].T / u_scale[:, None])  # (q, 3H)
             self._b_x = self._b_x - (u_mean / u_scale) @ w_ih[:, 2 * p :].T
+            self._u_mean = u_mean.astype(np.float64)
         self._first = np.ones(self.num_envs, dtype=bool)  # the next step starts an episode (its u_prev is 0)
         self._w_h, self._b_h = np.ascontiguousarray(w_hh.T), b_hh  # (H, 3H), (3H,)
         self._k = int(net.z1_loc.shape[0])
@@ -327,7 +328,7 @@ class DMMFilter:
         u = np.asarray(controls, dtype=np.float64)
         if u.shape != (self.num_envs, self._q):
             raise ValueError(f"controls must have shape ({self.num_envs}, {self._q}); got {u.shape}")
-        u = np.where(self._first[:, None], 0.0, u)  # not read at an episode's first step
+        u = np.where(self._first[:, None], self._u_mean, u)  # none at an episode's first step: 0 once standardised
         if not np.isfinite(u).all():
             raise ValueError("controls contain NaN or inf")
         return u
@@ -499,13 +500,14 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         """Whether the transition takes controls (``inputs="controls"``): every method then needs ``controls=``."""
         return self.inputs == "controls"
 
-    @staticmethod
-    def _lagged(ep: Episodes) -> torch.Tensor | None:
-        """(B, T_max, q) the control u_{t-1} before each padded step (0 at each episode's first step), or None."""
+    def _lagged(self, ep: Episodes) -> torch.Tensor | None:
+        """(B, T_max, q) the control u_{t-1} before each padded step, or None. An episode's first step has none: it
+        gets the training mean, 0 once standardised (so the guide's first input carries no made-up control)."""
         if ep.u is None:
             return None
         u = ep.pad(ep.u)
-        return torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
+        first = self.net_.u_mean.to(u.dtype).expand(u.shape[0], 1, u.shape[2])
+        return torch.cat([first, u[:, :-1]], 1)
 
     # ------------------------------------------------------------------ engine hooks
     def _build(self, n_features: int) -> nn.Module:
@@ -526,11 +528,11 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         mean, scale = column_moments(ep.x, ep.mask)
         net.x_mean.copy_(mean)
         net.x_scale.copy_(scale)
-        controls = self._lagged(ep)
-        if controls is not None:
+        if ep.u is not None:
             u_mean, u_scale = column_moments(ep.u, None)
             net.u_mean.copy_(u_mean)
-            net.u_scale.copy_(u_scale)
+            net.u_scale.copy_(torch.where(u_scale > 1e-6, u_scale, torch.ones_like(u_scale)))  # constant: unscaled
+        controls = self._lagged(ep)
         lengths = ep.lengths
         t_max = int(lengths.max())
         length = t_max if self.window_len is None else min(int(self.window_len), t_max)
@@ -551,7 +553,8 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         common: dict[str, Any] = dict(
             elbo=self._elbo(), lr=float(self.lr), tol=float(self.tol), window=self.window, progress=progress,
             desc=type(self).__name__, num_rows=n, batch_size=b,
-            obs=obs, mask=obs_mask, windows=windows, length=length, **({} if controls is None else {"controls": controls}),
+            obs=obs, mask=obs_mask, windows=windows, length=length,
+            **({} if controls is None else {"prev_controls": controls}),
         )  # fmt: skip
         warm = int(round(float(self.warmup) * self.max_steps)) if self.overshoot else 0
         losses: list[float] = []
@@ -603,7 +606,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         num_steps: int | None = None,
         subsample: torch.Tensor | None = None,
         overshoot: _Warmup | None = None,
-        controls: torch.Tensor | None = None,
+        prev_controls: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The generative model over padded episodes.
 
@@ -621,9 +624,11 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         overshoot : optional
             During the warm-up only: adds the factor ``"overshoot"``, w times the observation-overshooting term
             (:meth:`_DMMNet.overshoot`), w from the schedule (module docstring). None: the plain model.
-        controls : tensor of shape (B, T, q), optional
-            With ``inputs="controls"`` (and then required): the control u_{t-1} before each padded step (0 at an
-            episode's first step); when sampling, (num_rows, num_steps, q).
+        prev_controls : tensor of shape (B, T, q), optional
+            With ``inputs="controls"`` (and then required): the *previous* control u_{t-1} at each padded step t
+            (already lagged, unlike the public methods' ``controls``; at an episode's first step it is not read by
+            the model, and the guide is given the training mean there). When sampling: (num_rows, num_steps, q),
+            which also gives the sizes when ``num_rows``/``num_steps`` are omitted.
 
         Returns
         -------
@@ -631,12 +636,12 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         """
         net = self._net()
         if obs is None:
-            b, length = num_rows or 1, num_steps or 2
+            b, length, u = self._sampling_sizes(prev_controls, num_rows, num_steps)
             with pyro.plate("data", b):
                 first = torch.ones(b, dtype=torch.bool)
-                z = pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length), self._sampling_controls(controls, b, length)))
+                z = pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length), u))
                 return pyro.sample("obs", dist.Normal(*net.emit(z)).to_event(2))
-        x, m, _, start, rows, u = self._select(obs, mask, windows, length, subsample, self._given_controls(controls))
+        x, m, _, start, rows, u = self._select(obs, mask, windows, length, subsample, self._given_controls(prev_controls))
         steps = torch.ones(x.shape[:2]) if m is None else m.any(-1).to(x.dtype)
         first = start == 0
         with pyro.plate("data", rows, subsample=subsample):
@@ -666,7 +671,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         num_steps: int | None = None,
         subsample: torch.Tensor | None = None,
         overshoot: _Warmup | None = None,
-        controls: torch.Tensor | None = None,
+        prev_controls: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The causal filter q(z_t | x_{1:t}) = N(loc(h_t), scale(h_t)^2) over ``"z"`` (the prior when ``obs`` is None;
         with controls the GRU also reads u_{t-1}, so q(z_t | x_{1:t}, u_{1:t-1})).
@@ -676,11 +681,11 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
         """
         net = self._net()
         if obs is None:
-            b, length = num_rows or 1, num_steps or 2
+            b, length, u = self._sampling_sizes(prev_controls, num_rows, num_steps)
             with pyro.plate("data", b):
                 first = torch.ones(b, dtype=torch.bool)
-                return pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length), self._sampling_controls(controls, b, length)))
-        controls = self._given_controls(controls)
+                return pyro.sample("z", _MarkovChain(net, first, None, torch.ones(b, length), u))
+        controls = self._given_controls(prev_controls)
         x, m, ep, start, rows, u = self._select(obs, mask, windows, length, subsample, controls)
         steps = torch.ones(x.shape[:2], dtype=torch.bool) if m is None else m.any(-1)
         h0 = torch.zeros(x.shape[0], net.rnn.hidden_size)
@@ -701,17 +706,23 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
 
     def _given_controls(self, controls: torch.Tensor | None) -> torch.Tensor | None:
         if self.uses_controls and controls is None:
-            raise ValueError("this DMM's transition takes controls: pass controls= (the previous controls, padded)")
+            raise ValueError("this DMM's transition takes controls: pass prev_controls= (B, T, q), the previous "
+                             "control at each step")
         if not self.uses_controls and controls is not None:
             raise ValueError("controls are for a DMM with inputs='controls'; this one takes none")
         return controls
 
-    def _sampling_controls(self, controls: torch.Tensor | None, b: int, length: int) -> torch.Tensor | None:
+    def _sampling_sizes(self, controls: torch.Tensor | None, num_rows: int | None, num_steps: int | None
+                        ) -> tuple[int, int, torch.Tensor | None]:
+        """(episodes, steps, previous controls) of a draw from the prior: sizes from the controls when given."""
         u = self._given_controls(controls)
-        if u is not None and tuple(u.shape) != (b, length, int(self.n_controls_)):
-            raise ValueError(f"controls must have shape ({b}, {length}, {self.n_controls_}) when sampling; got "
+        if u is None:
+            return num_rows or 1, num_steps or 2, None
+        b, length = num_rows or u.shape[0], num_steps or (u.shape[1] if u.ndim == 3 else 2)
+        if tuple(u.shape) != (b, length, int(self.n_controls_)):
+            raise ValueError(f"prev_controls must have shape ({b}, {length}, {self.n_controls_}) when sampling; got "
                              f"{tuple(u.shape)}")
-        return u
+        return b, length, u
 
     # ------------------------------------------------------------------ posterior
     def _filter(self, ep: Episodes) -> tuple[torch.Tensor, torch.Tensor]:
@@ -750,12 +761,19 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
     def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
         if self.uses_controls:  # the width of the controls, before the net is built
             saved = expect_shape(tensors, "n_controls_", (1,))
-            if saved.dtype.is_floating_point or saved.dtype == torch.bool or int(saved[0]) < 1:
+            if saved.dtype.is_floating_point or saved.dtype.is_complex or saved.dtype == torch.bool or int(saved[0]) < 1:
                 raise ValueError("saved n_controls_ must be an integer of at least 1")
             self.n_controls_ = int(saved[0])
+            ctl = tensors.get("net.ctl.weight")
+            if ctl is None or ctl.ndim != 2 or ctl.shape[1] != self.n_controls_:
+                raise ValueError(f"saved n_controls_ ({self.n_controls_}) does not match the saved net.ctl.weight")
         elif "n_controls_" in tensors:
             raise ValueError("saved DMM has n_controls_ but its inputs are not 'controls'")
         super()._set_state(tensors, n_features)
+        for name in ("x_scale", "u_scale") if self.uses_controls else ("x_scale",):
+            v = getattr(self.net_, name)
+            if not bool(torch.isfinite(v).all() and (v > 0).all()):
+                raise ValueError(f"saved net.{name} must be finite and positive")
 
     # ------------------------------------------------------------------ score
     def _score_samples(self, ep: Episodes) -> torch.Tensor:  # type: ignore[override]

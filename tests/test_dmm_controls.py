@@ -143,7 +143,10 @@ def test_clear_errors_for_controls(data, tmp_path):
     tensors, meta = io.read(path)
     names = [k for k in tensors if k.endswith("n_controls_")]
     assert len(names) == 1
+    scale = next(k for k in tensors if k.endswith("net.u_scale"))
     for change, match in ((lambda t: t.update({names[0]: torch.tensor([2.7])}), "integer"),
+                          (lambda t: t.update({names[0]: torch.tensor([10**9])}), "does not match"),
+                          (lambda t: t.update({scale: -t[scale]}), "u_scale must be finite and positive"),
                           (lambda t: t.pop(names[0]), "n_controls_")):
         tensors, meta = io.read(path)
         change(tensors)
@@ -161,11 +164,35 @@ def _second_step_nan(fit, x):
 
 def test_sampling_from_the_model_takes_controls(data):
     *_, fit = data
-    trace = __import__("pyro").poutine.trace(fit.model).get_trace(num_rows=3, num_steps=5,
-                                                                  controls=torch.zeros(3, 5, Q))
+    import pyro
+
+    trace = pyro.poutine.trace(fit.model).get_trace(num_rows=3, num_steps=5, prev_controls=torch.zeros(3, 5, Q))
     assert trace.nodes["obs"]["value"].shape == (3, 5, P)
+    trace = pyro.poutine.trace(fit.model).get_trace(prev_controls=torch.zeros(4, 7, Q))  # sizes from the controls
+    assert trace.nodes["obs"]["value"].shape == (4, 7, P)
     with pytest.raises(ValueError, match=r"shape \(3, 5, 2\)"):
-        fit.model(num_rows=3, num_steps=5, controls=torch.zeros(3, 4, Q))
+        fit.model(num_rows=3, num_steps=5, prev_controls=torch.zeros(3, 4, Q))
+
+
+def test_a_constant_control_column_leaves_the_first_step_to_x():
+    """An episode's first step has no previous control: the guide is given 0 in standardised units, so a control
+    column that is constant (an unused actuator) or nearly so does not swamp the GRU's first input (a raw 0 was
+    -mean / 1e-6 there); the online filter agrees with the batch filter."""
+    x, u, starts, _ = _simulate(1)
+    n = 4 * T
+    for column in (np.ones(n), 5.0 + 0.01 * np.random.default_rng(0).normal(size=n)):
+        uc = np.c_[u[:n, :1], column]
+        m = DeepMarkovModel(K, inputs="controls", **{**KW, "max_steps": 40}).fit(x[:n], episode_starts=starts[:n],
+                                                                                controls=uc, seed=0)
+        kw = {"episode_starts": starts[:n], "controls": uc}
+        z = m.posterior_mean(x[:n], **kw)
+        shifted = x[:n].copy()
+        shifted[0] += 3.0
+        assert np.abs(m.posterior_mean(shifted, **kw)[0] - z[0]).max() > 1e-3  # z_1 reads x_1
+        f = m.filter(1)
+        online = np.concatenate([f.step(x[t][None], controls=uc[t - 1][None] if t else np.full((1, 2), np.nan))
+                                 for t in range(T)])
+        np.testing.assert_allclose(online, z[:T], atol=1e-4)
 
 
 def test_the_il_wrappers_feed_the_actions_to_a_dmm(tmp_path):
