@@ -820,10 +820,15 @@ def _demo(args: argparse.Namespace) -> int:
     arg("--benchmark", choices=["positions-only"], default=None,
         help="instead of the tables, the copycat benchmark: velocities hidden, 30,000 expert transitions, BC-SO, "
              "BC-OH, FCA, PALR and deconf's rows (profiles paper or smoke; default --out results/positions/TASK)"),
+    arg("--columns", choices=["palr", "positions"], default=None,
+        help="with --benchmark: the observation columns kept, PALR's selection (default; HalfCheetah obs[0:4] and "
+             "obs[8:13]) or the task's positions (HalfCheetah's clean obs[0:8], into results/positions/TASK-positions)"),
 )
 def _experiment(args: argparse.Namespace) -> int:
     if args.benchmark is not None:
         return _benchmark(args)
+    if args.columns is not None:
+        raise CLIError("--columns applies to --benchmark positions-only, not to the tables")
     from deconf.il.paper.report import write_report
     from deconf.il.paper.protocol import PROFILES
     from deconf.il.paper.sweep import planned_cells, run_sweep
@@ -868,6 +873,11 @@ def _experiment(args: argparse.Namespace) -> int:
 def _benchmark(args: argparse.Namespace) -> int:
     from deconf.il.paper.positions import BENCHMARK_PROFILES, assemble_only, run_benchmark, write_report
 
+    from dataclasses import replace
+
+    from deconf.il.paper.positions import default_folder
+    from deconf.il.tasks import get_task
+
     unused = [f for f, v in (("--tables", args.tables), ("--run-seeds", args.run_seeds),
                              ("--max-seeds", args.max_seeds), ("--skip", args.skip)) if v is not None]
     if unused:
@@ -875,14 +885,15 @@ def _benchmark(args: argparse.Namespace) -> int:
     if args.profile not in BENCHMARK_PROFILES:
         raise CLIError(f"--benchmark runs with --profile {' or '.join(sorted(BENCHMARK_PROFILES))}; "
                        f"got {args.profile!r}")
+    profile = replace(BENCHMARK_PROFILES[args.profile], columns=args.columns or "palr")
     if args.out is None:
-        args.out = Path("results") / "positions" / args.task
+        args.out = Path("results") / "positions" / default_folder(get_task(args.task), profile)
     _out_dir(args, "out", "--out")
     try:
         if args.assemble_only:
             path = assemble_only(args.out)
         else:
-            path = run_benchmark(args.task, seeds=args.seeds, out=args.out, profile=args.profile, only=args.only,
+            path = run_benchmark(args.task, seeds=args.seeds, out=args.out, profile=profile, only=args.only,
                                  workers=args.workers, executor=args.executor, address=args.address)
     except ValueError as e:
         raise CLIError(str(e)) from None

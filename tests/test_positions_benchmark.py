@@ -295,3 +295,38 @@ def test_cli_refuses_table_flags_and_foreign_profiles(tmp_path, capsys):
     assert rc == 2 and "--profile paper or smoke" in err
     rc, err = run("--profile", "smoke", "--assemble-only")
     assert rc == 2 and "no positions-only benchmark run" in err
+
+
+def test_halfcheetah_runs_on_palrs_columns_or_its_clean_positions(tmp_path, capsys):
+    """PALR's HalfCheetah selection keeps obs[0:4] and obs[8:13] (some velocities); ``columns="positions"`` keeps
+    the clean obs[0:8] in a folder of its own; the two runs cannot share a folder, and the summary table tells them
+    apart. A hopper folder stamped before the setting existed still resumes."""
+    from dataclasses import replace
+
+    from deconf.cli import main
+    from deconf.il.paper.positions import default_folder, summary_table
+
+    cheetah = get_task("halfcheetah")
+    clean = replace(SMOKE, columns="positions")
+    assert default_folder(cheetah, SMOKE) == "halfcheetah" and default_folder(cheetah, clean) == "halfcheetah-positions"
+    assert default_folder(get_task("hopper"), clean) == "hopper"  # the same columns: one folder
+    kw = dict(seeds=1, only="bc-W1", root=str(tmp_path / "data"), progress=False, echo=lambda s: None)
+    palr = xr.open_dataset(run_benchmark("halfcheetah", out=tmp_path / "p", profile=SMOKE, **kw), engine="h5netcdf")
+    pos = xr.open_dataset(run_benchmark("halfcheetah", out=tmp_path / "c", profile=clean, **kw), engine="h5netcdf")
+    assert json.loads(palr.attrs["columns"]) == [0, 1, 2, 3, 8, 9, 10, 11, 12]
+    assert json.loads(pos.attrs["columns"]) == list(range(8))
+    assert json.loads(pos.attrs["settings"])["profile"]["columns"] == "positions"
+    assert np.isfinite(pos["returns"].sel(row="bc-W1").values).all()
+    head = summary_table([palr, pos]).splitlines()[0]
+    assert "HalfCheetah-v5, W=2" in head and "HalfCheetah-v5 obs[0:8], W=2" in head
+    with pytest.raises(ValueError, match="holds a benchmark run"):
+        run_benchmark("halfcheetah", out=tmp_path / "p", profile=clean, **kw)
+    with pytest.raises(ValueError, match="columns must be one of"):
+        replace(SMOKE, columns="velocities")
+    stamp = tmp_path / "p" / "benchmark.json"
+    old = json.loads(stamp.read_text())
+    del old["profile"]["columns"]
+    stamp.write_text(json.dumps(old))
+    run_benchmark("halfcheetah", out=tmp_path / "p", profile=SMOKE, **kw)  # resumes: nothing to run
+    assert main(["experiment", "--tables", "1", "--columns", "positions"]) == 2
+    assert "--columns applies to --benchmark" in capsys.readouterr().err

@@ -53,7 +53,7 @@ import gymnasium as gym
 import numpy as np
 import xarray as xr
 
-from deconf.il.benchmark import TRANSITIONS, WINDOWS, first_transitions, positions_only
+from deconf.il.benchmark import PALR_COLUMNS, TRANSITIONS, WINDOWS, first_transitions, positions_only
 from deconf.il.fca import FCASettings
 from deconf.il.history_bc import History
 from deconf.il.palr import PALRSettings
@@ -106,6 +106,11 @@ class BenchmarkProfile:
         Episode cap for data and evaluation (None: the task's).
     encoder_epochs : int or None
         Epochs of FCA's and PALR's training loop (None: their settings' default).
+    columns : {"palr", "positions"}
+        The observation columns the learner keeps (:func:`deconf.il.benchmark.positions_only`): ``"palr"``, the
+        selection of PALR's code (HalfCheetah ``obs[0:4] + obs[8:13]``, which keeps some velocities), or
+        ``"positions"``, the task's position columns (HalfCheetah's clean ``obs[0:8]``; the same as ``"palr"`` on
+        Hopper and Walker2d).
     """
 
     name: str
@@ -115,6 +120,17 @@ class BenchmarkProfile:
     eval_episodes: int = 20
     max_episode_steps: int | None = None
     encoder_epochs: int | None = None
+    columns: str = "palr"
+
+    def __post_init__(self) -> None:
+        from deconf.il.benchmark import SELECTIONS
+        from deconf.il.validation import check_choice
+
+        check_choice(self.columns, "columns", SELECTIONS)
+
+    def kept(self, task: str | Task) -> tuple[int, ...]:
+        """The observation columns the learner keeps on ``task``, in increasing order."""
+        return positions_only(task, self.columns)
 
     def study_profile(self, task: str | Task) -> Profile:
         """The study profile for ``task`` (its episode cap overridden by this one's)."""
@@ -227,7 +243,7 @@ def choose(task: Task, profile: BenchmarkProfile, out: Path, root: str | None, p
 
     study = profile.study_profile(task)
     demos, _ = _demos(task, profile, root)
-    x = demos.states(History(1, positions_only(task)).drop_dims(demos.observations.shape[1]))
+    x = demos.states(History(1, profile.kept(task)).drop_dims(demos.observations.shape[1]))
     kw = {"seed": 0, "num_samples": int(study.compare.get("num_samples", 100)), "progress": progress}
     t0 = time.perf_counter()
     per = [deconf.compare(x, [m], tuple(study.compare["latent_dims"][m]), episode_starts=demos.episode_starts,
@@ -243,13 +259,13 @@ def choose(task: Task, profile: BenchmarkProfile, out: Path, root: str | None, p
     return ch
 
 
-def _latent_dim(model: str, choices: dict[str, Any], task: Task | None = None) -> int:
+def _latent_dim(model: str, choices: dict[str, Any], columns: Sequence[int] = ()) -> int:
     """compare's k for a sequence model; a variant row uses its model's, the integrator LGSSM's has one
-    integrator per kept column (of ``task``'s positions) more."""
+    integrator per kept column (``columns``) more."""
     if model not in VARIANTS:
         return int(choices["latent_dim"][model])
     k = int(choices["latent_dim"][VARIANTS[model][0]])
-    return k + len(positions_only(task)) if model == INTEGRATORS_ROW else k
+    return k + len(columns) if model == INTEGRATORS_ROW else k
 
 
 def _substitute(model: str, k: int, x: np.ndarray, demos: Any, study: Profile, seed: int, out: Path
@@ -330,7 +346,7 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
     steps = {} if profile.max_episode_steps is None else {"max_episode_steps": profile.max_episode_steps}
     n_ep, ep_seed = profile.eval_episodes, eval_seed(seed)
     q = demos.observations.shape[1]
-    cols = positions_only(task)
+    cols = profile.kept(task)
     hist = History(row.window, cols)
     out: dict[str, Any] = {}
     if row.method == "expert":
@@ -363,7 +379,7 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
             sub = HistoryStack(len(cols))
         elif sub is None:
             raise ValueError(f"row {row.key!r} needs the sequence model's fit (sub=)")
-        x, env_fn, wrap = substitute_inputs(row, demos, task, sub, **steps)
+        x, env_fn, wrap = substitute_inputs(row, demos, task, sub, columns=cols, **steps)
         if row.method != "mask":  # (through the job's memo: the rollouts row's first policy is the lgssm row's)
             pol = shared_bc(x, demos.actions, config, seed=seed, progress=False)
             res = evaluate(pol.predict, env_fn, n_ep, seed=ep_seed, wrap_vector=wrap)
@@ -393,11 +409,12 @@ def run_row(row: Row, demos: Any, expert: Any, task: Task, profile: BenchmarkPro
     return out
 
 
-def substitute_inputs(row: Row, demos: Any, task: Task, sub: Any, **make_kwargs: Any
-                      ) -> tuple[np.ndarray, Callable[[], Any], Callable[[Any], Any]]:
+def substitute_inputs(row: Row, demos: Any, task: Task, sub: Any, *, columns: Sequence[int] | None = None,
+                      **make_kwargs: Any) -> tuple[np.ndarray, Callable[[], Any], Callable[[Any], Any]]:
     """The inputs of a row on the positions and z: ``[o_t, z_t]`` (N, p + k), for a mask row
     ``[o_t, z_t, o_{t-1}, ..., o_{t-W+1}]`` (N, p + k + (W - 1) p), with the env and the ``wrap_vector`` that
-    build the same input online (z filtered, frames stacked, per sub-env).
+    build the same input online (z filtered, frames stacked, per sub-env). ``columns``: the kept observation
+    columns (default PALR's selection, :func:`~deconf.il.benchmark.positions_only`).
 
     Returns
     -------
@@ -409,14 +426,15 @@ def substitute_inputs(row: Row, demos: Any, task: Task, sub: Any, **make_kwargs:
     from deconf.il.envs import VectorSubstituteObservation, make_env
 
     q = demos.observations.shape[1]
-    drop = History(1, positions_only(task)).drop_dims(q)
+    cols = tuple(positions_only(task) if columns is None else columns)
+    drop = History(1, cols).drop_dims(q)
     p = q - len(drop)
     env_fn = lambda: make_env(task.env_id, drop_dims=drop, **make_kwargs)  # noqa: E731
     z_wrap = lambda venv: VectorSubstituteObservation(venv, sub, base_dims=range(p))  # noqa: E731
     x = demos.inputs(drop, substitution=sub)
     if row.method != "mask":
         return x, env_fn, z_wrap
-    frames = History(row.window, positions_only(task)).stack(p)
+    frames = History(row.window, cols).stack(p)
     past = frames.transform(demos.states(drop), episode_starts=demos.episode_starts)
     wrap = _stack_wrappers(z_wrap, lambda venv: VectorSubstituteObservation(venv, frames, base_dims=range(p)))
     return np.concatenate([x, past.astype(x.dtype)], axis=1), env_fn, wrap
@@ -478,9 +496,9 @@ def rollout_substitute(model: str, k: int, demos: Any, task: Task, profile: Benc
     t0 = time.perf_counter()
     study = profile.study_profile(task)
     steps = {} if profile.max_episode_steps is None else {"max_episode_steps": profile.max_episode_steps}
-    x, env_fn, wrap = substitute_inputs(Row(model), demos, task, sub, **steps)
+    x, env_fn, wrap = substitute_inputs(Row(model), demos, task, sub, columns=profile.kept(task), **steps)
     policy = shared_bc(x, demos.actions, study.bc_config(), seed=seed, progress=False)
-    pos = demos.states(History(1, positions_only(task)).drop_dims(demos.observations.shape[1]))
+    pos = demos.states(History(1, profile.kept(task)).drop_dims(demos.observations.shape[1]))
     episodes = np.split(pos, np.flatnonzero(demos.episode_starts)[1:])
     own = learner_positions(policy, env_fn, wrap, len(episodes), seed=ROLLOUT_SEED + 1000 * seed)
     episodes += own
@@ -533,7 +551,7 @@ def run_seed(task_name: str, keys: Sequence[str], seed: int, profile: BenchmarkP
         return ""
     demos, expert = _demos(task, profile, root)
     study = profile.study_profile(task)
-    x = demos.states(History(1, positions_only(task)).drop_dims(demos.observations.shape[1]))
+    x = demos.states(History(1, profile.kept(task)).drop_dims(demos.observations.shape[1]))
     fits: dict[str, Any] = {}
     lines = []
     for row in rows:
@@ -543,7 +561,7 @@ def run_seed(task_name: str, keys: Sequence[str], seed: int, profile: BenchmarkP
             if model in fits:
                 sub = fits[model]  # the fit's cost is counted in the first row that used it
             else:
-                sub, fit_seconds = _substitute(model, _latent_dim(model, choices, task), x, demos, study, seed, outp)
+                sub, fit_seconds = _substitute(model, _latent_dim(model, choices, profile.kept(task)), x, demos, study, seed, outp)
                 fits[model] = sub
             if row.method == "rollouts":
                 sub, more = rollout_substitute(model, choices["latent_dim"][model], demos, task, profile, sub,
@@ -617,7 +635,7 @@ def run_benchmark(task: str | Task = "hopper", *, seeds: int = 10, out: str | Pa
     if t.expert_return is None or not Path(t.expert_path).exists():
         raise ValueError(f"task {t.name!r} has no bundled expert yet ({t.expert_path}); train and ship it first "
                          "(deconf train-expert)")
-    outp = Path(out) if out is not None else Path("results") / "positions" / t.name
+    outp = Path(out) if out is not None else Path("results") / "positions" / default_folder(t, prof)
     outp.mkdir(parents=True, exist_ok=True)
     _check_folder(outp, t, prof)
     rows = select_rows(benchmark_rows(prof.windows), only)
@@ -637,12 +655,20 @@ def run_benchmark(task: str | Task = "hopper", *, seeds: int = 10, out: str | Pa
     return assemble(outp, benchmark_rows(prof.windows), seeds, t, prof, choices)
 
 
+def default_folder(task: Task, prof: BenchmarkProfile) -> str:
+    """The results folder's name under ``results/positions``: the task's, with ``-positions`` for the clean
+    positions-only columns where they differ from PALR's (HalfCheetah)."""
+    same = task.name in PALR_COLUMNS and positions_only(task) == positions_only(task, "positions")
+    return task.name if prof.columns == "palr" or same else f"{task.name}-positions"
+
+
 def _check_folder(out: Path, task: Task, prof: BenchmarkProfile) -> None:
     """Refuse a folder written for another task or profile (its cells would mix)."""
     stamp = out / "benchmark.json"
     want = {"benchmark": "positions-only", "task": task.name, "profile": asdict(prof)}
     if stamp.exists():
         have = json.loads(stamp.read_text())
+        have.get("profile", {}).setdefault("columns", "palr")  # a stamp from before the setting existed
         if have != json.loads(json.dumps(want)):
             raise ValueError(f"{out} holds a benchmark run of {have['task']!r} with profile "
                              f"{have['profile']['name']!r}; give another --out")
@@ -682,7 +708,7 @@ def assemble(out: Path, rows: Sequence[Row], seeds: int, task: Task, prof: Bench
                 "label": ("row", [r.label for r in rows]), "method": ("row", [r.method for r in rows]),
                 "window": ("row", [r.window for r in rows])},
         attrs={"benchmark": "positions-only", "task": task.name, "env_id": task.env_id,
-               "columns": json.dumps(list(positions_only(task))), "settings": json.dumps(prof.settings()),
+               "columns": json.dumps(list(prof.kept(task))), "settings": json.dumps(prof.settings()),
                "choices": json.dumps(choices), "hosts": json.dumps(sorted(hosts)),
                "reference_returns": json.dumps(list(task.reference_returns or ()))})
     path = out / "results.nc"
@@ -825,6 +851,16 @@ def markdown(res: xr.Dataset) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _run_label(res: xr.Dataset) -> str:
+    """A results file's robot, with its kept columns where they are not PALR's selection (HalfCheetah obs[0:8])."""
+    env_id, task = str(res.attrs["env_id"]), str(res.attrs["task"])
+    cols = tuple(json.loads(res.attrs["columns"]))
+    if task in PALR_COLUMNS and cols != positions_only(task):
+        return f"{env_id} obs[{cols[0]}:{cols[-1] + 1}]" if cols == tuple(range(cols[0], cols[-1] + 1)) else \
+            f"{env_id} columns {list(cols)}"
+    return env_id
+
+
 def summary_table(results: Sequence[str | Path | xr.Dataset]) -> str:
     """The README's table over robots: a row per method, a column per (robot, W), each cell the D4RL-normalized
     score with its 95% interval and the seeds it has (rows that take no history, BC-SO among them, show the same
@@ -848,7 +884,7 @@ def summary_table(results: Sequence[str | Path | xr.Dataset]) -> str:
         else:
             lines_of.append((LABELS.get(m, m), (lambda w, m=m: m) if m in SINGLE else (lambda w, m=m: f"{m}-W{w}")))
     summaries = [{r["row"]: r for r in summarize(res)} for res in runs]
-    head = ["method"] + [f"{runs[i].attrs['env_id']}, W={w}" for i, w in cols]
+    head = ["method"] + [f"{_run_label(runs[i])}, W={w}" for i, w in cols]
     out = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * len(cols)]
     for label, key in lines_of:
         cells = []
