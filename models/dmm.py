@@ -10,6 +10,9 @@ in the scale of x standardised by the training mean and standard deviation (stor
 the original scale). The gated transition is Pyro's: ``mu(z) = (1 - g(z)) * (A z + a) + g(z) * h(z)`` with an
 identity-initialised linear part ``A z + a``, MLPs ``g`` (sigmoid gate) and ``h``, and
 ``sigma(z) = softplus(W relu(h(z)) + w)``.
+With ``inputs="controls"`` a known control u_{t-1} (e.g. the action) enters the transition, ``g`` and ``h`` read
+[z, u] and the linear part is ``A z + B u + a`` (B starts at 0), and the guide's GRU reads u_{t-1} beside x_t
+(:class:`DeepMarkovModel`).
 
 Guide: a *causal* amortized filter. A forward GRU reads u_t = [x_t * m_t, m_t] (standardised x with unobserved
 entries zeroed, and the observed-entries mask m_t), so its state h_t summarises x_{1:t, obs} only, and
