@@ -45,10 +45,7 @@ def recovery(folder: str | Path, seed: int = 0) -> list[tuple[str, np.ndarray]]:
         name = path.stem.rsplit("__seed", 1)[0]
         if not re.fullmatch(r"[a-z]+-k\d+", name):  # (the rollouts refits are of the demonstrations + rollouts)
             continue
-        sub = deconf.load(path)
-        if len(sub.z) != len(x):
-            continue
-        out.append((name, r2(np.c_[x, sub.z])))
+        out.append((name, r2(np.c_[x, deconf.load(path).z])))
     return out
 
 

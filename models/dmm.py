@@ -80,9 +80,8 @@ from pyro.distributions.torch_distribution import TorchDistribution
 from pyro.infer import ELBO, Trace_ELBO
 from torch import nn
 
-from .base import expect_shape
 from .nets import column_moments, loc_scale, masked_input, mlp, positive, softplus_inv
-from .sequence import Episodes, SequenceFactorModel
+from .sequence import Episodes, SequenceFactorModel, saved_controls_width, step_controls
 from .svi import SVIFactorModel, default_progress, run_svi, take
 from .validation import check_widths
 
@@ -121,10 +120,6 @@ class _DMMNet(nn.Module):
             self.register_buffer("u_mean", torch.zeros(q))
             self.register_buffer("u_scale", torch.ones(q))
 
-    def std_u(self, u: torch.Tensor | None) -> torch.Tensor | None:
-        """Standardised controls (..., q) (None without controls)."""
-        return None if u is None or not self.n_u else (u - self.u_mean) / self.u_scale
-
     # ---------------------------------------------------------------- guide
     def inputs(self, x: torch.Tensor, mask: torch.Tensor | None, u: torch.Tensor | None = None) -> torch.Tensor:
         """GRU inputs [standardised x * m, m] (and the standardised previous control u_{t-1} with controls):
@@ -133,9 +128,10 @@ class _DMMNet(nn.Module):
         return out if not self.n_u else torch.cat([out, self._need_u(u)], -1)
 
     def _need_u(self, u: torch.Tensor | None) -> torch.Tensor:
+        """The standardised controls (..., q); a DMM with controls refuses None."""
         if u is None:
             raise ValueError("this DMM's transition takes controls: pass controls=")
-        return self.std_u(u)
+        return (u - self.u_mean) / self.u_scale
 
     def run(self, x: torch.Tensor, mask: torch.Tensor | None, h0: torch.Tensor | None = None,
             u: torch.Tensor | None = None) -> torch.Tensor:
@@ -155,16 +151,12 @@ class _DMMNet(nn.Module):
     def transition(self, z: torch.Tensor, u: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Gated transition: loc and scale of z_t given z_{t-1} (and the control u_{t-1}, (..., q), broadcast
         against z's leading dims): (..., k) -> (..., k), (..., k)."""
-        if not self.n_u:
-            g = torch.sigmoid(self.gate(z))
-            prop = self.proposal(z)
-            loc = (1 - g) * self.lin(z) + g * prop
-            return loc, positive(self.trans_scale(torch.relu(prop)))
-        us = self._need_u(u).expand(*z.shape[:-1], self.n_u)
-        zu = torch.cat([z, us], -1)
+        us = self._need_u(u).expand(*z.shape[:-1], self.n_u) if self.n_u else None
+        zu = z if us is None else torch.cat([z, us], -1)
         g = torch.sigmoid(self.gate(zu))
-        prop = self.proposal(zu)
-        loc = (1 - g) * (self.lin(z) + self.ctl(us)) + g * prop
+        prop = self.proposal(zu)  # (the plain DMM's operations in their original order: its fits stay bit for bit)
+        lin = self.lin(z) if us is None else self.lin(z) + self.ctl(us)
+        loc = (1 - g) * lin + g * prop
         return loc, positive(self.trans_scale(torch.relu(prop)))
 
     def emit(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -283,8 +275,8 @@ class DMMFilter:
             u_mean, u_scale = net.u_mean.numpy(), net.u_scale.numpy()
             self._w_u = np.ascontiguousarray(w_ih[:, 2 * p :].T / u_scale[:, None])  # (q, 3H)
             self._b_x = self._b_x - (u_mean / u_scale) @ w_ih[:, 2 * p :].T
-            self._u_mean = u_mean.astype(np.float64)
-        self._first = np.ones(self.num_envs, dtype=bool)  # the next step starts an episode (its u_prev is 0)
+        self._u_mean = net.u_mean.numpy().astype(np.float64) if q else None  # the fill of a first step's control
+        self._first = np.ones(self.num_envs, dtype=bool)  # the next step starts an episode (it has no u_prev)
         self._w_h, self._b_h = np.ascontiguousarray(w_hh.T), b_hh  # (H, 3H), (3H,)
         self._k = int(net.z1_loc.shape[0])
         self._w_z = np.ascontiguousarray(net.head.weight.detach().numpy()[: self._k].T)  # (H, k): the loc half
@@ -320,22 +312,6 @@ class DMMFilter:
         self.z[m] = self._z1
         self._first[m] = True
 
-    def _controls(self, controls: Any) -> np.ndarray | None:
-        if not self._q:
-            if controls is not None:
-                raise ValueError("controls are for a DMM with inputs='controls'; this filter's model takes none")
-            return None
-        if controls is None:
-            raise ValueError(f"this model's transition takes controls: pass controls= of shape ({self.num_envs}, "
-                             f"{self._q}), the control applied since each env's previous step")
-        u = np.asarray(controls, dtype=np.float64)
-        if u.shape != (self.num_envs, self._q):
-            raise ValueError(f"controls must have shape ({self.num_envs}, {self._q}); got {u.shape}")
-        u = np.where(self._first[:, None], self._u_mean, u)  # none at an episode's first step: 0 once standardised
-        if not np.isfinite(u).all():
-            raise ValueError("controls contain NaN or inf")
-        return u
-
     def step(self, x: np.ndarray, env_mask: np.ndarray | None = None, controls: np.ndarray | None = None) -> np.ndarray:
         """Advance the envs where ``env_mask`` is True with observations ``x`` (num_envs, p); return z (num_envs, k).
 
@@ -346,7 +322,8 @@ class DMMFilter:
         x = np.asarray(x, dtype=np.float64)
         if x.shape != (self.num_envs, self._p):
             raise ValueError(f"x must have shape ({self.num_envs}, {self._p}); got {x.shape}")
-        u = self._controls(controls)
+        # an episode's first step has no previous control: the training mean, 0 once standardised
+        u = step_controls(controls, self.num_envs, self._q, self._first, self._u_mean)
         if env_mask is None:  # every env advances: no masked copies
             if not np.isfinite(x.sum()):
                 raise ValueError("x contains NaN or inf in an advanced env")
@@ -763,10 +740,7 @@ class DeepMarkovModel(SequenceFactorModel, SVIFactorModel):
 
     def _set_state(self, tensors: dict[str, torch.Tensor], n_features: int) -> None:
         if self.uses_controls:  # the width of the controls, before the net is built
-            saved = expect_shape(tensors, "n_controls_", (1,))
-            if saved.dtype.is_floating_point or saved.dtype.is_complex or saved.dtype == torch.bool or int(saved[0]) < 1:
-                raise ValueError("saved n_controls_ must be an integer of at least 1")
-            self.n_controls_ = int(saved[0])
+            self.n_controls_ = saved_controls_width(tensors)
             ctl = tensors.get("net.ctl.weight")
             if ctl is None or ctl.ndim != 2 or ctl.shape[1] != self.n_controls_:
                 raise ValueError(f"saved n_controls_ ({self.n_controls_}) does not match the saved net.ctl.weight")

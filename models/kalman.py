@@ -68,7 +68,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from .sequence import Episodes
+from .sequence import Episodes, step_controls
 
 _LOG_2PI = math.log(2 * math.pi)
 #: relative change of P_{t+1|t} below which the covariance schedule is taken as converged
@@ -939,20 +939,8 @@ class KalmanFilter:
         self._t[m.astype(bool)] = 0
 
     def _check_step_controls(self, controls: Any) -> torch.Tensor | None:
-        if self._q is None:
-            if controls is not None:
-                raise ValueError("controls are for a model with inputs='controls'; this filter's model takes none")
-            return None
-        if controls is None:
-            raise ValueError(f"this model's transition takes controls: pass controls= of shape ({self.num_envs}, "
-                             f"{self._q}), the control applied since each env's previous step")
-        u = np.asarray(controls, dtype=np.float64)
-        if u.shape != (self.num_envs, self._q):
-            raise ValueError(f"controls must have shape ({self.num_envs}, {self._q}); got {u.shape}")
-        u = np.where((self._t == 0)[:, None], 0.0, u)  # not read at an episode's first step
-        if not np.isfinite(u).all():
-            raise ValueError("controls contain NaN or inf")
-        return torch.as_tensor(u)
+        u = step_controls(controls, self.num_envs, self._q, self._t == 0)
+        return None if u is None else torch.as_tensor(u)
 
     @property
     def mean(self) -> np.ndarray:

@@ -53,7 +53,7 @@ from tqdm.auto import tqdm
 from .base import expect_shape
 from .kalman import (KalmanFilter, _Batch, _filter, _Filtered, _loglik, _PatternSchedule, _Schedule, _smooth, _Smoothed,
                      _sym, _Theta)
-from .sequence import Episodes, SequenceFactorModel, as_starts, stack_episodes
+from .sequence import Episodes, SequenceFactorModel, as_starts, saved_controls_width, stack_episodes
 from .svi import default_progress
 
 #: eigenvalue floor (relative to the largest) applied to Q and V0 only if an M-step makes them singular
@@ -543,10 +543,7 @@ class LinearGaussianSSM(SequenceFactorModel):
         p, k = n_features, self.latent_dim
         shapes = {"A": (k, k), "C": (p, k), "d": (p,), "r": (p,), "Q": (k, k), "m0": (k,), "V0": (k, k)}
         if self.uses_controls:
-            saved = expect_shape(tensors, "n_controls_", (1,))
-            if saved.dtype.is_floating_point or saved.dtype == torch.bool or int(saved[0]) < 1:
-                raise ValueError("saved n_controls_ must be an integer of at least 1")
-            q = int(saved[0])
+            q = saved_controls_width(tensors)
             shapes.update(B=(k, q), b=(k,))
             self.n_controls_ = q
         elif self.inputs is not None:

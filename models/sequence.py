@@ -24,7 +24,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from .base import FactorModel
+from .base import FactorModel, expect_shape
 from .validation import check_seed, to_numpy
 
 
@@ -94,6 +94,34 @@ class Episodes:
     def unpad(self, values: torch.Tensor) -> torch.Tensor:
         """(B, T_max, ...) -> rows (N, ...)."""
         return values[torch.as_tensor(self.episode), torch.as_tensor(self.time)]
+
+
+def step_controls(controls: Any, num_envs: int, q: int | None, first: np.ndarray, fill: Any = 0.0) -> np.ndarray | None:
+    """An online filter's controls for one step, validated: (num_envs, q) float64 with ``fill`` where ``first``
+    (num_envs,) marks an episode's first step (which has no previous control), or None for a model without
+    controls (``q`` None or 0)."""
+    if not q:
+        if controls is not None:
+            raise ValueError("controls are for a model with inputs='controls'; this filter's model takes none")
+        return None
+    if controls is None:
+        raise ValueError(f"this model's transition takes controls: pass controls= of shape ({num_envs}, {q}), the "
+                         "control applied since each env's previous step")
+    u = np.asarray(controls, dtype=np.float64)
+    if u.shape != (num_envs, q):
+        raise ValueError(f"controls must have shape ({num_envs}, {q}); got {u.shape}")
+    u = np.where(first[:, None], fill, u)  # not read at an episode's first step
+    if not np.isfinite(u).all():
+        raise ValueError("controls contain NaN or inf")
+    return u
+
+
+def saved_controls_width(tensors: dict[str, torch.Tensor]) -> int:
+    """q from a saved model's ``n_controls_`` tensor (shape (1,), an integer of at least 1), else ValueError."""
+    saved = expect_shape(tensors, "n_controls_", (1,))
+    if saved.dtype.is_floating_point or saved.dtype.is_complex or saved.dtype == torch.bool or int(saved[0]) < 1:
+        raise ValueError("saved n_controls_ must be an integer of at least 1")
+    return int(saved[0])
 
 
 def as_starts(episode_starts: Any, n: int, name: str = "episode_starts") -> np.ndarray:

@@ -77,3 +77,51 @@ def bc_fits(monkeypatch):
     yield fits
     for memo in (cellmod._BC_MEMO, cellmod._EVAL_MEMO, cellmod._MODE_CACHES):
         memo.clear()
+
+
+class Pendulum:
+    """InvertedPendulum-v5 with its velocities (obs 2, 3) hidden and a PD expert on the full state: the cheap
+    robot of the tests that check a controls model's online filter inside the env wrappers."""
+
+    env_id, hide = "InvertedPendulum-v5", (2, 3)
+
+    @staticmethod
+    def expert(obs):
+        import numpy as np
+
+        obs = np.atleast_2d(obs)
+        return np.clip(obs[:, :1] + 10 * obs[:, 1:2] + obs[:, 2:3] + 2 * obs[:, 3:4], -3, 3)
+
+    def demos(self, n, root, dataset_id, max_episode_steps):
+        from deconf.il.demonstrations import generate_demonstrations
+
+        return generate_demonstrations(self.expert, n, seed=0, env_id=self.env_id, dataset_id=dataset_id, root=root,
+                                       max_episode_steps=max_episode_steps, progress=False)
+
+    def replay(self, sub, steps, seed=5):
+        """z seen online through :class:`~deconf.il.envs.SubstituteObservation` over ``steps`` steps of the expert
+        (acting on a full-state twin of the same episode), and ``sub.transform`` of the same positions with the
+        actions taken as controls: (steps, k) each, plus the wrapped env."""
+        import numpy as np
+
+        from deconf.il.envs import SubstituteObservation, make_env
+
+        env = SubstituteObservation(make_env(self.env_id, drop_dims=self.hide), sub)
+        full = make_env(self.env_id)
+        obs, _ = env.reset(seed=seed)
+        state, _ = full.reset(seed=seed)
+        rows, zs, acts = [], [], []
+        for _ in range(steps):
+            rows.append(obs[:2])
+            zs.append(obs[2:])
+            a = self.expert(state)[0].astype(np.float32)
+            acts.append(a)
+            obs, *_ = env.step(a)
+            state, *_ = full.step(a)
+        offline = sub.transform(np.array(rows, dtype=np.float64), controls=np.array(acts, dtype=np.float64))
+        return np.array(zs), offline, env
+
+
+@pytest.fixture
+def pendulum():
+    return Pendulum()

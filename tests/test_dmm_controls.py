@@ -195,34 +195,12 @@ def test_a_constant_control_column_leaves_the_first_step_to_x():
         np.testing.assert_allclose(online, z[:T], atol=1e-4)
 
 
-def test_the_il_wrappers_feed_the_actions_to_a_dmm(tmp_path):
+def test_the_il_wrappers_feed_the_actions_to_a_dmm(tmp_path, pendulum):
     """InvertedPendulum-v5 with its velocities hidden and a PD expert: z of a controls DMM filtered online in the
     env wrapper equals the batch filter of the same episode with its actions as controls."""
-    from deconf.il.demonstrations import generate_demonstrations
-    from deconf.il.envs import SubstituteObservation, make_env
-
-    env_id, hide = "InvertedPendulum-v5", (2, 3)
-
-    def expert(obs):
-        obs = np.atleast_2d(obs)
-        return np.clip(obs[:, :1] + 10 * obs[:, 1:2] + obs[:, 2:3] + 2 * obs[:, 3:4], -3, 3)
-
-    demos = generate_demonstrations(expert, 3, seed=0, env_id=env_id, dataset_id="test/pendulum-dmm-controls-v0",
-                                    root=tmp_path, max_episode_steps=100, progress=False)
-    x = demos.states(hide)
-    sub = deconf.substitute(x, "dmm", 2, inputs="controls", episode_starts=demos.episode_starts,
-                            controls=demos.actions, seed=0, check=False, **{**KW, "max_steps": 20})
-    env = SubstituteObservation(make_env(env_id, drop_dims=hide), sub)
-    full = make_env(env_id)
-    obs, _ = env.reset(seed=5)
-    state, _ = full.reset(seed=5)
-    rows, zs, acts = [], [], []
-    for _ in range(30):
-        rows.append(obs[:2])
-        zs.append(obs[2:])
-        a = expert(state)[0].astype(np.float32)
-        acts.append(a)
-        obs, *_ = env.step(a)
-        state, *_ = full.step(a)
-    offline = sub.transform(np.array(rows, dtype=np.float64), controls=np.array(acts, dtype=np.float64))
-    np.testing.assert_allclose(np.array(zs), offline, rtol=1e-4, atol=1e-4)  # (float32 observations)
+    demos = pendulum.demos(3, tmp_path, "test/pendulum-dmm-controls-v0", 100)
+    sub = deconf.substitute(demos.states(pendulum.hide), "dmm", 2, inputs="controls",
+                            episode_starts=demos.episode_starts, controls=demos.actions, seed=0, check=False,
+                            **{**KW, "max_steps": 20})
+    online, offline, _ = pendulum.replay(sub, 30)
+    np.testing.assert_allclose(online, offline, rtol=1e-4, atol=1e-4)  # (float32 observations)

@@ -150,21 +150,14 @@ def test_clear_errors_for_controls(data):
         fit.posterior_mean(x[:n], **ep, controls=np.full((n, Q), "a"))
 
 
-def test_the_il_wrappers_feed_the_actions_as_controls(tmp_path):
+def test_the_il_wrappers_feed_the_actions_as_controls(tmp_path, pendulum):
     """InvertedPendulum-v5 with its velocities hidden and a PD expert: z filtered online in the env wrappers equals
     the batch filter of the same episode with its actions as controls, and [x, z] linearly gives the velocities."""
-    from deconf.il.demonstrations import generate_demonstrations
     from deconf.il.envs import SubstituteObservation, append_z, make_env
     from deconf.il.evaluate import evaluate
 
-    env_id, hide = "InvertedPendulum-v5", (2, 3)
-
-    def expert(obs):
-        obs = np.atleast_2d(obs)
-        return np.clip(obs[:, :1] + 10 * obs[:, 1:2] + obs[:, 2:3] + 2 * obs[:, 3:4], -3, 3)
-
-    demos = generate_demonstrations(expert, 4, seed=0, env_id=env_id, dataset_id="test/pendulum-controls-v0",
-                                    root=tmp_path, max_episode_steps=200, progress=False)
+    env_id, hide = pendulum.env_id, pendulum.hide
+    demos = pendulum.demos(4, tmp_path, "test/pendulum-controls-v0", 200)
     x = demos.states(hide)
     sub = deconf.substitute(x, "lgssm", 4, inputs="controls", episode_starts=demos.episode_starts,
                             controls=demos.actions, seed=0, check=False, max_iter=100)
@@ -173,20 +166,8 @@ def test_the_il_wrappers_feed_the_actions_as_controls(tmp_path):
     resid = v - design @ np.linalg.lstsq(design, v, rcond=None)[0]
     assert (1 - resid.var(0) / v.var(0) > 0.95).all(), 1 - resid.var(0) / v.var(0)
 
-    env = SubstituteObservation(make_env(env_id, drop_dims=hide), sub)
-    full = make_env(env_id)  # the same episode seen whole, for the expert's actions
-    obs, _ = env.reset(seed=5)
-    state, _ = full.reset(seed=5)
-    rows, zs, acts = [], [], []
-    for _ in range(40):
-        rows.append(obs[:2])
-        zs.append(obs[2:])
-        a = expert(state)[0].astype(np.float32)
-        acts.append(a)
-        obs, *_ = env.step(a)
-        state, *_ = full.step(a)
-    offline = sub.transform(np.array(rows, dtype=np.float64), controls=np.array(acts, dtype=np.float64))
-    np.testing.assert_allclose(np.array(zs), offline, rtol=1e-4, atol=1e-4)  # (float32 observations)
+    online, offline, env = pendulum.replay(sub, 40)
+    np.testing.assert_allclose(online, offline, rtol=1e-4, atol=1e-4)  # (float32 observations)
     # the filter is given the action the env applies (clipped to its bounds, as the demonstrations record it)
     zs_after = []
     for a in (np.array([3.0], np.float32), np.array([10.0], np.float32)):
